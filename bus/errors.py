@@ -23,6 +23,7 @@ class ConfigError(RigError, ValueError):
     def __init__(self, message: str, *, file: str | None = None, key: str | None = None):
         self.file = file
         self.key = key
+        self.message = message
         where = ""
         if file:
             where += f"{file}: "

@@ -161,6 +161,9 @@ class Command(Message):
     ft_stale: bool = doc("the F/T reading used is older than expected")
     err: list[float] = doc("the law's error vector (joint or task space), for plots")
     status: str = doc("'ok' or why a safe command was sent instead")
+    tick: int = doc("controller tick: the newest plant step it had received when it computed "
+                    "this; = step unless the state link delays or loses states (lockstep: "
+                    "the plant waits for tick k - command_delay)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,7 +171,7 @@ class SensorSample(Message):
     """Sensor -> log, per sample: what was put on the CAN bus and when."""
 
     TYPE: ClassVar[str] = "forcerig.SensorSample"
-    step: int = doc("plant step of the wrench sampled")
+    step: int = doc("plant step at which the sensor sampled (the truth it measured: truth_seq)")
     seq: int = doc("per-sender sequence number")
     send_ns: int = doc("monotonic time just before the sample's first CAN frame was sent, ns")
     sample: int = doc("unwrapped sample index (the CAN counter is this mod 256)")

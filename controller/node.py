@@ -3,13 +3,18 @@ the scenario's law, publishes torque commands.
 
 The arm model it uses (``controller.arm_model``) is its own, computed from the
 published parameter set, not DART's: a controller on real hardware has a model too.
-lockstep: state k (and the F/T sample due at step k) is awaited before answering;
-realtime: every arriving state is answered with the newest F/T reading, which is
-flagged stale when it is older than ``controller.stale_samples`` samples.
+lockstep: tick k waits for state k (and the F/T frames of the sample due at k) from the
+transport, then uses the newest state and F/T reading the (possibly impaired) links
+have delivered by step k -- an older state again when the state link delays or loses
+it (counted ``state_reused``); realtime: every state the network delivers is answered
+with the newest F/T reading. Either way the F/T reading is flagged stale when it is
+older than ``controller.stale_samples`` samples (and then not used by the force laws),
+and a state or reading older than one already used is counted and dropped.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 
@@ -18,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bus.canbus import CanReader, open_can
+from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
 from bus.mailbox import ByStep, Latest
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import Command, JointState
@@ -25,7 +31,7 @@ from controller import laws
 from controller.arm_model import ArmModel
 from controller.runner import LawRunner
 from rig.scenario import Scenario
-from sensor.protocol import FrameAssembler, FTReading
+from sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
 
 Vec = NDArray[np.float64]
 Law = Callable[[Vec, Vec], tuple[Vec, Vec]]
@@ -84,26 +90,65 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     model = runner.model
     last_ft_sample = -1
     lockstep = scen.run.clock == "lockstep"
-    decim = round(1.0 / (scen.sensor.rate_hz * scen.run.dt))
-    states: ByStep[JointState] = ByStep()
-    newest: Latest[JointState] = Latest()
-    readings: ByStep[FTReading] = ByStep()
+    dt = scen.run.dt
+    decim = round(1.0 / (scen.sensor.rate_hz * dt))
+    ft_offset = scen.link.ft_delay * decim  # lockstep: steps from a sample to its use
+    imps = scen.link.impairments()
+    state_imp = make_impairer(imps["state"], scen.run.seed, "state")
+    can_imp = make_impairer(imps["can"], scen.run.seed, "can")
+    state_fresh = Freshness("state", rt.counters)
+    ft_fresh = Freshness("ft", rt.counters)
+    states: ByStep[JointState] = ByStep()  # lockstep: every state, as the transport gave it
+    newest: Latest[JointState] = Latest()  # realtime: the newest state, after the network
+    state_link: StepLink[tuple[JointState, int]] = StepLink("state", state_imp, dt, rt.counters)
     latest_ft: Latest[FTReading] = Latest()
+    raw_frames: ByStep[bool] = ByStep()  # lockstep: F/T data frames physically received
+    can_link: StepLink[tuple[can.Message, int]] = StepLink("can", can_imp, dt, rt.counters)
+    assembler = FrameAssembler()
+    asm_lock = threading.Lock()
+    data_frames = 0
+
+    def deliver_state(msg: JointState, recv_ns: int) -> None:
+        if state_fresh.accept(msg.seq):
+            newest.put(msg, recv_ns)
+
+    state_wall: WallLink[JointState] = WallLink(
+        "state", None if lockstep else state_imp, deliver_state, rt.counters)
+    rt.on_close(state_wall.close)
 
     def on_state(msg: JointState, recv_ns: int) -> None:
-        (states.put(msg.step, msg, recv_ns) if lockstep else newest.put(msg, recv_ns))
+        if lockstep:
+            states.put(msg.step, msg, recv_ns)
+        else:
+            state_wall.offer(msg.seq, msg, recv_ns)
+
+    def feed(frame: tuple[can.Message, int], _recv_ns: int = 0) -> None:
+        msg, recv_ns = frame if lockstep else (frame[0], _recv_ns)
+        with asm_lock:
+            r = assembler.feed(msg, recv_ns)
+        if r is not None and ft_fresh.accept(r.sample):  # a reordered sample is not fresh
+            latest_ft.put(r, r.recv_ns)
+
+    can_wall: WallLink[tuple[can.Message, int]] = WallLink(
+        "can", None if lockstep else can_imp, feed, rt.counters)
+    rt.on_close(can_wall.close)
+
+    def on_frame(msg: can.Message, recv_ns: int) -> None:
+        nonlocal data_frames
+        if msg.arbitration_id not in (FT_DATA_A_ID, FT_DATA_B_ID):
+            feed((msg, recv_ns), recv_ns)  # commands and strangers: not the sensor's link
+            return
+        i = data_frames
+        data_frames += 1
+        if lockstep:
+            can_link.offer(i, (i // 2) * decim + ft_offset, (msg, recv_ns))
+            raw_frames.put(i, True, recv_ns)
+        else:
+            can_wall.offer(i, (msg, recv_ns), recv_ns)
 
     rt.subscribe("plant/state", JointState, on_state)
     bus = open_can(can_spec)
     rt.on_close(bus.shutdown)
-    assembler = FrameAssembler()
-
-    def on_frame(msg: can.Message, recv_ns: int) -> None:
-        r = assembler.feed(msg, recv_ns)
-        if r is not None:
-            readings.put(r.sample, r, r.recv_ns)
-            latest_ft.put(r, r.recv_ns)
-
     reader = CanReader(bus, on_frame)
 
     def stop_reader() -> None:
@@ -122,23 +167,35 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     k = 0
     seen = 0
     reported = dict(assembler.counters)
+    current: tuple[JointState, int] | None = None  # lockstep: the newest state delivered
     while not rt.stop.is_set():
+        tick = k
         if lockstep:
             got = states.wait_for(k, timeout, rt.stop)
             if got is None:
                 if not rt.stop.is_set():
                     rt.event("timeout", f"no state {k} within {timeout:g} s", "warn")
                 continue
-            state, recv_ns = got
-            ft: FTReading | None = None
-            # the newest sample due at step k (ft_delay samples older: a slower F/T link)
-            ft_step = k - scen.link.ft_delay * decim
-            ft = None
+            state_link.offer(got[0].seq, got[0].step, got)
+            fresh_state = False
+            for m in state_link.due(k):
+                if state_fresh.accept(m[0].seq):
+                    current, fresh_state = m, True
+            if not fresh_state:
+                rt.counters["state_reused"] += 1  # no new state this tick: the last one again
+            assert current is not None  # message 0 is never impaired
+            state, recv_ns = current
+            # the F/T frames of the sample due at tick k (ft_delay samples older), then
+            # whatever the CAN link has delivered by now
+            ft_step = k - ft_offset
             if ft_step >= 0:
-                r = readings.wait_for(ft_step // decim, timeout, rt.stop)
-                if r is None and not rt.stop.is_set():
+                s_need = ft_step // decim
+                if raw_frames.wait_for(2 * s_need + 1, timeout, rt.stop) is None \
+                        and not rt.stop.is_set():
                     rt.counters["ft_missing"] += 1
-                ft = None if r is None else r[0]
+                for fr in can_link.due(k):
+                    feed(fr)
+            ft, _ = latest_ft.get()
         else:
             if not newest.wait_count(seen, 0.1):
                 continue
@@ -146,6 +203,7 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
             st, recv_ns = newest.get()
             assert st is not None
             state = st
+            tick = state.step
             ft, _ = latest_ft.get()
         rt.step = state.step
         stale = ft is None or ft.sample * decim < (
@@ -166,12 +224,12 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
             step=state.step, seq=rt.next_seq("controller/command"), send_ns=time.monotonic_ns(),
             tau=tau.tolist(), state_seq=state.seq, state_recv_ns=recv_ns,
             ft_sample=-1 if ft is None else ft.sample, ft_recv_ns=0 if ft is None else ft.recv_ns,
-            ft_stale=bool(stale), err=err.tolist(), status=status))
-        if state.step % BAD_TRAFFIC_EVERY == 0:
+            ft_stale=bool(stale), err=err.tolist(), status=status, tick=tick))
+        if tick % BAD_TRAFFIC_EVERY == 0:
             reported = _report_bad_traffic(rt, assembler.counters, reported)
-        if state.step >= n:
+        if tick >= n:
             break
-        k = state.step + 1
+        k = tick + 1
     return 0
 
 

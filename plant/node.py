@@ -7,9 +7,13 @@ absurdly large are refused (never integrated) and reported; commands above the j
 torque limits are saturated and counted. When commands stop arriving, a watchdog holds
 the arm with gravity compensation plus damping and says so.
 
-lockstep: the command answering state k - d (d = ``link.command_delay``) is awaited
-before step k; realtime: steps are paced at 1/dt on the wall clock and the newest
-command is used, however late -- the log says how late.
+lockstep: the command of controller tick k - d (d = ``link.command_delay``) is awaited
+before step k; with an impaired command link it becomes usable only after its network
+delay (in whole steps), and until a fresher one is due the command in force is held
+(zero-order hold, counted as ``command_reused``). realtime: steps are paced at 1/dt on
+the wall clock and the newest command is used, however late -- the log says how late.
+Either way a command older than one already applied (reordered) or the same one again
+(duplicated) is counted and never applied.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bus.clock import make_clock
+from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
 from bus.mailbox import ByStep, Latest
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import Command, JointState, PlantTruth
@@ -132,16 +137,25 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     delay = scen.link.command_delay
     by_step: ByStep[Command] = ByStep()
     latest: Latest[Command] = Latest()
+    impairer = make_impairer(scen.link.impairments()["command"], scen.run.seed, "command")
+    fresh = Freshness("command", rt.counters)
+    # lockstep: the command of tick j is usable from step j + delay + its network delay
+    step_link: StepLink[tuple[Command, int]] = StepLink("command", impairer, scen.run.dt,
+                                                        rt.counters)
+
+    def deliver(msg: Command, recv_ns: int) -> None:
+        if fresh.accept(msg.seq):  # older than the command in force: never applied
+            latest.put(msg, recv_ns)
+
+    wall_link: WallLink[Command] = WallLink("command", impairer if not lockstep else None,
+                                            deliver, rt.counters)
+    rt.on_close(wall_link.close)
 
     def on_cmd(msg: Command, recv_ns: int) -> None:
         if lockstep:
-            by_step.put(msg.step, msg, recv_ns)
-            return
-        held, _ = latest.get()
-        if held is not None and msg.step < held.step:
-            rt.counters["commands_out_of_order"] += 1
-            return
-        latest.put(msg, recv_ns)
+            by_step.put(msg.tick, msg, recv_ns)
+        else:
+            wall_link.offer(msg.seq, msg, recv_ns)
 
     rt.subscribe("controller/command", Command, on_cmd)
     rt.ready()
@@ -152,6 +166,7 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     cmd_info = (-1, -1, 0)
     mode = "hold"
     delays: list[int] = []
+    held: tuple[Command, int] | None = None  # lockstep: the command in force (zero-order hold)
     clock.start()
     k = 0
     while True:
@@ -194,15 +209,29 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
                     if mode != "hold":
                         rt.event("watchdog_trip", f"no command for state {k - delay} within "
                                  f"{scen.plant.lockstep_timeout:g} s", "warn")
+                    held = None
                 else:
-                    cmd, recv_ns = got
+                    step_link.offer(got[0].seq, got[0].tick + delay, got)
+            fresh_now = False
+            for m, r in step_link.due(k):
+                if fresh.accept(m.seq):
+                    held, fresh_now = (m, r), True
+            if held is not None:
+                cmd, recv_ns = held
+                age = k - delay - cmd.tick  # steps the command has been held past its due
+                if not fresh_now:
+                    rt.counters["command_reused"] += 1
+                if age * scen.run.dt > scen.plant.watchdog:
+                    if mode != "hold":
+                        rt.counters["watchdog_trips"] += 1
+                        rt.event("watchdog_trip", f"no fresh command for {age} steps", "warn")
+                    cmd = None
+            if cmd is not None:
+                delays.append(k - cmd.step)
         else:
             cmd, recv_ns = latest.get()
             if cmd is not None:
-                lag = k - cmd.step
-                delays.append(lag)
-                if lag > 1:
-                    rt.counters["late_commands"] += 1
+                delays.append(k - cmd.step)
                 if time.monotonic_ns() - recv_ns > scen.plant.watchdog * 1e9:
                     if mode != "hold":
                         rt.counters["watchdog_trips"] += 1
@@ -238,13 +267,14 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
         if k % 1000 == 0:
             rt.values["sim_time"] = k * scen.run.dt
     rt.values["steps"] = float(k)
-    if delays:
+    if delays:  # the age of the state each applied command was computed from, in steps
         arr = np.asarray(delays)
+        rt.counters["late_commands"] = int(np.sum(arr > delay))
         rt.counters["commands_seen"] = len(delays)
         for d in range(0, 4):
             rt.counters[f"loop_delay_{d}"] = int(np.sum(arr == d))
         rt.counters["loop_delay_4plus"] = int(np.sum(arr >= 4))
-        rt.values["late_fraction"] = float(np.mean(arr > 1))
+        rt.values["late_fraction"] = float(np.mean(arr > delay))
     if clock.realtime:
         rt.counters["overruns"] = clock.overruns
     return 0

@@ -304,15 +304,36 @@ def _envelope_rate(err: np.ndarray, dt: float, window_s: float = 0.1,
     return float(np.polyfit(t, np.log(np.maximum(peaks, 1e-9)), 1)[0])
 
 
+def merge_solver_gaps(f: np.ndarray, contact: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Undo DART's one-step contact gaps: (force, contact, number of gaps merged).
+
+    On a resting rigid contact DART's solver now and then reports no contact for one
+    step and twice the force the next (measured on the demo: 0 N then 20.8 N around
+    10.4 N, the tip still to under 1 um): the contact impulse lands in the next step.
+    Such a pair -- in contact, out for exactly one step, in again -- is replaced by its
+    mean over the two steps (the impulse is kept) and counted, so that it is not taken
+    for a bounce. A real lift-off lasts longer than one step and is left alone.
+    """
+    f, contact = f.copy(), contact.copy()
+    gaps = 0
+    for k in np.flatnonzero(contact[:-2] & ~contact[1:-1] & contact[2:]) + 1:
+        mean = 0.5 * (f[k] + f[k + 1])
+        f[k] = f[k + 1] = mean
+        contact[k] = True
+        gaps += 1
+    return f, contact, gaps
+
+
 def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
                   ) -> dict[str, Any]:
     """Contact-force figures: final error, oscillation, divergence, contact losses.
 
     The force is the one the arm exerts on the surface along -normal (truth from the
-    plant). Classification, in order: ``diverging`` (the plant stopped at a limit, or
+    plant), with DART's one-step contact gaps merged (:func:`merge_solver_gaps`).
+    Classification, in order: ``diverging`` (the plant stopped at a limit, or
     the force envelope grows), ``bouncing`` (contact broke and was made again at least
     three times after the first contact), ``oscillating`` (the force still swings by
-    more than 10% of f_des over the settle window), else ``converged``.
+    more than 10% of f_des over the settle window, 5-95 percentile range), else ``converged``.
     """
     truths = log.get("plant/truth")
     if not truths:
@@ -322,6 +343,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     t = np.asarray([m["t"] for m in truths])
     f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
     contact = np.asarray([m["in_contact"] for m in truths], dtype=bool)
+    f, contact, gaps = merge_solver_gaps(f, contact)
     first = int(np.argmax(contact)) if contact.any() else len(contact)
     after = contact[first:]
     losses = int(np.sum(after[:-1] & ~after[1:])) if after.size > 1 else 0
@@ -330,17 +352,21 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     n0 = int(len(f) * (1 - scen.run.settle))
     win = f[n0:]
     target = scen.controller.f_des if f_des is None else f_des
-    swing = float(win.max() - win.min()) if win.size else math.inf
+    # sustained swing: the 5-95 percentile range, so that one short transient (the
+    # loop's answer to a timing hiccup, ~10 ms of a 0.9 s window) is not an oscillation
+    swing = float(np.percentile(win, 95) - np.percentile(win, 5)) if win.size else math.inf
     # the force envelope in the first and second halves after contact
     tail = np.abs(f[first:] - target)
     half = tail.size // 2
     grows = half > 10 and float(tail[half:].max()) > 2.0 * float(tail[:half].max()) + 1.0
     out: dict[str, Any] = {
         "f_des": target, "first_contact_s": float(t[first]) if first < len(t) else None,
-        "contact_losses": losses, "max_force": float(f.max()),
+        "contact_losses": losses, "solver_gaps_merged": gaps, "max_force": float(f.max()),
         "mean_force_window": float(win.mean()) if win.size else None,
         "error_window": float(abs(win.mean() - target)) if win.size else None,
-        "swing_window": swing, "stopped_by_limit": bool(limit),
+        "swing_window": swing,
+        "peak_to_peak_window": float(win.max() - win.min()) if win.size else math.inf,
+        "stopped_by_limit": bool(limit),
         "duration_s": float(t[-1]),
     }
     if limit or grows:

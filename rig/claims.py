@@ -34,7 +34,13 @@ def _verdict(quantity: str, predicted: Any, measured: Any, ok: bool) -> Check:
 
 
 def row_of(scen: Scenario) -> str:
-    """The row id (``IV-1``) of a scenario."""
+    """The row id (``IV-1``) of a scenario; ``force`` for any other force-law scenario.
+
+    A scenario of one's own (the demo, a sweep's) with a Section V force law is judged
+    like V-2 ... V-6: its force loop against the sampled-data prediction.
+    """
+    if scen.run.id not in PREDICT and scen.controller.law.startswith("force_"):
+        return "force"
     return scen.run.id
 
 
@@ -142,7 +148,7 @@ def p_contact_pd(scen: Scenario) -> dict[str, Any]:
 PREDICT: dict[str, Callable[[Scenario], dict[str, Any]]] = {
     "IV-1": p_spring, "IV-2": p_damper, "IV-3": p_damper, "IV-4": p_guarded, "IV-5": p_rcc,
     "IV-6": p_compensation, "V-1": p_contact_pd, "V-2": p_force, "V-3": p_force,
-    "V-4": p_force, "V-5": p_force, "V-6": p_force,
+    "V-4": p_force, "V-5": p_force, "V-6": p_force, "force": p_force,
 }
 
 
@@ -239,14 +245,20 @@ def check_iv_v(scen: Scenario, ss: dict[str, Any], log: Any) -> dict[str, Any]:
 def row_iv_v(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check]:
     """The row's claim across its variants (the bisections are in rig.force_theory)."""
     row = row_of(scen)
-    if row == "V-5":
+    if row in ("V-5", "force"):  # the paper's claims of (5.20) and (5.22)
         out = []
         for res in results.values():
-            k_f = float(res["theory"]["prediction"].get("k_f", math.nan))
-            cls = res["theory"]["prediction"]["measured"]["class"]
-            want = "converged" if k_f < 1 else "unstable"
-            out.append(_verdict(f"K_F = {k_f:g}: {want}", want, cls,
-                                (cls == "converged") == (want == "converged")))
+            pred = res["theory"]["prediction"]
+            k_f = float(pred.get("k_f", math.nan))
+            cls = pred["measured"]["class"]
+            if pred.get("law") == "force_integral":
+                want, what = "converged", f"integral K_F = {k_f:g}: holds f_des"
+            elif pred.get("law") == "force_direct":
+                want = "converged" if k_f < 1 else "unstable"
+                what = f"K_F = {k_f:g}: {want}"
+            else:
+                continue
+            out.append(_verdict(what, want, cls, (cls == "converged") == (want == "converged")))
         return out
     if row == "V-4":
         out = []

@@ -18,9 +18,12 @@ from rig import scenario as scen_mod
 
 EXAMPLES = """
 examples:
+  forcerig demo                            # the headline: direct vs integral force feedback
+  forcerig demo --clock lockstep --link command.delay=1ms   # the same, deterministic
   forcerig run III-1                       # one experiment, lockstep, log in runs/III-1.mcap
   forcerig run III-2 --clock realtime      # the same at 1 kHz on the wall clock
   forcerig run III-3 --set controller.kp_scale=3 --out /tmp/x.mcap
+  forcerig run V-6 --link command.delay=2ms --link command.jitter=0.5ms:normal
   forcerig predict III-1                   # what the theory says
   forcerig analyse runs/III-1.mcap --json  # what the log says
   forcerig node plant --connect tcp/127.0.0.1:7447 --config-json cfg.json
@@ -37,8 +40,21 @@ def _overrides(pairs: list[str] | None) -> dict[str, Any]:
     return out
 
 
+def _link_overrides(items: list[str] | None) -> dict[str, Any]:
+    """``--link command.delay=2ms`` as scenario overrides ``link.command.delay = 0.002``."""
+    from bus.impair import parse_link_arg
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        link, values = parse_link_arg(item)  # refuses bad links, fields, values
+        for name, value in values.items():
+            out[f"link.{link}.{name}"] = value
+    return out
+
+
 def _load(args: argparse.Namespace) -> scen_mod.Scenario:
     over = _overrides(args.set)
+    over.update(_link_overrides(getattr(args, "link", None)))
     if getattr(args, "clock", None):
         over["run.clock"] = args.clock
     return scen_mod.load(args.scenario, over)
@@ -57,6 +73,32 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         print(report.text())
     return 0 if report.ok else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """forcerig demo: direct vs integral force feedback with real transport latency."""
+    from rig.demo import run_demo, table
+
+    scen = _load(args)
+    t0 = time.monotonic()
+    rows, fig, report = run_demo(scen, Path(args.out), can=args.can,
+                                 progress=not args.no_progress)
+    failed = [f"{n}: {r.failure}" for n, r in report.runs.items() if not r.ok]
+    if args.json:
+        print(json.dumps({"rows": [r.to_dict() for r in rows], "plot": str(fig),
+                          "failed": failed}, indent=2))
+    else:
+        print(f"\n{scen.run.title} ({scen.run.clock}, {time.monotonic() - t0:.0f} s)")
+        print(f"  claim: {scen.run.claim}\n")
+        print(table(rows))
+        for f in failed:
+            print(f"RUN FAILED: {f}")
+        print(f"\nplot: {fig}\nlogs: {args.out}/")
+        ok = rows and all(r.ok for r in rows) and not failed
+        print("verdict: the paper's claims " + ("REPRODUCED" if ok else "NOT REPRODUCED"))
+        if not ok:
+            print("  (a run that disagrees is a finding: see its log with forcerig analyse)")
+    return 0 if rows and all(r.ok for r in rows) and not failed else 1
 
 
 def _show(v: Any) -> str:
@@ -151,12 +193,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def scenario_args(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("scenario", help="scenario name (e.g. III-1) or path to a .toml file")
+    def scenario_args(sp: argparse.ArgumentParser, default: str | None = None) -> None:
+        if default:
+            sp.add_argument("scenario", nargs="?", default=default,
+                            help=f"scenario name or path to a .toml file (default {default})")
+        else:
+            sp.add_argument("scenario", help="scenario name (e.g. III-1) or path to a .toml file")
         sp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                         help="override a scenario key (repeatable), e.g. controller.kp_scale=2")
         sp.add_argument("--clock", choices=("lockstep", "realtime"),
                         help="lockstep: deterministic; realtime: plant paced at 1/dt")
+        sp.add_argument("--link", action="append", metavar="LINK.FIELD=VALUE",
+                        help="impair a link (repeatable): LINK is state, truth, can or "
+                        "command; FIELD delay, jitter (VALUE[:uniform|normal|pareto]), loss, "
+                        "burst (ge_p:ge_r), reorder, reorder_gap, duplicate; e.g. "
+                        "command.delay=2ms, command.jitter=0.5ms:normal, can.loss=1%%")
         sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     r = sub.add_parser("run", help="run an experiment across the three processes",
@@ -171,6 +222,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(fn=cmd_run)
+
+    dm = sub.add_parser("demo", help="the headline: direct force feedback goes unstable "
+                        "from real transport latency",
+                        description="Press the tool on a rigid table three times, in "
+                        "realtime: direct force feedback (5.20) with K_F = 0.5 and 1.5 and "
+                        "integral force feedback (5.22). Prints the measured loop delay, the "
+                        "paper's and the sampled-data theory's verdicts and the measured "
+                        "outcome side by side, and writes a plot of force against time. "
+                        "Non-zero exit if a run disagrees with the paper.")
+    scenario_args(dm, default="demo")
+    dm.add_argument("--out", default="runs/demo", help="folder for the logs and the plot")
+    dm.add_argument("--can", help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
+    dm.add_argument("--no-progress", action="store_true", help="no progress bar")
+    dm.set_defaults(fn=cmd_demo)
 
     pr = sub.add_parser("predict", help="the theory's predictions for a scenario")
     scenario_args(pr)

@@ -44,9 +44,14 @@ def steady_force(scen: Scenario) -> np.ndarray:
     return F
 
 
+def section_iv_v(scen: Scenario) -> bool:
+    """Whether a scenario is judged by the Section IV/V claims (rig.claims)."""
+    return scen.run.id.startswith(("IV-", "V-")) or scen.controller.law.startswith("force_")
+
+
 def predict(scen: Scenario) -> dict[str, Any]:
     """The theory's predictions for one (variant of a) scenario."""
-    if scen.run.id.startswith(("IV-", "V-")):
+    if section_iv_v(scen):
         from rig.claims import predict_iv_v
 
         return predict_iv_v(scen)
@@ -79,7 +84,7 @@ def predict(scen: Scenario) -> dict[str, Any]:
             model, law, th, F, np.asarray(scen.disturbance.force), scen.disturbance.freq, pt)
     M, D, K = theory.linearise(model, law, th, F, pt)
     poles = theory.closed_loop_poles(M, D, K)
-    zpoles = theory.sampled_poles(M, D, K, scen.run.dt, scen.link.command_delay)
+    zpoles = theory.sampled_poles(M, D, K, scen.run.dt, scen_mod.tracker_delay_steps(scen))
     out["max Re(pole), continuous"] = float(np.max(poles.real))
     out["max |pole|, sampled with delay"] = float(np.max(np.abs(zpoles)))
     out["stable (sampled-data)"] = bool(np.max(np.abs(zpoles)) < 1.0)
@@ -104,12 +109,12 @@ def tracker_check(scen: Scenario) -> None:
     law = build_law(tracker, model)
     q_d = np.asarray(tracker.controller.q_d, dtype=float)
     M, D, K = theory.linearise(model, law, q_d, np.zeros(3), "tip")
-    radius = float(np.max(np.abs(theory.sampled_poles(M, D, K, scen.run.dt,
-                                                      scen.link.command_delay))))
+    delay = scen_mod.tracker_delay_steps(scen)
+    radius = float(np.max(np.abs(theory.sampled_poles(M, D, K, scen.run.dt, delay))))
     if radius >= 1.0:
         raise ConfigError(
             f"the position tracker ({tracker.controller.law}) cannot be stable: its sampled "
-            f"loop at q_d has |pole| = {radius:.4f} >= 1 with {scen.link.command_delay} "
+            f"loop at q_d has |pole| = {radius:.4f} >= 1 with {delay} "
             "sample(s) of delay; lower the gains (the wrist is light: README)",
             file=scen.source, key="controller")
 
@@ -144,7 +149,7 @@ def compare(scen: Scenario, ss: dict[str, Any], log: Any) -> dict[str, Any]:
     """One run's steady state held against the theory's prediction."""
     if not ss:
         return {"checks": [], "note": "too short a log for a steady state"}
-    if scen.run.id.startswith(("IV-", "V-")):
+    if section_iv_v(scen):
         from rig.claims import check_iv_v
 
         return check_iv_v(scen, ss, log)
@@ -208,7 +213,7 @@ def _pred_error_of(res: dict[str, Any], scen: Scenario) -> float:
 def row_checks(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check]:
     """The claim of the row across variants: how the error scales."""
     names = list(results)
-    if scen.run.id.startswith(("IV-", "V-")):
+    if section_iv_v(scen):
         from rig.claims import row_iv_v
 
         return row_iv_v(scen, results)

@@ -22,7 +22,7 @@ from bus.errors import RigError
 from controller import theory_force as tf
 from controller.runner import controller_model
 from plant.make_urdf import TIP_RADIUS
-from rig.scenario import Scenario
+from rig.scenario import Scenario, loop_delay_steps
 
 
 def force_direction(scen: Scenario) -> np.ndarray:
@@ -63,7 +63,7 @@ def force_prediction(scen: Scenario) -> dict[str, Any]:
     loop = force_loop(scen)
     g = gains(scen)
     c = scen.controller
-    dt, d = scen.run.dt, scen.link.command_delay + scen.link.ft_delay
+    dt, d = scen.run.dt, loop_delay_steps(scen)
     out: dict[str, Any] = {"m_eff (arm side), kg": loop.m_eff, "K_E, N/m": loop.K_E,
                            "delay, samples": d, "k_f": c.k_f, "d_des_n": c.d_des_n}
     if isinstance(g, tf.ImpedanceGains):
@@ -151,7 +151,7 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
     n = force_direction(scen)
     Jn = n @ J[3:, :]  # 1x6
     dt = scen.run.dt
-    d = scen.link.command_delay + scen.link.ft_delay
+    d = loop_delay_steps(scen)
     rigid = e.kind == "wall"
     K_E = 0.0 if rigid else e.k_e
     D_E = 0.0 if rigid else e.d_e

@@ -11,6 +11,7 @@ code and last words, and a non-zero exit. The MCAP file is finished in every cas
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -86,7 +87,7 @@ class Orchestrator:
     ) -> None:
         self.scen = scen
         self.out = out
-        self.can_choice = can or scen.link.can
+        self.can_choice = can or scen.link.can_bus
         self.external = external
         self.port = port
         self.progress = progress
@@ -288,6 +289,12 @@ class Orchestrator:
                 "scenario": self.scen.to_dict(), "seed": str(self.scen.run.seed),
                 "clock": self.scen.run.clock, "can": spec, "zenoh": endpoint,
                 "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
+            })
+            # what the network does to each link, resolved, and the seed that replays it
+            recorder.metadata("impairments", {
+                "seed": str(self.scen.run.seed),
+                **{link: json.dumps(dataclasses.asdict(imp))
+                   for link, imp in self.scen.link.impairments().items()},
             })
             self._record(session, recorder, f"{prefix}/**")
             subs.append(session.declare_subscriber(f"{prefix}/event/*", self._on_event))

@@ -23,7 +23,8 @@ def error_series(log: Log, scen: Scenario, pred: dict[str, Any]) -> tuple[np.nda
     t = np.asarray([m["t"] for m in truths])
     law = scen.controller.law
     row = scen.run.id
-    if row.startswith("V-") or row == "IV-4":
+    force_row = (row.startswith("V-") or row == "IV-4" or law.startswith("force_"))
+    if force_row:
         n = -np.asarray(scen.environment.normal, dtype=float)
         n /= np.linalg.norm(n)
         f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
@@ -64,12 +65,14 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
         t, e, label, steady = error_series(log, v, pred)
         ax.plot(t, e, lw=1.2, label="measured")
         kind = ("bound" if v.disturbance.kind == "sinusoid" else
-                "f_des" if v.run.id.startswith("V-") and v.run.id != "V-1" else "steady state")
+                "f_des" if (v.run.id.startswith("V-") and v.run.id != "V-1")
+                or v.controller.law.startswith("force_") else "steady state")
         ax.axhline(steady, color="C3", ls="--", lw=1, label=f"theory: {kind}")
         ax.set_ylabel(label)
         ax.set_title(f"{name}", fontsize=9, loc="left")
         f = np.asarray([np.linalg.norm(m["f_dist_W"]) for m in log.get("plant/truth")])
-        if v.run.id.startswith("V-") or v.run.id == "IV-4":  # force rows: position too
+        if (v.run.id.startswith(("V-", "IV-4"))
+                or v.controller.law.startswith("force_")):  # force rows: position too
             n = -np.asarray(v.environment.normal, dtype=float)
             n /= np.linalg.norm(n)
             tip = np.asarray([m["tip_W"] for m in log.get("plant/truth")])

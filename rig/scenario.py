@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.errors import ConfigError
+from bus.impair import LINKS, LinkImpairment, impairments_from_table
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -141,11 +142,24 @@ class SensorCfg:
 
 @dataclass(frozen=True)
 class LinkCfg:
-    """The links between processes (issue 4 adds jitter and loss)."""
+    """The links between processes: the lockstep structure, the CAN bus, the impairments.
+
+    ``state``, ``truth``, ``can`` and ``command`` are the network impairments of the four
+    links (:mod:`bus.impair`): tables such as ``[link.command] delay = "2ms"``, validated
+    by :func:`bus.impair.impairments_from_table`; empty = a perfect link.
+    """
 
     command_delay: int = 1  # lockstep: the command of state k is applied at step k + delay
     ft_delay: int = 0  # lockstep: the controller at state k uses the F/T sample of k - ft_delay
-    can: str = "auto"  # auto | socketcan:IFACE | loopback:HOST:PORT | virtual:NAME
+    can_bus: str = "auto"  # auto | socketcan:IFACE | loopback:HOST:PORT | virtual:NAME
+    state: dict[str, Any] = field(default_factory=dict)  # plant -> controller joint state
+    truth: dict[str, Any] = field(default_factory=dict)  # plant -> sensor true wrench
+    can: dict[str, Any] = field(default_factory=dict)  # sensor -> controller CAN frames
+    command: dict[str, Any] = field(default_factory=dict)  # controller -> plant torque
+
+    def impairments(self) -> dict[str, LinkImpairment]:
+        """The validated impairment of every link, by name (:data:`bus.impair.LINKS`)."""
+        return impairments_from_table({n: getattr(self, n) for n in LINKS})
 
 
 @dataclass(frozen=True)
@@ -247,6 +261,16 @@ def _coerce(value: Any, tp: Any, file: str | None, key: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"expected a string, got {value!r}", file=file, key=key)
         return value
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"expected a table of fields, got {value!r}", file=file, key=key)
+        link = key.rpartition(".")[2]
+        try:  # the impairment of one link: checked field by field, with units
+            impairments_from_table({link: value})
+        except ConfigError as e:
+            raise ConfigError(e.message, file=file,
+                              key=f"link.{e.key}" if e.key else key) from None
+        return dict(value)
     if origin is list:
         if not isinstance(value, list):
             raise ConfigError(f"expected a list of numbers, got {value!r}", file=file, key=key)
@@ -313,9 +337,18 @@ def apply_overrides(
     out = copy.deepcopy(data)
     for dotted, value in overrides.items():
         parts = dotted.split(".")
+        if len(parts) == 3 and parts[0] == "link" and parts[1] in LINKS:
+            # an impairment field: link.command.delay = "2ms"
+            table = out.setdefault("link", {}).setdefault(parts[1], {})
+            if not isinstance(table, dict):
+                raise ConfigError("expected a table of impairment fields", file=file,
+                                  key=f"link.{parts[1]}")
+            table[parts[2]] = value
+            continue
         if len(parts) != 2 or parts[0] not in SECTIONS:
             raise ConfigError(
-                f"bad {origin} key; use SECTION.KEY with SECTION one of {', '.join(SECTIONS)}",
+                f"bad {origin} key; use SECTION.KEY with SECTION one of {', '.join(SECTIONS)}"
+                f", or link.LINK.FIELD with LINK one of {', '.join(LINKS)}",
                 file=file,
                 key=dotted,
             )
@@ -375,6 +408,30 @@ def check_consistency(s: Scenario, file: str | None) -> None:
     n = math.fsum(x * x for x in s.environment.normal)
     if s.environment.kind != "free" and n < 1e-12:
         raise ConfigError("normal must be a non-zero vector", file=file, key="environment.normal")
+
+
+def link_steps(s: Scenario) -> dict[str, int]:
+    """The mean network delay of each link in whole plant steps (rounded up; jitter ignored)."""
+    return {name: max(0, math.ceil(imp.delay / s.run.dt - 1e-9))
+            for name, imp in s.link.impairments().items()}
+
+
+def loop_delay_steps(s: Scenario) -> int:
+    """The loop's delay in samples as the theory models it: one delay for the whole loop.
+
+    The structural delays (``command_delay``, ``ft_delay``) plus the network's mean
+    delays: the command link, and the longer of the two feedback paths (joint state;
+    true wrench -> sensor -> CAN). Jitter, loss and reordering are not in the model.
+    """
+    st = link_steps(s)
+    return (s.link.command_delay + s.link.ft_delay + st["command"]
+            + max(st["state"], st["truth"] + st["can"]))
+
+
+def tracker_delay_steps(s: Scenario) -> int:
+    """The position loop's delay in samples: command delay plus the state and command links."""
+    st = link_steps(s)
+    return s.link.command_delay + st["command"] + st["state"]
 
 
 def resolve_path(name: str) -> Path:

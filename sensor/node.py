@@ -5,6 +5,11 @@ it runs the sensor model (seeded noise, bias, low-pass, tare, quantisation into 
 saturation bit), encodes the sample into the two DBC frames and sends them. It obeys
 FT_CMD frames on the bus (tare, clear tare, reset counter) from the next sample on, and
 publishes a ``SensorSample`` per sample so the log has the sensor's timing.
+
+The plant->sensor link may be impaired: under lockstep the sensor still samples at its
+own steps but measures the newest truth the link has delivered (an older one again when
+the link delays or loses it, counted ``truth_reused``); in realtime it samples the truths
+the network delivers. A truth older than one already measured is counted and dropped.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import can
 import numpy as np
 
 from bus.canbus import CanReader, open_can
+from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import PlantTruth, SensorSample
 from rig.scenario import Scenario
@@ -37,8 +43,23 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     params = params_from(scen)
     decim = round(1.0 / (scen.sensor.rate_hz * scen.run.dt))
     rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
+    lockstep = scen.run.clock == "lockstep"
     truths: queue.Queue[tuple[PlantTruth, int]] = queue.Queue()
-    rt.subscribe("plant/truth", PlantTruth, lambda m, r: truths.put((m, r)))
+    impairer = make_impairer(scen.link.impairments()["truth"], scen.run.seed, "truth")
+    fresh = Freshness("truth", rt.counters)
+    step_link: StepLink[tuple[PlantTruth, int]] = StepLink("truth", impairer, scen.run.dt,
+                                                           rt.counters)
+
+    def deliver(msg: PlantTruth, recv_ns: int) -> None:
+        if fresh.accept(msg.seq):  # an older truth than one measured: never measured
+            truths.put((msg, recv_ns))
+
+    wall_link: WallLink[PlantTruth] = WallLink("truth", None if lockstep else impairer,
+                                               deliver, rt.counters)
+    rt.on_close(wall_link.close)
+    rt.subscribe("plant/truth", PlantTruth,
+                 (lambda m, r: truths.put((m, r))) if lockstep
+                 else (lambda m, r: wall_link.offer(m.seq, m, r)))
     bus = open_can(can_spec)
     rt.on_close(bus.shutdown)
     commands: queue.Queue[int] = queue.Queue()
@@ -60,13 +81,28 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     state = tare(SensorState()) if scen.sensor.tare_at_start else SensorState()
     sample = 0
     n = scen.n_steps
+    current: tuple[PlantTruth, int] | None = None
     while not rt.stop.is_set():
         try:
-            truth, recv_ns = truths.get(timeout=0.1)
+            got = truths.get(timeout=0.1)
         except queue.Empty:
             continue
-        rt.step = truth.step
-        if truth.step % decim == 0:
+        if lockstep:  # one truth per step from the transport; measure what the link delivered
+            tick = got[0].step
+            step_link.offer(got[0].seq, tick, got)
+            fresh_now = False
+            for m in step_link.due(tick):
+                if fresh.accept(m[0].seq):
+                    current, fresh_now = m, True
+            if not fresh_now:
+                rt.counters["truth_reused"] += 1
+            assert current is not None  # message 0 is never impaired
+            truth, recv_ns = current
+        else:
+            truth, recv_ns = got
+            tick = truth.step
+        rt.step = tick
+        if tick % decim == 0:
             while not commands.empty():
                 code = commands.get()
                 rt.counters[f"command_{code}"] += 1
@@ -88,13 +124,13 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
                 rt.counters["send_errors"] += 1
                 rt.event("can_send_failed", str(exc), "warn")
             rt.publish("sensor/sample", SensorSample(
-                step=truth.step, seq=rt.next_seq("sensor/sample"), send_ns=sent_ns,
+                step=tick, seq=rt.next_seq("sensor/sample"), send_ns=sent_ns,
                 sample=sample, truth_seq=truth.seq, truth_recv_ns=recv_ns,
                 counts=[int(c) for c in counts], status=int(status), wrench_S=w.tolist()))
             if status & protocol.STATUS_SATURATED:
                 rt.counters["saturated_samples"] += 1
             sample += 1
-        if truth.step >= n:
+        if tick >= n:
             break
     rt.values["samples"] = float(sample)
     return 0

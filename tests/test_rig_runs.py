@@ -99,7 +99,7 @@ def command_for(st: JointState, tau: list[float], seq: int) -> bytes:
     """A Command answering state ``st`` (what a controller would send)."""
     return Command(step=st.step, seq=seq, send_ns=time.monotonic_ns(), tau=tau,
                    state_seq=st.seq, state_recv_ns=0, ft_sample=-1, ft_recv_ns=0,
-                   ft_stale=True, err=[0.0] * 6, status="ok").to_json()
+                   ft_stale=True, err=[0.0] * 6, status="ok", tick=st.step).to_json()
 
 
 @contextmanager

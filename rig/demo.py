@@ -1,0 +1,180 @@
+"""``forcerig demo``: the time-delay instability of direct force feedback, shown.
+
+The three runs of ``scenarios/demo.toml`` -- direct force feedback (5.20) with K_F < 1
+and K_F > 1, and integral force feedback (5.22) -- pressing the tool on a rigid table,
+by default in realtime, where the only delay in the force loop is what Zenoh and CAN
+really take. Each run is judged twice: against the paper's claim (direct: K_F < 1
+converges, K_F > 1 diverges with any delay; integral: holds f_des) and against the
+sampled-data theory evaluated at the loop delay the run measured. Both verdicts are
+printed side by side with the measured delay, and one figure shows force against time
+for the three runs (plus the loop delay each saw).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rig import scenario as scen_mod
+from rig.analysis import force_metrics, merge_solver_gaps, read_log
+from rig.scenario import Scenario
+
+LAW_NAMES = {"force_direct": "direct (5.20)", "force_integral": "integral (5.22)"}
+
+
+@dataclass
+class DemoRow:
+    """One run of the demo, measured and predicted."""
+
+    variant: str
+    law: str
+    k_f: float
+    delay_p50: float  # loop delay, samples (median over the run)
+    delay_p99: float
+    delay_max: int
+    rtt_p50_us: float  # state sent -> its command at the plant, us
+    measured: str  # force class: converged / oscillating / bouncing / diverging
+    mean_force: float | None
+    paper: str  # what the paper's claim says: converged / unstable
+    sampled: str  # what the sampled-data theory at the measured delay says
+    radius: float  # its spectral radius
+    ok: bool  # measured agrees with the paper's claim
+    log: Path = field(default_factory=Path)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form."""
+        d = dict(self.__dict__)
+        d["log"] = str(self.log)
+        return d
+
+
+def paper_claim(law: str, k_f: float) -> str:
+    """The paper's verdict for a force law on a rigid surface with some delay."""
+    if law == "force_direct":
+        return "converged" if k_f < 1 else "unstable"
+    return "converged"  # (5.22) on a rigid surface: robust to delay for a small gain
+
+
+def _delays(log: Any) -> np.ndarray:
+    """Age, in samples, of the state behind each applied command."""
+    return np.asarray([s["step"] - 1 - s["cmd_step"] for s in log.get("plant/state")
+                       if s["cmd_step"] >= 0], dtype=float)
+
+
+def judge(v: Scenario, path: Path) -> DemoRow:
+    """Measure one run's log and hold it against the paper and the sampled-data theory."""
+    from rig.analysis import latency
+    from rig.force_theory import force_prediction
+
+    log = read_log(path)
+    fm = force_metrics(log, v)
+    d = _delays(log)
+    p50 = float(np.median(d)) if d.size else math.nan
+    lat = latency(log).get("end to end (state sent -> its command at the plant)", {})
+    at = v
+    if v.run.clock == "realtime" and math.isfinite(p50):
+        # the theory at the delay the run measured (its median, in whole samples); the
+        # network's own delays are already in that figure
+        at = scen_mod.with_overrides(v, {"link.command_delay": max(1, round(p50)),
+                                         "link.ft_delay": 0, **{f"link.{name}": {} for name in
+                                                                 ("state", "truth", "can",
+                                                                  "command")}}, "demo")
+    pred = force_prediction(at)
+    measured = fm["class"]
+    paper = paper_claim(v.controller.law, v.controller.k_f)
+    return DemoRow(
+        variant="", law=v.controller.law, k_f=v.controller.k_f, delay_p50=p50,
+        delay_p99=float(np.percentile(d, 99)) if d.size else math.nan,
+        delay_max=int(d.max()) if d.size else -1, rtt_p50_us=float(lat.get("p50_us", math.nan)),
+        measured=measured, mean_force=fm.get("mean_force_window"), paper=paper,
+        sampled="converged" if pred["stable (sampled-data)"] else "unstable",
+        radius=float(pred["spectral radius (sampled)"]),
+        ok=(measured == "converged") == (paper == "converged"), log=path)
+
+
+def table(rows: list[DemoRow]) -> str:
+    """The side-by-side verdicts."""
+    head = (f"{'law':16s} {'K_F':>5s}  {'loop delay, samples':22s} {'RTT p50':>8s}  "
+            f"{'paper says':11s} {'sampled-data theory':24s} {'measured':24s} verdict")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        delay = f"p50 {r.delay_p50:g}, p99 {r.delay_p99:g}, max {r.delay_max}"
+        f = f" ({r.mean_force:.1f} N)" if r.mean_force is not None and r.measured == \
+            "converged" else ""
+        lines.append(
+            f"{LAW_NAMES.get(r.law, r.law):16s} {r.k_f:5g}  {delay:22s} "
+            f"{r.rtt_p50_us:6.0f}us  {r.paper:11s} "
+            f"{r.sampled + f' (|z| {r.radius:.3f})':24s} {r.measured + f:24s} "
+            f"{'agrees' if r.ok else 'DISAGREES'}")
+    return "\n".join(lines)
+
+
+def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
+    """Force against time for every run, and the loop delay each one saw."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, axd) = plt.subplots(2, 1, figsize=(9, 7), height_ratios=[3, 1.3])
+    n = -np.asarray(scen.environment.normal, dtype=float)
+    n /= np.linalg.norm(n)
+    for i, r in enumerate(rows):
+        log = read_log(r.log)
+        truths = log.get("plant/truth")
+        t = np.asarray([m["t"] for m in truths])
+        f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
+        contact = np.asarray([m["in_contact"] for m in truths], dtype=bool)
+        f, _, _ = merge_solver_gaps(f, contact)
+        label = (f"{LAW_NAMES.get(r.law, r.law)}, K_F = {r.k_f:g}: {r.measured}")
+        ax.plot(t, f, lw=1.1, color=f"C{i}", label=label)
+        top = 4 * scen.controller.f_des
+        if r.measured == "diverging" and t.size:  # where it ran away, above the clip
+            ax.annotate(f"{r.measured}: {f[-1]:.0f} N at {t[-1]:.2f} s, run stopped",
+                        xy=(t[-1], top * 0.97), xytext=(t[-1] + 0.08, top * 0.85),
+                        color=f"C{i}", fontsize=8,
+                        arrowprops={"arrowstyle": "->", "color": f"C{i}"})
+        d = _delays(log)
+        if d.size:
+            bins = np.arange(0, min(int(d.max()), 12) + 2) - 0.5
+            axd.hist(np.minimum(d, 12), bins=bins, histtype="step", lw=1.4, color=f"C{i}",
+                     label=f"K_F = {r.k_f:g}: p50 {r.delay_p50:g}")
+    f_des = scen.controller.f_des
+    ax.axhline(f_des, color="k", ls="--", lw=0.8, label=f"f_des = {f_des:g} N")
+    ax.set_ylim(-2, 4 * f_des)
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("force on the surface (N)")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(f"{scen.run.title}\n({scen.run.clock}; clipped at {4 * f_des:g} N)",
+                 fontsize=10)
+    axd.set_xlabel("loop delay: age of the state behind the applied command (samples of "
+                   f"{scen.run.dt * 1e3:g} ms)")
+    axd.set_ylabel("commands")
+    axd.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_demo(scen: Scenario, outdir: Path, *, can: str | None = None,
+             progress: bool = True) -> tuple[list[DemoRow], Path, Any]:
+    """Run every variant, judge each, write the figure: (rows, figure, run report)."""
+    from rig.experiment import run_scenario
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", can=can, progress=progress)
+    rows = []
+    for name, res in report.runs.items():
+        if not res.ok:
+            continue
+        v = scen if name == "base" else scen_mod.variant(scen, name)
+        row = judge(v, Path(res.out))
+        row.variant = name
+        rows.append(row)
+    fig = plot(rows, scen, outdir / f"{scen.run.id}-force.png") if rows else outdir
+    return rows, fig, report
