@@ -18,6 +18,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from rig import scenario
 from rig.analysis import analyse, read_log
@@ -35,7 +36,7 @@ s.close()
 """
 
 
-def ping_pong(n: int = 2000) -> dict[str, float]:
+def ping_pong(n: int = 2000) -> dict[str, Any]:
     """Round trip of a 64-byte message through a router, two processes, us."""
     import threading
 
@@ -65,7 +66,40 @@ def ping_pong(n: int = 2000) -> dict[str, float]:
     router.close()
     rtt.sort()
     return {"p50_us": rtt[len(rtt) // 2], "p99_us": rtt[int(len(rtt) * 0.99)],
-            "max_us": rtt[-1]}
+            "max_us": rtt[-1], "rtt_us": rtt}
+
+
+def plot(base: dict[str, Any], log_path: Path, out: Path) -> None:
+    """Every hop of one realtime run against the ping-pong floor, one histogram."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from rig.analysis import latency_samples
+
+    hops = latency_samples(read_log(log_path))
+    fig, ax = plt.subplots(figsize=(9, 5))
+    bins = np.geomspace(50, 2e4, 70)
+    pp = np.asarray(base["rtt_us"])
+    ax.hist(pp, bins=bins, histtype="stepfilled", color="0.85", edgecolor="0.5",
+            label=f"bare Zenoh ping-pong round trip (floor): p50 {np.median(pp):.0f} us")
+    for i, (name, v) in enumerate(hops.items()):
+        if v:
+            us = np.asarray(v) / 1e3
+            ax.hist(us, bins=bins, histtype="step", lw=1.4, color=f"C{i}",
+                    label=f"{name}: p50 {np.median(us):.0f}, p99 {np.percentile(us, 99):.0f} us")
+    ax.set_xscale("log")
+    ax.set_xlabel("latency (us, log scale)")
+    ax.set_ylabel("messages")
+    ax.set_title("forcerig in realtime on this machine: latency per hop vs the transport's floor"
+                 " (same session)", fontsize=10)
+    ax.legend(fontsize=7.5)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    print(f"plot: {out}")
 
 
 def main() -> int:
@@ -74,6 +108,7 @@ def main() -> int:
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--scenario", default="III-1")
     p.add_argument("--duration", type=float, default=5.0)
+    p.add_argument("--plot", help="write a latency histogram PNG of the last run here")
     args = p.parse_args()
     base = ping_pong()
     print(f"baseline: zenoh ping-pong through a router, 64 B: round trip p50 "
@@ -103,17 +138,19 @@ def main() -> int:
                   f"late commands {100 * row['late']:.1f}%, loop delay "
                   f"{a['loop_delay']['histogram']}, loop round trip p50 {row['rtt_p50']:.0f} us "
                   f"p99 {row['rtt_p99']:.0f} us")
-    med = {k: statistics.median(r[k] for r in rows)
-           for k in ("rate_hz", "overruns", "late", "rtt_p50", "rtt_p99")}
-    print(f"median of {args.runs}: plant {med['rate_hz']:.1f} Hz, overruns {med['overruns']:.0f},"
-          f" late commands {100 * med['late']:.1f}%, loop round trip p50 {med['rtt_p50']:.0f} us"
-          f" ({med['rtt_p50'] / base['p50_us']:.1f}x the ping-pong floor), p99 "
-          f"{med['rtt_p99']:.0f} us")
-    print("per hop, median over runs of (p50, p99) us:")
-    for hop in rows[0]["hops"]:
-        p50 = statistics.median(r["hops"][hop][0] for r in rows)
-        p99 = statistics.median(r["hops"][hop][1] for r in rows)
-        print(f"  {hop:55s} {p50:7.0f} {p99:7.0f}")
+        med = {k: statistics.median(r[k] for r in rows)
+               for k in ("rate_hz", "overruns", "late", "rtt_p50", "rtt_p99")}
+        print(f"median of {args.runs}: plant {med['rate_hz']:.1f} Hz, overruns "
+              f"{med['overruns']:.0f}, late commands {100 * med['late']:.1f}%, loop round trip "
+              f"p50 {med['rtt_p50']:.0f} us ({med['rtt_p50'] / base['p50_us']:.1f}x the "
+              f"ping-pong floor), p99 {med['rtt_p99']:.0f} us")
+        print("per hop, median over runs of (p50, p99) us:")
+        for hop in rows[0]["hops"]:
+            p50 = statistics.median(r["hops"][hop][0] for r in rows)
+            p99 = statistics.median(r["hops"][hop][1] for r in rows)
+            print(f"  {hop:55s} {p50:7.0f} {p99:7.0f}")
+        if args.plot:
+            plot(base, out, Path(args.plot))
     return 0
 
 

@@ -91,6 +91,16 @@ def _lost(msgs: list[dict[str, Any]]) -> dict[str, int]:
 
 def latency(log: Log) -> dict[str, dict[str, float]]:
     """Per-hop latency figures (p50/p99/max in us) from the send/receive stamps."""
+    return {k: _pct(v) for k, v in latency_samples(log).items()}
+
+
+def latency_samples(log: Log) -> dict[str, list[float]]:
+    """Every per-hop latency of the run, ns, by hop (receive stamp minus send stamp).
+
+    Receive stamps are taken when a message is handed to the receiver's loop, so an
+    injected impairment is included. Under lockstep they are real too (the transport's
+    time), but the loop waits for them, so they say nothing about stability there.
+    """
     states = {m["seq"]: m for m in log.get("plant/state")}
     truths = {m["seq"]: m for m in log.get("plant/truth")}
     cmds = log.get("controller/command")
@@ -123,7 +133,7 @@ def latency(log: Log) -> dict[str, dict[str, float]]:
         t = truths.get(smp["truth_seq"])
         if t is not None:
             hops["plant->sensor (truth)"].append(smp["truth_recv_ns"] - t["send_ns"])
-    return {k: _pct(v) for k, v in hops.items()}
+    return hops
 
 
 def loop_delay(log: Log, nominal: int) -> dict[str, Any]:
@@ -137,6 +147,44 @@ def loop_delay(log: Log, nominal: int) -> dict[str, Any]:
     return {"n": int(a.size), "nominal": nominal, "histogram": hist,
             "late": int(np.sum(a > nominal)), "late_fraction": float(np.mean(a > nominal)),
             "max": int(a.max())}
+
+
+LINK_COUNTERS = ("lost", "out_of_order", "duplicates", "in_flight_at_end", "deliver_errors")
+REUSE_COUNTERS = {"plant": ("command_reused", "late_commands", "watchdog_trips"),
+                  "controller": ("state_reused", "ft_stale", "ft_missing"),
+                  "sensor": ("truth_reused",)}
+
+
+def links(log: Log) -> dict[str, Any]:
+    """What the network did to each link and how the receivers coped, from their counters.
+
+    Per link: messages lost, arriving out of order (older than one already used: dropped),
+    duplicated (dropped), in flight when the run ended; per node: the steps it had to
+    reuse an old message (no fresh one had arrived), late commands, stale F/T readings.
+    The impairment settings and seed come from the log's metadata.
+    """
+    stats = {m["node"]: m["counters"] for m in log.get("stats")}
+    out: dict[str, Any] = {"impairments": {}, "links": {}, "receivers": {}}
+    for link, text in log.metadata.get("impairments", {}).items():
+        if link == "seed":
+            out["seed"] = int(text)
+            continue
+        imp = json.loads(text)
+        defaults = {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "ge_p": 0.0, "reorder": 0.0,
+                    "duplicate": 0.0}
+        changed = {k: v for k, v in imp.items() if k in defaults and v != defaults[k]}
+        out["impairments"][link] = changed
+    link_names = ("state", "truth", "can", "command", "ft")
+    for node, counters in stats.items():
+        for link in link_names:
+            for kind in LINK_COUNTERS:
+                v = counters.get(f"{link}_{kind}", 0)
+                if v:
+                    out["links"].setdefault(link, {})[kind] = v
+        for name in REUSE_COUNTERS.get(node, ()):
+            if counters.get(name):
+                out["receivers"].setdefault(node, {})[name] = counters[name]
+    return out
 
 
 def can_check(log: Log) -> dict[str, Any]:
@@ -210,13 +258,15 @@ def analyse_log(log: Log) -> dict[str, Any]:
     events = [m for t, v in log.topics.items() if "/event/" in t for m in v]
     stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
              for m in log.get("stats")}
-    nominal = scen.link.command_delay if scen.run.clock == "lockstep" else 1
+    nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
+               else scen.link.command_delay)
     res: dict[str, Any] = {
         "file": str(path), "scenario": scen.run.id, "clock": scen.run.clock,
         "seed": scen.run.seed, "can": log.metadata.get("forcerig", {}).get("can", "?"),
         "failure": log.metadata.get("failure", {}).get("reason", ""),
         "counts": counts, "lost": lost, "latency": latency(log),
-        "loop_delay": loop_delay(log, nominal), "can_check": can_check(log),
+        "loop_delay": loop_delay(log, nominal), "links": links(log),
+        "can_check": can_check(log),
         "steady_state": steady_state(log, scen.run.settle), "stats": stats,
         "warnings": [f"{e['node']}@{e['step']}: {e['kind']}: {e['detail']}" for e in events
                      if e["severity"] != "info"][:50],
@@ -255,6 +305,14 @@ def format_analysis(res: dict[str, Any]) -> str:
     if ld.get("n"):
         lines.append(f"  loop delay (steps: count): {ld['histogram']}; late (> {ld['nominal']}): "
                      f"{ld['late']} = {100 * ld['late_fraction']:.2f}%")
+    lk = res.get("links") or {}
+    if lk.get("impairments") and any(lk["impairments"].values()):
+        imps = {k: v for k, v in lk["impairments"].items() if v}
+        lines.append(f"  impairments (seed {lk.get('seed')}): {imps}")
+    if lk.get("links"):
+        lines.append(f"  links: {lk['links']}")
+    if lk.get("receivers"):
+        lines.append(f"  receivers reusing old data: {lk['receivers']}")
     cc = res["can_check"]
     if cc.get("frames"):
         bad = {k: v for k, v in cc["decoder"].items()

@@ -22,6 +22,20 @@ from rig.scenario import Scenario
 STABLE_ABOVE = {"controller.d_des_n"}
 
 
+def stability(fm: dict[str, Any]) -> tuple[bool, str]:
+    """(stable?, label) of a run from its force metrics.
+
+    Stable if it converged, or if it still oscillates without losing contact while
+    its envelope decays (near the boundary the decay is slow); the label says which.
+    """
+    cls = fm["class"]
+    stable = cls == "converged" or (cls == "oscillating" and fm["contact_losses"] == 0
+                                    and fm["envelope_rate_per_s"] < 0)
+    label = cls if cls != "oscillating" else "oscillating, " + (
+        "decaying" if stable else "persisting")
+    return stable, label
+
+
 @dataclass
 class Bisection:
     """The probes of one bisection and what they measured."""
@@ -64,13 +78,7 @@ def bisect(scen: Scenario, out: Path, variant: str = "", *,
         if not r.ok:
             res.failure = r.failure
             return None
-        fm = force_metrics(read_log(path), s)
-        cls = fm["class"]
-        rate = fm["envelope_rate_per_s"]
-        stable = cls == "converged" or (cls == "oscillating" and fm["contact_losses"] == 0
-                                        and rate < 0)
-        label = (cls if cls != "oscillating"
-                 else "oscillating, " + ("decaying" if stable else "persisting"))
+        stable, label = stability(force_metrics(read_log(path), s))
         res.probes.append((value, label))
         if progress:
             progress(f"{b.key} = {value:.4g}: {label}")

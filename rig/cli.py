@@ -25,6 +25,7 @@ examples:
   forcerig run III-3 --set controller.kp_scale=3 --out /tmp/x.mcap
   forcerig run V-6 --link command.delay=2ms --link command.jitter=0.5ms:normal
   forcerig predict III-1                   # what the theory says
+  forcerig sweep sweep-direct --vary controller.k_f=0.25:2:8 --vary link.command.delay=0:5ms:6
   forcerig analyse runs/III-1.mcap --json  # what the log says
   forcerig node plant --connect tcp/127.0.0.1:7447 --config-json cfg.json
 """
@@ -101,6 +102,40 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if rows and all(r.ok for r in rows) and not failed else 1
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """forcerig sweep: a grid of lockstep runs, a stability map, a CSV."""
+    from rig.sweep import parse_vary, plot_map, read_json, run_sweep, summary, write_csv, write_json
+
+    if args.replot:
+        sw = read_json(Path(args.replot) / "sweep.json")
+        print(summary(sw))
+        print(f"map: {plot_map(sw, Path(args.replot) / 'map.png')}")
+        return 0
+    if not args.scenario:
+        raise RigError("forcerig sweep: give a SCENARIO (or --replot DIR)")
+    scen = _load(args)
+    if args.variant:
+        scen = scen_mod.variant(scen, args.variant)
+    elif scen.variants:
+        raise RigError(f"{scen.run.id} has variants ({', '.join(scen.variants)}): "
+                       "choose one with --variant")
+    if not 1 <= len(args.vary or []) <= 2:
+        raise RigError("give one or two --vary KEY=LO:HI:N (the map's axes)")
+    axes = [parse_vary(v, scen) for v in args.vary]
+    out = Path(args.out or f"runs/sweep-{scen.run.id}")
+    sw = run_sweep(scen, axes, out, workers=args.workers, progress=not args.no_progress)
+    csv_path = write_csv(sw, out / "sweep.csv")
+    write_json(sw, out / "sweep.json")
+    png = plot_map(sw, out / "map.png")
+    if args.json:
+        print(json.dumps({"points": sw.points, "accuracy": sw.accuracy(), "csv": str(csv_path),
+                          "map": str(png), "wall_s": sw.wall_s}, indent=2, default=str))
+    else:
+        print(summary(sw))
+        print(f"map: {png}\ncsv: {csv_path}")
+    return 0 if sw.accuracy()["failed_runs"] == 0 else 1
+
+
 def _show(v: Any) -> str:
     """A prediction's value, rounded for reading."""
     if isinstance(v, float):
@@ -129,10 +164,18 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_analyse(args: argparse.Namespace) -> int:
     """forcerig analyse: figures from one MCAP log."""
-    from rig.analysis import analyse, format_analysis
+    from rig.analysis import analyse_log, format_analysis, read_log
 
-    res = analyse(Path(args.mcap))
+    log = read_log(Path(args.mcap))
+    res = analyse_log(log)
+    if not args.no_plot:
+        from rig.plot import plot_latency
+
+        png = Path(args.plot) if args.plot else Path(args.mcap).with_suffix(".latency.png")
+        res["latency_plot"] = str(plot_latency(log, png))
     print(json.dumps(res, indent=2) if args.json else format_analysis(res))
+    if not args.json and res.get("latency_plot"):
+        print(f"  latency plot: {res['latency_plot']}")
     return 0
 
 
@@ -194,9 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def scenario_args(sp: argparse.ArgumentParser, default: str | None = None) -> None:
-        if default:
+        if default is not None:
             sp.add_argument("scenario", nargs="?", default=default,
-                            help=f"scenario name or path to a .toml file (default {default})")
+                            help="scenario name or path to a .toml file"
+                            + (f" (default {default})" if default else ""))
         else:
             sp.add_argument("scenario", help="scenario name (e.g. III-1) or path to a .toml file")
         sp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
@@ -237,6 +281,27 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--no-progress", action="store_true", help="no progress bar")
     dm.set_defaults(fn=cmd_demo)
 
+    sw = sub.add_parser("sweep", help="a grid of runs over one or two values: a stability map",
+                        description="Run the scenario at every point of a grid (lockstep, "
+                        "--workers at a time, progress bar), classify each run from its log "
+                        "(stable, oscillating, bouncing, diverging), and write a PNG map "
+                        "with the paper's continuous-time and the sampled-data boundaries "
+                        "overlaid, plus a CSV; reports the share of points the theory got "
+                        "right. Axis values: LO:HI:N (linear), LO:HI:N:log, or A,B,C; times "
+                        "take s, ms or us.")
+    scenario_args(sw, default="")
+    sw.add_argument("--replot", metavar="DIR", help="redraw the map of a finished sweep "
+                    "from DIR/sweep.json (no runs)")
+    sw.add_argument("--vary", action="append", metavar="KEY=LO:HI:N",
+                    help="an axis (once or twice), e.g. controller.k_f=0.2:3:12 or "
+                    "link.command.delay=0:5ms:6")
+    sw.add_argument("--variant", help="the scenario's variant to sweep (if it has any)")
+    sw.add_argument("--workers", type=int, default=2, help="runs at the same time (2 cores)")
+    sw.add_argument("--out", help="folder for logs, map.png and sweep.csv "
+                    "(default runs/sweep-<id>)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(fn=cmd_sweep)
+
     pr = sub.add_parser("predict", help="the theory's predictions for a scenario")
     scenario_args(pr)
     pr.set_defaults(fn=cmd_predict)
@@ -255,6 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("analyse", help="analyse an MCAP log of a run")
     a.add_argument("mcap", help="the run's .mcap file")
     a.add_argument("--json", action="store_true", help="machine-readable output")
+    a.add_argument("--plot", help="latency histogram PNG (default: next to the log, "
+                   "<name>.latency.png)")
+    a.add_argument("--no-plot", action="store_true", help="do not write the latency plot")
     a.set_defaults(fn=cmd_analyse)
 
     n = sub.add_parser("node", help="run one process of the rig (to join a rig elsewhere)")

@@ -91,16 +91,13 @@ def predict(scen: Scenario) -> dict[str, Any]:
     return out
 
 
-def tracker_check(scen: Scenario) -> None:
-    """Refuse, before any process starts, a position tracker that cannot be stable.
+def tracker_radius(scen: Scenario) -> tuple[float, int, str]:
+    """(|pole| max, delay in samples, law) of the position tracker's sampled loop at q_d.
 
     The tracker is the scenario's Section III law, or the task PD (3.3b) that the
-    Section IV and V laws ride on; its loop, linearised at q_d and sampled with the
-    command delay, must have every pole inside the unit circle. (A force loop that is
-    unstable on purpose, as in V-4 and V-5, is not a tracker and is not refused.)
+    Section IV and V laws ride on; linearised at q_d and sampled with the position
+    loop's delay (command delay plus the state and command links' mean delays).
     """
-    from bus.errors import ConfigError
-
     tracker = scen
     if scen.controller.law not in ("joint_pd", "task_pd", "hybrid"):
         tracker = scen_mod.with_overrides(
@@ -111,9 +108,22 @@ def tracker_check(scen: Scenario) -> None:
     M, D, K = theory.linearise(model, law, q_d, np.zeros(3), "tip")
     delay = scen_mod.tracker_delay_steps(scen)
     radius = float(np.max(np.abs(theory.sampled_poles(M, D, K, scen.run.dt, delay))))
+    return radius, delay, tracker.controller.law
+
+
+def tracker_check(scen: Scenario) -> None:
+    """Refuse, before any process starts, a position tracker that cannot be stable.
+
+    Its loop (:func:`tracker_radius`) must have every pole inside the unit circle. (A
+    force loop that is unstable on purpose, as in V-4 and V-5, is not a tracker and is
+    not refused.)
+    """
+    from bus.errors import ConfigError
+
+    radius, delay, law = tracker_radius(scen)
     if radius >= 1.0:
         raise ConfigError(
-            f"the position tracker ({tracker.controller.law}) cannot be stable: its sampled "
+            f"the position tracker ({law}) cannot be stable: its sampled "
             f"loop at q_d has |pole| = {radius:.4f} >= 1 with {delay} "
             "sample(s) of delay; lower the gains (the wrist is light: README)",
             file=scen.source, key="controller")

@@ -8,18 +8,13 @@ terminal, the full checks and one plot per row to a Markdown report.
 
 from __future__ import annotations
 
-import json
-import os
-import signal
-import subprocess
 import sys
-import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
+from rig.pool import run_many
 from rig.scenario import SCENARIO_DIR
 
 ROWS = ["III-1", "III-2", "III-3", "III-4", "III-5", "IV-1", "IV-2", "IV-3", "IV-4", "IV-5",
@@ -33,51 +28,22 @@ def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
     return row[-1] if row else (checks[0] if checks else None)
 
 
-def _run_row(row: str, outdir: Path, procs: dict[str, subprocess.Popen[str]]) -> dict[str, Any]:
-    out = outdir / f"{row}.mcap"
-    t0 = time.monotonic()
-    p = subprocess.Popen([sys.executable, "-m", "rig.cli", "run", row, "--json", "--no-progress",
-                          "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
-    procs[row] = p
-    stdout, stderr = p.communicate()
-    try:
-        res = json.loads(stdout)
-    except ValueError:
-        res = {"id": row, "ok": False, "checks": [],
-               "error": (stderr.strip().splitlines() or ["no output"])[-1]}
-    res["wall_s"] = time.monotonic() - t0
-    res["stderr"] = stderr
-    return res
-
-
 def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = True
               ) -> list[dict[str, Any]]:
     """Run the rows (``workers`` at a time); always stops every child on the way out."""
     outdir.mkdir(parents=True, exist_ok=True)
-    procs: dict[str, subprocess.Popen[str]] = {}
-    results: dict[str, dict[str, Any]] = {}
+    jobs = {r: [sys.executable, "-m", "rig.cli", "run", r, "--json", "--no-progress",
+                "--out", str(outdir / f"{r}.mcap")] for r in rows}
     bar = tqdm(total=len(rows), unit="row", disable=not progress, desc="paper")
-    pool = ThreadPoolExecutor(max_workers=workers)
+
+    def done(row: str, res: dict[str, Any]) -> None:
+        res.setdefault("id", row)
+        bar.set_postfix_str(f"{row}: {'agrees' if res.get('ok') else 'DISAGREES'}")
+        bar.update(1)
+
     try:
-        futures = {pool.submit(_run_row, r, outdir, procs): r for r in rows}
-        for fut in futures:
-            row = futures[fut]
-            results[row] = fut.result()
-            bar.set_postfix_str(f"{row}: {'agrees' if results[row].get('ok') else 'DISAGREES'}")
-            bar.update(1)
-    except KeyboardInterrupt:
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)  # each run stops its own children
-        for p in procs.values():
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-        raise
+        results = run_many(jobs, workers, done)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
     return [results[r] for r in rows if r in results]
 

@@ -90,3 +90,42 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_latency(log: Log, path: Path) -> Path:
+    """Histogram of every hop's latency, and the loop delay over the run, as a PNG."""
+    from rig.analysis import latency_samples
+
+    hops = latency_samples(log)
+    fig, (ax, axd) = plt.subplots(2, 1, figsize=(8.5, 7), height_ratios=[3, 2])
+    every = [v for v in hops.values() if v]
+    if every:
+        lo = max(1.0, min(min(v) for v in every) / 1e3)
+        hi = max(max(v) for v in every) / 1e3
+        bins = np.geomspace(lo, max(hi, lo * 1.01), 60)
+        for i, (name, v) in enumerate(hops.items()):
+            if not v:
+                continue
+            us = np.asarray(v) / 1e3
+            ax.hist(np.clip(us, lo, None), bins=bins, histtype="step", lw=1.3, color=f"C{i}",
+                    label=f"{name}: p50 {np.median(us):.0f}, p99 "
+                          f"{np.percentile(us, 99):.0f} us")
+        ax.set_xscale("log")
+    ax.set_xlabel("latency (us, log scale)")
+    ax.set_ylabel("messages")
+    s = log.scenario
+    ax.set_title(f"{log.path.name}: latency per hop ({s.run.clock})", fontsize=10)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.6)  # room for the legend above the bars
+    ax.legend(fontsize=7, loc="upper left")
+    states = [m for m in log.get("plant/state") if m["cmd_step"] >= 0]
+    if states:
+        t = np.asarray([m["t"] for m in states])
+        d = np.asarray([m["step"] - 1 - m["cmd_step"] for m in states])
+        axd.plot(t, d, ".", ms=2, color="C0")
+        axd.set_ylim(-0.5, max(4, min(int(d.max()), 20)) + 0.5)
+    axd.set_xlabel("simulated time (s)")
+    axd.set_ylabel("loop delay (samples)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

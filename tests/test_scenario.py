@@ -366,10 +366,102 @@ def test_cli_help_lists_subcommands(tmp_path):
     r = subprocess.run([*cmd, "--help"], cwd=tmp_path, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 0
-    for sub in ("run", "predict", "analyse", "node"):
+    for sub in ("run", "predict", "analyse", "node", "demo", "sweep", "paper"):
         assert sub in r.stdout
     r = subprocess.run([*cmd, "run", "--help"], cwd=tmp_path, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 0
-    for opt in ("--set", "--out", "--clock", "--can", "--external", "--port", "scenario"):
+    for opt in ("--set", "--out", "--clock", "--can", "--external", "--port", "scenario",
+                "--link"):
         assert opt in r.stdout
+
+
+# ---- link impairments in scenarios and on the command line ---------------------------
+
+
+def test_link_tables_in_a_scenario_file(tmp_path):
+    text = ('[link.command]\ndelay = "2ms"\njitter = "0.5ms:normal"\n'
+            '[link.can]\nburst = [0.01, 0.3]\nloss = 0.001\n')
+    scen = sm.load(str(_write(tmp_path, text)))
+    imps = scen.link.impairments()
+    assert imps["command"].delay == pytest.approx(2e-3)
+    assert imps["command"].jitter == pytest.approx(5e-4)
+    assert imps["command"].jitter_dist == "normal"
+    assert (imps["can"].ge_p, imps["can"].ge_r, imps["can"].loss) == (0.01, 0.3, 0.001)
+    assert imps["state"].is_identity and imps["truth"].is_identity
+    assert sm.link_steps(scen) == {"state": 0, "truth": 0, "can": 0, "command": 2}
+    assert sm.loop_delay_steps(scen) == 1 + 2
+    assert sm.tracker_delay_steps(scen) == 1 + 2
+    again = sm.from_json(scen.to_json())  # what the nodes and the MCAP metadata get
+    assert again.link.impairments() == imps
+
+
+@pytest.mark.parametrize("text, key, fragments", [
+    ('[link.command]\ndelay = -0.001\n', "link.command.delay", [">= 0"]),
+    ('[link.state]\nloss = 1.5\n', "link.state.loss", ["[0, 1]"]),
+    ('[link.can]\njitter = "1ms:gauss"\n', "link.can.jitter", ["uniform, normal, pareto"]),
+    ('[link.command]\nlag = "1ms"\n', "link.command.lag", ["allowed", "delay", "jitter"]),
+    ('[link.wire]\ndelay = "1ms"\n', "link.wire", ["allowed"]),
+], ids=["negative_delay", "loss_over_1", "unknown_dist", "unknown_field", "unknown_link"])
+def test_bad_link_tables_are_refused_with_the_allowed_values(tmp_path, text, key, fragments):
+    path = _write(tmp_path, text)
+    err = _load_error(path)
+    assert err.key == key and str(path) in str(err), str(err)
+    for frag in fragments:
+        assert frag in str(err), (frag, str(err))
+
+
+def test_link_overrides_win_and_keep_the_files_other_fields(tmp_path):
+    path = _write(tmp_path, '[link.command]\ndelay = "2ms"\nloss = 0.1\n')
+    scen = sm.load(str(path), {"link.command.delay": 0.004})
+    imp = scen.link.impairments()["command"]
+    assert imp.delay == pytest.approx(4e-3) and imp.loss == 0.1
+
+
+def test_cli_link_arguments_become_link_overrides():
+    from rig.cli import _link_overrides
+
+    over = _link_overrides(["command.delay=2ms", "command.jitter=0.5ms:normal",
+                            "can.burst=0.01:0.3", "state.loss=1%"])
+    assert over == {"link.command.delay": pytest.approx(0.002),
+                    "link.command.jitter": pytest.approx(0.0005),
+                    "link.command.jitter_dist": "normal", "link.can.ge_p": 0.01,
+                    "link.can.ge_r": 0.3, "link.state.loss": pytest.approx(0.01)}
+    scen = sm.load("V-5", over)
+    assert scen.link.impairments()["command"].jitter_dist == "normal"
+
+
+@pytest.mark.parametrize("arg, fragments", [
+    ("wire.delay=1ms", ["unknown link", "state, truth, can, command"]),
+    ("command.delay=-1ms", [">= 0"]),
+    ("command.loss=2", ["[0, 1]"]),
+    ("command.jitter=1ms:gauss", ["uniform, normal, pareto"]),
+    ("command.delay", ["LINK.FIELD=VALUE"]),
+])
+def test_cli_bad_link_argument_exits_2_naming_what_is_allowed(tmp_path, arg, fragments):
+    r = _forcerig(["run", "V-5", "--link", arg, "--out", str(tmp_path / "x.mcap"),
+                   "--no-progress"], tmp_path)
+    assert r.returncode == 2, r.stderr
+    for frag in fragments:
+        assert frag in r.stderr, (frag, r.stderr)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sweep_axes_parse_with_units_and_refuse_bad_keys():
+    from rig.sweep import parse_vary
+
+    base = sm.load("sweep-direct")
+    a = parse_vary("link.command.delay=0:5ms:6", base)
+    assert a.values == pytest.approx((0, 1e-3, 2e-3, 3e-3, 4e-3, 5e-3)) and a.unit == "ms"
+    assert a.shown(a.values[2]) == pytest.approx(2.0)
+    k = parse_vary("controller.k_f=0.2:3:12", base)
+    assert len(k.values) == 12 and k.values[0] == 0.2 and k.values[-1] == 3.0
+    g = parse_vary("controller.k_f=1:100:3:log", base)
+    assert g.values == pytest.approx((1, 10, 100))
+    assert parse_vary("controller.k_f=0.5,1.5", base).values == (0.5, 1.5)
+    for bad, frag in [("controller.law=1:2:3", "number"), ("controller.k_f=1:2", "LO:HI:N"),
+                      ("controller.k_f=2:1:3", "HI >= LO"), ("controller.k_f=-1:1:3", ">= 0"),
+                      ("link.command.delay=-1ms:1ms:3", ">= 0"), ("controller.k_f", "KEY=")]:
+        with pytest.raises(ConfigError) as info:
+            parse_vary(bad, base)
+        assert frag in str(info.value), (bad, str(info.value))

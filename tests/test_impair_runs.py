@@ -1,0 +1,131 @@
+"""Impaired links in real runs: reproducible under lockstep, additive in realtime, counted,
+and the issue's demo and sweep (lockstep versions) giving the paper's verdicts."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rig import scenario
+from rig.analysis import analyse_log, loop_delay, read_log
+from rig.orchestrator import Orchestrator
+
+pytestmark = pytest.mark.slow
+
+BAD_NETWORK = {
+    "run.duration": 0.5,
+    "link.command.delay": 1e-3, "link.command.jitter": 1.5e-3, "link.command.jitter_dist": "normal",
+    "link.state.loss": 0.05, "link.state.reorder": 0.05, "link.state.reorder_gap": 3e-3,
+    "link.can.ge_p": 0.02, "link.can.ge_r": 0.3, "link.can.duplicate": 0.05,
+    "link.truth.delay": 1e-3, "link.truth.duplicate": 0.05,
+}
+
+
+def _values(path: Path) -> tuple[list, ...]:
+    log = read_log(path)
+    return ([m["q"] for m in log.get("plant/state")],
+            [m["tau"] for m in log.get("controller/command")],
+            [m["counts"] for m in log.get("sensor/sample")],
+            [m["cmd_step"] for m in log.get("plant/state")])
+
+
+def test_impaired_lockstep_runs_replay_exactly_and_follow_the_seed(
+        tmp_path: Path, no_leftovers: None) -> None:
+    runs = {}
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        s = scenario.load("sweep-direct", {**BAD_NETWORK, "run.seed": seed})
+        res = Orchestrator(s, tmp_path / f"{name}.mcap", progress=False).run()
+        assert res.ok, res.failure
+        runs[name] = _values(tmp_path / f"{name}.mcap")
+    assert runs["a"] == runs["b"]  # the same network, message for message
+    assert runs["a"][3] != runs["c"][3]  # another seed: another network
+
+    log = read_log(tmp_path / "a.mcap")
+    meta = log.metadata["impairments"]
+    assert meta["seed"] == "3"
+    assert json.loads(meta["command"])["jitter_dist"] == "normal"
+    res = analyse_log(log)
+    links, recv = res["links"]["links"], res["links"]["receivers"]
+    assert links["state"]["lost"] > 0 and links["state"]["out_of_order"] > 0
+    assert links["can"]["lost"] > 0  # a duplicated frame is the assembler's business (below)
+    assert links["truth"]["duplicates"] > 0
+    assert recv["plant"]["command_reused"] > 0 and recv["controller"]["state_reused"] > 0
+    decoder = res["can_check"]["decoder"]  # what the log's own frames say: all sent
+    assert decoder["lost"] == 0
+    stats = {m["node"]: m["counters"] for m in log.get("stats")}
+    # half-pairs (a frame lost or duplicated) are counted by the frame assembler
+    assert stats["controller"]["can_unpaired"] > 0
+
+
+def test_an_injected_command_delay_adds_whole_steps_to_the_loop(
+        tmp_path: Path, no_leftovers: None) -> None:
+    s = scenario.load("sweep-direct", {"run.duration": 0.3, "link.command.delay": 3e-3})
+    assert Orchestrator(s, tmp_path / "d.mcap", progress=False).run().ok
+    ld = loop_delay(read_log(tmp_path / "d.mcap"), 1)
+    # 1 structural + 3 injected; the first command (the handshake) is not delayed
+    assert max(ld["histogram"], key=lambda k: ld["histogram"][k]) == "4"
+    assert ld["max"] == 4
+
+
+def test_realtime_impairment_acts_on_top_of_the_transport(
+        tmp_path: Path, no_leftovers: None) -> None:
+    s = scenario.load("sweep-direct", {"run.duration": 1.0, "run.clock": "realtime",
+                                       "link.command.delay": 4e-3})
+    assert Orchestrator(s, tmp_path / "rt.mcap", progress=False).run().ok
+    log = read_log(tmp_path / "rt.mcap")
+    d = np.asarray([m["step"] - 1 - m["cmd_step"] for m in log.get("plant/state")
+                    if m["cmd_step"] >= 0])
+    # a delay can only add: every applied command is at least 4 ms + 1 sample old
+    assert d.size > 500 and np.percentile(d, 5) >= 5
+    lat = analyse_log(log)["latency"]["controller->plant (command)"]
+    assert lat["p50_us"] > 4000
+
+
+def _forcerig(args: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rig.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_lockstep_demo_with_one_injected_sample_gives_the_papers_verdicts(
+        tmp_path: Path, no_leftovers: None) -> None:
+    out = tmp_path / "demo"
+    r = _forcerig(["demo", "--clock", "lockstep", "--link", "command.delay=1ms", "--set",
+                   "run.duration=2.0", "--out", str(out), "--no-progress", "--json"], tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = json.loads(r.stdout)
+    rows = {row["variant"]: row for row in res["rows"]}
+    assert rows["direct_kf_0.5"]["measured"] == "converged"
+    assert rows["direct_kf_1.5"]["measured"] == "diverging"
+    assert rows["integral_kf_20"]["measured"] == "converged"
+    assert abs(rows["integral_kf_20"]["mean_force"] - 10.0) < 0.5
+    for row in rows.values():
+        assert row["delay_p50"] == 2 and row["ok"]  # 1 structural + 1 injected
+        assert (row["sampled"] == "converged") == (row["paper"] == "converged")
+    assert Path(res["plot"]).stat().st_size > 10_000
+
+
+def test_sweep_writes_a_map_and_a_csv_and_scores_the_theory(
+        tmp_path: Path, no_leftovers: None) -> None:
+    out = tmp_path / "sw"
+    r = _forcerig(["sweep", "sweep-direct", "--vary", "controller.k_f=0.5,1.5", "--vary",
+                   "link.command.delay=0,2ms", "--set", "run.duration=1.6", "--out", str(out),
+                   "--no-progress"], tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "right at 4 of 4 points" in r.stdout
+    rows = list(csv.DictReader((out / "sweep.csv").open()))
+    assert len(rows) == 4
+    for row in rows:
+        stable = row["stable"] == "True"
+        assert stable == (float(row["controller.k_f"]) < 1)
+        assert row["predicted_sampled_stable"] == row["stable"]
+        assert int(row["loop_delay_samples"]) == 1 + round(float(row["link.command.delay"])
+                                                         * 1000)
+    assert (out / "map.png").stat().st_size > 10_000
+    again = _forcerig(["sweep", "--replot", str(out)], tmp_path)
+    assert again.returncode == 0 and "right at 4 of 4" in again.stdout
