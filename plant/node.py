@@ -13,7 +13,8 @@ delay (in whole steps), and until a fresher one is due the command in force is h
 (zero-order hold, counted as ``command_reused``). realtime: steps are paced at 1/dt on
 the wall clock and the newest command is used, however late -- the log says how late.
 Either way a command older than one already applied (reordered) or the same one again
-(duplicated) is counted and never applied.
+(duplicated) is counted and never applied, and a command computed from a state older
+than ``plant.stale_command`` is stale: counted (``commands_stale``) and the arm is held.
 """
 
 from __future__ import annotations
@@ -218,26 +219,27 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
                     held, fresh_now = (m, r), True
             if held is not None:
                 cmd, recv_ns = held
-                age = k - delay - cmd.tick  # steps the command has been held past its due
                 if not fresh_now:
                     rt.counters["command_reused"] += 1
-                if age * scen.run.dt > scen.plant.watchdog:
-                    if mode != "hold":
-                        rt.counters["watchdog_trips"] += 1
-                        rt.event("watchdog_trip", f"no fresh command for {age} steps", "warn")
-                    cmd = None
-            if cmd is not None:
-                delays.append(k - cmd.step)
         else:
             cmd, recv_ns = latest.get()
             if cmd is not None:
-                delays.append(k - cmd.step)
                 if time.monotonic_ns() - recv_ns > scen.plant.watchdog * 1e9:
                     if mode != "hold":
                         rt.counters["watchdog_trips"] += 1
                         rt.event("watchdog_trip", f"no command for {scen.plant.watchdog:g} s",
                                  "warn")
                     cmd = None
+        if cmd is not None and (k - cmd.step) * scen.run.dt > scen.plant.stale_command:
+            # computed from a state too old to be trusted: stale, not applied
+            rt.counters["commands_stale"] += 1
+            if mode != "hold":
+                rt.counters["watchdog_trips"] += 1
+                rt.event("stale_command", f"the newest command answers state {cmd.step}, "
+                         f"{k - cmd.step} steps old: holding the arm", "warn")
+            cmd = None
+        if cmd is not None:
+            delays.append(k - cmd.step)
         tau: Vec | None = None
         if cmd is not None:
             tau, status = plant.check_torque(cmd.tau)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -23,7 +24,7 @@ examples:
   forcerig run III-1                       # one experiment, lockstep, log in runs/III-1.mcap
   forcerig run III-2 --clock realtime      # the same at 1 kHz on the wall clock
   forcerig run III-3 --set controller.kp_scale=3 --out /tmp/x.mcap
-  forcerig run V-6 --link command.delay=2ms --link command.jitter=0.5ms:normal
+  forcerig run sweep-integral --link command.delay=2ms --link command.jitter=0.5ms:normal
   forcerig predict III-1                   # what the theory says
   forcerig sweep sweep-direct --vary controller.k_f=0.25:2:8 --vary link.command.delay=0:5ms:6
   forcerig analyse runs/III-1.mcap --json  # what the log says
@@ -179,6 +180,25 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """forcerig replay: run a log's scenario again and compare the recorded values."""
+    from rig.replay import replay
+
+    src = Path(args.mcap)
+    out = Path(args.out) if args.out else src.with_name(f"{src.stem}.replay{src.suffix}")
+    r = replay(src, out, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(r.to_dict(), indent=2))
+    elif not r.ok:
+        print(f"replay of {src} FAILED: {r.failure}")
+    elif r.identical is None:
+        print(f"replayed {src} into {out}; not compared: {r.first_difference}")
+    else:
+        print(f"replayed {src} into {out}: " + ("identical, bit for bit" if r.identical
+                                                else f"DIFFERS: {r.first_difference}"))
+    return 0 if r.ok and r.identical is not False else 1
+
+
 def cmd_node(args: argparse.Namespace) -> int:
     """forcerig node: one process of the rig (the orchestrator spawns these)."""
     from bus.session import check_endpoint
@@ -325,6 +345,17 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-plot", action="store_true", help="do not write the latency plot")
     a.set_defaults(fn=cmd_analyse)
 
+    rp = sub.add_parser("replay", help="run a log's scenario again and compare",
+                        description="Run the scenario recorded in a log's metadata again "
+                        "(every value, the seed, the links' impairments) and compare the "
+                        "recorded values; under lockstep they must be identical. Non-zero "
+                        "exit if they differ or the run fails.")
+    rp.add_argument("mcap", help="the log to replay")
+    rp.add_argument("--out", help="the new log (default <name>.replay.mcap beside it)")
+    rp.add_argument("--json", action="store_true", help="machine-readable output")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rp.set_defaults(fn=cmd_replay)
+
     n = sub.add_parser("node", help="run one process of the rig (to join a rig elsewhere)")
     n.add_argument("name", choices=("plant", "sensor", "controller"))
     n.add_argument("--connect", required=True, help="the rig's router, tcp/HOST:PORT")
@@ -339,6 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``forcerig`` console script."""
+    # Ctrl-C / SIGINT stops a run cleanly even when started from a shell that made its
+    # background jobs ignore SIGINT (the children inherit the handler's absence, too)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
     try:
         return int(args.fn(args))

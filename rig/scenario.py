@@ -54,6 +54,7 @@ class PlantCfg:
     tool_mass: float = 1.0  # kg, tool welded behind the F/T sensor
     absurd_factor: float = 10.0  # commands above this times the torque limit are refused
     watchdog: float = 0.05  # s without a fresh command (realtime) before the arm is held
+    stale_command: float = 0.1  # s: a command computed from an older state is not applied
     lockstep_timeout: float = 5.0  # wall s a lockstep plant waits for a command
     # watchdog hold: joint damping added to gravity compensation, N m s/rad
     hold_damping: Vec6 = field(default_factory=lambda: [20.0, 20.0, 10.0, 0.5, 0.5, 0.2])
@@ -222,6 +223,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
 
 POSITIVE = {
     "run.duration", "run.dt", "sensor.rate_hz", "plant.absurd_factor", "plant.watchdog",
+    "plant.stale_command",
     "plant.force_limit", "plant.speed_limit",
     "plant.lockstep_timeout", "environment.m_e", "disturbance.ramp_time", "disturbance.freq",
     "controller.kp_scale",

@@ -20,6 +20,7 @@ import itertools
 import json
 import math
 import re
+import signal
 import sys
 import tempfile
 import time
@@ -417,6 +418,7 @@ def summary(sw: Sweep) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m rig.sweep point ...`` (the per-point child)."""
     args = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C stops the point cleanly
     if len(args) == 3 and args[0] == "point":
         return _point_main(args[1:])
     argparse.ArgumentParser(prog="python -m rig.sweep").error(

@@ -46,6 +46,12 @@ def test_impaired_lockstep_runs_replay_exactly_and_follow_the_seed(
     assert runs["a"] == runs["b"]  # the same network, message for message
     assert runs["a"][3] != runs["c"][3]  # another seed: another network
 
+    # what the log's metadata says is enough to replay it exactly
+    r = _forcerig(["replay", str(tmp_path / "a.mcap"), "--out", str(tmp_path / "r.mcap"),
+                   "--no-progress"], tmp_path)
+    assert r.returncode == 0 and "identical" in r.stdout, r.stdout + r.stderr
+    assert _values(tmp_path / "r.mcap") == runs["a"]
+
     log = read_log(tmp_path / "a.mcap")
     meta = log.metadata["impairments"]
     assert meta["seed"] == "3"
