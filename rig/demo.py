@@ -102,7 +102,7 @@ def table(rows: list[DemoRow]) -> str:
             f"{'paper says':11s} {'sampled-data theory':24s} {'measured':24s} verdict")
     lines = [head, "-" * len(head)]
     for r in rows:
-        delay = f"p50 {r.delay_p50:g}, p99 {r.delay_p99:g}, max {r.delay_max}"
+        delay = f"p50 {r.delay_p50:.3g}, p99 {r.delay_p99:.3g}, max {r.delay_max}"
         f = f" ({r.mean_force:.1f} N)" if r.mean_force is not None and r.measured == \
             "converged" else ""
         lines.append(
@@ -120,7 +120,7 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, axd) = plt.subplots(2, 1, figsize=(9, 7), height_ratios=[3, 1.3])
+    fig, (ax, axe, axd) = plt.subplots(3, 1, figsize=(9, 10), height_ratios=[3, 2.2, 1.3])
     n = -np.asarray(scen.environment.normal, dtype=float)
     n /= np.linalg.norm(n)
     for i, r in enumerate(rows):
@@ -132,12 +132,12 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
         f, _, _ = merge_solver_gaps(f, contact)
         label = (f"{LAW_NAMES.get(r.law, r.law)}, K_F = {r.k_f:g}: {r.measured}")
         ax.plot(t, f, lw=1.1, color=f"C{i}", label=label)
-        top = 4 * scen.controller.f_des
-        if r.measured == "diverging" and t.size:  # where it ran away, above the clip
-            ax.annotate(f"{r.measured}: {f[-1]:.0f} N at {t[-1]:.2f} s, run stopped",
-                        xy=(t[-1], top * 0.97), xytext=(t[-1] + 0.08, top * 0.85),
-                        color=f"C{i}", fontsize=8,
-                        arrowprops={"arrowstyle": "->", "color": f"C{i}"})
+        if contact.any():  # the error on a log scale: growth and decay are straight lines
+            k0 = int(np.argmax(contact))
+            err = np.abs(f[k0:] - scen.controller.f_des)
+            end = f"; stopped at {f[-1]:.0f} N" if r.measured == "diverging" else ""
+            axe.semilogy(t[k0:] - t[k0], np.maximum(err, 1e-3), lw=0.9, color=f"C{i}",
+                         label=f"{LAW_NAMES.get(r.law, r.law)}, K_F = {r.k_f:g}{end}")
         d = _delays(log)
         if d.size:
             bins = np.arange(0, min(int(d.max()), 12) + 2) - 0.5
@@ -148,7 +148,11 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
     ax.set_ylim(-2, 4 * f_des)
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("force on the surface (N)")
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="lower right")
+    axe.set_ylim(1e-3, 1e3)
+    axe.set_xlabel("time since first contact (s)")
+    axe.set_ylabel("|f - f_des| (N)")
+    axe.legend(fontsize=8, loc="upper right")
     ax.set_title(f"{scen.run.title}\n({scen.run.clock}; clipped at {4 * f_des:g} N)",
                  fontsize=10)
     axd.set_xlabel("loop delay: age of the state behind the applied command (samples of "
