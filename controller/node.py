@@ -167,6 +167,7 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     k = 0
     seen = 0
     reported = dict(assembler.counters)
+    report_block = 0
     current: tuple[JointState, int] | None = None  # lockstep: the newest state delivered
     while not rt.stop.is_set():
         tick = k
@@ -225,7 +226,8 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
             tau=tau.tolist(), state_seq=state.seq, state_recv_ns=recv_ns,
             ft_sample=-1 if ft is None else ft.sample, ft_recv_ns=0 if ft is None else ft.recv_ns,
             ft_stale=bool(stale), err=err.tolist(), status=status, tick=tick))
-        if tick % BAD_TRAFFIC_EVERY == 0:
+        if tick // BAD_TRAFFIC_EVERY != report_block:  # realtime may skip the exact step
+            report_block = tick // BAD_TRAFFIC_EVERY
             reported = _report_bad_traffic(rt, assembler.counters, reported)
         if tick >= n:
             break

@@ -199,6 +199,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0 if r.ok and r.identical is not False else 1
 
 
+def cmd_vcan(args: argparse.Namespace) -> int:
+    """forcerig vcan up|down|status: virtual SocketCAN interfaces."""
+    from bus import vcan
+
+    names = vcan.interface_names(args.name, args.count)
+    if args.action == "status":
+        ok, lines = vcan.status(names)
+        print("\n".join(lines))
+        return 0 if ok else 1
+    done = vcan.up(names) if args.action == "up" else vcan.down(names)
+    print("\n".join(done))
+    return 0
+
+
 def cmd_node(args: argparse.Namespace) -> int:
     """forcerig node: one process of the rig (the orchestrator spawns these)."""
     from bus.session import check_endpoint
@@ -355,6 +369,17 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--json", action="store_true", help="machine-readable output")
     rp.add_argument("--no-progress", action="store_true", help="no progress bar")
     rp.set_defaults(fn=cmd_replay)
+
+    vc = sub.add_parser("vcan", help="virtual SocketCAN: up, down, status",
+                        description="up: load the vcan module and create and raise the "
+                        "interfaces (root); down: delete them (root); status: what the kernel "
+                        "has and whether each interface is up (exit 1 if not). Where vcan0 "
+                        "is up, the rig's CAN bus is socketcan:vcan0 by default.")
+    vc.add_argument("action", choices=("up", "down", "status"))
+    vc.add_argument("--name", default="vcan0", help="the (first) interface (default vcan0)")
+    vc.add_argument("--count", type=int, default=1,
+                    help="how many, numbered up from --name (default 1)")
+    vc.set_defaults(fn=cmd_vcan)
 
     n = sub.add_parser("node", help="run one process of the rig (to join a rig elsewhere)")
     n.add_argument("name", choices=("plant", "sensor", "controller"))

@@ -39,6 +39,7 @@ from rig.scenario import Scenario
 NODES = ("plant", "sensor", "controller")
 READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
 GRACE = 3.0  # s between SIGINT and SIGKILL
+EXTERNAL_GRACE = 1.0  # s an external node's done may arrive after its token went
 
 
 @dataclass
@@ -96,6 +97,7 @@ class Orchestrator:
         self.children: dict[str, subprocess.Popen[bytes]] = {}
         self.alive: set[str] = set()
         self.gone: set[str] = set()
+        self.gone_at: dict[str, float] = {}  # when each token went (monotonic s)
         self.events: list[Event] = []
         self._lock = threading.Lock()
         self.hub: subprocess.Popen[bytes] | None = None
@@ -119,6 +121,7 @@ class Orchestrator:
             else:
                 self.alive.discard(name)
                 self.gone.add(name)
+                self.gone_at.setdefault(name, time.monotonic())
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -149,7 +152,10 @@ class Orchestrator:
                 return f"{name} exited with code {code}:\n{_tail(self.logdir / f'{name}.log')}"
         with self._lock:
             done = {e.node for e in self.events if e.kind == "done"}
-            lost = [n for n in self.gone if n in self.external and n not in done]
+            # an external node says done, then closes: the two can arrive in either
+            # order, so a token gone without done counts only after a grace second
+            lost = [n for n in self.gone if n in self.external and n not in done
+                    and time.monotonic() - self.gone_at.get(n, 0.0) > EXTERNAL_GRACE]
             errors = [e for e in self.events if e.severity == "error"]
         if lost:
             return f"{lost[0]} (external) left the rig"
