@@ -189,7 +189,10 @@ def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
     plant = next(m for m in log.get("stats") if m["node"] == "plant")["counters"]
     n = s.n_steps
     assert plant["torque_refused"] == n - 1  # every command from step 0 on, applied at 1..n-1
-    assert plant["malformed_controller/command"] >= n - 1
+    # the garbage that follows each command reaches the plant before the next command it
+    # waits for; the plant waits for the commands of states 0..n-2, so the garbage after
+    # states 0..n-3 is counted for sure (the last two may come after it closed)
+    assert plant["malformed_controller/command"] >= n - 2
     q = np.asarray([m["q"] for m in log.get("plant/state")])
     assert np.all(np.isfinite(q))
     assert np.max(np.abs(q - q[0])) < 1e-3  # held: gravity compensation plus damping
