@@ -187,6 +187,40 @@ def links(log: Log) -> dict[str, Any]:
     return out
 
 
+def can_frame_bits(dlc: int, extended: bool = False) -> tuple[int, int]:
+    """Bits a classical CAN data frame occupies on the wire: (no stuffing, worst case).
+
+    Standard (11-bit id) frame: SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4, data 8*DLC,
+    CRC 15, CRC and ACK delimiters and slot 3, EOF 7, interframe space 3 = 47 + 8*DLC;
+    an extended (29-bit) frame adds 20. Bit stuffing (one bit after five equal ones)
+    covers SOF..CRC, at most one stuff bit per 4 bits after the first.
+    """
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"classical CAN DLC is 0..8, got {dlc}")
+    base = 47 + 8 * dlc + (20 if extended else 0)
+    stuffed_span = 34 + 8 * dlc + (20 if extended else 0)
+    return base, base + (stuffed_span - 1) // 4
+
+
+def bus_load(frames: list[dict[str, Any]], bitrate: float) -> dict[str, float]:
+    """The share of the bus's time the recorded frames took, at ``bitrate`` bit/s.
+
+    An estimate from the log (the frames are not spaced on the rig's buses): between no
+    stuffing and the worst case, over the span from the first frame to the last.
+    """
+    if len(frames) < 2 or not bitrate > 0:
+        return {}
+    span_s = (frames[-1]["recv_ns"] - frames[0]["recv_ns"]) / 1e9
+    if span_s <= 0:
+        return {}
+    lo = hi = 0
+    for f in frames:
+        a, b = can_frame_bits(min(int(f["dlc"]), 8), bool(f["is_extended_id"]))
+        lo, hi = lo + a, hi + b
+    return {"bitrate": bitrate, "span_s": span_s, "frames_per_s": len(frames) / span_s,
+            "load_min": lo / bitrate / span_s, "load_max": hi / bitrate / span_s}
+
+
 def can_check(log: Log) -> dict[str, Any]:
     """Decode the recorded CAN frames with the DBC and hold them against the sensor's log."""
     topic = next((t for t in log.topics if t.startswith("can/")), None)
@@ -215,7 +249,9 @@ def can_check(log: Log) -> dict[str, Any]:
             err.append(np.asarray(r.wrench_S) - np.asarray(t["wrench_S"]))
     out: dict[str, Any] = {"topic": topic, "frames": len(log.topics[topic]),
                            "samples_decoded": len(readings),
-                           "decoded_differs_from_sent": mismatch, "decoder": asm.counters}
+                           "decoded_differs_from_sent": mismatch, "decoder": asm.counters,
+                           "bus_load": bus_load(log.topics[topic],
+                                                log.scenario.link.can_bitrate)}
     if err:
         e = np.asarray(err)
         out["measured_minus_true_mean"] = e.mean(axis=0).round(5).tolist()
@@ -319,6 +355,11 @@ def format_analysis(res: dict[str, Any]) -> str:
                if k not in ("frames", "samples") and v}
         lines.append(f"  CAN: {cc['frames']} frames, {cc['samples_decoded']} samples decoded "
                      f"with the DBC; decoder counters {bad or 'clean'}")
+        bl = cc.get("bus_load") or {}
+        if bl:
+            lines.append(f"    bus load at {bl['bitrate'] / 1e3:g} kbit/s: "
+                         f"{100 * bl['load_min']:.1f}-{100 * bl['load_max']:.1f}% "
+                         f"({bl['frames_per_s']:.0f} frames/s; estimated from the log)")
         if "measured_minus_true_std" in cc:
             lines.append(f"    measured - true wrench: mean {_fmt(cc['measured_minus_true_mean'])}"
                          f", std {_fmt(cc['measured_minus_true_std'])}")

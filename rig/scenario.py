@@ -153,6 +153,7 @@ class LinkCfg:
     command_delay: int = 1  # lockstep: the command of state k is applied at step k + delay
     ft_delay: int = 0  # lockstep: the controller at state k uses the F/T sample of k - ft_delay
     can_bus: str = "auto"  # auto | socketcan:IFACE | loopback:HOST:PORT | virtual:NAME
+    can_bitrate: float = 1e6  # bit/s of the CAN bus, for the bus load analyse reports
     state: dict[str, Any] = field(default_factory=dict)  # plant -> controller joint state
     truth: dict[str, Any] = field(default_factory=dict)  # plant -> sensor true wrench
     can: dict[str, Any] = field(default_factory=dict)  # sensor -> controller CAN frames
@@ -223,7 +224,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
 
 POSITIVE = {
     "run.duration", "run.dt", "sensor.rate_hz", "plant.absurd_factor", "plant.watchdog",
-    "plant.stale_command",
+    "plant.stale_command", "link.can_bitrate",
     "plant.force_limit", "plant.speed_limit",
     "plant.lockstep_timeout", "environment.m_e", "disturbance.ramp_time", "disturbance.freq",
     "controller.kp_scale",

@@ -131,3 +131,19 @@ def test_wall_link_loss_is_counted() -> None:
         link.offer(i, i, 0)
     link.close()
     assert c["can_lost"] == 10
+
+
+def test_can_frame_bits_and_bus_load_match_the_textbook() -> None:
+    from rig.analysis import bus_load, can_frame_bits
+
+    assert can_frame_bits(8) == (111, 135)  # the classic 8-byte standard frame
+    assert can_frame_bits(0) == (47, 55)
+    assert can_frame_bits(8, extended=True)[0] == 131
+    with pytest.raises(ValueError):
+        can_frame_bits(9)
+    # 2000 frames of 8 bytes in one second at 1 Mbit/s: 22.2% .. 27.0% of the bus
+    frames = [{"recv_ns": int(i * 1e9 / 1999), "dlc": 8, "is_extended_id": False}
+              for i in range(2000)]
+    bl = bus_load(frames, 1e6)
+    assert bl["load_min"] == pytest.approx(0.222) and bl["load_max"] == pytest.approx(0.270)
+    assert bus_load(frames[:1], 1e6) == {}
