@@ -282,7 +282,10 @@ def test_sensor_obeys_a_tare_sent_on_the_can_bus(out: Path, no_leftovers: None) 
 def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None) -> None:
     """Realtime: a controller that falls silent after 0.3 s; the plant holds and says so."""
     port = free_port()
-    s = short(**{"run.duration": 1.0, "run.clock": "realtime", "disturbance.kind": "none"})
+    # the receipt watchdog is under test: a fake controller that lags on a loaded machine
+    # must not trip the (separate, tested below) stale-command check first
+    s = short(**{"run.duration": 1.0, "run.clock": "realtime", "disturbance.kind": "none",
+                 "plant.stale_command": 10.0})
     orch = Orchestrator(s, out, can="virtual:watchdog-test", external=("controller",),
                         port=port, progress=False)
     t, result = in_background(orch)
@@ -315,3 +318,35 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     assert 50.0 <= silence_ms < 150.0  # plant.watchdog = 50 ms after the last command arrived
     q = np.asarray([m["q"] for m in states])
     assert np.max(np.abs(q[-1] - q[0])) < 0.01  # held, did not fall
+
+
+def test_plant_does_not_apply_commands_computed_from_old_states(
+        out: Path, no_leftovers: None) -> None:
+    """Realtime: commands keep arriving, but each answers a state 150 steps old: stale."""
+    port = free_port()
+    s = short(**{"run.duration": 0.6, "run.clock": "realtime", "disturbance.kind": "none"})
+    orch = Orchestrator(s, out, can="virtual:stale-test", external=("controller",), port=port,
+                        progress=False)
+    t, result = in_background(orch)
+    _wait_for(lambda: orch.hub is not None, 60)
+    time.sleep(0.5)
+    from dataclasses import replace
+
+    from controller.arm_model import ArmModel
+
+    model = ArmModel()
+
+    def answer(pub: zenoh.Publisher, st: JointState) -> None:
+        old = replace(st, step=max(st.step - 150, 0))  # as if computed 150 ms ago
+        pub.put(command_for(old, model.gravity(np.asarray(st.q)).tolist(), st.step))
+
+    with fake_controller(port, answer):
+        t.join(120)
+    assert result["r"].ok, result["r"].failure
+    log = read_log(out)
+    plant = next(m for m in log.get("stats") if m["node"] == "plant")["counters"]
+    assert plant["commands_stale"] > 300  # every step from ~100 on
+    kinds = [e["kind"] for e in log.topics["forcerig/event/plant"]]
+    assert "stale_command" in kinds
+    states = log.get("plant/state")
+    assert all(m["mode"] == "hold" for m in states[150:])
