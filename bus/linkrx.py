@@ -26,11 +26,20 @@ import itertools
 import time
 from collections import Counter
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from dataclasses import dataclass
+from typing import Generic, Protocol, TypeVar
 
 from bus.impair import DelayLine, Impairer, LinkImpairment
 
 T = TypeVar("T")
+
+
+class _Sequenced(Protocol):
+    @property
+    def seq(self) -> int: ...
+
+
+M = TypeVar("M", bound=_Sequenced)
 
 
 def make_impairer(imp: LinkImpairment, seed: int, link: str) -> Impairer | None:
@@ -141,3 +150,31 @@ class WallLink(Generic[T]):
             self.line.close()
             self.counters[f"{self.link}_in_flight_at_end"] += self.line.dropped
             self.counters[f"{self.link}_deliver_errors"] += self.line.errors
+
+
+@dataclass
+class ReceivingEnd(Generic[M]):
+    """One message link's receiving end: its freshness filter and both clocks' ends."""
+
+    fresh: Freshness
+    steps: StepLink[tuple[M, int]]  # lockstep: (message, recv_ns) by the step it is due
+    wall: WallLink[M]  # realtime: hands fresh messages to ``deliver`` after their delay
+
+
+def receiving_end(link: str, imp: LinkImpairment, seed: int, dt: float, lockstep: bool,
+                  deliver: Callable[[M, int], None], counters: Counter[str]
+                  ) -> ReceivingEnd[M]:
+    """Build a link's receiving end; in realtime only fresh messages (by seq) are delivered.
+
+    Under lockstep the caller offers messages to ``steps`` and checks what is due with
+    ``fresh`` itself; the wall end then passes messages through untouched.
+    """
+    impairer = make_impairer(imp, seed, link)
+    fresh = Freshness(link, counters)
+
+    def fresh_only(msg: M, recv_ns: int) -> None:
+        if fresh.accept(msg.seq):  # older than one already used: never used
+            deliver(msg, recv_ns)
+
+    wall: WallLink[M] = WallLink(link, None if lockstep else impairer, fresh_only, counters)
+    return ReceivingEnd(fresh, StepLink(link, impairer, dt, counters), wall)

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bus.canbus import CanReader, open_can
-from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
+from bus.linkrx import Freshness, ReceivingEnd, StepLink, WallLink, make_impairer, receiving_end
 from bus.mailbox import ByStep, Latest
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import Command, JointState
@@ -94,13 +94,13 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     decim = round(1.0 / (scen.sensor.rate_hz * dt))
     ft_offset = scen.link.ft_delay * decim  # lockstep: steps from a sample to its use
     imps = scen.link.impairments()
-    state_imp = make_impairer(imps["state"], scen.run.seed, "state")
     can_imp = make_impairer(imps["can"], scen.run.seed, "can")
-    state_fresh = Freshness("state", rt.counters)
     ft_fresh = Freshness("ft", rt.counters)
     states: ByStep[JointState] = ByStep()  # lockstep: every state, as the transport gave it
     newest: Latest[JointState] = Latest()  # realtime: the newest state, after the network
-    state_link: StepLink[tuple[JointState, int]] = StepLink("state", state_imp, dt, rt.counters)
+    state_end: ReceivingEnd[JointState] = receiving_end(
+        "state", imps["state"], scen.run.seed, dt, lockstep, newest.put, rt.counters)
+    state_fresh, state_link, state_wall = state_end.fresh, state_end.steps, state_end.wall
     latest_ft: Latest[FTReading] = Latest()
     raw_frames: ByStep[bool] = ByStep()  # lockstep: F/T data frames physically received
     can_link: StepLink[tuple[can.Message, int]] = StepLink("can", can_imp, dt, rt.counters)
@@ -108,12 +108,6 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     asm_lock = threading.Lock()
     data_frames = 0
 
-    def deliver_state(msg: JointState, recv_ns: int) -> None:
-        if state_fresh.accept(msg.seq):
-            newest.put(msg, recv_ns)
-
-    state_wall: WallLink[JointState] = WallLink(
-        "state", None if lockstep else state_imp, deliver_state, rt.counters)
     rt.on_close(state_wall.close)
 
     def on_state(msg: JointState, recv_ns: int) -> None:

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bus.clock import make_clock
-from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
+from bus.linkrx import ReceivingEnd, receiving_end
 from bus.mailbox import ByStep, Latest
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import Command, JointState, PlantTruth
@@ -138,18 +138,11 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     delay = scen.link.command_delay
     by_step: ByStep[Command] = ByStep()
     latest: Latest[Command] = Latest()
-    impairer = make_impairer(scen.link.impairments()["command"], scen.run.seed, "command")
-    fresh = Freshness("command", rt.counters)
     # lockstep: the command of tick j is usable from step j + delay + its network delay
-    step_link: StepLink[tuple[Command, int]] = StepLink("command", impairer, scen.run.dt,
-                                                        rt.counters)
-
-    def deliver(msg: Command, recv_ns: int) -> None:
-        if fresh.accept(msg.seq):  # older than the command in force: never applied
-            latest.put(msg, recv_ns)
-
-    wall_link: WallLink[Command] = WallLink("command", impairer if not lockstep else None,
-                                            deliver, rt.counters)
+    end: ReceivingEnd[Command] = receiving_end(
+        "command", scen.link.impairments()["command"], scen.run.seed, scen.run.dt, lockstep,
+        latest.put, rt.counters)
+    fresh, step_link, wall_link = end.fresh, end.steps, end.wall
     rt.on_close(wall_link.close)
 
     def on_cmd(msg: Command, recv_ns: int) -> None:

@@ -136,13 +136,19 @@ def latency_samples(log: Log) -> dict[str, list[float]]:
     return hops
 
 
+def loop_delays(log: Log) -> tuple[np.ndarray, np.ndarray]:
+    """(t, delay): for each step that applied a command, how many steps old its state was."""
+    # a state reports the command applied during the step that led to it (step - 1)
+    applied = [s for s in log.get("plant/state") if s["cmd_step"] >= 0]
+    return (np.asarray([s["t"] for s in applied], dtype=float),
+            np.asarray([s["step"] - 1 - s["cmd_step"] for s in applied], dtype=int))
+
+
 def loop_delay(log: Log, nominal: int) -> dict[str, Any]:
     """How many steps old the applied command was; late = older than ``nominal``."""
-    # a state reports the command applied during the step that led to it (step - 1)
-    d = [s["step"] - 1 - s["cmd_step"] for s in log.get("plant/state") if s["cmd_step"] >= 0]
-    if not d:
+    a = loop_delays(log)[1]
+    if not a.size:
         return {"n": 0}
-    a = np.asarray(d)
     hist = {str(i): int(np.sum(a == i)) for i in range(int(a.min()), min(int(a.max()), 8) + 1)}
     return {"n": int(a.size), "nominal": nominal, "histogram": hist,
             "late": int(np.sum(a > nominal)), "late_fraction": float(np.mean(a > nominal)),

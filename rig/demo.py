@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from rig import scenario as scen_mod
-from rig.analysis import force_metrics, merge_solver_gaps, read_log
+from rig.analysis import force_metrics, loop_delays, merge_solver_gaps, read_log
 from rig.scenario import Scenario
 
 LAW_NAMES = {"force_direct": "direct (5.20)", "force_integral": "integral (5.22)"}
@@ -59,12 +59,6 @@ def paper_claim(law: str, k_f: float) -> str:
     return "converged"  # (5.22) on a rigid surface: robust to delay for a small gain
 
 
-def _delays(log: Any) -> np.ndarray:
-    """Age, in samples, of the state behind each applied command."""
-    return np.asarray([s["step"] - 1 - s["cmd_step"] for s in log.get("plant/state")
-                       if s["cmd_step"] >= 0], dtype=float)
-
-
 def judge(v: Scenario, path: Path) -> DemoRow:
     """Measure one run's log and hold it against the paper and the sampled-data theory."""
     from rig.analysis import latency
@@ -72,7 +66,7 @@ def judge(v: Scenario, path: Path) -> DemoRow:
 
     log = read_log(path)
     fm = force_metrics(log, v)
-    d = _delays(log)
+    d = loop_delays(log)[1]
     p50 = float(np.median(d)) if d.size else math.nan
     lat = latency(log).get("end to end (state sent -> its command at the plant)", {})
     at = v
@@ -138,7 +132,7 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
             end = f"; stopped at {f[-1]:.0f} N" if r.measured == "diverging" else ""
             axe.semilogy(t[k0:] - t[k0], np.maximum(err, 1e-3), lw=0.9, color=f"C{i}",
                          label=f"{LAW_NAMES.get(r.law, r.law)}, K_F = {r.k_f:g}{end}")
-        d = _delays(log)
+        d = loop_delays(log)[1]
         if d.size:
             bins = np.arange(0, min(int(d.max()), 12) + 2) - 0.5
             axd.hist(np.minimum(d, 12), bins=bins, histtype="step", lw=1.4, color=f"C{i}",

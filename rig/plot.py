@@ -94,7 +94,7 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
 
 def plot_latency(log: Log, path: Path) -> Path:
     """Histogram of every hop's latency, and the loop delay over the run, as a PNG."""
-    from rig.analysis import latency_samples
+    from rig.analysis import latency_samples, loop_delays
 
     hops = latency_samples(log)
     fig, (ax, axd) = plt.subplots(2, 1, figsize=(8.5, 7), height_ratios=[3, 2])
@@ -117,10 +117,8 @@ def plot_latency(log: Log, path: Path) -> Path:
     ax.set_title(f"{log.path.name}: latency per hop ({s.run.clock})", fontsize=10)
     ax.set_ylim(0, ax.get_ylim()[1] * 1.6)  # room for the legend above the bars
     ax.legend(fontsize=7, loc="upper left")
-    states = [m for m in log.get("plant/state") if m["cmd_step"] >= 0]
-    if states:
-        t = np.asarray([m["t"] for m in states])
-        d = np.asarray([m["step"] - 1 - m["cmd_step"] for m in states])
+    t, d = loop_delays(log)
+    if d.size:
         axd.plot(t, d, ".", ms=2, color="C0")
         axd.set_ylim(-0.5, max(4, min(int(d.max()), 20)) + 0.5)
     axd.set_xlabel("simulated time (s)")

@@ -21,7 +21,7 @@ import can
 import numpy as np
 
 from bus.canbus import CanReader, open_can
-from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
+from bus.linkrx import ReceivingEnd, receiving_end
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import PlantTruth, SensorSample
 from rig.scenario import Scenario
@@ -45,17 +45,10 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
     lockstep = scen.run.clock == "lockstep"
     truths: queue.Queue[tuple[PlantTruth, int]] = queue.Queue()
-    impairer = make_impairer(scen.link.impairments()["truth"], scen.run.seed, "truth")
-    fresh = Freshness("truth", rt.counters)
-    step_link: StepLink[tuple[PlantTruth, int]] = StepLink("truth", impairer, scen.run.dt,
-                                                           rt.counters)
-
-    def deliver(msg: PlantTruth, recv_ns: int) -> None:
-        if fresh.accept(msg.seq):  # an older truth than one measured: never measured
-            truths.put((msg, recv_ns))
-
-    wall_link: WallLink[PlantTruth] = WallLink("truth", None if lockstep else impairer,
-                                               deliver, rt.counters)
+    end: ReceivingEnd[PlantTruth] = receiving_end(
+        "truth", scen.link.impairments()["truth"], scen.run.seed, scen.run.dt, lockstep,
+        lambda m, r: truths.put((m, r)), rt.counters)  # an older truth is never measured
+    fresh, step_link, wall_link = end.fresh, end.steps, end.wall
     rt.on_close(wall_link.close)
     rt.subscribe("plant/truth", PlantTruth,
                  (lambda m, r: truths.put((m, r))) if lockstep
