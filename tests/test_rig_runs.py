@@ -314,7 +314,10 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     trips = [e for e in log.topics["forcerig/event/plant"] if e["kind"] == "watchdog_trip"]
     assert trips
     last_recv_ns = max(m["cmd_recv_ns"] for m in states if m["mode"] == "run")
-    silence_ms = (trips[0]["send_ns"] - last_recv_ns) / 1e6
+    # the trip of the silence (a loaded machine may stall this test's own controller
+    # earlier too: the plant then trips and clears, as it should)
+    trip = next(e for e in trips if e["send_ns"] > last_recv_ns)
+    silence_ms = (trip["send_ns"] - last_recv_ns) / 1e6
     assert 50.0 <= silence_ms < 150.0  # plant.watchdog = 50 ms after the last command arrived
     q = np.asarray([m["q"] for m in states])
     assert np.max(np.abs(q[-1] - q[0])) < 0.01  # held, did not fall
