@@ -19,9 +19,7 @@ from __future__ import annotations
 import importlib
 import re
 import socket
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
@@ -29,7 +27,9 @@ import can
 
 from bus.errors import BusError, ConfigError
 
-__all__ = ["ALLOWED_FORMS", "BACKENDS", "open_can", "resolve_can_spec", "vcan_available"]
+__all__ = [
+    "ALLOWED_FORMS", "BACKENDS", "CanInput", "open_can", "resolve_can_spec", "vcan_available",
+]
 
 #: Spec kind -> (module, class) of the python-can bus, imported lazily by open_can.
 BACKENDS: Final[dict[str, tuple[str, str]]] = {
@@ -131,35 +131,34 @@ def open_can(spec: str, **kwargs: Any) -> can.BusABC:
         raise BusError(f"cannot open CAN bus {spec!r}: {exc}") from exc
 
 
-class CanReader:
-    """A thread that hands every frame of a bus to ``on_frame(msg, recv_ns)``.
+class CanInput:
+    """The frames of a bus as a loop takes them, on the loop's own thread.
 
-    Both the sensor (commands) and the controller (samples) read their bus this way;
-    read errors are counted in ``errors`` and never end the loop (a closed bus raises
-    at once, so the loop pauses briefly instead of spinning).
+    Both the sensor (commands) and the controller (samples) read their bus this way, at
+    the point of their loop that needs the frames: no reader thread, no lock, no GIL
+    hand-over per frame. Read errors are counted in ``errors`` and never end the loop.
     """
 
-    def __init__(self, bus: can.BusABC, on_frame: Callable[[can.Message, int], None],
-                 name: str = "can-reader") -> None:
+    def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
-        self.on_frame = on_frame
         self.errors = 0
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
 
-    def _run(self) -> None:
-        while not self._done.is_set():
-            try:
-                msg = self.bus.recv(timeout=0.05)
-            except (can.CanError, OSError, ValueError):
-                self.errors += 1
-                self._done.wait(0.01)
-                continue
-            if msg is not None:
-                self.on_frame(msg, time.monotonic_ns())
+    def recv(self, timeout: float) -> tuple[can.Message, int] | None:
+        """The next frame and its arrival time (monotonic ns), waiting up to ``timeout`` s."""
+        try:
+            msg = self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError, ValueError):
+            self.errors += 1
+            time.sleep(min(timeout, 0.01))  # a closed bus raises at once: do not spin
+            return None
+        return None if msg is None else (msg, time.monotonic_ns())
 
-    def stop(self, timeout: float = 1.0) -> None:
-        """End the thread (the bus stays open: its owner shuts it down)."""
-        self._done.set()
-        self._thread.join(timeout)
+    def drain(self, limit: int = 256) -> list[tuple[can.Message, int]]:
+        """Every frame already received (at most ``limit``), without waiting."""
+        out = []
+        for _ in range(limit):
+            got = self.recv(0.0)
+            if got is None:
+                break
+            out.append(got)
+        return out

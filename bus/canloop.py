@@ -147,13 +147,14 @@ def parse_loopback_address(address: str) -> tuple[str, int]:
 class _Client:
     """Hub-side state of one connection."""
 
-    __slots__ = ("inbuf", "name", "outbuf", "sock")
+    __slots__ = ("inbuf", "name", "outbuf", "sock", "want_write")
 
     def __init__(self, sock: socket.socket, name: str) -> None:
         self.sock = sock
         self.name = name
         self.inbuf = bytearray()
         self.outbuf = bytearray()
+        self.want_write = False  # registered for EVENT_WRITE (a backlog is waiting)
 
 
 class CanHub:
@@ -295,32 +296,41 @@ class CanHub:
             return
         records = bytes(buf[:n])
         del buf[:n]
-        for off in range(0, n, RECORD.size):
-            rec = records[off : off + RECORD.size]
-            if not _valid_record(rec):
-                self.stats["bad_records"] += 1
-                LOG.warning("CanHub: malformed record from %s, disconnecting it", client.name)
-                self._drop(client)
-                return
-            self.stats["frames"] += 1
-            for other in list(self._clients.values()):
-                if other is not client:
+        others = [c for c in self._clients.values() if c is not client]
+        try:
+            for off in range(0, n, RECORD.size):
+                rec = records[off : off + RECORD.size]
+                if not _valid_record(rec):
+                    self.stats["bad_records"] += 1
+                    LOG.warning("CanHub: malformed record from %s, disconnecting it",
+                                client.name)
+                    self._drop(client)
+                    return
+                self.stats["frames"] += 1
+                for other in others:
                     self._queue(other, rec)
-            if self._on_frame is not None:
-                try:
-                    self._on_frame(unpack_frame(rec, channel=self.address), recv_ns)
-                except Exception:
-                    self.stats["callback_errors"] += 1
-                    LOG.exception("CanHub on_frame callback failed")
+                self._notify(rec, recv_ns)
+        finally:
+            # one send per client for all the records of this read (a sensor's A and B
+            # frames usually come in one read): syscalls, not Python, were the hub's cost
+            for other in others:
+                if other.outbuf and not other.want_write:
+                    self._flush(other)
+
+    def _notify(self, rec: bytes, recv_ns: int) -> None:
+        """Hand one frame to ``on_frame``, if any (its failures are counted, never raised)."""
+        if self._on_frame is not None:
+            try:
+                self._on_frame(unpack_frame(rec, channel=self.address), recv_ns)
+            except Exception:
+                self.stats["callback_errors"] += 1
+                LOG.exception("CanHub on_frame callback failed")
 
     def _queue(self, client: _Client, rec: bytes) -> None:
         if len(client.outbuf) + len(rec) > MAX_BACKLOG:
             self.stats["dropped"] += 1
             return
-        was_empty = not client.outbuf
         client.outbuf += rec
-        if was_empty:
-            self._flush(client)
 
     def _flush(self, client: _Client) -> None:
         try:
@@ -331,9 +341,12 @@ class CanHub:
             self._drop(client)
             return
         del client.outbuf[:sent]
-        events = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.outbuf else 0)
-        with contextlib.suppress(KeyError, ValueError):
-            self._sel.modify(client.sock, events, client)
+        want = bool(client.outbuf)
+        if want != client.want_write:  # epoll_ctl only when the interest changes
+            client.want_write = want
+            events = selectors.EVENT_READ | (selectors.EVENT_WRITE if want else 0)
+            with contextlib.suppress(KeyError, ValueError):
+                self._sel.modify(client.sock, events, client)
 
     def _drop(self, client: _Client) -> None:
         fd = client.sock.fileno()
@@ -388,9 +401,11 @@ class LoopbackBus(can.BusABC):
         a record has started it is always completed, since a partial record would
         corrupt the stream. Raises LoopbackBusError (a can.CanOperationError too).
         """
+        self._send_record(pack_frame(msg), timeout)
+
+    def _send_record(self, record: bytes, timeout: float | None) -> None:
         if self._is_shutdown:
             raise LoopbackBusError(f"loopback CAN bus {self._channel} is shut down")
-        record = pack_frame(msg)
         deadline = None if timeout is None else time.monotonic() + timeout
         view = memoryview(record)
         with self._send_lock:
@@ -413,6 +428,11 @@ class LoopbackBus(can.BusABC):
                     if wait <= 0:
                         raise LoopbackBusError(f"send to CAN hub {self._channel} timed out")
                 _wait_writable(self._sock, wait)
+
+    def send_many(self, msgs: list[can.Message], timeout: float | None = None) -> None:
+        """Send frames back to back in one write (the hub relays them in one read too)."""
+        record = b"".join(pack_frame(m) for m in msgs)
+        self._send_record(record, timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         """One frame from the hub, waiting up to ``timeout`` s (None = forever)."""

@@ -10,6 +10,9 @@ arrival stamps) include the impairment:
   seed and the message numbers only, so runs replay exactly.
 - :class:`WallLink`, under the realtime clock: each delivered copy is handed on after
   its delay in wall time by a :class:`DelayLine`, on top of the real transport.
+- :class:`WallInput`, what a realtime loop reads: the fresh messages of its inbox, taken
+  straight from the inbox on the loop's thread when the link is perfect (no thread, no
+  lock), or through a pump thread and the link's :class:`WallLink` when it is impaired.
 - :class:`Freshness`: what a real controller does with what arrives -- a message older
   than the newest one already used (reordered) or the same again (duplicated) is
   counted and dropped, never used as fresh.
@@ -23,9 +26,10 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
@@ -40,6 +44,11 @@ class _Sequenced(Protocol):
 
 
 M = TypeVar("M", bound=_Sequenced)
+
+
+class _Inbox(Protocol[M]):  # bus.node.Inbox
+    def poll(self) -> Iterable[tuple[M, int]]: ...
+    def wait(self, timeout: float | None = None) -> tuple[M, int] | None: ...
 
 
 def make_impairer(imp: LinkImpairment, seed: int, link: str) -> Impairer | None:
@@ -152,29 +161,106 @@ class WallLink(Generic[T]):
             self.counters[f"{self.link}_deliver_errors"] += self.line.errors
 
 
+class WallInput(Generic[M]):
+    """The realtime end of a link as a loop reads it: fresh messages, after the impairment.
+
+    ``take()`` returns (never blocking) and ``next()`` waits for (until ``timeout`` s or a
+    stop) the fresh messages delivered since the last call, oldest first, each as
+    ``(message, recv_ns)``. A message older than the newest one delivered, or the same
+    again, is counted by ``fresh`` and never returned.
+    """
+
+    def __init__(self, inbox: _Inbox[M], fresh: Freshness, link: str,
+                 impairer: Impairer | None, counters: Counter[str],
+                 stop: threading.Event) -> None:
+        self.inbox = inbox
+        self.fresh = fresh
+        self.stop = stop
+        self.link: WallLink[M] | None = None
+        if impairer is not None:
+            self._cond = threading.Condition()
+            self._arrived: list[tuple[M, int]] = []
+            self.link = WallLink(link, impairer, self._deliver, counters)
+            self._pump = threading.Thread(target=self._run, name=f"pump-{link}", daemon=True)
+            self._pump.start()
+
+    # -- impaired: inbox -> pump thread -> delay line -> here --------------------------
+    def _run(self) -> None:
+        assert self.link is not None
+        while not self.stop.is_set():
+            got = self.inbox.wait()
+            if got is not None:
+                self.link.offer(got[0].seq, got[0], got[1])
+        with self._cond:
+            self._cond.notify_all()
+
+    def _deliver(self, msg: M, recv_ns: int) -> None:
+        if self.fresh.accept(msg.seq):
+            with self._cond:
+                self._arrived.append((msg, recv_ns))
+                self._cond.notify_all()
+
+    def _swap(self) -> list[tuple[M, int]]:
+        with self._cond:
+            out, self._arrived = self._arrived, []
+        return out
+
+    # -- what the loop calls -------------------------------------------------------------
+    def take(self) -> list[tuple[M, int]]:
+        """Fresh messages delivered since the last call (maybe none); never blocks."""
+        if self.link is not None:
+            return self._swap()
+        return [m for m in self.inbox.poll() if self.fresh.accept(m[0].seq)]
+
+    def next(self, timeout: float | None = None) -> list[tuple[M, int]]:
+        """Like :meth:`take`, but waits for at least one message (empty after a stop/timeout)."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self.stop.is_set():
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            if self.link is not None:
+                with self._cond:
+                    if not self._arrived:
+                        self._cond.wait(0.1 if left is None else min(left, 0.1))
+                got = self._swap()
+            else:
+                first = self.inbox.wait(left)
+                got = [] if first is None else [first, *self.inbox.poll()]
+                got = [m for m in got if self.fresh.accept(m[0].seq)]
+            if got:
+                return got
+        return []
+
+    def close(self) -> None:
+        """Stop the delay line (what is in flight is dropped and counted)."""
+        if self.link is not None:
+            self.link.close()
+
+
 @dataclass
 class ReceivingEnd(Generic[M]):
     """One message link's receiving end: its freshness filter and both clocks' ends."""
 
     fresh: Freshness
     steps: StepLink[tuple[M, int]]  # lockstep: (message, recv_ns) by the step it is due
-    wall: WallLink[M]  # realtime: hands fresh messages to ``deliver`` after their delay
+    wall: WallInput[M] | None  # realtime: what the loop reads (None under lockstep)
+
+    def close(self) -> None:
+        """Stop the realtime end's threads, if any."""
+        if self.wall is not None:
+            self.wall.close()
 
 
 def receiving_end(link: str, imp: LinkImpairment, seed: int, dt: float, lockstep: bool,
-                  deliver: Callable[[M, int], None], counters: Counter[str]
+                  inbox: _Inbox[M], counters: Counter[str], stop: threading.Event
                   ) -> ReceivingEnd[M]:
-    """Build a link's receiving end; in realtime only fresh messages (by seq) are delivered.
+    """Build a link's receiving end over ``inbox``.
 
-    Under lockstep the caller offers messages to ``steps`` and checks what is due with
-    ``fresh`` itself; the wall end then passes messages through untouched.
+    Under lockstep the caller takes messages from the inbox, offers them to ``steps`` and
+    checks what is due with ``fresh`` itself; in realtime it reads ``wall``.
     """
     impairer = make_impairer(imp, seed, link)
     fresh = Freshness(link, counters)
-
-    def fresh_only(msg: M, recv_ns: int) -> None:
-        if fresh.accept(msg.seq):  # older than one already used: never used
-            deliver(msg, recv_ns)
-
-    wall: WallLink[M] = WallLink(link, None if lockstep else impairer, fresh_only, counters)
+    wall = None if lockstep else WallInput(inbox, fresh, link, impairer, counters, stop)
     return ReceivingEnd(fresh, StepLink(link, impairer, dt, counters), wall)

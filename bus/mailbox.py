@@ -1,52 +1,23 @@
-"""Input buffers between Zenoh callbacks and process loops.
+"""Messages kept by plant step, for the lockstep loops.
 
-Following zenoh-python's handlers: a control loop wants the newest value only
-(:class:`Latest`, like ``RingChannel(1)``); a lockstep loop wants the message that
-belongs to a given step (:class:`ByStep`). Both are filled from Zenoh's callback
-thread and read from the loop's thread.
+A lockstep loop needs the message that belongs to a given step (the command of tick
+``k - d``, the state of step ``k``); the transport delivers them in order, but the
+loop may take a few at once. :class:`ByStep` holds them until asked. It is used by one
+thread only (the loop's): the inputs are taken from Zenoh by the loop itself.
 """
 
 from __future__ import annotations
 
-import threading
-import time
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
 
 
-class Latest(Generic[T]):
-    """Keeps only the newest item, with its arrival time and a running count."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._item: T | None = None
-        self._recv_ns = 0
-        self.count = 0
-
-    def put(self, item: T, recv_ns: int) -> None:
-        """Replace the held item (called from the transport's thread)."""
-        with self._cond:
-            self._item, self._recv_ns = item, recv_ns
-            self.count += 1
-            self._cond.notify_all()
-
-    def get(self) -> tuple[T | None, int]:
-        """The newest item and its arrival time (None, 0 before the first)."""
-        with self._cond:
-            return self._item, self._recv_ns
-
-    def wait_count(self, count: int, timeout: float) -> bool:
-        """Wait until more than ``count`` items have arrived in total."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self.count > count, timeout)
-
-
 class ByStep(Generic[T]):
-    """Items keyed by plant step; a lockstep loop waits for the one it needs."""
+    """Items keyed by plant step; old ones are forgotten once ``keep`` newer ones exist."""
 
     def __init__(self, keep: int = 64) -> None:
-        self._cond = threading.Condition()
         self._items: dict[int, tuple[T, int]] = {}
         self._keep = keep
         self.newest = -1
@@ -54,30 +25,23 @@ class ByStep(Generic[T]):
 
     def put(self, step: int, item: T, recv_ns: int) -> None:
         """Store the item of ``step`` (a second item for the same step is counted)."""
-        with self._cond:
-            if step in self._items:
-                self.duplicates += 1
-            self._items[step] = (item, recv_ns)
-            self.newest = max(self.newest, step)
-            if len(self._items) > 2 * self._keep:
-                for s in [s for s in self._items if s < self.newest - self._keep]:
-                    del self._items[s]
-            self._cond.notify_all()
+        if step in self._items:
+            self.duplicates += 1
+        self._items[step] = (item, recv_ns)
+        self.newest = max(self.newest, step)
+        if len(self._items) > 2 * self._keep:
+            for s in [s for s in self._items if s < self.newest - self._keep]:
+                del self._items[s]
 
-    def wait_for(
-        self, step: int, timeout: float, stop: threading.Event | None = None
-    ) -> tuple[T, int] | None:
-        """The item of ``step`` once it arrives, or None after ``timeout`` s or a stop."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while step not in self._items:
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cond.wait(min(left, 0.05))
-            return self._items[step]
+    def get(self, step: int) -> tuple[T, int] | None:
+        """The item of ``step`` and its arrival time, if it has arrived."""
+        return self._items.get(step)
 
-    def wake(self) -> None:
-        """Wake any waiter (so it can notice a stop)."""
-        with self._cond:
-            self._cond.notify_all()
+    def wait_for(self, step: int, fetch: Callable[[float], bool], until: float
+                 ) -> tuple[T, int] | None:
+        """The item of ``step``, calling ``fetch(until)`` -- which puts what arrives, or says
+        False once it gave up (``until``, monotonic s, has passed, or a stop) -- till it is here."""
+        while step not in self._items:
+            if not fetch(until):
+                return None
+        return self._items[step]

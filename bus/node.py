@@ -1,33 +1,119 @@
-"""What every process of the rig shares: session, signals, readiness, events, shutdown.
+"""What every process of the rig shares: session, signals, readiness, inputs, shutdown.
 
 A node is ``main(config)``: it builds a :class:`NodeRuntime`, declares its inputs,
 says it is ready (a Zenoh liveliness token ``<prefix>/alive/<node>``, which the
 orchestrator watches: it disappears by itself if the process dies), waits for the
 orchestrator's ``start`` (or starts at once when run alone), runs its loop until done
 or stopped, then publishes its counters and closes everything, whatever happened.
+
+The hot path runs no Python on Zenoh's threads: every input is an :class:`Inbox`, a
+subscription whose samples Zenoh queues in a channel of its own (``FifoChannel``) and
+which the loop takes at the point it needs them -- all at once (``poll``) or blocking
+until one arrives (``wait``, which releases the GIL). A Python callback per message on a
+Zenoh thread made every message fight the loop for the GIL. A blocked ``wait`` cannot be
+interrupted by a signal, so the body runs in a thread of its own while the main thread
+takes the signals, and a stop *wakes* the inboxes with an empty sample that only this
+session sees; a wait with a timeout is woken the same way by the runtime's alarm.
 """
 
 from __future__ import annotations
 
+import cProfile
+import os
 import signal
 import threading
 import time
 import traceback
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import FrameType
-from typing import Any
+from typing import Generic, TypeVar
 
 import zenoh
 
 from bus import schema
 from bus.clock import realtime_thread
+from bus.errors import ProtocolError
 from bus.schema import Event, Message, RunControl, Stats
-from bus.session import open_session
+from bus.session import open_session, wait_peers
+
+M = TypeVar("M", bound=Message)
+
+#: Samples an inbox holds before Zenoh's thread waits for the loop (never reached: the
+#: loops take their inputs every step).
+INBOX_CAPACITY = 1 << 14
+ALARM_PERIOD = 0.02  # s: granularity of Inbox.wait timeouts (they guard against silence)
+LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
+
+
+class Inbox(Generic[M]):
+    """One input of a loop: messages of ``kind`` on ``<prefix>/<topic>``, taken by the loop.
+
+    Malformed payloads (not the type's JSON, or a field of the wrong type) are counted in
+    ``counters[f"malformed_{topic}"]`` and dropped. ``recv_ns`` of a message is the
+    monotonic time the loop took it.
+    """
+
+    def __init__(self, rt: NodeRuntime, topic: str, kind: type[M]) -> None:
+        self.topic = topic
+        self.kind = kind
+        self.key = schema.key(topic, rt.prefix)
+        self._rt = rt
+        self._sub = rt.session.declare_subscriber(self.key,
+                                                  zenoh.handlers.FifoChannel(INBOX_CAPACITY))
+        self.deadline = 0.0  # monotonic s at which the alarm wakes a blocked wait; 0 = none
+
+    def _decode(self, sample: zenoh.Sample) -> M | None:
+        payload = sample.payload.to_bytes()
+        if not payload:  # a wake-up from this session (stop or alarm)
+            return None
+        try:
+            return self.kind.from_json(payload)
+        except ProtocolError:  # a bad payload must never kill the node
+            self._rt.counters[f"malformed_{self.topic}"] += 1
+            return None
+
+    def poll(self) -> Iterator[tuple[M, int]]:
+        """Every message that has arrived since the last call, oldest first; never blocks."""
+        while (sample := self._sub.try_recv()) is not None:
+            msg = self._decode(sample)
+            if msg is not None:
+                yield msg, time.monotonic_ns()
+
+    def wait(self, timeout: float | None = None) -> tuple[M, int] | None:
+        """The next message, blocking until it arrives; None once stopped or after ``timeout`` s.
+
+        The timeout is kept to ``ALARM_PERIOD``: it is a guard against silence, not a clock.
+        """
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._rt.stop.is_set():
+            sample = self._sub.try_recv()
+            if sample is None:
+                if end is not None and time.monotonic() >= end:
+                    return None
+                self.deadline = end or 0.0
+                self._rt.waiting.add(self)
+                try:
+                    sample = self._sub.recv()
+                finally:
+                    self._rt.waiting.discard(self)
+                    self.deadline = 0.0
+            msg = self._decode(sample)
+            if msg is not None:
+                return msg, time.monotonic_ns()
+        return None
+
+    def wake(self) -> None:
+        """Wake a blocked :meth:`wait` (an empty sample only this session receives)."""
+        self._rt.session.put(self.key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def close(self) -> None:
+        """Undeclare the subscription."""
+        self._sub.undeclare()
 
 
 class NodeRuntime:
-    """Zenoh session, stop flag, publishers and counters of one process."""
+    """Zenoh session, stop flag, inputs, publishers and counters of one process."""
 
     def __init__(self, name: str, connect: str, prefix: str = schema.PREFIX) -> None:
         self.name = name
@@ -38,24 +124,54 @@ class NodeRuntime:
         self.values: dict[str, float] = {}
         self._seq: Counter[str] = Counter()
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._subs: list[zenoh.Subscriber] = []
+        self._log: list[tuple[str, bytes]] = []
+        self._log_at = 0.0
+        self._inboxes: list[Inbox[Message]] = []
+        self.waiting: set[Inbox[Message]] = set()  # inboxes blocked in wait() right now
         self._token: zenoh.LivelinessToken | None = None
         self._closers: list[Callable[[], None]] = []
         self.step = -1  # for events: the node's idea of the current plant step
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
         self.session = open_session(connect)
-        self.subscribe("control", RunControl, self._on_control)
+        self._control = self.inbox("control", RunControl)
+        self._threads = [threading.Thread(target=fn, name=f"{name}-{fn.__name__}", daemon=True)
+                         for fn in (self._watch_control, self._alarm)]
+        for t in self._threads:
+            t.start()
 
     # -- signals and control -------------------------------------------------------
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
-        self.stop.set()
+        self.request_stop()
 
-    def _on_control(self, msg: RunControl, _recv_ns: int) -> None:
-        if msg.cmd == "start":
-            self.started.set()
-        elif msg.cmd == "stop":
-            self.stop.set()
+    def request_stop(self) -> None:
+        """Stop the loop: set the flag and wake every input it may be blocked on."""
+        self.stop.set()
+        for box in list(self._inboxes):
+            try:
+                box.wake()
+            except zenoh.ZError:  # the session is closing
+                pass
+
+    def _watch_control(self) -> None:
+        """Start and stop from the orchestrator (a thread blocked in recv costs nothing)."""
+        while not self.stop.is_set():
+            got = self._control.wait()
+            if got is None:
+                continue
+            if got[0].cmd == "start":
+                self.started.set()
+            elif got[0].cmd == "stop":
+                self.request_stop()
+
+    def _alarm(self) -> None:
+        """Wake the inboxes whose wait has timed out (every ALARM_PERIOD, 50 wake-ups/s)."""
+        while not self.stop.wait(ALARM_PERIOD):
+            now = time.monotonic()
+            for box in list(self.waiting):
+                if 0.0 < box.deadline <= now:
+                    box.deadline = 0.0
+                    box.wake()
 
     def wait_start(self, timeout: float | None = None) -> bool:
         """Block until the orchestrator says start (True) or we are stopped (False)."""
@@ -75,8 +191,7 @@ class NodeRuntime:
         self._seq[topic] = s + 1
         return s
 
-    def publish(self, topic: str, msg: Message) -> None:
-        """Publish a message on ``<prefix>/<topic>`` (express, reliable)."""
+    def _publisher(self, topic: str) -> zenoh.Publisher:
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self.session.declare_publisher(
@@ -86,30 +201,36 @@ class NodeRuntime:
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._pubs[topic] = pub
-        pub.put(msg.to_json())
+        return pub
 
-    def subscribe(
-        self, topic: str, kind: type[Message], on_msg: Callable[[Any, int], None]
-    ) -> None:
-        """Call ``on_msg(message, recv_ns)`` for every valid message on ``topic``.
+    def publish(self, topic: str, msg: Message, *, wire: bool = True) -> None:
+        """Publish a message on ``<prefix>/<topic>`` (express, reliable).
 
-        Malformed payloads are counted (``malformed_<topic>``) and dropped.
+        The per-step topics (``schema.LOGGED``) also go into this node's log batch, which
+        reaches the recorder every LOG_FLUSH s; ``wire=False`` sends a message to the log
+        only (``sensor/sample``, which no node reads).
         """
+        payload = msg.to_json()
+        if wire:
+            self._publisher(topic).put(payload)
+        if topic in schema.LOGGED:
+            self._log.append((topic, payload))
+            now = time.monotonic()
+            if now - self._log_at >= LOG_FLUSH:
+                self.flush_log(now)
 
-        def cb(sample: zenoh.Sample) -> None:
-            recv_ns = time.monotonic_ns()
-            try:
-                msg = kind.from_json(sample.payload.to_bytes())
-            except Exception:  # a bad payload must never kill the node
-                self.counters[f"malformed_{topic}"] += 1
-                return
-            try:
-                on_msg(msg, recv_ns)
-            except Exception:
-                self.counters["callback_errors"] += 1
-                traceback.print_exc()
+    def flush_log(self, now: float | None = None) -> None:
+        """Send the log batch now (also at close: what a node sent is in the log)."""
+        self._log_at = time.monotonic() if now is None else now
+        if self._log:
+            batch, self._log = schema.pack_log(self._log), []
+            self._publisher(f"{schema.LOG}/{self.name}").put(batch)
 
-        self._subs.append(self.session.declare_subscriber(schema.key(topic, self.prefix), cb))
+    def inbox(self, topic: str, kind: type[M]) -> Inbox[M]:
+        """An input on ``topic``, read by the loop (see :class:`Inbox`)."""
+        box: Inbox[M] = Inbox(self, topic, kind)
+        self._inboxes.append(box)  # type: ignore[arg-type]
+        return box
 
     def event(self, kind: str, detail: str = "", severity: str = "info") -> None:
         """Publish an Event (and print warnings/errors to stderr)."""
@@ -128,8 +249,15 @@ class NodeRuntime:
             ),
         )
 
-    def ready(self) -> None:
-        """Declare readiness (liveliness token); the orchestrator then sends start."""
+    def ready(self, peers: int = 3, timeout: float = 3.0) -> None:
+        """Declare readiness (liveliness token); the orchestrator then sends start.
+
+        First waits (up to ``timeout`` s) for direct links to ``peers`` peers -- in the rig
+        the other two nodes and the orchestrator -- so that the run starts on one-hop
+        links; a node whose peers are elsewhere goes on through the router.
+        """
+        have = wait_peers(self.session, peers, timeout)
+        self.values["zenoh_peers"] = float(have)
         self._token = self.session.liveliness().declare_token(
             schema.key(f"{schema.ALIVE}/{self.name}", self.prefix)
         )
@@ -147,6 +275,7 @@ class NodeRuntime:
             except Exception:
                 traceback.print_exc()
         try:
+            self.flush_log()
             self.publish(
                 "stats",
                 Stats(
@@ -161,8 +290,13 @@ class NodeRuntime:
         try:
             if self._token is not None:
                 self._token.undeclare()
-            for sub in self._subs:
-                sub.undeclare()
+            self.stop.set()
+            for box in self._inboxes:
+                box.wake()
+            for t in self._threads:
+                t.join(1.0)
+            for box in self._inboxes:
+                box.close()
             for pub in self._pubs.values():
                 pub.undeclare()
             self.session.close()
@@ -188,18 +322,38 @@ def run_node(
     if granted:
         print(f"[{name}] realtime: {granted}", flush=True)
         rt.values["sched_fifo"] = float(rt_priority if "SCHED_FIFO" in granted else 0)
-    code = 1
-    try:
-        code = body(rt)
-        if code == 0:
-            rt.event("done", "finished normally")
-    except Exception as exc:
-        traceback.print_exc()
+    code = [1]
+
+    def work() -> None:
+        prof_dir = os.environ.get("FORCERIG_PROFILE_DIR")  # bench/profile.sh
+        prof = cProfile.Profile(time.thread_time) if prof_dir else None  # this thread's CPU
         try:
-            rt.event("error", f"{type(exc).__name__}: {exc}", "error")
-        except Exception:
-            pass
-        code = 1
+            if prof is not None:
+                prof.enable()
+            code[0] = body(rt)
+            if code[0] == 0:
+                rt.event("done", "finished normally")
+        except Exception as exc:
+            traceback.print_exc()
+            try:
+                rt.event("error", f"{type(exc).__name__}: {exc}", "error")
+            except Exception:
+                pass
+            code[0] = 1
+        finally:
+            if prof is not None and prof_dir:
+                prof.disable()
+                prof.dump_stats(os.path.join(prof_dir, f"{name}.prof"))
+
+    # the body in a thread of its own (it inherits the scheduling policy and timer slack):
+    # the main thread stays free to take SIGINT/SIGTERM while the loop blocks in Zenoh
+    loop = threading.Thread(target=work, name=f"{name}-loop")
+    try:
+        loop.start()
+        while loop.is_alive():
+            loop.join(0.2)
     finally:
+        rt.request_stop()
+        loop.join(5.0)
         rt.close()
-    return code
+    return code[0]

@@ -18,11 +18,10 @@ Conventions (see README "Wire protocol"):
 
 from __future__ import annotations
 
-import json
-import types
-import typing
-from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Self
+import struct
+from typing import Annotated, Any, ClassVar, Self
+
+import msgspec
 
 from bus.errors import ProtocolError
 
@@ -34,198 +33,193 @@ def key(name: str, prefix: str = PREFIX) -> str:
     return f"{prefix}/{name}"
 
 
-@dataclass(frozen=True, slots=True)
-class Message:
-    """Base of all wire messages: JSON encode/decode and JSON Schema."""
+class Message(msgspec.Struct, frozen=True):
+    """Base of all wire messages: JSON encode/decode and JSON Schema.
+
+    msgspec Structs: the encoder writes the same compact JSON as ``json.dumps`` in ~1-2 us
+    (``json`` took ~15 us for a JointState, a third of the plant's step), and the decoder
+    is typed: a field of the wrong type (``"q": "abc"``) is a ProtocolError at the
+    receiver, counted and dropped, not a crash in the loop. A non-finite float is written
+    as ``null``, which no receiver accepts as a number.
+    """
 
     TYPE: ClassVar[str] = "forcerig.Message"
     DOC: ClassVar[str] = ""
 
     def to_json(self) -> bytes:
         """Encode as compact UTF-8 JSON (floats round-trip exactly)."""
-        return json.dumps(
-            {f.name: getattr(self, f.name) for f in fields(self)}, separators=(",", ":")
-        ).encode()
+        return _ENCODER.encode(self)
 
     @classmethod
-    def from_json(cls, payload: bytes | str) -> Self:
+    def from_json(cls, payload: bytes | bytearray | memoryview | str) -> Self:
         """Decode a payload, raising ProtocolError on malformed or incomplete input."""
+        dec = _DECODERS.get(cls)
+        if dec is None:
+            dec = _DECODERS[cls] = msgspec.json.Decoder(cls)
         try:
-            obj = json.loads(payload)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise ProtocolError(f"{cls.TYPE}: not JSON: {exc}") from exc
-        if not isinstance(obj, dict):
-            raise ProtocolError(f"{cls.TYPE}: expected an object, got {type(obj).__name__}")
-        try:
-            return cls(**obj)
-        except TypeError as exc:
+            return dec.decode(payload)  # type: ignore[no-any-return]
+        except (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError) as exc:
             raise ProtocolError(f"{cls.TYPE}: {exc}") from exc
 
     @classmethod
     def json_schema(cls) -> dict[str, Any]:
-        """JSON Schema (draft 2020-12) of this message type."""
-        hints = typing.get_type_hints(cls)
-        props = {}
-        for f in fields(cls):
-            props[f.name] = _schema_of(hints[f.name])
-            desc = (f.metadata or {}).get("doc")
-            if desc:
-                props[f.name]["description"] = desc
+        """JSON Schema (draft 2020-12) of this message type, flat (no ``$ref``)."""
+        (_ref,), comps = msgspec.json.schema_components([cls])
+        body = dict(comps[cls.__name__])
+        body.pop("title", None)
         return {
             "$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": cls.TYPE,
             "description": cls.DOC or (cls.__doc__ or "").strip().split("\n")[0],
-            "type": "object",
-            "properties": props,
-            "required": [f.name for f in fields(cls)],
+            **{k: v for k, v in body.items() if k != "description"},
         }
 
 
-def _schema_of(tp: Any) -> dict[str, Any]:
-    origin = typing.get_origin(tp)
-    if tp is float:
-        return {"type": "number"}
-    if tp is int:
-        return {"type": "integer"}
-    if tp is str:
-        return {"type": "string"}
-    if tp is bool:
-        return {"type": "boolean"}
-    if origin in (list, tuple):
-        (item,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
-        return {"type": "array", "items": _schema_of(item)}
-    if origin is dict:
-        _, val = typing.get_args(tp)
-        return {"type": "object", "additionalProperties": _schema_of(val)}
-    if origin in (typing.Union, types.UnionType):
-        return {"anyOf": [_schema_of(a) for a in typing.get_args(tp)]}
-    raise TypeError(f"no JSON schema for {tp!r}")
+_ENCODER = msgspec.json.Encoder()
+_DECODERS: dict[type[Message], msgspec.json.Decoder[Any]] = {}
 
 
-def doc(text: str) -> Any:
-    """Field metadata carrying the field's description into the JSON Schema."""
-    return field(metadata={"doc": text})
+class _Stamp(msgspec.Struct):
+    send_ns: int = 0
 
 
-@dataclass(frozen=True, slots=True)
-class JointState(Message):
+_STAMP = msgspec.json.Decoder(_Stamp)
+
+
+def send_ns_of(payload: bytes) -> int:
+    """The ``send_ns`` of any message's payload without decoding the rest (~1 us); 0 if none.
+
+    The recorder stamps each MCAP record with its sender's time this way.
+    """
+    try:
+        return _STAMP.decode(payload).send_ns
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return 0
+
+
+def doc(text: str) -> msgspec.Meta:
+    """A field's description, carried into the JSON Schema: ``x: Annotated[T, doc("...")]``."""
+    return msgspec.Meta(description=text)
+
+
+class JointState(Message, frozen=True):
     """Plant -> controller, every plant step: what the joint encoders read."""
 
     TYPE: ClassVar[str] = "forcerig.JointState"
-    step: int = doc("plant step index k; the state is after k steps")
-    t: float = doc("simulation time k*dt, s")
-    seq: int = doc("per-sender sequence number")
-    send_ns: int = doc("sender monotonic time, ns")
-    q: list[float] = doc("joint positions, rad (DH convention)")
-    dq: list[float] = doc("joint velocities, rad/s")
-    tau: list[float] = doc("torque applied during the step that led here, N m")
-    cmd_step: int = doc("step of the state the applied command answered; -1 = hold torque")
-    cmd_seq: int = doc("seq of the applied command; -1 if none")
-    cmd_recv_ns: int = doc("plant monotonic time the applied command arrived; 0 if none")
-    mode: str = doc("'run' (commands applied) or 'hold' (watchdog: gravity + damping)")
+    step: Annotated[int, doc("plant step index k; the state is after k steps")]
+    t: Annotated[float, doc("simulation time k*dt, s")]
+    seq: Annotated[int, doc("per-sender sequence number")]
+    send_ns: Annotated[int, doc("sender monotonic time, ns")]
+    q: Annotated[list[float], doc("joint positions, rad (DH convention)")]
+    dq: Annotated[list[float], doc("joint velocities, rad/s")]
+    tau: Annotated[list[float], doc("torque applied during the step that led here, N m")]
+    cmd_step: Annotated[int, doc(
+        "step of the state the applied command answered; -1 = hold torque")]
+    cmd_seq: Annotated[int, doc("seq of the applied command; -1 if none")]
+    cmd_recv_ns: Annotated[int, doc("plant monotonic time the applied command arrived; 0 if none")]
+    mode: Annotated[str, doc("'run' (commands applied) or 'hold' (watchdog: gravity + damping)")]
 
 
-@dataclass(frozen=True, slots=True)
-class PlantTruth(Message):
+class PlantTruth(Message, frozen=True):
     """Plant -> sensor (and log), every plant step: the true wrench and contact state."""
 
     TYPE: ClassVar[str] = "forcerig.PlantTruth"
-    step: int = doc("plant step index")
-    t: float = doc("simulation time, s")
-    seq: int = doc("per-sender sequence number")
-    send_ns: int = doc("sender monotonic time, ns")
-    wrench_S: list[float] = doc(
+    step: Annotated[int, doc("plant step index")]
+    t: Annotated[float, doc("simulation time, s")]
+    seq: Annotated[int, doc("per-sender sequence number")]
+    send_ns: Annotated[int, doc("sender monotonic time, ns")]
+    wrench_S: Annotated[list[float], doc(
         "true wrench of the tool on the flange at the F/T sensor, sensor frame, [N m; N]"
-    )
-    tip_W: list[float] = doc("true tool-tip position, world frame, m")
-    f_contact_W: list[float] = doc("force of the environment on the tool tip, world, N")
-    f_dist_W: list[float] = doc("external disturbance force applied this step, world, N")
-    p_dist_W: list[float] = doc("true position of the point the disturbance acts on, world, m")
-    in_contact: bool = doc("tool tip touches the environment this step")
-    env_x: float = doc("surface displacement along its normal (spring-damper surface), m")
+    )]
+    tip_W: Annotated[list[float], doc("true tool-tip position, world frame, m")]
+    f_contact_W: Annotated[list[float], doc("force of the environment on the tool tip, world, N")]
+    f_dist_W: Annotated[list[float], doc("external disturbance force applied this step, world, N")]
+    p_dist_W: Annotated[list[float], doc(
+        "true position of the point the disturbance acts on, world, m")]
+    in_contact: Annotated[bool, doc("tool tip touches the environment this step")]
+    env_x: Annotated[float, doc("surface displacement along its normal (spring-damper surface), m")]
 
 
-@dataclass(frozen=True, slots=True)
-class Command(Message):
+class Command(Message, frozen=True):
     """Controller -> plant: the joint torque answering one state."""
 
     TYPE: ClassVar[str] = "forcerig.Command"
-    step: int = doc("step of the JointState this command answers")
-    seq: int = doc("per-sender sequence number")
-    send_ns: int = doc("sender monotonic time, ns")
-    tau: list[float] = doc("commanded joint torque, N m")
-    state_seq: int = doc("seq of the JointState used")
-    state_recv_ns: int = doc("controller monotonic time that state arrived, ns")
-    ft_sample: int = doc("sensor sample index used (unwrapped counter); -1 if none")
-    ft_recv_ns: int = doc("controller monotonic time that F/T sample's last frame arrived")
-    ft_stale: bool = doc("the F/T reading used is older than expected")
-    err: list[float] = doc("the law's error vector (joint or task space), for plots")
-    status: str = doc("'ok' or why a safe command was sent instead")
-    tick: int = doc("controller tick: the newest plant step it had received when it computed "
-                    "this; = step unless the state link delays or loses states (lockstep: "
-                    "the plant waits for tick k - command_delay)")
+    step: Annotated[int, doc("step of the JointState this command answers")]
+    seq: Annotated[int, doc("per-sender sequence number")]
+    send_ns: Annotated[int, doc("sender monotonic time, ns")]
+    tau: Annotated[list[float], doc("commanded joint torque, N m")]
+    state_seq: Annotated[int, doc("seq of the JointState used")]
+    state_recv_ns: Annotated[int, doc("controller monotonic time that state arrived, ns")]
+    ft_sample: Annotated[int, doc("sensor sample index used (unwrapped counter); -1 if none")]
+    ft_recv_ns: Annotated[int, doc(
+        "controller monotonic time that F/T sample's last frame arrived")]
+    ft_stale: Annotated[bool, doc("the F/T reading used is older than expected")]
+    err: Annotated[list[float], doc("the law's error vector (joint or task space), for plots")]
+    status: Annotated[str, doc("'ok' or why a safe command was sent instead")]
+    tick: Annotated[int, doc(
+        "controller tick: the newest plant step it had received when it computed this; = step "
+        "unless the state link delays or loses states (lockstep: the plant waits for tick "
+        "k - command_delay)")]
 
 
-@dataclass(frozen=True, slots=True)
-class SensorSample(Message):
+class SensorSample(Message, frozen=True):
     """Sensor -> log, per sample: what was put on the CAN bus and when."""
 
     TYPE: ClassVar[str] = "forcerig.SensorSample"
-    step: int = doc("plant step at which the sensor sampled (the truth it measured: truth_seq)")
-    seq: int = doc("per-sender sequence number")
-    send_ns: int = doc("monotonic time just before the sample's first CAN frame was sent, ns")
-    sample: int = doc("unwrapped sample index (the CAN counter is this mod 256)")
-    truth_seq: int = doc("seq of the PlantTruth sampled")
-    truth_recv_ns: int = doc("sensor monotonic time the PlantTruth arrived, ns")
-    counts: list[int] = doc("[Tx, Ty, Tz, Fx, Fy, Fz] in counts as sent")
-    status: int = doc("status byte as sent (bit 0 saturation, bit 1 fault, bit 2 tared)")
-    wrench_S: list[float] = doc("the measured wrench as encoded, [N m; N]")
+    step: Annotated[int, doc(
+        "plant step at which the sensor sampled (the truth it measured: truth_seq)")]
+    seq: Annotated[int, doc("per-sender sequence number")]
+    send_ns: Annotated[int, doc(
+        "monotonic time just before the sample's first CAN frame was sent, ns")]
+    sample: Annotated[int, doc("unwrapped sample index (the CAN counter is this mod 256)")]
+    truth_seq: Annotated[int, doc("seq of the PlantTruth sampled")]
+    truth_recv_ns: Annotated[int, doc("sensor monotonic time the PlantTruth arrived, ns")]
+    counts: Annotated[list[int], doc("[Tx, Ty, Tz, Fx, Fy, Fz] in counts as sent")]
+    status: Annotated[int, doc("status byte as sent (bit 0 saturation, bit 1 fault, bit 2 tared)")]
+    wrench_S: Annotated[list[float], doc("the measured wrench as encoded, [N m; N]")]
 
 
-@dataclass(frozen=True, slots=True)
-class Event(Message):
+class Event(Message, frozen=True):
     """Any node -> orchestrator and log: something worth knowing happened."""
 
     TYPE: ClassVar[str] = "forcerig.Event"
-    node: str = doc("plant | sensor | controller | rig")
-    kind: str = doc("e.g. ready, watchdog_trip, torque_refused, can_malformed, stale, error")
-    step: int = doc("plant step when it happened; -1 if unknown")
-    send_ns: int = doc("sender monotonic time, ns")
-    severity: str = doc("info | warn | error")
-    detail: str = doc("human-readable detail")
+    node: Annotated[str, doc("plant | sensor | controller | rig")]
+    kind: Annotated[str, doc(
+        "e.g. ready, watchdog_trip, torque_refused, can_malformed, stale, error")]
+    step: Annotated[int, doc("plant step when it happened; -1 if unknown")]
+    send_ns: Annotated[int, doc("sender monotonic time, ns")]
+    severity: Annotated[str, doc("info | warn | error")]
+    detail: Annotated[str, doc("human-readable detail")]
 
 
-@dataclass(frozen=True, slots=True)
-class Stats(Message):
+class Stats(Message, frozen=True):
     """Any node -> log, at the end of a run: its counters."""
 
     TYPE: ClassVar[str] = "forcerig.Stats"
-    node: str = doc("plant | sensor | controller")
-    send_ns: int = doc("sender monotonic time, ns")
-    counters: dict[str, int] = doc("named counters, e.g. late_commands, can_malformed")
-    values: dict[str, float] = doc("named figures, e.g. loop period p99")
+    node: Annotated[str, doc("plant | sensor | controller")]
+    send_ns: Annotated[int, doc("sender monotonic time, ns")]
+    counters: Annotated[dict[str, int], doc("named counters, e.g. late_commands, can_malformed")]
+    values: Annotated[dict[str, float], doc("named figures, e.g. loop period p99")]
 
 
-@dataclass(frozen=True, slots=True)
-class RunControl(Message):
+class RunControl(Message, frozen=True):
     """Orchestrator -> nodes: start or stop the run."""
 
     TYPE: ClassVar[str] = "forcerig.RunControl"
-    cmd: str = doc("start | stop")
-    send_ns: int = doc("sender monotonic time, ns")
+    cmd: Annotated[str, doc("start | stop")]
+    send_ns: Annotated[int, doc("sender monotonic time, ns")]
 
 
-@dataclass(frozen=True, slots=True)
-class CanFrame(Message):
+class CanFrame(Message, frozen=True):
     """A CAN frame as recorded from the bus (the bus itself carries raw CAN)."""
 
     TYPE: ClassVar[str] = "forcerig.CanFrame"
-    recv_ns: int = doc("recorder monotonic time the frame was seen, ns")
-    arbitration_id: int = doc("CAN identifier")
-    is_extended_id: bool = doc("29-bit identifier")
-    dlc: int = doc("data length")
-    data: list[int] = doc("payload bytes")
-    channel: str = doc("bus the frame was seen on, e.g. socketcan:vcan0")
+    recv_ns: Annotated[int, doc("recorder monotonic time the frame was seen, ns")]
+    arbitration_id: Annotated[int, doc("CAN identifier")]
+    is_extended_id: Annotated[bool, doc("29-bit identifier")]
+    dlc: Annotated[int, doc("data length")]
+    data: Annotated[list[int], doc("payload bytes")]
+    channel: Annotated[str, doc("bus the frame was seen on, e.g. socketcan:vcan0")]
 
 
 #: Topic name (under PREFIX) -> message type. Events are "event/<node>".
@@ -240,6 +234,46 @@ TOPICS: dict[str, type[Message]] = {
 }
 
 ALIVE = "alive"  # liveliness tokens: <prefix>/alive/<node>
+LOG = "log"  # log batches: <prefix>/log/<node> (see pack_log)
+
+#: Per-step topics that reach the recorder in log batches, not one sample each.
+LOGGED: frozenset[str] = frozenset(
+    {"plant/state", "plant/truth", "controller/command", "sensor/sample"})
+
+_LOG_HEAD = struct.Struct("<HI")
+
+
+def pack_log(records: list[tuple[str, bytes]]) -> bytes:
+    """A log batch: the records' topics and payloads, byte for byte, one after the other.
+
+    Each record is ``uint16 len(topic) | uint32 len(payload) | topic (UTF-8) | payload``
+    (little endian). The per-step messages reach the recorder this way, ~10 to a batch:
+    a Zenoh sample costs its receiver ~50-100 us of CPU on this machine kind, and four
+    per step to the recorder were a third of the rig's budget. The payloads are the
+    very bytes sent on the per-step keys, so nothing is decoded or encoded again.
+    """
+    out = bytearray()
+    for topic, payload in records:
+        t = topic.encode()
+        out += _LOG_HEAD.pack(len(t), len(payload))
+        out += t
+        out += payload
+    return bytes(out)
+
+
+def unpack_log(batch: bytes) -> list[tuple[str, bytes]]:
+    """The (topic, payload) records of a log batch; ProtocolError if it is cut short."""
+    out, pos, view = [], 0, memoryview(batch)
+    while pos < len(batch):
+        if pos + _LOG_HEAD.size > len(batch):
+            raise ProtocolError(f"log batch cut short at byte {pos} of {len(batch)}")
+        nt, npl = _LOG_HEAD.unpack_from(batch, pos)
+        pos += _LOG_HEAD.size
+        if pos + nt + npl > len(batch):
+            raise ProtocolError(f"log batch cut short at byte {pos} of {len(batch)}")
+        out.append((bytes(view[pos:pos + nt]).decode(), bytes(view[pos + nt:pos + nt + npl])))
+        pos += nt + npl
+    return out
 
 
 def type_for_key(key_expr: str, prefix: str = PREFIX) -> type[Message]:

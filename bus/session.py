@@ -1,13 +1,22 @@
-"""Zenoh session set-up: loopback endpoints, multicast scouting off.
+"""Zenoh session set-up: loopback endpoints, multicast scouting off, peer links.
 
 Every session of the rig is opened here so that no process ever scouts the LAN by
 multicast (``scouting/multicast/enabled = false``) and every endpoint is explicit.
+
+Topology: the rig's router is only the rendezvous. Each process opens a *peer* session
+that connects to the router and listens on a port of its own on loopback; the router
+tells the peers about each other by gossip (unicast, over the connections it already
+has) and they connect directly, so each message crosses one hop, not two. Measured at
+1 kHz with the rig's message pattern (``bench/floor.py``): ~0.76 cores for bare peers
+against ~1.07 when every hop goes through the router, whose own share then drops to ~0.
+Where two peers cannot reach each other directly, the router still relays for them.
 """
 
 from __future__ import annotations
 
 import json
 import socket
+import time
 from collections.abc import Sequence
 
 import zenoh
@@ -46,18 +55,44 @@ def zenoh_config(
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    cfg.insert_json5("scouting/gossip/enabled", "false")
+    # gossip is unicast over established sessions: it is how peers learn each other
+    cfg.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return cfg
 
 
-def open_session(connect: str, *, mode: str = "client") -> zenoh.Session:
-    """Open a client session to the rig's router at ``connect`` (``tcp/HOST:PORT``)."""
+#: Where a peer listens for its peers' direct connections (any free port, loopback only).
+PEER_LISTEN = "tcp/127.0.0.1:0"
+
+
+def open_session(connect: str, *, mode: str = "peer", listen: str = PEER_LISTEN
+                 ) -> zenoh.Session:
+    """Open a session to the rig's router at ``connect`` (``tcp/HOST:PORT``).
+
+    ``mode="peer"`` (default) also listens on ``listen`` so that the other processes
+    connect directly; ``mode="client"`` sends everything through the router.
+    """
     try:
-        return zenoh.open(zenoh_config(mode, connect=[connect]))
+        return zenoh.open(zenoh_config(mode, connect=[connect],
+                                       listen=[listen] if mode == "peer" else []))
     except zenoh.ZError as exc:
         raise BusError(f"cannot open a Zenoh session to {connect}: {exc}") from exc
+
+
+def wait_peers(session: zenoh.Session, n: int, timeout: float) -> int:
+    """Wait until ``session`` has direct links to at least ``n`` peers; returns how many.
+
+    Messages sent before a direct link is up go through the router, which is correct but
+    costs a hop: a node waits for its links before it says it is ready.
+    """
+
+    deadline = time.monotonic() + timeout
+    while True:
+        have = sum(1 for _ in session.info.peers_zid())
+        if have >= n or time.monotonic() >= deadline:
+            return have
+        time.sleep(0.01)
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -97,6 +97,8 @@ def up(names: list[str]) -> list[str]:
                        + HOW_TO)
     k = kernel_can()
     done = []
+    if not k.af_can and shutil.which("modprobe") is None:  # no CAN and no way to load it
+        raise BusError(f"{k.why_not or 'this kernel has no SocketCAN'}; " + HOW_TO)
     if not k.vcan_module:
         r = _run([_need("modprobe"), "vcan"])
         if r.returncode != 0:

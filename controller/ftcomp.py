@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.laws import cross3
+
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]
 
@@ -31,7 +33,7 @@ class ToolLoad:
 def weight_wrench_S(tool: ToolLoad, R_W_S: Mat) -> Vec:
     """The wrench of the tool's weight on the flange, about the sensor, in S."""
     f_S = R_W_S.T @ (tool.mass * G_W)
-    return np.concatenate([np.cross(tool.com_S, f_S), f_S])
+    return np.concatenate([cross3(tool.com_S, f_S), f_S])
 
 
 def tare_offset(reading_S: Vec, tool: ToolLoad, R_W_S: Mat) -> Vec:
@@ -51,5 +53,5 @@ def arm_force_at_tip_W(ext_S: Vec, R_W_S: Mat, r_S_tip_S: Vec) -> Vec:
     (action and reaction): f = -(F_ext).
     """
     F_S = ext_S[3:]
-    tau_tip_S = ext_S[:3] - np.cross(r_S_tip_S, F_S)
+    tau_tip_S = ext_S[:3] - cross3(r_S_tip_S, F_S)
     return -np.concatenate([R_W_S @ tau_tip_S, R_W_S @ F_S])

@@ -19,6 +19,14 @@ from numpy.typing import NDArray
 
 from bus.errors import ConfigError
 
+
+def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """a x b for 3-vectors. ``np.cross`` costs ~25 us a call (axis handling) where this
+    costs ~2: it was a third of the controller's CPU per step."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
 Vec = NDArray[np.float64]
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bus.errors import ConfigError
-from controller.laws import rotation_error
+from controller.laws import cross3, rotation_error
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]
@@ -89,7 +89,7 @@ class ImpedanceState:
 
 def wrench_at(f_tip: Vec, p_tip: Vec, p_b: Vec) -> Vec:
     """B^T f: a wrench [torque; force] about the tip, moved to point b."""
-    return np.concatenate([f_tip[:3] + np.cross(p_tip - p_b, f_tip[3:]), f_tip[3:]])
+    return np.concatenate([f_tip[:3] + cross3(p_tip - p_b, f_tip[3:]), f_tip[3:]])
 
 
 def impedance_step(st: ImpedanceState, f_b: Vec, p: Impedance, dt: float) -> ImpedanceState:

@@ -22,9 +22,9 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from bus.canbus import CanReader, open_can
+from bus.canbus import CanInput, open_can
 from bus.linkrx import Freshness, ReceivingEnd, StepLink, WallLink, make_impairer, receiving_end
-from bus.mailbox import ByStep, Latest
+from bus.mailbox import ByStep
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import Command, JointState
 from controller import laws
@@ -96,32 +96,24 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     imps = scen.link.impairments()
     can_imp = make_impairer(imps["can"], scen.run.seed, "can")
     ft_fresh = Freshness("ft", rt.counters)
+    state_in = rt.inbox("plant/state", JointState)
     states: ByStep[JointState] = ByStep()  # lockstep: every state, as the transport gave it
-    newest: Latest[JointState] = Latest()  # realtime: the newest state, after the network
     state_end: ReceivingEnd[JointState] = receiving_end(
-        "state", imps["state"], scen.run.seed, dt, lockstep, newest.put, rt.counters)
+        "state", imps["state"], scen.run.seed, dt, lockstep, state_in, rt.counters, rt.stop)
     state_fresh, state_link, state_wall = state_end.fresh, state_end.steps, state_end.wall
-    latest_ft: Latest[FTReading] = Latest()
-    raw_frames: ByStep[bool] = ByStep()  # lockstep: F/T data frames physically received
+    rt.on_close(state_end.close)
+    latest_ft: list[FTReading] = []  # the newest fresh F/T reading, once there is one
     can_link: StepLink[tuple[can.Message, int]] = StepLink("can", can_imp, dt, rt.counters)
     assembler = FrameAssembler()
-    asm_lock = threading.Lock()
+    asm_lock = threading.Lock()  # realtime with an impaired CAN link: the delay line feeds too
     data_frames = 0
 
-    rt.on_close(state_wall.close)
-
-    def on_state(msg: JointState, recv_ns: int) -> None:
-        if lockstep:
-            states.put(msg.step, msg, recv_ns)
-        else:
-            state_wall.offer(msg.seq, msg, recv_ns)
-
     def feed(frame: tuple[can.Message, int], _recv_ns: int = 0) -> None:
-        msg, recv_ns = frame if lockstep else (frame[0], _recv_ns)
+        msg, recv_ns = frame
         with asm_lock:
             r = assembler.feed(msg, recv_ns)
         if r is not None and ft_fresh.accept(r.sample):  # a reordered sample is not fresh
-            latest_ft.put(r, r.recv_ns)
+            latest_ft[:] = [r]
 
     can_wall: WallLink[tuple[can.Message, int]] = WallLink(
         "can", None if lockstep else can_imp, feed, rt.counters)
@@ -130,28 +122,25 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     def on_frame(msg: can.Message, recv_ns: int) -> None:
         nonlocal data_frames
         if msg.arbitration_id not in (FT_DATA_A_ID, FT_DATA_B_ID):
-            feed((msg, recv_ns), recv_ns)  # commands and strangers: not the sensor's link
+            feed((msg, recv_ns))  # commands and strangers: not the sensor's link
             return
         i = data_frames
         data_frames += 1
         if lockstep:
             can_link.offer(i, (i // 2) * decim + ft_offset, (msg, recv_ns))
-            raw_frames.put(i, True, recv_ns)
         else:
             can_wall.offer(i, (msg, recv_ns), recv_ns)
 
-    rt.subscribe("plant/state", JointState, on_state)
     bus = open_can(can_spec)
     rt.on_close(bus.shutdown)
-    reader = CanReader(bus, on_frame)
+    can_in = CanInput(bus)
 
-    def stop_reader() -> None:
-        reader.stop()
-        rt.counters["can_errors"] = reader.errors
+    def close_can() -> None:
+        rt.counters["can_errors"] = can_in.errors
         for name, value in assembler.counters.items():
             rt.counters[f"can_{name}"] = value
 
-    rt.on_close(stop_reader)
+    rt.on_close(close_can)
     rt.on_close(lambda: _report_bad_traffic(rt, assembler.counters, reported))
     rt.ready()
     if not rt.wait_start():
@@ -159,14 +148,31 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     n = scen.n_steps
     timeout = scen.plant.lockstep_timeout
     k = 0
-    seen = 0
     reported = dict(assembler.counters)
     report_block = 0
-    current: tuple[JointState, int] | None = None  # lockstep: the newest state delivered
+    current: tuple[JointState, int] | None = None  # the newest state delivered
+
+    def fetch_state(until: float) -> bool:
+        got = state_in.wait(until - time.monotonic())
+        if got is not None:
+            states.put(got[0].step, *got)
+        return got is not None
+
+    def frames_until(count: int, until: float) -> bool:
+        """Read the bus until ``count`` F/T data frames have arrived; False on timeout."""
+        while data_frames < count and not rt.stop.is_set():
+            left = until - time.monotonic()
+            if left <= 0:
+                return False
+            got = can_in.recv(min(left, 0.05))
+            if got is not None:
+                on_frame(*got)
+        return data_frames >= count
+
     while not rt.stop.is_set():
         tick = k
         if lockstep:
-            got = states.wait_for(k, timeout, rt.stop)
+            got = states.wait_for(k, fetch_state, time.monotonic() + timeout)
             if got is None:
                 if not rt.stop.is_set():
                     rt.event("timeout", f"no state {k} within {timeout:g} s", "warn")
@@ -185,21 +191,23 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
             ft_step = k - ft_offset
             if ft_step >= 0:
                 s_need = ft_step // decim
-                if raw_frames.wait_for(2 * s_need + 1, timeout, rt.stop) is None \
+                if not frames_until(2 * s_need + 2, time.monotonic() + timeout) \
                         and not rt.stop.is_set():
                     rt.counters["ft_missing"] += 1
                 for fr in can_link.due(k):
                     feed(fr)
-            ft, _ = latest_ft.get()
         else:
-            if not newest.wait_count(seen, 0.1):
+            assert state_wall is not None
+            fresh = state_wall.next()
+            for frame in can_in.drain():  # the F/T frames that came meanwhile
+                on_frame(*frame)
+            if not fresh:
                 continue
-            seen = newest.count
-            st, recv_ns = newest.get()
-            assert st is not None
-            state = st
+            rt.counters["states_skipped"] += len(fresh) - 1  # answer the newest only
+            current = fresh[-1]
+            state, recv_ns = current
             tick = state.step
-            ft, _ = latest_ft.get()
+        ft = latest_ft[0] if latest_ft else None
         rt.step = state.step
         stale = ft is None or ft.sample * decim < (
             state.step - (scen.controller.stale_samples + scen.link.ft_delay) * decim)

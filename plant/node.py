@@ -19,6 +19,7 @@ than ``plant.stale_command`` is stale: counted (``commands_stale``) and the arm 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -28,7 +29,7 @@ from numpy.typing import NDArray
 
 from bus.clock import make_clock
 from bus.linkrx import ReceivingEnd, receiving_end
-from bus.mailbox import ByStep, Latest
+from bus.mailbox import ByStep
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import Command, JointState, PlantTruth
 from controller.arm_model import Tool
@@ -73,6 +74,10 @@ class Plant:
         self.dist_body, self.dist_offset = self.arm.point(scen.disturbance.point)
         self.tip_body, self.tip_offset = self.arm.point("tip")
         self.tau_limit = np.abs(np.asarray(self.skel.getForceUpperLimits(), dtype=float))
+        self._tau_limit: list[float] = self.tau_limit.tolist()
+        # the disturbance often acts at the tip: then one transform serves both
+        self._dist_is_tip = (self.dist_body.getName() == self.tip_body.getName()
+                             and np.array_equal(self.dist_offset, self.tip_offset))
         self.hold_damping = np.asarray(scen.plant.hold_damping, dtype=float)
         self.last = StepResult(False, np.zeros(3), np.zeros(3), np.zeros(6), self.tip(),
                                self.dist_point())
@@ -93,12 +98,16 @@ class Plant:
         """True position of the point the disturbance acts on, world, m."""
         return _world_point(self.dist_body, self.dist_offset)
 
-    def limit_hit(self) -> str:
-        """Why the run must stop (contact force or joint speed over its limit), or ''."""
-        f = float(np.linalg.norm(self.last.f_contact_W))
+    def limit_hit(self, dq: list[float]) -> str:
+        """Why the run must stop (contact force or joint speed over its limit), or ''.
+
+        Plain floats: on 6- and 3-vectors numpy's call overhead is most of the cost.
+        """
+        fx, fy, fz = self.last.f_contact_W
+        f = math.sqrt(fx * fx + fy * fy + fz * fz)
         if f > self.scen.plant.force_limit:
             return f"contact force {f:.0f} N over the limit {self.scen.plant.force_limit:g} N"
-        v = float(np.max(np.abs(self.dq())))
+        v = max(abs(x) for x in dq)
         if v > self.scen.plant.speed_limit:
             return f"joint speed {v:.1f} rad/s over the limit {self.scen.plant.speed_limit:g}"
         return ""
@@ -109,12 +118,14 @@ class Plant:
 
     def check_torque(self, tau: list[float]) -> tuple[Vec | None, str]:
         """Validate a commanded torque: (torque to apply or None if refused, status)."""
-        t = np.asarray(tau, dtype=float)
-        if t.shape != (6,) or not np.all(np.isfinite(t)):
+        if len(tau) != 6 or not all(math.isfinite(x) for x in tau):
             return None, "refused: not 6 finite numbers"
-        if np.any(np.abs(t) > self.scen.plant.absurd_factor * self.tau_limit):
-            return None, f"refused: absurd torque (> {self.scen.plant.absurd_factor:g} x limit)"
-        if np.any(np.abs(t) > self.tau_limit):
+        lim = self._tau_limit
+        absurd = self.scen.plant.absurd_factor
+        if any(abs(x) > absurd * m for x, m in zip(tau, lim, strict=True)):
+            return None, f"refused: absurd torque (> {absurd:g} x limit)"
+        t = np.asarray(tau, dtype=float)
+        if any(abs(x) > m for x, m in zip(tau, lim, strict=True)):
             return np.clip(t, -self.tau_limit, self.tau_limit), "saturated"
         return t, "ok"
 
@@ -126,8 +137,9 @@ class Plant:
         self.skel.setForces(tau)
         self.world.step()
         touching, f_c = self.env.contact_force(self.world, self.arm.tool)
-        self.last = StepResult(touching, f_c, f_dist, true_wrench_at_sensor(self.arm), self.tip(),
-                               self.dist_point())
+        tip = self.tip()
+        self.last = StepResult(touching, f_c, f_dist, true_wrench_at_sensor(self.arm), tip,
+                               tip if self._dist_is_tip else self.dist_point())
         return self.last
 
 
@@ -136,22 +148,22 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     clock = make_clock(scen.run.clock, scen.run.dt)
     lockstep = not clock.realtime
     delay = scen.link.command_delay
-    by_step: ByStep[Command] = ByStep()
-    latest: Latest[Command] = Latest()
+    cmds = rt.inbox("controller/command", Command)
+    by_tick: ByStep[Command] = ByStep()  # lockstep: commands by the tick that computed them
     # lockstep: the command of tick j is usable from step j + delay + its network delay
     end: ReceivingEnd[Command] = receiving_end(
         "command", scen.link.impairments()["command"], scen.run.seed, scen.run.dt, lockstep,
-        latest.put, rt.counters)
-    fresh, step_link, wall_link = end.fresh, end.steps, end.wall
-    rt.on_close(wall_link.close)
+        cmds, rt.counters, rt.stop)
+    fresh, step_link, wall = end.fresh, end.steps, end.wall
+    rt.on_close(end.close)
+    latest: tuple[Command, int] | None = None  # realtime: the newest fresh command
 
-    def on_cmd(msg: Command, recv_ns: int) -> None:
-        if lockstep:
-            by_step.put(msg.tick, msg, recv_ns)
-        else:
-            wall_link.offer(msg.seq, msg, recv_ns)
+    def fetch_until(deadline: float) -> bool:
+        got = cmds.wait(deadline - time.monotonic())
+        if got is not None:
+            by_tick.put(got[0].tick, *got)
+        return got is not None
 
-    rt.subscribe("controller/command", Command, on_cmd)
     rt.ready()
     if not rt.wait_start():
         return 0
@@ -166,15 +178,16 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     while True:
         rt.step = k
         t = k * scen.run.dt
-        q, dq = plant.q(), plant.dq()
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+        q = plant.skel.getPositions().tolist()
+        dq = plant.skel.getVelocities().tolist()
+        if not math.isfinite(math.fsum(q) + math.fsum(dq)):  # NaN and inf propagate
             rt.event("diverged", f"non-finite joint state at step {k}", "error")
             return 1
-        limit = plant.limit_hit()
+        limit = plant.limit_hit(dq)
         now = time.monotonic_ns()
         rt.publish("plant/state", JointState(
-            step=k, t=t, seq=rt.next_seq("plant/state"), send_ns=now, q=q.tolist(),
-            dq=dq.tolist(), tau=tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
+            step=k, t=t, seq=rt.next_seq("plant/state"), send_ns=now, q=q,
+            dq=dq, tau=tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
             cmd_recv_ns=cmd_info[2], mode=mode))
         last = plant.last
         rt.publish("plant/truth", PlantTruth(
@@ -195,7 +208,8 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
         recv_ns = 0
         if lockstep:
             if k - delay >= 0:
-                got = by_step.wait_for(k - delay, scen.plant.lockstep_timeout, rt.stop)
+                got = by_tick.wait_for(k - delay, fetch_until,
+                                       time.monotonic() + scen.plant.lockstep_timeout)
                 if got is None:
                     if rt.stop.is_set():
                         break
@@ -215,7 +229,10 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
                 if not fresh_now:
                     rt.counters["command_reused"] += 1
         else:
-            cmd, recv_ns = latest.get()
+            assert wall is not None
+            for got in wall.take():
+                latest = got
+            cmd, recv_ns = latest if latest is not None else (None, 0)
             if cmd is not None:
                 if time.monotonic_ns() - recv_ns > scen.plant.watchdog * 1e9:
                     if mode != "hold":

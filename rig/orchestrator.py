@@ -28,17 +28,20 @@ import zenoh
 from tqdm import tqdm
 
 from bus import schema
-from bus.canbus import open_can, resolve_can_spec, vcan_available
+from bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
 from bus.errors import ChildFailedError, RigError, RigTimeoutError
 from bus.node import node_priority
 from bus.schema import Event, RunControl
-from bus.session import open_session
+from bus.session import open_session, wait_peers
 from rig.recorder import Recorder
 from rig.scenario import Scenario
 
 NODES = ("plant", "sensor", "controller")
 READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
 GRACE = 3.0  # s between SIGINT and SIGKILL
+#: What the recorder subscribes to (the per-step topics arrive in the log batches).
+RECORDED = (f"{schema.LOG}/*", "event/*", "stats", "control")
+DRAIN_PERIOD = 0.005  # s between the recorder's drains of what has queued
 EXTERNAL_GRACE = 1.0  # s an external node's done may arrive after its token went
 
 
@@ -62,6 +65,11 @@ class _TerminatedError(Exception):
 
 def _raise_terminated(_signum: int, _frame: object) -> None:
     raise _TerminatedError()
+
+
+def _note_signal(signum: int, _frame: object) -> None:
+    print(f"[rig] signal {signum} during clean-up: finishing the clean-up first",
+          file=sys.stderr, flush=True)
 
 
 def _tail(path: Path, n: int = 6) -> str:
@@ -225,41 +233,46 @@ class Orchestrator:
         assert self.hub.stdin is not None
         self.hub.stdin.close()
 
-    def _record(self, session: zenoh.Session, recorder: Recorder, key: str) -> None:
-        """Drain every Zenoh message into the recorder from a thread of our own.
+    def _record(self, session: zenoh.Session, recorder: Recorder, keys: list[str]) -> None:
+        """Write every Zenoh message to the recorder from a thread of our own.
 
         A FIFO handler, not a callback: a Python callback would make the session's own
-        threads wait for the GIL, and every hop of the rig would pay for the recorder.
+        threads wait for the GIL, and every hop of the rig would pay for the recorder. The
+        thread takes what has queued every DRAIN_PERIOD, all at once: woken once per
+        message, the recorder cost more than any node (a record's time is its sender's,
+        so waiting a few ms changes nothing in the log).
         """
-        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1 << 16))
+        subs = [session.declare_subscriber(k, zenoh.handlers.FifoChannel(1 << 16)) for k in keys]
 
         def drain() -> None:
             while True:
-                sample = sub.try_recv()
-                if sample is None:
-                    if self._stop_recording.is_set():
-                        break
-                    time.sleep(0.001)
-                    continue
-                recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes())
-            sub.undeclare()
+                stopping = self._stop_recording.wait(DRAIN_PERIOD)
+                for sub in subs:
+                    while (sample := sub.try_recv()) is not None:
+                        recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes())
+                if stopping:
+                    break  # stopped and drained
+            for sub in subs:
+                sub.undeclare()
 
         t = threading.Thread(target=drain, name="zenoh-recorder", daemon=True)
         t.start()
         self._threads.append(t)
 
     def _record_can(self, spec: str, recorder: Recorder) -> None:
-        """Record every frame on the CAN bus, as one more node on it."""
+        """Record every frame on the CAN bus, as one more node on it (drained like Zenoh)."""
         bus = open_can(spec)
+        frames = CanInput(bus)
         name = spec.split(":", 1)[0] if spec.startswith("loopback") else spec
 
         def read() -> None:
             try:
                 while True:
-                    m = bus.recv(timeout=0.05)
-                    if m is not None:
-                        recorder.on_can(m, time.monotonic_ns(), name)
-                    elif self._stop_recording.is_set():
+                    stopping = self._stop_recording.wait(DRAIN_PERIOD)
+                    while got := frames.drain():
+                        for msg, recv_ns in got:
+                            recorder.on_can(msg, recv_ns, name)
+                    if stopping:
                         break  # stopped and drained
             finally:
                 bus.shutdown()
@@ -302,7 +315,8 @@ class Orchestrator:
                 **{link: json.dumps(dataclasses.asdict(imp))
                    for link, imp in self.scen.link.impairments().items()},
             })
-            self._record(session, recorder, f"{prefix}/**")
+            # the per-step messages come in the nodes' log batches; the rest as sent
+            self._record(session, recorder, [schema.key(k, prefix) for k in RECORDED])
             subs.append(session.declare_subscriber(f"{prefix}/event/*", self._on_event))
             subs.append(session.liveliness().declare_subscriber(
                 f"{prefix}/{schema.ALIVE}/*", self._on_alive, history=True))
@@ -316,7 +330,8 @@ class Orchestrator:
                 self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
                          f"with  forcerig node NAME --connect {endpoint} --can {spec}")
             self._wait_ready()
-            self.say("all nodes ready: start")
+            peers = wait_peers(session, len(NODES), 3.0)
+            self.say(f"all nodes ready ({peers} direct Zenoh links to the recorder): start")
             session.put(f"{prefix}/control", RunControl("start", time.monotonic_ns()).to_json())
             failure = self._supervise(recorder)
         except KeyboardInterrupt:
@@ -326,6 +341,11 @@ class Orchestrator:
         except (RigError, OSError) as exc:
             failure = f"{type(exc).__name__}: {exc}"
         finally:
+            # a second Ctrl-C (or SIGTERM) must not cut the clean-up short: that left the
+            # bus process and Zenoh's callback threads behind, and the command hanging
+            old_int = signal.signal(signal.SIGINT, _note_signal) if in_main else None
+            if in_main:
+                signal.signal(signal.SIGTERM, _note_signal)
             if session is not None:
                 with contextlib.suppress(Exception):
                     session.put(f"{prefix}/control",
@@ -347,6 +367,7 @@ class Orchestrator:
                 cfg_path.unlink(missing_ok=True)
             if in_main:
                 signal.signal(signal.SIGTERM, old_term)
+                signal.signal(signal.SIGINT, old_int)
         return RunResult(self.out, not failure, spec, endpoint, time.monotonic() - t0,
                          failure, dict(recorder.counts), list(self.events))
 

@@ -96,6 +96,8 @@ class SensorParams:
     """Counts per N m on the wire (default from the DBC, 1000)."""
     # Derived (6,) vectors, computed once: measure() runs at the sample rate.
     _vectors: tuple[np.ndarray, ...] = field(init=False, repr=False, compare=False, hash=False)
+    _floats: tuple[tuple[float, ...], ...] = field(init=False, repr=False, compare=False,
+                                                   hash=False)
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -119,6 +121,7 @@ class SensorParams:
         for v in vectors:
             v.setflags(write=False)
         put(self, "_vectors", vectors)
+        put(self, "_floats", tuple(tuple(v.tolist()) for v in vectors))
 
     @property
     def period_s(self) -> float:
@@ -208,22 +211,26 @@ def measure(
         status = STATUS_FAULT | (STATUS_TARED if state.tared else 0)
         return state, np.zeros(6, dtype=np.int64), status, np.zeros(6)
 
-    bias, std, cpu, scale, lo, hi = params._vectors
-    raw = true + bias + std * z  # 1. transducer
-    sensed = np.minimum(np.maximum(raw, lo), hi)  # 2. transducer range
-    saturated = bool((sensed != raw).any())
+    # plain floats, component by component: numpy's call overhead on 6-vectors made this
+    # ~55 us a sample, a third of the sensor's CPU at 1 kHz (the arithmetic is the same)
+    bias, std, cpu, scale, lo, hi = params._floats
+    raw = [t + b + s * n for t, b, s, n in zip(true.tolist(), bias, std, z.tolist(), strict=True)]
+    sensed = [min(max(r, a), b) for r, a, b in zip(raw, lo, hi, strict=True)]  # 2. range
+    saturated = sensed != raw
     if state.filtered is None:  # 3. low-pass, starting settled
         filtered = sensed
     else:
-        filtered = state.filtered + params.filter_gain(step) * (sensed - state.filtered)
+        g = params.filter_gain(step)
+        filtered = [f + g * (x - f) for f, x in zip(state.filtered.tolist(), sensed, strict=True)]
 
-    new = SensorState(filtered, state.tare_offset, state.tared)
+    new = SensorState(np.array(filtered), state.tare_offset, state.tared)
     if state.tare_pending:
         new = tare(new)
-    q = np.rint((filtered - new.tare_offset) * cpu)  # 4. tare, 5. counts
-    counts = np.minimum(np.maximum(q, INT16_MIN), INT16_MAX)
-    saturated = saturated or bool((counts != q).any())
+    off = new.tare_offset.tolist()
+    q = [round((f - o) * c) for f, o, c in zip(filtered, off, cpu, strict=True)]  # 4, 5
+    counts = [min(max(x, INT16_MIN), INT16_MAX) for x in q]
+    saturated = saturated or counts != q
 
     status = (STATUS_SATURATED if saturated else 0) | (STATUS_TARED if new.tared else 0)
-    counts_i = counts.astype(np.int64)
+    counts_i = np.array(counts, dtype=np.int64)
     return new, counts_i, status, counts_i * scale  # as the host decodes: counts times scale

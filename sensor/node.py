@@ -14,13 +14,12 @@ the network delivers. A truth older than one already measured is counted and dro
 
 from __future__ import annotations
 
-import queue
 import time
 
 import can
 import numpy as np
 
-from bus.canbus import CanReader, open_can
+from bus.canbus import CanInput, open_can
 from bus.linkrx import ReceivingEnd, receiving_end
 from bus.node import NodeRuntime, node_priority, run_node
 from bus.schema import PlantTruth, SensorSample
@@ -44,30 +43,30 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     decim = round(1.0 / (scen.sensor.rate_hz * scen.run.dt))
     rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
     lockstep = scen.run.clock == "lockstep"
-    truths: queue.Queue[tuple[PlantTruth, int]] = queue.Queue()
+    truths = rt.inbox("plant/truth", PlantTruth)
     end: ReceivingEnd[PlantTruth] = receiving_end(
         "truth", scen.link.impairments()["truth"], scen.run.seed, scen.run.dt, lockstep,
-        lambda m, r: truths.put((m, r)), rt.counters)  # an older truth is never measured
-    fresh, step_link, wall_link = end.fresh, end.steps, end.wall
-    rt.on_close(wall_link.close)
-    rt.subscribe("plant/truth", PlantTruth,
-                 (lambda m, r: truths.put((m, r))) if lockstep
-                 else (lambda m, r: wall_link.offer(m.seq, m, r)))
+        truths, rt.counters, rt.stop)  # an older truth is never measured
+    fresh, step_link, wall = end.fresh, end.steps, end.wall
+    rt.on_close(end.close)
     bus = open_can(can_spec)
     rt.on_close(bus.shutdown)
-    commands: queue.Queue[int] = queue.Queue()
+    can_in = CanInput(bus)
+    send_many = getattr(bus, "send_many", None)
 
-    def on_frame(msg: can.Message, _recv_ns: int) -> None:
-        if msg.arbitration_id != protocol.FT_CMD_ID:
-            return
-        code = protocol.decode_command(msg)
-        if code is None:
-            rt.counters["bad_commands"] += 1
-        else:
-            commands.put(code)
+    def commands() -> list[int]:
+        """FT_CMD codes on the bus since the last sample (taken on the loop's thread)."""
+        codes = []
+        for msg, _ in can_in.drain():
+            if msg.arbitration_id != protocol.FT_CMD_ID:
+                continue
+            code = protocol.decode_command(msg)
+            if code is None:
+                rt.counters["bad_commands"] += 1
+            else:
+                codes.append(code)
+        return codes
 
-    reader = CanReader(bus, on_frame, name="can-commands")
-    rt.on_close(reader.stop)
     rt.ready()
     if not rt.wait_start():
         return 0
@@ -75,11 +74,18 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     sample = 0
     n = scen.n_steps
     current: tuple[PlantTruth, int] | None = None
+    pending: list[tuple[PlantTruth, int]] = []
     while not rt.stop.is_set():
-        try:
-            got = truths.get(timeout=0.1)
-        except queue.Empty:
-            continue
+        if not pending:
+            if lockstep:
+                one = truths.wait()
+                pending = [] if one is None else [one]
+            else:
+                assert wall is not None
+                pending = wall.next()
+            if not pending:
+                continue
+        got = pending.pop(0)
         if lockstep:  # one truth per step from the transport; measure what the link delivered
             tick = got[0].step
             step_link.offer(got[0].seq, tick, got)
@@ -96,8 +102,7 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
             tick = truth.step
         rt.step = tick
         if tick % decim == 0:
-            while not commands.empty():
-                code = commands.get()
+            for code in commands():
                 rt.counters[f"command_{code}"] += 1
                 if code == protocol.CMD_BIAS:
                     state = tare(state)
@@ -111,21 +116,26 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
             a, b = protocol.encode_sample(counts, status, sample)
             sent_ns = time.monotonic_ns()
             try:
-                bus.send(a)
-                bus.send(b)
+                if send_many is not None:  # the loopback hub: both frames in one write
+                    send_many([a, b])
+                else:
+                    bus.send(a)
+                    bus.send(b)
             except can.CanError as exc:
                 rt.counters["send_errors"] += 1
                 rt.event("can_send_failed", str(exc), "warn")
             rt.publish("sensor/sample", SensorSample(
                 step=tick, seq=rt.next_seq("sensor/sample"), send_ns=sent_ns,
                 sample=sample, truth_seq=truth.seq, truth_recv_ns=recv_ns,
-                counts=[int(c) for c in counts], status=int(status), wrench_S=w.tolist()))
+                counts=[int(c) for c in counts], status=int(status), wrench_S=w.tolist()),
+                wire=False)
             if status & protocol.STATUS_SATURATED:
                 rt.counters["saturated_samples"] += 1
             sample += 1
         if tick >= n:
             break
     rt.values["samples"] = float(sample)
+    rt.counters["can_errors"] += can_in.errors
     return 0
 
 
