@@ -1,156 +1,277 @@
-"""Benchmark: does a realtime run hold 1 kHz on this machine, and how late are commands?
+"""Benchmark: the realtime rig's CPU and loop timing against the transport's own floor.
 
-Runs a Section III scenario on the wall clock N times and prints, per run and as
-medians: the plant's achieved step rate, its overruns (wake-ups more than one period
-late), the loop delay histogram, the late-command fraction and per-hop latency. As a
-baseline measured in the same session, a bare Zenoh ping-pong between two processes
-through the same kind of router gives the transport's floor.
+Each run measures, one after the other on this machine:
 
-    .venv/bin/python bench/realtime.py [--runs 3] [--scenario III-1] [--duration 5]
+- the floor (``bench/floor.py``): the rig's message pattern exchanged by bare Zenoh
+  processes at the same rate, the bare two-process state/command loop, a Zenoh ping-pong;
+- the rig: ``forcerig run`` of the demo scenario's base case in realtime, with the CPU of
+  every process read from /proc over a steady-state window, and the loop delay of every
+  command the plant applied, from the log.
+
+It prints, per run and as medians over the runs: cores per process and in all, us of CPU
+per step, the ratio to the floor; the share of commands applied one sample after their
+state (and the floor loop's share), p99 and max loop delay, overruns, the loop round trip
+against the ping-pong. ``--load`` keeps one core busy with ``stress-ng --cpu 1`` (installed
+with apt-get if missing and we are root) for the whole run; ``--dt 0.0005`` is the 2 kHz
+stretch; ``--lockstep`` measures steps per second of a lockstep run beside the lockstep
+floor instead. Everything it starts is its own child and is stopped by PID.
+
+    .venv/bin/python bench/realtime.py [--runs 3] [--seconds 60] [--load] [--dt 0.001]
+    .venv/bin/python bench/realtime.py --lockstep [--runs 3] [--steps 10000]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import os
+import shutil
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from rig import scenario
-from rig.analysis import analyse, read_log
-from rig.orchestrator import Orchestrator
+import numpy as np
 
-PONG = """
-import sys, time, zenoh
-from bus.session import open_session
-s = open_session(sys.argv[1])
-pub = s.declare_publisher("bench/pong", express=True)
-s.declare_subscriber("bench/ping", lambda m: pub.put(m.payload.to_bytes()))
-print("ready", flush=True)
-sys.stdin.read()
-s.close()
-"""
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import floor
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = ROOT / "scenarios" / "demo.toml"
+TICK = os.sysconf("SC_CLK_TCK")
+NODES = ("plant", "sensor", "controller", "bus", "recorder")
 
 
-def ping_pong(n: int = 2000) -> dict[str, Any]:
-    """Round trip of a 64-byte message through a router, two processes, us."""
-    import threading
-
-    from bus.session import open_session, start_router
-
-    router, ep = start_router()
-    pong = subprocess.Popen([sys.executable, "-c", PONG, ep], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
-    assert pong.stdout is not None
-    pong.stdout.readline()
-    s = open_session(ep)
-    got = threading.Event()
-    s.declare_subscriber("bench/pong", lambda m: got.set())
-    pub = s.declare_publisher("bench/ping", express=True)
-    rtt = []
-    payload = b"x" * 64
-    time.sleep(0.2)
-    for _ in range(n):
-        got.clear()
-        t0 = time.perf_counter_ns()
-        pub.put(payload)
-        if got.wait(1.0):
-            rtt.append((time.perf_counter_ns() - t0) / 1e3)
-        time.sleep(0.0005)
-    s.close()
-    pong.communicate("")
-    router.close()
-    rtt.sort()
-    return {"p50_us": rtt[len(rtt) // 2], "p99_us": rtt[int(len(rtt) * 0.99)],
-            "max_us": rtt[-1], "rtt_us": rtt}
+def _children(root: int) -> list[int]:
+    kids: dict[int, list[int]] = {}
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+        except OSError:
+            continue
+        kids.setdefault(ppid, []).append(int(d))
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += kids.get(p, [])
+    return out
 
 
-def plot(base: dict[str, Any], log_path: Path, out: Path) -> None:
-    """Every hop of one realtime run against the ping-pong floor, one histogram."""
-    import matplotlib
+def _role(cmd: str) -> str:
+    for name in ("plant", "sensor", "controller"):
+        if f"node {name}" in cmd:
+            return name
+    return "bus" if "bus.busproc" in cmd else "recorder"  # the orchestrator records
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
 
-    from rig.analysis import latency_samples
+def _cpu(root: int) -> dict[str, float]:
+    """CPU seconds so far of every process of the tree under ``root``, by role."""
+    out: dict[str, float] = {}
+    for p in _children(root):
+        try:
+            f = open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()
+            cmd = open(f"/proc/{p}/cmdline").read().replace("\0", " ")
+        except OSError:
+            continue
+        out[_role(cmd)] = out.get(_role(cmd), 0.0) + (int(f[11]) + int(f[12])) / TICK
+    return out
 
-    hops = latency_samples(read_log(log_path))
-    fig, ax = plt.subplots(figsize=(9, 5))
-    bins = np.geomspace(50, 2e4, 70)
-    pp = np.asarray(base["rtt_us"])
-    ax.hist(pp, bins=bins, histtype="stepfilled", color="0.85", edgecolor="0.5",
-            label=f"bare Zenoh ping-pong round trip (floor): p50 {np.median(pp):.0f} us")
-    for i, (name, v) in enumerate(hops.items()):
-        if v:
-            us = np.asarray(v) / 1e3
-            ax.hist(us, bins=bins, histtype="step", lw=1.4, color=f"C{i}",
-                    label=f"{name}: p50 {np.median(us):.0f}, p99 {np.percentile(us, 99):.0f} us")
-    ax.set_xscale("log")
-    ax.set_xlabel("latency (us, log scale)")
-    ax.set_ylabel("messages")
-    ax.set_title("forcerig in realtime on this machine: latency per hop vs the transport's floor"
-                 " (same session)", fontsize=10)
-    ax.legend(fontsize=7.5)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    print(f"plot: {out}")
+
+def base_scenario(tmp: Path) -> Path:
+    """The demo scenario without its variants (one run, its base case)."""
+    keep, skip = [], False
+    for line in DEMO.read_text().splitlines():
+        if line.startswith("["):
+            skip = line.startswith("[variants")
+        if not skip:
+            keep.append(line)
+    path = tmp / "demo-base.toml"
+    path.write_text("\n".join(keep) + "\n")
+    return path
+
+
+def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: int,
+            out: Path) -> dict[str, Any]:
+    """One realtime run of the rig: CPU per process over the window, loop figures."""
+    from rig.analysis import latency, loop_delays, read_log
+
+    cmd = [sys.executable, "-m", "rig.cli", "run", str(scen), "--clock", "realtime",
+           "--set", f"run.duration={warmup + seconds + 1.0}", "--set", f"run.dt={dt}",
+           "--set", f"run.rt_priority={rt_priority}", "--out", str(out), "--no-progress"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         cwd=ROOT)
+    assert p.stdout is not None
+    said = []
+    try:
+        for line in p.stdout:
+            said.append(line)
+            if "all nodes ready" in line:
+                break
+        else:
+            raise RuntimeError("the rig did not start:\n" + "".join(said[-8:]))
+        time.sleep(warmup)
+        c0, t0 = _cpu(p.pid), time.monotonic()
+        time.sleep(seconds)
+        c1, t1 = _cpu(p.pid), time.monotonic()
+        said += p.stdout.readlines()
+        p.wait()
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            p.wait(30)
+    window = t1 - t0
+    steps = window / dt
+    per = {k: (c1.get(k, 0.0) - c0.get(k, 0.0)) / window for k in NODES}
+    log = read_log(out)
+    d = loop_delays(log)[1]
+    plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
+    e2e = latency(log).get("end to end (state sent -> its command at the plant)", {})
+    return {
+        "cores_total": sum(per.values()), "per_process": per,
+        "us_per_step": {k: v * dt * 1e6 for k, v in per.items()},
+        "us_per_step_total": sum(per.values()) * dt * 1e6, "window_s": window,
+        "steps": len(log.get("plant/state")), "window_steps": steps,
+        "overruns": plant.get("overruns", 0), "watchdog_trips": plant.get("watchdog_trips", 0),
+        "at_one": float(np.mean(d == 1)) if d.size else 0.0,
+        "p99": float(np.percentile(d, 99)) if d.size else float("nan"),
+        "max": int(d.max()) if d.size else -1,
+        "hist": {int(k): int(v) for k, v in zip(*np.unique(d, return_counts=True),
+                                                 strict=True)},
+        "rtt_p50_us": e2e.get("p50_us", float("nan")), "exit": p.returncode,
+    }
+
+
+@contextlib.contextmanager
+def busy_core(on: bool) -> Iterator[None]:
+    """``stress-ng --cpu 1`` for the duration (installed with apt-get if missing)."""
+    if not on:
+        yield
+        return
+    if shutil.which("stress-ng") is None:
+        if os.geteuid() != 0:
+            raise SystemExit("--load needs stress-ng (apt-get install stress-ng, as root)")
+        print("installing stress-ng (apt-get)", flush=True)
+        subprocess.run(["apt-get", "install", "-y", "-qq", "stress-ng"], check=True,
+                       env=dict(os.environ, DEBIAN_FRONTEND="noninteractive"))
+    s = subprocess.Popen(["stress-ng", "--cpu", "1", "--quiet"], start_new_session=True)
+    try:
+        time.sleep(1.0)
+        yield
+    finally:
+        os.killpg(s.pid, signal.SIGTERM)
+        try:
+            s.wait(5)
+        except subprocess.TimeoutExpired:
+            os.killpg(s.pid, signal.SIGKILL)
+            s.wait()
+
+
+def realtime(args: argparse.Namespace) -> list[dict[str, Any]]:
+    rows = []
+    prio = 0 if args.no_fifo else 50
+    with tempfile.TemporaryDirectory() as tmp, busy_core(args.load):
+        scen = base_scenario(Path(tmp))
+        for i in range(args.runs):
+            fl = floor.realtime_floor(args.seconds, args.dt, "peer", prio, args.warmup)
+            lp = floor.two_process_loop(args.seconds, args.dt, "peer", prio, args.warmup)
+            pp = floor.ping_pong(1000, "peer")
+            rg = rig_run(scen, args.seconds, args.warmup, args.dt, prio, Path(tmp) / f"{i}.mcap")
+            row = {"floor": fl, "loop_floor": lp, "ping_pong": {k: v for k, v in pp.items()
+                                                               if k != "rtt_us"}, "rig": rg}
+            rows.append(row)
+            print(f"run {i}: " + line(row), flush=True)
+    return rows
+
+
+def line(r: dict[str, Any]) -> str:
+    rg, fl, lp, pp = r["rig"], r["floor"], r["loop_floor"], r["ping_pong"]
+    per = ", ".join(f"{k} {v:.2f}" for k, v in rg["per_process"].items())
+    ratio = rg["cores_total"] / fl["cores_total"]
+    return (f"rig {rg['cores_total']:.2f} cores ({per}) = {rg['us_per_step_total']:.0f} us CPU "
+            f"per step; floor {fl['cores_total']:.2f} -> {ratio:.2f}x;"
+            f" at 1 sample {100 * rg['at_one']:.1f}% (bare loop {100 * lp['at_one']:.1f}%), p99 "
+            f"{rg['p99']:.0f}, max {rg['max']}, overruns {rg['overruns']}/{rg['steps']}, "
+            f"loop RTT p50 {rg['rtt_p50_us']:.0f} us = "
+            f"{rg['rtt_p50_us'] / pp['p50_us']:.2f}x ping-pong ({pp['p50_us']:.0f} us)")
+
+
+def summary(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
+    def med(fn: Any) -> float:
+        return statistics.median(fn(r) for r in rows)
+
+    print(f"\nmedian of {len(rows)} run(s), {args.seconds:g} s windows at "
+          f"{1 / args.dt:g} Hz{', one core busy (stress-ng)' if args.load else ''}"
+          f"{', no SCHED_FIFO' if args.no_fifo else ''}:")
+    print(f"  {'process':12s} {'rig cores':>10s} {'us/step':>8s} {'floor cores':>12s}")
+    froles = {"plant": "plant", "sensor": "sensor", "controller": "controller", "bus": "router",
+              "recorder": "recorder"}
+    for k in NODES:
+        print(f"  {k:12s} {med(lambda r, k=k: r['rig']['per_process'][k]):10.3f} "
+              f"{med(lambda r, k=k: r['rig']['us_per_step'][k]):8.0f} "
+              f"{med(lambda r, k=k: r['floor']['per_process'].get(froles[k], 0.0)):12.3f}")
+    rig, fl = med(lambda r: r["rig"]["cores_total"]), med(lambda r: r["floor"]["cores_total"])
+    ratio = med(lambda r: r["rig"]["cores_total"] / r["floor"]["cores_total"])
+    print(f"  {'all':12s} {rig:10.3f} {med(lambda r: r['rig']['us_per_step_total']):8.0f} "
+          f"{fl:12.3f}   -> rig / floor {ratio:.2f}x (target <= 1.3x and <= 1 core)")
+    print(f"  commands at 1 sample: rig {100 * med(lambda r: r['rig']['at_one']):.1f}%, bare "
+          f"loop {100 * med(lambda r: r['loop_floor']['at_one']):.1f}%, floor pattern "
+          f"{100 * med(lambda r: r['floor']['at_one']):.1f}%; rig p99 "
+          f"{med(lambda r: r['rig']['p99']):.0f}, max {med(lambda r: r['rig']['max']):.0f}; "
+          f"overruns {med(lambda r: r['rig']['overruns']):.0f}")
+    print(f"  loop round trip p50 {med(lambda r: r['rig']['rtt_p50_us']):.0f} us = "
+          f"{med(lambda r: r['rig']['rtt_p50_us'] / r['ping_pong']['p50_us']):.2f}x the "
+          f"ping-pong ({med(lambda r: r['ping_pong']['p50_us']):.0f} us)")
+
+
+def lockstep(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from rig.analysis import read_log
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        scen = base_scenario(Path(tmp))
+        for i in range(args.runs):
+            fl = floor.lockstep_floor(args.steps, "peer")
+            out = Path(tmp) / f"ls{i}.mcap"
+            subprocess.run([sys.executable, "-m", "rig.cli", "run", str(scen), "--clock",
+                            "lockstep", "--set", f"run.duration={args.steps * args.dt}",
+                            "--out", str(out), "--no-progress"], cwd=ROOT, check=False,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            ns = np.asarray([m["send_ns"] for m in read_log(out).get("plant/state")])
+            rate = (ns.size - 1) / ((ns[-1] - ns[0]) / 1e9)
+            rows.append({"floor_steps_per_s": fl["steps_per_s"], "rig_steps_per_s": rate})
+            print(f"run {i}: rig {rate:.0f} steps/s, floor {fl['steps_per_s']:.0f} steps/s -> "
+                  f"{rate / fl['steps_per_s']:.2f}x (target >= 0.7x)", flush=True)
+    r = statistics.median(x["rig_steps_per_s"] / x["floor_steps_per_s"] for x in rows)
+    print(f"median of {len(rows)}: rig / floor {r:.2f}x")
+    return rows
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=3)
-    p.add_argument("--scenario", default="III-1")
-    p.add_argument("--duration", type=float, default=5.0)
-    p.add_argument("--plot", help="write a latency histogram PNG of the last run here")
+    p.add_argument("--runs", type=int, default=3, help="runs (default 3); medians are printed")
+    p.add_argument("--seconds", type=float, default=60.0, help="steady-state window, s")
+    p.add_argument("--warmup", type=float, default=2.0, help="s before the window opens")
+    p.add_argument("--dt", type=float, default=0.001, help="plant period, s (0.0005: 2 kHz)")
+    p.add_argument("--load", action="store_true", help="keep one core busy (stress-ng)")
+    p.add_argument("--no-fifo", action="store_true", help="no SCHED_FIFO (rt_priority 0)")
+    p.add_argument("--lockstep", action="store_true", help="lockstep steps/s vs its floor")
+    p.add_argument("--steps", type=int, default=10000, help="--lockstep: steps per run")
+    p.add_argument("--json", help="write every figure to this JSON file")
     args = p.parse_args()
-    base = ping_pong()
-    print(f"baseline: zenoh ping-pong through a router, 64 B: round trip p50 "
-          f"{base['p50_us']:.0f} us, p99 {base['p99_us']:.0f} us, max {base['max_us']:.0f} us")
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.runs):
-            s = scenario.load(args.scenario, {"run.clock": "realtime",
-                                              "run.duration": args.duration})
-            out = Path(tmp) / f"rt{i}.mcap"
-            res = Orchestrator(s, out, progress=False, log=open("/dev/null", "w")).run()
-            if not res.ok:
-                print(f"run {i}: FAILED {res.failure}")
-                return 1
-            a = analyse(out)
-            states = read_log(out).get("plant/state")
-            span = (states[-1]["send_ns"] - states[0]["send_ns"]) / 1e9
-            rate = (len(states) - 1) / span
-            plant = a["stats"]["plant"]["counters"]
-            e2e = a["latency"]["end to end (state sent -> its command at the plant)"]
-            row = {"rate_hz": rate, "overruns": plant.get("overruns", 0),
-                   "late": a["loop_delay"]["late_fraction"],
-                   "rtt_p50": e2e["p50_us"], "rtt_p99": e2e["p99_us"],
-                   "hops": {k: (v["p50_us"], v["p99_us"]) for k, v in a["latency"].items()}}
-            rows.append(row)
-            print(f"run {i}: plant {rate:.1f} Hz, overruns {row['overruns']}/{len(states) - 1}, "
-                  f"late commands {100 * row['late']:.1f}%, loop delay "
-                  f"{a['loop_delay']['histogram']}, loop round trip p50 {row['rtt_p50']:.0f} us "
-                  f"p99 {row['rtt_p99']:.0f} us")
-        med = {k: statistics.median(r[k] for r in rows)
-               for k in ("rate_hz", "overruns", "late", "rtt_p50", "rtt_p99")}
-        print(f"median of {args.runs}: plant {med['rate_hz']:.1f} Hz, overruns "
-              f"{med['overruns']:.0f}, late commands {100 * med['late']:.1f}%, loop round trip "
-              f"p50 {med['rtt_p50']:.0f} us ({med['rtt_p50'] / base['p50_us']:.1f}x the "
-              f"ping-pong floor), p99 {med['rtt_p99']:.0f} us")
-        print("per hop, median over runs of (p50, p99) us:")
-        for hop in rows[0]["hops"]:
-            p50 = statistics.median(r["hops"][hop][0] for r in rows)
-            p99 = statistics.median(r["hops"][hop][1] for r in rows)
-            print(f"  {hop:55s} {p50:7.0f} {p99:7.0f}")
-        if args.plot:
-            plot(base, out, Path(args.plot))
+    rows = lockstep(args) if args.lockstep else realtime(args)
+    if not args.lockstep:
+        summary(rows, args)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
+        print(f"figures: {args.json}")
     return 0
 
 

@@ -35,6 +35,7 @@ from bus.schema import Command, JointState, PlantTruth
 from controller.arm_model import Tool
 from plant.disturbance import disturbance_force
 from plant.environment import Environment, build_environment
+from plant.gate import Gate
 from plant.model import Arm, load_arm, true_wrench_at_sensor
 from rig.scenario import Scenario
 
@@ -157,6 +158,7 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     fresh, step_link, wall = end.fresh, end.steps, end.wall
     rt.on_close(end.close)
     latest: tuple[Command, int] | None = None  # realtime: the newest fresh command
+    gate: Gate[Command] = Gate(scen.run.dt, scen.plant.watchdog, scen.plant.stale_command)
 
     def fetch_until(deadline: float) -> bool:
         got = cmds.wait(deadline - time.monotonic())
@@ -233,21 +235,10 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
             for got in wall.take():
                 latest = got
             cmd, recv_ns = latest if latest is not None else (None, 0)
-            if cmd is not None:
-                if time.monotonic_ns() - recv_ns > scen.plant.watchdog * 1e9:
-                    if mode != "hold":
-                        rt.counters["watchdog_trips"] += 1
-                        rt.event("watchdog_trip", f"no command for {scen.plant.watchdog:g} s",
-                                 "warn")
-                    cmd = None
-        if cmd is not None and (k - cmd.step) * scen.run.dt > scen.plant.stale_command:
-            # computed from a state too old to be trusted: stale, not applied
-            rt.counters["commands_stale"] += 1
-            if mode != "hold":
-                rt.counters["watchdog_trips"] += 1
-                rt.event("stale_command", f"the newest command answers state {cmd.step}, "
-                         f"{k - cmd.step} steps old: holding the arm", "warn")
-            cmd = None
+        cmd, events = gate.admit(k, None if lockstep else time.monotonic_ns(), cmd, recv_ns,
+                                 mode == "hold", rt.counters)
+        for kind, detail in events:
+            rt.event(kind, detail, "warn")
         if cmd is not None:
             delays.append(k - cmd.step)
         tau: Vec | None = None

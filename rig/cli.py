@@ -96,11 +96,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
         for f in failed:
             print(f"RUN FAILED: {f}")
         print(f"\nplot: {fig}\nlogs: {args.out}/")
-        ok = rows and all(r.ok for r in rows) and not failed
-        print("verdict: the paper's claims " + ("REPRODUCED" if ok else "NOT REPRODUCED"))
-        if not ok:
+        late = [r for r in rows if not r.timing_ok]
+        ok = rows and all(r.ok for r in rows) and not failed and not late
+        if late:
+            print("verdict: TIMING NOT MET in " + ", ".join(r.variant for r in late)
+                  + ": those runs measured this machine's timing, not the law (see above); "
+                  "the claims were neither reproduced nor refuted")
+        else:
+            print("verdict: the paper's claims " + ("REPRODUCED" if ok else "NOT REPRODUCED"))
+        if not ok and not late:
             print("  (a run that disagrees is a finding: see its log with forcerig analyse)")
-    return 0 if rows and all(r.ok for r in rows) and not failed else 1
+    return 0 if rows and all(r.ok and r.timing_ok for r in rows) and not failed else 1
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:

@@ -8,6 +8,12 @@ converges, K_F > 1 diverges with any delay; integral: holds f_des) and against t
 sampled-data theory evaluated at the loop delay the run measured. Both verdicts are
 printed side by side with the measured delay, and one figure shows force against time
 for the three runs (plus the loop delay each saw).
+
+A realtime run is a measurement of the law only if its timing stayed in the envelope its
+prediction was made for (:func:`timing_envelope`): the plant kept its period, no
+watchdog held the arm, and the sampled-data verdict is the same at the run's p99 loop
+delay as at its median. Otherwise the row says "timing not met" and why -- never a
+plain "DISAGREES" -- and the demo exits non-zero.
 """
 
 from __future__ import annotations
@@ -44,6 +50,12 @@ class DemoRow:
     radius: float  # its spectral radius
     ok: bool  # measured agrees with the paper's claim
     log: Path = field(default_factory=Path)
+    timing: str = ""  # why the run's timing left its prediction's envelope; "" = it did not
+
+    @property
+    def timing_ok(self) -> bool:
+        """The run's timing stayed in the envelope: its verdict is a measurement."""
+        return not self.timing
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""
@@ -59,6 +71,37 @@ def paper_claim(law: str, k_f: float) -> str:
     return "converged"  # (5.22) on a rigid surface: robust to delay for a small gain
 
 
+#: Overruns (plant wake-ups more than a period late) a realtime run may have, per step.
+MAX_OVERRUN_FRACTION = 0.001
+
+
+def timing_envelope(v: Scenario, plant: dict[str, int], steps: int, delays: np.ndarray,
+                    verdict_at: Any) -> str:
+    """Why a realtime run's timing left the envelope of its prediction, or "" if it did not.
+
+    ``plant`` are the plant's counters, ``delays`` the loop delay of every applied command
+    (samples), ``verdict_at(d)`` the sampled-data verdict at a delay of ``d`` samples.
+    """
+    if v.run.clock != "realtime":
+        return ""
+    why = []
+    over = plant.get("overruns", 0)
+    if steps and over > MAX_OVERRUN_FRACTION * steps:
+        why.append(f"{over} overruns in {steps} steps (> {MAX_OVERRUN_FRACTION:.1%})")
+    held = plant.get("watchdog_trips", 0) + plant.get("commands_stale", 0)
+    if held:
+        why.append(f"the watchdog held the arm {held} time(s)")
+    if delays.size:
+        p50 = max(1, round(float(np.median(delays))))
+        p99 = max(1, math.ceil(float(np.percentile(delays, 99))))
+        if p99 != p50 and verdict_at(p99) != verdict_at(p50):
+            why.append(f"loop delay p99 {p99} samples, where the theory says "
+                       f"{verdict_at(p99)} (at the median {p50}: {verdict_at(p50)})")
+    else:
+        why.append("no command was applied")
+    return "; ".join(why)
+
+
 def judge(v: Scenario, path: Path) -> DemoRow:
     """Measure one run's log and hold it against the paper and the sampled-data theory."""
     from rig.analysis import latency
@@ -69,15 +112,24 @@ def judge(v: Scenario, path: Path) -> DemoRow:
     d = loop_delays(log)[1]
     p50 = float(np.median(d)) if d.size else math.nan
     lat = latency(log).get("end to end (state sent -> its command at the plant)", {})
+
+    def at_delay(samples: int) -> Scenario:
+        # the theory at a delay the run measured, in whole samples; the network's own
+        # delays are already in that figure
+        return scen_mod.with_overrides(v, {"link.command_delay": samples, "link.ft_delay": 0,
+                                           **{f"link.{name}": {} for name in
+                                              ("state", "truth", "can", "command")}}, "demo")
+
+    def verdict_at(samples: int) -> str:
+        stable = force_prediction(at_delay(samples))["stable (sampled-data)"]
+        return "converged" if stable else "unstable"
+
     at = v
     if v.run.clock == "realtime" and math.isfinite(p50):
-        # the theory at the delay the run measured (its median, in whole samples); the
-        # network's own delays are already in that figure
-        at = scen_mod.with_overrides(v, {"link.command_delay": max(1, round(p50)),
-                                         "link.ft_delay": 0, **{f"link.{name}": {} for name in
-                                                                 ("state", "truth", "can",
-                                                                  "command")}}, "demo")
+        at = at_delay(max(1, round(p50)))
     pred = force_prediction(at)
+    plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
+    steps = len(log.get("plant/state"))
     measured = fm["class"]
     paper = paper_claim(v.controller.law, v.controller.k_f)
     return DemoRow(
@@ -87,7 +139,8 @@ def judge(v: Scenario, path: Path) -> DemoRow:
         measured=measured, mean_force=fm.get("mean_force_window"), paper=paper,
         sampled="converged" if pred["stable (sampled-data)"] else "unstable",
         radius=float(pred["spectral radius (sampled)"]),
-        ok=(measured == "converged") == (paper == "converged"), log=path)
+        ok=(measured == "converged") == (paper == "converged"), log=path,
+        timing=timing_envelope(v, plant, steps, d, verdict_at))
 
 
 def table(rows: list[DemoRow]) -> str:
@@ -103,7 +156,11 @@ def table(rows: list[DemoRow]) -> str:
             f"{LAW_NAMES.get(r.law, r.law):16s} {r.k_f:5g}  {delay:22s} "
             f"{r.rtt_p50_us:6.0f}us  {r.paper:11s} "
             f"{r.sampled + f' (|z| {r.radius:.3f})':24s} {r.measured + f:24s} "
-            f"{'agrees' if r.ok else 'DISAGREES'}")
+            f"{'TIMING NOT MET' if not r.timing_ok else 'agrees' if r.ok else 'DISAGREES'}")
+    for r in rows:
+        if not r.timing_ok:
+            lines.append(f"  timing not met in {r.variant or r.law} (K_F {r.k_f:g}), so its "
+                         f"verdict is not a measurement of the law: {r.timing}")
     return "\n".join(lines)
 
 

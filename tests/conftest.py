@@ -4,35 +4,74 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import time
 from pathlib import Path
 
 import pytest
 
-RIG_PATTERNS = ("rig.cli node", "bus.busproc")
+PR_SET_CHILD_SUBREAPER = 36
 
 
-def rig_processes() -> list[str]:
-    """Command lines of rig processes still running (children of any run)."""
-    out = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
-    return [ln.strip() for ln in out.splitlines() if any(p in ln for p in RIG_PATTERNS)]
+def _become_subreaper() -> None:
+    """Orphans of the rigs this session starts come back to it, not to init, so that
+    ``no_leftovers`` finds them among its own descendants."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+_become_subreaper()
+
+
+def descendants(root: int | None = None) -> dict[int, str]:
+    """Live (not zombie) descendants of ``root`` (this process): PID -> command line.
+
+    Only this test session's own processes: another rig running on the same machine is
+    never looked at, let alone stopped.
+    """
+    root = os.getpid() if root is None else root
+    kids: dict[int, list[int]] = {}
+    state: dict[int, str] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            rest = open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        state[int(d)] = rest[0]
+        kids.setdefault(int(rest[1]), []).append(int(d))
+    out: dict[int, str] = {}
+    todo = list(kids.get(root, []))
+    while todo:
+        pid = todo.pop()
+        todo += kids.get(pid, [])
+        if state.get(pid) == "Z":
+            continue
+        try:
+            out[pid] = open(f"/proc/{pid}/cmdline").read().replace("\0", " ").strip()
+        except OSError:
+            pass
+    return out
 
 
 @pytest.fixture
 def no_leftovers():
-    """Fail the test if a rig process outlives it (and kill what is left)."""
-    before = set(rig_processes())
+    """Fail the test if a process it started outlives it (and kill those, by PID)."""
+    before = set(descendants())
     yield
     deadline = time.monotonic() + 5
-    left = [p for p in rig_processes() if p not in before]
+    left = {p: c for p, c in descendants().items() if p not in before}
     while left and time.monotonic() < deadline:
         time.sleep(0.1)
-        left = [p for p in rig_processes() if p not in before]
-    for line in left:
+        left = {p: c for p, c in descendants().items() if p not in before}
+    for pid in left:
         try:
-            os.kill(int(line.split()[0]), signal.SIGKILL)
-        except (ProcessLookupError, ValueError):
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
             pass
     assert not left, f"processes left running: {left}"
 

@@ -165,7 +165,9 @@ def test_ctrl_c_stops_everything_and_keeps_the_log(out: Path, no_leftovers: None
 
 def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
         out: Path, no_leftovers: None) -> None:
-    """A controller of our own sends NaN, then absurd, then garbage: the plant holds."""
+    """A controller of our own answers with absurd torques, each followed by a NaN torque
+    (which the wire writes as null: not a number, so malformed) and garbage: the plant
+    refuses the first, counts and drops the others, and holds the arm."""
     port = free_port()
     s = short(**{"run.duration": 0.3, "disturbance.kind": "none"})  # nothing pushes the arm
     orch = Orchestrator(s, out, can="virtual:nan-test", external=("controller",), port=port,
@@ -176,8 +178,10 @@ def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
     sent = {"n": 0}
 
     def answer(pub: zenoh.Publisher, st: JointState) -> None:
-        bad = [float("nan")] * 6 if st.step % 2 else [1e6] * 6
-        pub.put(command_for(st, bad, sent["n"]))
+        pub.put(command_for(st, [1e6] * 6, sent["n"]))
+        nan = command_for(st, [float("nan")] * 6, sent["n"])
+        assert b"null" in nan  # JSON has no NaN: the encoder writes null
+        pub.put(nan)
         pub.put(b"\xff not json")
         sent["n"] += 1
 
@@ -189,10 +193,10 @@ def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
     plant = next(m for m in log.get("stats") if m["node"] == "plant")["counters"]
     n = s.n_steps
     assert plant["torque_refused"] == n - 1  # every command from step 0 on, applied at 1..n-1
-    # the garbage that follows each command reaches the plant before the next command it
-    # waits for; the plant waits for the commands of states 0..n-2, so the garbage after
-    # states 0..n-3 is counted for sure (the last two may come after it closed)
-    assert plant["malformed_controller/command"] >= n - 2
+    # what follows each command reaches the plant before the next command it waits for;
+    # the plant waits for the commands of states 0..n-2, so the two bad payloads after
+    # states 0..n-3 are counted for sure (the last ones may come after it closed)
+    assert plant["malformed_controller/command"] >= 2 * (n - 2)
     q = np.asarray([m["q"] for m in log.get("plant/state")])
     assert np.all(np.isfinite(q))
     assert np.max(np.abs(q - q[0])) < 1e-3  # held: gravity compensation plus damping
@@ -243,7 +247,10 @@ def test_realtime_run_paces_the_plant_and_reports_lateness(
     span_s = (states[-1]["send_ns"] - states[0]["send_ns"]) / 1e9
     assert span_s >= 0.99 * s.run.duration
     ld = a["loop_delay"]
-    assert ld["n"] > 0 and 0.0 <= ld["late_fraction"] <= 1.0
+    # the log's loop delays and the plant's own count of late commands agree
+    plant = a["stats"]["plant"]["counters"]
+    assert ld["n"] == plant["commands_seen"] > 0
+    assert ld["late"] == plant["late_commands"]
     assert a["latency"]["end to end (state sent -> its command at the plant)"]["n"] > 0
     assert os.path.getsize(out) > 0
 
@@ -333,7 +340,7 @@ def test_plant_does_not_apply_commands_computed_from_old_states(
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)
-    from dataclasses import replace
+    from msgspec.structs import replace
 
     from controller.arm_model import ArmModel
 

@@ -1,0 +1,78 @@
+"""Run ``forcerig demo`` N times and count how often it gives the paper's three verdicts.
+
+The headline of the rig is a realtime demo on whatever machine a user has; one good run
+proves little. This runs it N times in a row and counts the runs that reproduced all
+three verdicts, the runs whose timing was not met (``forcerig demo`` says which run and
+why; those verdicts measure the machine, not the law), and the runs that disagreed.
+``--load`` keeps one core busy with ``stress-ng --cpu 1`` meanwhile; ``--no-fifo`` runs
+the nodes at normal priority (``run.rt_priority=0``), as a user without the privilege
+for SCHED_FIFO would. Everything it starts is its own child and is stopped by PID.
+
+    .venv/bin/python bench/demo_repeat.py N [--load] [--no-fifo] [--out runs/repeat]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from realtime import ROOT, busy_core
+
+
+def one(i: int, out: Path, no_fifo: bool) -> tuple[str, str]:
+    """One demo: (outcome, the lines worth keeping). Outcome: reproduced / timing / disagrees
+    / failed."""
+    cmd = [sys.executable, "-m", "rig.cli", "demo", "--out", str(out / f"demo{i}"),
+           "--no-progress", "--json"]
+    if no_fifo:
+        cmd += ["--set", "run.rt_priority=0"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    try:
+        res = json.loads(p.stdout)
+    except ValueError:
+        return "failed", (p.stdout + p.stderr)[-600:]
+    rows = res["rows"]
+    if res["failed"] or len(rows) != 3:
+        return "failed", "; ".join(res["failed"]) or f"{len(rows)} runs judged"
+    notes = "; ".join(f"{r['variant']}: {r['measured']}, loop delay p50 {r['delay_p50']:g} "
+                      f"p99 {r['delay_p99']:g} max {r['delay_max']}"
+                      + (f" [timing not met: {r['timing']}]" if r["timing"] else "")
+                      for r in rows)
+    if any(r["timing"] for r in rows):
+        return "timing", notes
+    return ("reproduced" if all(r["ok"] for r in rows) else "disagrees"), notes
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("n", type=int, help="how many demos to run")
+    p.add_argument("--load", action="store_true", help="keep one core busy (stress-ng)")
+    p.add_argument("--no-fifo", action="store_true", help="normal priority, no SCHED_FIFO")
+    p.add_argument("--out", default="runs/repeat", help="folder for the demos' logs")
+    args = p.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tally: Counter[str] = Counter()
+    t0 = time.monotonic()
+    with busy_core(args.load):
+        for i in range(args.n):
+            outcome, notes = one(i, out, args.no_fifo)
+            tally[outcome] += 1
+            print(f"[{i + 1}/{args.n}] {outcome:10s} {notes}", flush=True)
+    cond = ", ".join(w for w, on in (("one core busy", args.load),
+                                     ("no SCHED_FIFO", args.no_fifo)) if on) or "idle machine"
+    print(f"\n{tally['reproduced']} of {args.n} demos gave the three verdicts ({cond}; "
+          f"{time.monotonic() - t0:.0f} s); timing not met {tally['timing']}, disagreed "
+          f"{tally['disagrees']}, failed {tally['failed']}")
+    return 0 if tally["reproduced"] == args.n else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
