@@ -104,6 +104,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
 
     cmd = [sys.executable, "-m", "rig.cli", "run", str(scen), "--clock", "realtime",
            "--set", f"run.duration={warmup + seconds + 1.0}", "--set", f"run.dt={dt}",
+           "--set", f"sensor.rate_hz={round(1 / dt)}",  # a sample per step, as at 1 kHz
            "--set", f"run.rt_priority={rt_priority}", "--out", str(out), "--no-progress"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          cwd=ROOT)

@@ -237,7 +237,9 @@ def test_a_node_started_alone_joins_the_rig(tmp_path: Path, no_leftovers: None) 
 
 def test_realtime_run_paces_the_plant_and_reports_lateness(
         out: Path, no_leftovers: None) -> None:
-    s = scenario.load("III-1", {"run.clock": "realtime", "run.duration": 1.5})
+    # the demo's tracker: tuned to survive the realtime loop's delay (up to 7 samples,
+    # README), so that a loaded machine's delay does not end the run at a limit
+    s = scenario.load("scenarios/demo.toml", {"run.clock": "realtime", "run.duration": 1.5})
     res = Orchestrator(s, out, progress=False).run()
     assert res.ok, res.failure
     a = analyse(out)
