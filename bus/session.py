@@ -7,8 +7,9 @@ Topology: the rig's router is only the rendezvous. Each process opens a *peer* s
 that connects to the router and listens on a port of its own on loopback; the router
 tells the peers about each other by gossip (unicast, over the connections it already
 has) and they connect directly, so each message crosses one hop, not two. Measured at
-1 kHz with the rig's message pattern (``bench/floor.py``): ~0.76 cores for bare peers
-against ~1.07 when every hop goes through the router, whose own share then drops to ~0.
+1 kHz with the rig's message pattern (``bench/floor.py``, 2 cores): ~1.2-1.3 cores for
+bare peers against ~1.6 when every hop goes through the router, whose own share drops
+from ~0.4-0.6 core to ~0.02.
 Where two peers cannot reach each other directly, the router still relays for them.
 """
 

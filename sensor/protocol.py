@@ -214,9 +214,6 @@ def _check_struct_layout() -> None:
 
 
 _check_struct_layout()
-# (signal name, wrench index) per data frame, in DBC order.
-_A_SIGNALS: Final = tuple((s.name, _IDX[s.name]) for s in _A.signals)
-_B_WRENCH: Final = tuple((s.name, _IDX[s.name]) for s in _B.signals if s.name in _IDX)
 
 
 # ----------------------------------------------------------------------------- values
