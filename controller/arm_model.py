@@ -329,15 +329,18 @@ NAMED_POINTS: dict[str, tuple[int, tuple[float, float, float]]] = {
 class _Kin:
     """Kinematic quantities for one q, shared by the public methods (cached)."""
 
-    __slots__ = ("K", "KO", "T", "Z", "jv", "org")
+    __slots__ = ("K", "KO", "T", "Z", "jv", "org", "pc")
 
-    def __init__(self, T, org, Z, K, KO, jv):
+    def __init__(self, T, org, Z, K, KO, pc):
         self.T = T  # (7, 4, 4) T_0_j, j = 0..6
         self.org = org  # (7, 3) origins of frames {0}..{6}
         self.Z = Z  # (7, 3) z axes of frames {0}..{6}
         self.K = K  # (18, 3) stacked skew(z_i), i = 0..5: K[3i:3i+3] @ v = z_i x v
         self.KO = KO  # (6, 3) z_i x o_i
-        self.jv = jv  # (6, 3, 6) jv[i, :, j] = z_i x (p_c_j - o_i) if i < j+1 else 0
+        self.pc = pc  # (6, 3) the links' centres of mass, world
+        # (6, 3, 6) jv[i, :, j] = z_i x (p_c_j - o_i) if i < j+1 else 0; computed on first
+        # use (the mass matrix): the control loop needs only gravity, which does without
+        self.jv = None
 
 
 # Levi-Civita symbol arranged so that (Z @ _EPS).reshape(n, 3, 3)[i] = skew(Z[i]).
@@ -406,6 +409,7 @@ class ArmModel:
         self._com = com
         self._inertia = inertia
         self._mass_sqrt = np.sqrt(mass)  # broadcasts over the link axis of jv
+        self._mass_suffix = np.cumsum(mass[::-1])[::-1]  # sum_{j>=i} m_j
 
         # Named points: link index and homogeneous offset in {j}.
         self._points: dict[str, tuple[int, np.ndarray]] = {}
@@ -451,16 +455,17 @@ class ArmModel:
         pc = org[1:] + (R @ self._com[:, :, None])[:, :, 0]  # (6, 3) COM positions in world
         K = (Z[:6] @ _EPS).reshape(18, 3)
         KO = (K.reshape(6, 3, 3) @ org[:6, :, None])[:, :, 0]  # z_i x o_i
-        jv = (K @ pc.T).reshape(6, 3, 6)
-        jv -= KO[:, :, None]
-        jv *= self._upper
-        kin = _Kin(T, org, Z, K, KO, jv)
+        kin = _Kin(T, org, Z, K, KO, pc)
         self._cache_key, self._cache = key, kin
         return kin
 
     def link_transforms(self, q: npt.ArrayLike) -> list[np.ndarray]:
         """Homogeneous transforms T_0_j (4x4) of the DH frames {0}..{6} in the world."""
         return [t.copy() for t in self._kin(q).T]
+
+    def link_rotation(self, q: npt.ArrayLike, j: int) -> np.ndarray:
+        """R_0_j (3x3) of DH frame {j} in the world (one, not all seven transforms)."""
+        return self._kin(q).T[j][:3, :3].copy()
 
     def _point(self, name: str) -> tuple[int, np.ndarray]:
         try:
@@ -503,6 +508,11 @@ class ArmModel:
         Jacobians; the angular columns of link j are the joint axes z_0..z_{j-1}.
         """
         kin = self._kin(q)
+        if kin.jv is None:
+            jv = (kin.K @ kin.pc.T).reshape(6, 3, 6)
+            jv -= kin.KO[:, :, None]
+            jv *= self._upper
+            kin.jv = jv
         # Linear part: stack sqrt(m_j) Jv_j^T over j into a 6 x 18 matrix X, M = X X^T.
         X = (kin.jv * self._mass_sqrt).reshape(6, 18)
         M = X @ X.T
@@ -518,10 +528,15 @@ class ArmModel:
     def gravity(self, q: npt.ArrayLike) -> np.ndarray:
         """Gravity load k(q) (6,) [N m]: the joint torques that hold the arm still.
 
-        k = dV/dq = -sum_j m_j Jv_j^T g, with g the gravity vector (0, 0, -9.81).
+        k = dV/dq = -sum_j m_j Jv_j^T g, with g the gravity vector (0, 0, -9.81). Column i
+        of Jv_j is z_i x (p_c_j - o_i) for the links j >= i, so the sum over j is
+        z_i x r_i with r_i = sum_{j>=i} m_j p_c_j - (sum_{j>=i} m_j) o_i: suffix sums, O(n),
+        no Jacobians (they were most of the controller's kinematics per step).
         """
         kin = self._kin(q)
-        f = kin.jv @ self._mass  # (6, 3): row i = sum_j m_j (column i of Jv_j)
+        mp = np.cumsum((self._mass[:, None] * kin.pc)[::-1], axis=0)[::-1]  # sum_{j>=i} m_j p_j
+        r = mp - self._mass_suffix[:, None] * kin.org[:6]
+        f = (kin.K @ r.T).reshape(6, 3, 6)[np.arange(6), :, np.arange(6)]  # z_i x r_i
         return -(f @ self.gravity_vector)
 
 

@@ -85,7 +85,7 @@ class LawRunner:
 
     # -- F/T ----------------------------------------------------------------------
     def _sensor_pose(self, q: Vec) -> NDArray[np.float64]:
-        return self.model.link_transforms(q)[6][:3, :3]  # S is parallel to the flange
+        return self.model.link_rotation(q, 6)  # S is parallel to the flange
 
     @property
     def tared(self) -> bool:
