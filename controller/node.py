@@ -134,8 +134,23 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     bus = open_can(can_spec)
     rt.on_close(bus.shutdown)
     can_in = CanInput(bus)
+    # realtime: a thread of its own takes every frame off the bus as it comes. Taken in
+    # the loop, once a state had arrived, frames waited in the socket's buffer, which a
+    # burst or a slow machine overran (the vcan tier under emulation lost samples)
+    can_done = threading.Event()
+
+    def read_can() -> None:
+        while not can_done.is_set():
+            got = can_in.recv(0.05)
+            if got is not None:
+                on_frame(*got)
+
+    can_thread = threading.Thread(target=read_can, name="can-reader", daemon=True)
 
     def close_can() -> None:
+        can_done.set()
+        if can_thread.is_alive():
+            can_thread.join(1.0)
         rt.counters["can_errors"] = can_in.errors
         for name, value in assembler.counters.items():
             rt.counters[f"can_{name}"] = value
@@ -145,6 +160,8 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     rt.ready()
     if not rt.wait_start():
         return 0
+    if not lockstep:
+        can_thread.start()
     n = scen.n_steps
     timeout = scen.plant.lockstep_timeout
     k = 0
@@ -199,8 +216,6 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
         else:
             assert state_wall is not None
             fresh = state_wall.next()
-            for frame in can_in.drain():  # the F/T frames that came meanwhile
-                on_frame(*frame)
             if not fresh:
                 continue
             rt.counters["states_skipped"] += len(fresh) - 1  # answer the newest only

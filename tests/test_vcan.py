@@ -34,7 +34,7 @@ import pytest
 from bus import schema
 from bus.canbus import vcan_available
 from bus.schema import Event, JointState, PlantTruth, RunControl
-from bus.session import free_port, open_session
+from bus.session import free_port, open_session, wait_peers
 from bus.vcan import HOW_TO, kernel_can, up
 from rig import scenario
 from rig.analysis import read_log
@@ -110,6 +110,10 @@ class FakePlant:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.5)
+        # as a real node does before it says it is ready: direct links to the orchestrator
+        # and the real nodes first (messages sent while a link is still forming can be
+        # lost, and under emulation that takes seconds)
+        wait_peers(s, 4 - len(self.nodes), 120)
         started = threading.Event()
         s.declare_subscriber(schema.key("control"), lambda m: started.set() if RunControl.from_json(
             m.payload.to_bytes()).cmd == "start" else None)
