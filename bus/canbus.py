@@ -134,9 +134,10 @@ def open_can(spec: str, **kwargs: Any) -> can.BusABC:
 class CanInput:
     """The frames of a bus as a loop takes them, on the loop's own thread.
 
-    Both the sensor (commands) and the controller (samples) read their bus this way, at
-    the point of their loop that needs the frames: no reader thread, no lock, no GIL
-    hand-over per frame. Read errors are counted in ``errors`` and never end the loop.
+    The sensor (commands) and the lockstep controller (samples) read their bus this way,
+    at the point of their loop that needs the frames: no reader thread, no lock, no GIL
+    hand-over per frame; the realtime controller calls ``recv`` from a reader thread of
+    its own. Read errors are counted in ``errors`` and never end the loop.
     """
 
     def __init__(self, bus: can.BusABC) -> None:
