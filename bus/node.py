@@ -256,6 +256,7 @@ class NodeRuntime:
         the other two nodes and the orchestrator -- so that the run starts on one-hop
         links; a node whose peers are elsewhere goes on through the router.
         """
+        self._publisher(f"{schema.LOG}/{self.name}")  # declared before the run, not at step 0
         have = wait_peers(self.session, peers, timeout)
         self.values["zenoh_peers"] = float(have)
         self._token = self.session.liveliness().declare_token(
