@@ -33,10 +33,6 @@ class ByStep(Generic[T]):
             for s in [s for s in self._items if s < self.newest - self._keep]:
                 del self._items[s]
 
-    def get(self, step: int) -> tuple[T, int] | None:
-        """The item of ``step`` and its arrival time, if it has arrived."""
-        return self._items.get(step)
-
     def wait_for(self, step: int, fetch: Callable[[float], bool], until: float
                  ) -> tuple[T, int] | None:
         """The item of ``step``, calling ``fetch(until)`` -- which puts what arrives, or says
