@@ -35,7 +35,7 @@ from bus.schema import Command, JointState, PlantTruth
 from controller.arm_model import Tool
 from plant.disturbance import disturbance_force
 from plant.environment import Environment, build_environment
-from plant.gate import Gate
+from plant.gate import HOLD_NONE, Gate
 from plant.model import Arm, load_arm, true_wrench_at_sensor
 from rig.scenario import Scenario
 
@@ -173,6 +173,7 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     tau_applied = np.zeros(6)
     cmd_info = (-1, -1, 0)
     mode = "hold"
+    held_for = HOLD_NONE  # why the arm was held at the previous step (plant.gate)
     delays: list[int] = []
     held: tuple[Command, int] | None = None  # lockstep: the command in force (zero-order hold)
     clock.start()
@@ -235,8 +236,8 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
             for got in wall.take():
                 latest = got
             cmd, recv_ns = latest if latest is not None else (None, 0)
-        cmd, events = gate.admit(k, None if lockstep else time.monotonic_ns(), cmd, recv_ns,
-                                 mode == "hold", rt.counters)
+        cmd, held_for, events = gate.admit(k, None if lockstep else time.monotonic_ns(), cmd,
+                                           recv_ns, held_for, rt.counters)
         for kind, detail in events:
             rt.event(kind, detail, "warn")
         if cmd is not None:
@@ -250,6 +251,7 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
             elif status == "saturated":
                 rt.counters["torque_saturated"] += 1
         if tau is None:  # no command, a late one, or a refused one: hold the arm
+            held_for = held_for or HOLD_NONE
             tau = plant.hold_torque()
             new_mode = "hold"
             cmd_info = (-1, -1, 0)

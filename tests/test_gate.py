@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
-from plant.gate import Gate
+from plant.gate import HOLD_NONE, HOLD_STALE, RUN, Gate
 
 MS = 1_000_000  # ns
 
@@ -23,14 +23,13 @@ def run(arrivals: dict[int, int], steps: int) -> tuple[list[bool], list[tuple[in
     ``arrivals`` says so (j -> its arrival time in ms); returns (applied?, events, counters)."""
     counters: Counter[str] = Counter()
     newest: tuple[Cmd, int] | None = None
-    holding, applied, events = True, [], []
+    held_for, applied, events = HOLD_NONE, [], []
     for k in range(steps):
         now = k * MS
         if k in arrivals:
             newest = (Cmd(k - 1), arrivals[k] * MS)
-        cmd, ev = GATE.admit(k, now, *(newest or (None, 0)), holding, counters)
+        cmd, held_for, ev = GATE.admit(k, now, *(newest or (None, 0)), held_for, counters)
         events += [(k, kind) for kind, _ in ev]
-        holding = cmd is None
         applied.append(cmd is not None)
     return applied, events, counters
 
@@ -60,17 +59,40 @@ def test_watchdog_clears_when_commands_come_back_and_trips_again() -> None:
 
 def test_a_command_computed_from_an_old_state_is_stale_and_not_applied() -> None:
     counters: Counter[str] = Counter()
-    ok, ev = GATE.admit(1000, 1000 * MS, Cmd(900), 1000 * MS, False, counters)
-    assert ok is not None and ev == []  # 100 ms old: at the limit, still applied
-    cmd, ev = GATE.admit(1000, 1000 * MS, Cmd(899), 1000 * MS, False, counters)
-    assert cmd is None and [kind for kind, _ in ev] == ["stale_command"]
+    ok, why, ev = GATE.admit(1000, 1000 * MS, Cmd(900), 1000 * MS, RUN, counters)
+    assert ok is not None and why == RUN and ev == []  # 100 ms old: at the limit, applied
+    cmd, why, ev = GATE.admit(1000, 1000 * MS, Cmd(899), 1000 * MS, RUN, counters)
+    assert cmd is None and why == HOLD_STALE and [kind for kind, _ in ev] == ["stale_command"]
     assert counters["commands_stale"] == 1 and counters["watchdog_trips"] == 1
-    cmd, ev = GATE.admit(1001, 1001 * MS, Cmd(899), 1001 * MS, True, counters)
-    assert cmd is None and ev == []  # already holding: counted, not reported again
+    cmd, why, ev = GATE.admit(1001, 1001 * MS, Cmd(899), 1001 * MS, why, counters)
+    assert cmd is None and ev == []  # already holding for it: counted, not reported again
     assert counters["commands_stale"] == 2 and counters["watchdog_trips"] == 1
+
+
+def test_a_silence_that_turns_into_stale_answers_reports_both() -> None:
+    # a lagging controller: silent for 60 ms (watchdog), then answers to states 150 ms old
+    counters: Counter[str] = Counter()
+    why, kinds = HOLD_NONE, []
+    for k, cmd, recv_ms in [(100, Cmd(99), 100), (161, Cmd(99), 100), (162, Cmd(12), 162),
+                            (163, Cmd(13), 163)]:
+        _, why, ev = GATE.admit(k, k * MS, cmd, recv_ms * MS, why, counters)
+        kinds += [kind for kind, _ in ev]
+    assert kinds == ["watchdog_trip", "stale_command"]
+    assert why == HOLD_STALE and counters["commands_stale"] == 2
+
+
+def test_a_first_command_that_is_already_stale_is_reported() -> None:
+    # the arm is held from the start; the controller's very first answer is too old
+    counters: Counter[str] = Counter()
+    _, why, _ = GATE.admit(0, 0, None, 0, HOLD_NONE, counters)
+    assert why == HOLD_NONE
+    _, why, ev = GATE.admit(300, 300 * MS, Cmd(5), 300 * MS, why, counters)
+    assert why == HOLD_STALE and [kind for kind, _ in ev] == ["stale_command"]
+    _, why, ev = GATE.admit(301, 301 * MS, None, 0, why, counters)
+    assert why == HOLD_NONE and ev == []
 
 
 def test_no_watchdog_on_wall_time_under_lockstep() -> None:
     counters: Counter[str] = Counter()
-    cmd, ev = GATE.admit(10, None, Cmd(9), 0, False, counters)
-    assert cmd == Cmd(9) and ev == []
+    cmd, why, ev = GATE.admit(10, None, Cmd(9), 0, RUN, counters)
+    assert cmd == Cmd(9) and why == RUN and ev == []

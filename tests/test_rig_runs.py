@@ -311,7 +311,7 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     port = free_port()
     # the receipt watchdog is under test: a fake controller that lags on a loaded machine
     # must not trip the (separate, tested below) stale-command check first
-    s = short(**{"run.duration": 1.0, "run.clock": "realtime", "disturbance.kind": "none",
+    s = short(**{"run.duration": 1.5, "run.clock": "realtime", "disturbance.kind": "none",
                  "plant.stale_command": 10.0})
     orch = Orchestrator(s, out, can="virtual:watchdog-test", external=("controller",),
                         port=port, progress=False)
@@ -323,9 +323,15 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     model = ArmModel()
     damping = np.asarray(s.plant.hold_damping)
 
+    started: list[float] = []
+
     def answer(pub: zenoh.Publisher, st: JointState) -> None:
-        if st.step > 300:
-            return  # silence
+        # silence after 0.3 s of answering, by this controller's own clock: its callbacks share
+        # the GIL with the recorder in this process and can lag the plant by hundreds of
+        # steps, so "stop after state 300" would go on sending late answers to the end
+        started[:1] = started[:1] or [time.monotonic()]
+        if time.monotonic() - started[0] > 0.3:
+            return
         # light damping: the wrist has no motor inertia (README), 5 N m s/rad would ring
         tau = model.gravity(np.asarray(st.q)) - damping * np.asarray(st.dq)
         pub.put(command_for(st, tau.tolist(), st.step))
@@ -336,7 +342,7 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     log = read_log(out)
     states = log.get("plant/state")
     modes = [m["mode"] for m in states]
-    assert "run" in modes[:400]
+    assert "run" in modes
     assert modes[-1] == "hold"
     trips = [e for e in log.topics["forcerig/event/plant"] if e["kind"] == "watchdog_trip"]
     assert trips
@@ -346,6 +352,7 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     trip = next(e for e in trips if e["send_ns"] > last_recv_ns)
     silence_ms = (trip["send_ns"] - last_recv_ns) / 1e6
     assert 50.0 <= silence_ms < 150.0  # plant.watchdog = 50 ms after the last command arrived
+    assert {m["mode"] for m in states if m["send_ns"] >= trip["send_ns"]} == {"hold"}
     q = np.asarray([m["q"] for m in states])
     assert np.max(np.abs(q[-1] - q[0])) < 0.01  # held, did not fall
 
