@@ -121,6 +121,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
         c0, t0 = _cpu(p.pid), time.monotonic()
         time.sleep(seconds)
         c1, t1 = _cpu(p.pid), time.monotonic()
+        gone = [k for k in ("plant", "sensor", "controller") if k not in c1]
         said += p.stdout.readlines()
         p.wait()
     finally:
@@ -146,6 +147,10 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
         "hist": {int(k): int(v) for k, v in zip(*np.unique(d, return_counts=True),
                                                  strict=True)},
         "rtt_p50_us": e2e.get("p50_us", float("nan")), "exit": p.returncode,
+        # a node that was gone when the window closed: the run ended early (e.g. a limit
+        # stop), its CPU figures cover less than the window and are not comparable
+        "ended_early": gone,
+        "stops": [ln.strip() for ln in said if "limit_stop" in ln or "error" in ln][:3],
     }
 
 
@@ -195,7 +200,11 @@ def line(r: dict[str, Any]) -> str:
     rg, fl, lp, pp = r["rig"], r["floor"], r["loop_floor"], r["ping_pong"]
     per = ", ".join(f"{k} {v:.2f}" for k, v in rg["per_process"].items())
     ratio = rg["cores_total"] / fl["cores_total"]
-    return (f"rig {rg['cores_total']:.2f} cores ({per}) = {rg['us_per_step_total']:.0f} us CPU "
+    early = (f"  ** THE RIG'S RUN ENDED BEFORE THE WINDOW CLOSED ({', '.join(rg['ended_early'])}"
+             f" gone): {'; '.join(rg['stops']) or 'see its log'} -- figures not comparable **\n"
+             if rg.get("ended_early") else "")
+    return early + (f"rig {rg['cores_total']:.2f} cores ({per}) = "
+            f"{rg['us_per_step_total']:.0f} us CPU "
             f"per step; floor {fl['cores_total']:.2f} -> {ratio:.2f}x;"
             f" at 1 sample {100 * rg['at_one']:.1f}% (bare loop {100 * lp['at_one']:.1f}%), p99 "
             f"{rg['p99']:.0f}, max {rg['max']}, overruns {rg['overruns']}/{rg['steps']}, "
@@ -207,6 +216,10 @@ def summary(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
     def med(fn: Any) -> float:
         return statistics.median(fn(r) for r in rows)
 
+    early = sum(bool(r["rig"].get("ended_early")) for r in rows)
+    if early:
+        print(f"\n** {early} of {len(rows)} rig run(s) ended before the window closed: the "
+              "medians below mix in figures that are not comparable **")
     print(f"\nmedian of {len(rows)} run(s), {args.seconds:g} s windows at "
           f"{1 / args.dt:g} Hz{', one core busy (stress-ng)' if args.load else ''}"
           f"{', no SCHED_FIFO' if args.no_fifo else ''}:")
