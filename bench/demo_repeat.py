@@ -28,7 +28,7 @@ from realtime import ROOT, busy_core
 def one(i: int, out: Path, no_fifo: bool) -> tuple[str, str]:
     """One demo: (outcome, the lines worth keeping). Outcome: reproduced / timing / disagrees
     / failed."""
-    cmd = [sys.executable, "-m", "rig.cli", "demo", "--out", str(out / f"demo{i}"),
+    cmd = [sys.executable, "-m", "forcerig.rig.cli", "demo", "--out", str(out / f"demo{i}"),
            "--no-progress", "--json"]
     if no_fifo:
         cmd += ["--set", "run.rt_priority=0"]

@@ -39,8 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-from bus.session import PEER_LISTEN, open_session, wait_peers
+from forcerig.bus.session import PEER_LISTEN, open_session, wait_peers
 
 ROOT = Path(__file__).resolve().parents[1]
 HDR = struct.Struct("<q")  # step index at the start of every payload; shorter = quit
@@ -286,7 +285,8 @@ class _Rig:
 
     def __enter__(self) -> _Rig:
         try:
-            self.kids["router"] = _Child("router", [sys.executable, "-m", "bus.busproc", "--port",
+            self.kids["router"] = _Child("router", [sys.executable, "-m",
+                                                    "forcerig.bus.busproc", "--port",
                                                     "0", "--priority", str(self.router_prio)])
             ep = self.kids["router"].expect("ZENOH", 15.0)
             self.ctl = open_session(ep, mode="client")

@@ -34,7 +34,7 @@ cleanup() {
 trap cleanup EXIT
 # the scenario's base case only (its [variants.*] tables would run one after the other)
 awk '/^\[variants/{skip=1} /^\[/{if ($0 !~ /^\[variants/) skip=0} !skip' "$scen" > "$tmp/scen.toml"
-FORCERIG_PROFILE_DIR="$tmp" "$PY" -m rig.cli run "$tmp/scen.toml" --clock realtime \
+FORCERIG_PROFILE_DIR="$tmp" "$PY" -m forcerig.rig.cli run "$tmp/scen.toml" --clock realtime \
     --set "run.duration=$secs" --out "$tmp/run.mcap" --no-progress "$@" > "$tmp/run.out" 2>&1 &
 run=$!
 case "$node" in

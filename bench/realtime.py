@@ -68,7 +68,7 @@ def _role(cmd: str) -> str:
     for name in ("plant", "sensor", "controller"):
         if f"node {name}" in cmd:
             return name
-    return "bus" if "bus.busproc" in cmd else "recorder"  # the orchestrator records
+    return "bus" if "forcerig.bus.busproc" in cmd else "recorder"  # the orchestrator records
 
 
 def _cpu(root: int) -> dict[str, float]:
@@ -100,9 +100,9 @@ def base_scenario(tmp: Path) -> Path:
 def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: int,
             out: Path) -> dict[str, Any]:
     """One realtime run of the rig: CPU per process over the window, loop figures."""
-    from rig.analysis import latency, loop_delays, read_log
+    from forcerig.rig.analysis import latency, loop_delays, read_log
 
-    cmd = [sys.executable, "-m", "rig.cli", "run", str(scen), "--clock", "realtime",
+    cmd = [sys.executable, "-m", "forcerig.rig.cli", "run", str(scen), "--clock", "realtime",
            "--set", f"run.duration={warmup + seconds + 1.0}", "--set", f"run.dt={dt}",
            "--set", f"sensor.rate_hz={round(1 / dt)}",  # a sample per step, as at 1 kHz
            "--set", f"run.rt_priority={rt_priority}", "--out", str(out), "--no-progress"]
@@ -245,7 +245,7 @@ def summary(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
 
 
 def lockstep(args: argparse.Namespace) -> list[dict[str, Any]]:
-    from rig.analysis import read_log
+    from forcerig.rig.analysis import read_log
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -253,7 +253,7 @@ def lockstep(args: argparse.Namespace) -> list[dict[str, Any]]:
         for i in range(args.runs):
             fl = floor.lockstep_floor(args.steps, "peer")
             out = Path(tmp) / f"ls{i}.mcap"
-            subprocess.run([sys.executable, "-m", "rig.cli", "run", str(scen), "--clock",
+            subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", str(scen), "--clock",
                             "lockstep", "--set", f"run.duration={args.steps * args.dt}",
                             "--out", str(out), "--no-progress"], cwd=ROOT, check=False,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

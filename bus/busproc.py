@@ -3,7 +3,7 @@
 Every hop of the rig goes through them, so they must not share an interpreter or a
 CPU priority with anything slow: inside the orchestrator, next to the MCAP writer, the
 CAN hub's relay waited for the GIL (up to 5 ms a frame) and the router's threads ran
-at normal priority behind the SCHED_FIFO nodes. ``python -m bus.busproc`` starts
+at normal priority behind the SCHED_FIFO nodes. ``python -m forcerig.bus.busproc`` starts
 them, prints ``ZENOH tcp/127.0.0.1:PORT`` and (with ``--can-hub``) ``CANHUB
 127.0.0.1:PORT`` on stdout, then ``CLIENTS n`` whenever the number of CAN clients
 changes, and runs until SIGINT/SIGTERM or until its stdin closes (its parent died).
@@ -16,14 +16,14 @@ import signal
 import sys
 import threading
 
-from bus.canloop import CanHub
-from bus.clock import realtime_thread
-from bus.session import start_router
+from forcerig.bus.canloop import CanHub
+from forcerig.bus.clock import realtime_thread
+from forcerig.bus.session import start_router
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run router (and hub) until told to stop."""
-    p = argparse.ArgumentParser(prog="python -m bus.busproc", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m forcerig.bus.busproc", description=__doc__)
     p.add_argument("--port", type=int, default=0, help="router TCP port on 127.0.0.1 (0 = free)")
     p.add_argument("--can-hub", action="store_true", help="also run the loopback CAN hub")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = none)")

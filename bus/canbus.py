@@ -11,7 +11,7 @@ A CAN spec is ``KIND:CHANNEL``:
 ``loopback`` means the rig's hub. :func:`resolve_can_spec` turns the user's string into
 an explicit spec (validated, ConfigError naming the allowed forms), :func:`open_can`
 opens it. Backends are imported only when used, from a table like python-can's
-``BACKENDS`` (CONVENTIONS.md item 4), so importing this module loads no CAN driver.
+``BACKENDS``, so importing this module loads no CAN driver.
 """
 
 from __future__ import annotations
@@ -24,8 +24,7 @@ from pathlib import Path
 from typing import Any, Final
 
 import can
-
-from bus.errors import BusError, ConfigError
+from forcerig.bus.errors import BusError, ConfigError
 
 __all__ = [
     "ALLOWED_FORMS", "BACKENDS", "CanInput", "open_can", "resolve_can_spec", "vcan_available",
@@ -34,7 +33,7 @@ __all__ = [
 #: Spec kind -> (module, class) of the python-can bus, imported lazily by open_can.
 BACKENDS: Final[dict[str, tuple[str, str]]] = {
     "socketcan": ("can.interfaces.socketcan", "SocketcanBus"),
-    "loopback": ("bus.canloop", "LoopbackBus"),
+    "loopback": ("forcerig.bus.canloop", "LoopbackBus"),
     "virtual": ("can.interfaces.virtual", "VirtualBus"),
 }
 
@@ -70,7 +69,7 @@ def _bad(spec: str, why: str) -> ConfigError:
 
 
 def _check_loopback(spec: str, address: str) -> str:
-    from bus.canloop import parse_loopback_address  # lazy, like the backends
+    from forcerig.bus.canloop import parse_loopback_address  # lazy, like the backends
 
     try:
         host, port = parse_loopback_address(address)

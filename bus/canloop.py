@@ -45,8 +45,7 @@ from collections.abc import Callable
 from typing import Any, Final
 
 import can
-
-from bus.errors import BusError
+from forcerig.bus.errors import BusError
 
 __all__ = [
     "RECORD",

@@ -33,7 +33,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
-from bus.impair import DelayLine, Impairer, LinkImpairment
+from forcerig.bus.impair import DelayLine, Impairer, LinkImpairment
 
 T = TypeVar("T")
 

@@ -30,12 +30,11 @@ from types import FrameType
 from typing import Generic, TypeVar
 
 import zenoh
-
-from bus import schema
-from bus.clock import realtime_thread
-from bus.errors import ProtocolError
-from bus.schema import Event, Message, RunControl, Stats
-from bus.session import open_session, wait_peers
+from forcerig.bus import schema
+from forcerig.bus.clock import realtime_thread
+from forcerig.bus.errors import ProtocolError
+from forcerig.bus.schema import Event, Message, RunControl, Stats
+from forcerig.bus.session import open_session, wait_peers
 
 M = TypeVar("M", bound=Message)
 

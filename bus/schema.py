@@ -22,8 +22,7 @@ import struct
 from typing import Annotated, Any, ClassVar, Self
 
 import msgspec
-
-from bus.errors import ProtocolError
+from forcerig.bus.errors import ProtocolError
 
 PREFIX = "forcerig"
 

@@ -17,8 +17,8 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from bus.canbus import vcan_available
-from bus.errors import BusError, ConfigError
+from forcerig.bus.canbus import vcan_available
+from forcerig.bus.errors import BusError, ConfigError
 
 _NAME_RE = re.compile(r"^([A-Za-z_.-]*[A-Za-z_.-])(\d+)$")
 

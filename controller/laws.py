@@ -3,7 +3,7 @@
 Each law maps the arm's state and the model terms it needs (gravity load, Jacobians,
 forward kinematics, all computed by the caller from its model of the arm) to a joint
 torque. No I/O, no clock, no globals: a law is tested by fixing its inputs and
-checking one output (CONVENTIONS.md, item 1).
+checking one output.
 
 Sign conventions follow the paper: spatial vectors are [angular; linear]; the arm's
 dynamics are M q'' + C q' + k(q) = tau - J^T f (2.1), f being the force the arm
@@ -15,9 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from forcerig.bus.errors import ConfigError
 from numpy.typing import NDArray
-
-from bus.errors import ConfigError
 
 
 def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -17,10 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from forcerig.bus.errors import ConfigError
+from forcerig.controller.laws import cross3, rotation_error
 from numpy.typing import NDArray
-
-from bus.errors import ConfigError
-from controller.laws import cross3, rotation_error
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

@@ -20,18 +20,24 @@ from collections.abc import Callable
 
 import can
 import numpy as np
+from forcerig.bus.canbus import CanInput, open_can
+from forcerig.bus.linkrx import (
+    Freshness,
+    ReceivingEnd,
+    StepLink,
+    WallLink,
+    make_impairer,
+    receiving_end,
+)
+from forcerig.bus.mailbox import ByStep
+from forcerig.bus.node import NodeRuntime, node_priority, run_node
+from forcerig.bus.schema import Command, JointState
+from forcerig.controller import laws
+from forcerig.controller.arm_model import ArmModel
+from forcerig.controller.runner import LawRunner
+from forcerig.rig.scenario import Scenario
+from forcerig.sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
 from numpy.typing import NDArray
-
-from bus.canbus import CanInput, open_can
-from bus.linkrx import Freshness, ReceivingEnd, StepLink, WallLink, make_impairer, receiving_end
-from bus.mailbox import ByStep
-from bus.node import NodeRuntime, node_priority, run_node
-from bus.schema import Command, JointState
-from controller import laws
-from controller.arm_model import ArmModel
-from controller.runner import LawRunner
-from rig.scenario import Scenario
-from sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
 
 Vec = NDArray[np.float64]
 Law = Callable[[Vec, Vec], tuple[Vec, Vec]]

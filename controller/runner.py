@@ -11,12 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from forcerig.controller import ftcomp, laws_force
+from forcerig.controller.arm_model import ArmModel, Tool
+from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
+from forcerig.rig.scenario import Scenario
 from numpy.typing import NDArray
-
-from controller import ftcomp, laws_force
-from controller.arm_model import ArmModel, Tool
-from controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
-from rig.scenario import Scenario
 
 Vec = NDArray[np.float64]
 
@@ -42,7 +41,7 @@ class LawRunner:
     """The scenario's law, ready to be stepped."""
 
     def __init__(self, scen: Scenario, model: ArmModel | None = None) -> None:
-        from controller.node import build_law  # Section III laws, stateless
+        from forcerig.controller.node import build_law  # Section III laws, stateless
 
         self.scen = scen
         self.model = model or controller_model(scen)

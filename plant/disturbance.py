@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from forcerig.rig.scenario import DisturbanceCfg
 from numpy.typing import NDArray
-
-from rig.scenario import DisturbanceCfg
 
 
 def disturbance_force(cfg: DisturbanceCfg, t: float) -> NDArray[np.float64]:

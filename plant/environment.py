@@ -3,7 +3,7 @@
 The wall is a static box whose face is the plane through ``point`` with outward
 ``normal``. The surface is a plate of mass M_E on a prismatic joint along the normal;
 its spring-damper (K_E, D_E) is applied explicitly with ``setForce`` every step
-(FACTS.md: DART's implicit joint spring settles ~10% off in contact). Contact is
+(measured: DART's implicit joint spring settles ~10% off in contact). Contact is
 DART's, between the tool-tip sphere and the box, so it is unilateral and can break.
 """
 
@@ -13,9 +13,8 @@ from dataclasses import dataclass
 
 import dartpy as dart
 import numpy as np
+from forcerig.rig.scenario import EnvironmentCfg
 from numpy.typing import NDArray
-
-from rig.scenario import EnvironmentCfg
 
 PLATE = (0.2, 0.6, 0.6)  # box size along (normal, t1, t2), m
 
@@ -66,7 +65,7 @@ class Environment:
         total = np.zeros(3)
         touching = False
         for c in world.getLastCollisionResult().getContacts():
-            # Contact.force is the force on collisionObject1 (FACTS.md); which object is 1
+            # Contact.force is the force on collisionObject1 (tests/test_plant_env.py); which is 1
             # is not fixed, so look at the body each shape hangs on
             if _body_of(c.collisionObject1) == tool:
                 total += np.asarray(c.force)

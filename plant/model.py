@@ -18,10 +18,9 @@ from pathlib import Path
 
 import dartpy as dart
 import numpy as np
-
-from bus.errors import ModelError
-from controller.arm_model import DEFAULT_TOOL, NAMED_POINTS, PUMA560, Tool
-from plant.make_urdf import (
+from forcerig.bus.errors import ModelError
+from forcerig.controller.arm_model import DEFAULT_TOOL, NAMED_POINTS, PUMA560, Tool
+from forcerig.plant.make_urdf import (
     JOINT_NAMES,
     LINK_NAMES,
     TOOL_LINK,
@@ -97,11 +96,12 @@ def load_arm(world: dart.simulation.World | None = None, tool: Tool = DEFAULT_TO
     Raises:
         ModelError: DART could not load the URDF (it returns None and only prints a
             warning), or the file does not match :data:`PUMA560` (stale; regenerate it
-            with ``python -m plant.make_urdf``).
+            with ``python -m forcerig.plant.make_urdf``).
     """
     path = URDF_PATH
     if not path.is_file():
-        raise ModelError(f"URDF not found: {path} (generate it: python -m plant.make_urdf)")
+        raise ModelError(
+            f"URDF not found: {path} (generate it: python -m forcerig.plant.make_urdf)")
     loader = dart.utils.DartLoader()
     options = dart.utils.DartLoader.Options()
     options.mDefaultRootJointType = dart.utils.DartLoader.RootJointType.FIXED
@@ -179,7 +179,8 @@ def _body(skel: dart.dynamics.Skeleton, name: str) -> dart.dynamics.BodyNode:
 
 def _check_against_table(skel: dart.dynamics.Skeleton, path: Path) -> None:
     """Raise ModelError if the loaded URDF disagrees with PUMA560 (a stale file)."""
-    stale = f"{path} does not match controller.arm_model.PUMA560 (run python -m plant.make_urdf)"
+    stale = (f"{path} does not match controller.arm_model.PUMA560 "
+             "(run python -m forcerig.plant.make_urdf)")
     parent_frame = np.eye(4)
     for idx, link in enumerate(PUMA560):
         joint = skel.getJoint(JOINT_NAMES[idx])

@@ -25,19 +25,18 @@ from dataclasses import dataclass
 
 import dartpy as dart
 import numpy as np
+from forcerig.bus.clock import make_clock
+from forcerig.bus.linkrx import ReceivingEnd, receiving_end
+from forcerig.bus.mailbox import ByStep
+from forcerig.bus.node import NodeRuntime, node_priority, run_node
+from forcerig.bus.schema import Command, JointState, PlantTruth
+from forcerig.controller.arm_model import Tool
+from forcerig.plant.disturbance import disturbance_force
+from forcerig.plant.environment import Environment, build_environment
+from forcerig.plant.gate import HOLD_NONE, Gate
+from forcerig.plant.model import Arm, load_arm, true_wrench_at_sensor
+from forcerig.rig.scenario import Scenario
 from numpy.typing import NDArray
-
-from bus.clock import make_clock
-from bus.linkrx import ReceivingEnd, receiving_end
-from bus.mailbox import ByStep
-from bus.node import NodeRuntime, node_priority, run_node
-from bus.schema import Command, JointState, PlantTruth
-from controller.arm_model import Tool
-from plant.disturbance import disturbance_force
-from plant.environment import Environment, build_environment
-from plant.gate import HOLD_NONE, Gate
-from plant.model import Arm, load_arm, true_wrench_at_sensor
-from rig.scenario import Scenario
 
 Vec = NDArray[np.float64]
 

@@ -15,11 +15,10 @@ from typing import Any
 
 import can
 import numpy as np
+from forcerig.bus.errors import RigError
+from forcerig.rig import scenario as scen_mod
+from forcerig.sensor.protocol import FrameAssembler
 from mcap.reader import make_reader
-
-from bus.errors import RigError
-from rig import scenario as scen_mod
-from sensor.protocol import FrameAssembler
 
 
 @dataclass
@@ -290,7 +289,7 @@ def analyse(path: Path) -> dict[str, Any]:
 
 def analyse_log(log: Log) -> dict[str, Any]:
     """The analysis of a log already read."""
-    from rig.experiment import compare
+    from forcerig.rig.experiment import compare
 
     path = log.path
     scen = log.scenario

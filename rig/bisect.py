@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rig import scenario as scen_mod
-from rig.scenario import Scenario
+from forcerig.rig import scenario as scen_mod
+from forcerig.rig.scenario import Scenario
 
 #: keys whose stable side is above the threshold (a minimum stable value)
 STABLE_ABOVE = {"controller.d_des_n"}
@@ -62,8 +62,8 @@ class Bisection:
 def bisect(scen: Scenario, out: Path, variant: str = "", *,
            progress: Callable[[str], None] | None = None, **orch: Any) -> Bisection:
     """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs."""
-    from rig.analysis import force_metrics, read_log
-    from rig.orchestrator import Orchestrator
+    from forcerig.rig.analysis import force_metrics, read_log
+    from forcerig.rig.orchestrator import Orchestrator
 
     b = scen.bisect
     base = scen_mod.variant(scen, variant) if variant else scen

@@ -3,8 +3,8 @@
 For every row: ``predict`` says what the theory expects of one variant, ``check``
 holds that variant's log against it, and ``row`` judges the claim across variants
 (and, for V-2, V-3 and V-6, across a bisection of runs). Section III's live in
-``rig.experiment``. Tolerances are the targets of DESIGN.md; a check that fails says
-so, it is never loosened here to pass.
+``rig.experiment``. Tolerances are the project's targets for each row; a check that fails
+says so, it is never loosened here to pass.
 """
 
 from __future__ import annotations
@@ -14,15 +14,14 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-
-from rig.scenario import Scenario
+from forcerig.rig.scenario import Scenario
 
 Check = dict[str, Any]
 TOL_REL = 0.05  # relative agreement of a steady quantity with its prediction
 
 
 def _check(*args: Any, **kw: Any) -> Check:
-    from rig.experiment import check
+    from forcerig.rig.experiment import check
 
     return check(*args, **kw)
 
@@ -45,7 +44,7 @@ def row_of(scen: Scenario) -> str:
 
 
 def _push(scen: Scenario) -> np.ndarray:
-    from rig.experiment import steady_force
+    from forcerig.rig.experiment import steady_force
 
     return steady_force(scen)
 
@@ -99,7 +98,7 @@ def p_guarded(scen: Scenario) -> dict[str, Any]:
 
 def p_rcc(scen: Scenario) -> dict[str, Any]:
     """IV-5: with B != I the tool turns about b: tip moves by x_b + phi x (p_tip - p_b)."""
-    from rig.experiment import controller_model
+    from forcerig.rig.experiment import controller_model
 
     c = scen.controller
     F = _push(scen)
@@ -133,14 +132,14 @@ def p_compensation(scen: Scenario) -> dict[str, Any]:
 
 def p_force(scen: Scenario) -> dict[str, Any]:
     """V rows: the force loop's stability, continuous and sampled (controller.theory_force)."""
-    from rig.force_theory import force_prediction
+    from forcerig.rig.force_theory import force_prediction
 
     return force_prediction(scen)
 
 
 def p_contact_pd(scen: Scenario) -> dict[str, Any]:
     """V-1: joint PD in contact with a spring surface reaches the steady state of (5.5)."""
-    from rig.force_theory import contact_pd_steady_state
+    from forcerig.rig.force_theory import contact_pd_steady_state
 
     return contact_pd_steady_state(scen)
 
@@ -163,7 +162,7 @@ def predict_iv_v(scen: Scenario) -> dict[str, Any]:
 # -- checks of one run ---------------------------------------------------------------
 def check_iv_v(scen: Scenario, ss: dict[str, Any], log: Any) -> dict[str, Any]:
     """One run of a Section IV/V row held against its prediction."""
-    from rig.analysis import force_metrics
+    from forcerig.rig.analysis import force_metrics
 
     pred = predict_iv_v(scen)
     row = row_of(scen)
@@ -276,7 +275,7 @@ ORDER_OF_MAGNITUDE = (10 ** 0.5, 10 ** 1.5)  # "about an order of magnitude"
 
 
 def _predicted_threshold(scen: Scenario, variant: str) -> dict[str, float]:
-    from rig import scenario as scen_mod
+    from forcerig.rig import scenario as scen_mod
 
     v = scen_mod.variant(scen, variant) if variant else scen
     p = p_force(v)

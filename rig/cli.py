@@ -1,7 +1,7 @@
 """The ``forcerig`` command: run experiments, predict, analyse, run single nodes.
 
 Argument parsing lives only here; every command calls a ``main``-style function with
-a validated configuration (CONVENTIONS.md, item 7).
+a validated configuration.
 """
 
 from __future__ import annotations
@@ -14,8 +14,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bus.errors import RigError
-from rig import scenario as scen_mod
+from forcerig.bus.errors import RigError
+from forcerig.rig import scenario as scen_mod
+
+from forcerig import __version__
 
 EXAMPLES = """
 examples:
@@ -44,7 +46,7 @@ def _overrides(pairs: list[str] | None) -> dict[str, Any]:
 
 def _link_overrides(items: list[str] | None) -> dict[str, Any]:
     """``--link command.delay=2ms`` as scenario overrides ``link.command.delay = 0.002``."""
-    from bus.impair import parse_link_arg
+    from forcerig.bus.impair import parse_link_arg
 
     out: dict[str, Any] = {}
     for item in items or []:
@@ -64,7 +66,7 @@ def _load(args: argparse.Namespace) -> scen_mod.Scenario:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """forcerig run: every variant of the scenario, then the verdict of its claim."""
-    from rig.experiment import run_scenario
+    from forcerig.rig.experiment import run_scenario
 
     scen = _load(args)
     out = Path(args.out) if args.out else Path("runs") / f"{scen.run.id}.mcap"
@@ -79,7 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """forcerig demo: direct vs integral force feedback with real transport latency."""
-    from rig.demo import run_demo, table
+    from forcerig.rig.demo import run_demo, table
 
     scen = _load(args)
     t0 = time.monotonic()
@@ -111,7 +113,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """forcerig sweep: a grid of lockstep runs, a stability map, a CSV."""
-    from rig.sweep import parse_vary, plot_map, read_json, run_sweep, summary, write_csv, write_json
+    from forcerig.rig.sweep import (
+        parse_vary,
+        plot_map,
+        read_json,
+        run_sweep,
+        summary,
+        write_csv,
+        write_json,
+    )
 
     if args.replot:
         sw = read_json(Path(args.replot) / "sweep.json")
@@ -154,7 +164,7 @@ def _show(v: Any) -> str:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     """forcerig predict: the theory's predictions for each variant."""
-    from rig.experiment import predict_scenario
+    from forcerig.rig.experiment import predict_scenario
 
     scen = _load(args)
     preds = predict_scenario(scen)
@@ -171,12 +181,12 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_analyse(args: argparse.Namespace) -> int:
     """forcerig analyse: figures from one MCAP log."""
-    from rig.analysis import analyse_log, format_analysis, read_log
+    from forcerig.rig.analysis import analyse_log, format_analysis, read_log
 
     log = read_log(Path(args.mcap))
     res = analyse_log(log)
     if not args.no_plot:
-        from rig.plot import plot_latency
+        from forcerig.rig.plot import plot_latency
 
         png = Path(args.plot) if args.plot else Path(args.mcap).with_suffix(".latency.png")
         res["latency_plot"] = str(plot_latency(log, png))
@@ -188,7 +198,7 @@ def cmd_analyse(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """forcerig replay: run a log's scenario again and compare the recorded values."""
-    from rig.replay import replay
+    from forcerig.rig.replay import replay
 
     src = Path(args.mcap)
     out = Path(args.out) if args.out else src.with_name(f"{src.stem}.replay{src.suffix}")
@@ -207,7 +217,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_vcan(args: argparse.Namespace) -> int:
     """forcerig vcan up|down|status: virtual SocketCAN interfaces."""
-    from bus import vcan
+    from forcerig.bus import vcan
 
     names = vcan.interface_names(args.name, args.count)
     if args.action == "status":
@@ -221,7 +231,7 @@ def cmd_vcan(args: argparse.Namespace) -> int:
 
 def cmd_node(args: argparse.Namespace) -> int:
     """forcerig node: one process of the rig (the orchestrator spawns these)."""
-    from bus.session import check_endpoint
+    from forcerig.bus.session import check_endpoint
 
     check_endpoint(args.connect, allow_remote=args.allow_remote)
     if args.config_json:
@@ -231,21 +241,21 @@ def cmd_node(args: argparse.Namespace) -> int:
     else:
         raise RigError("forcerig node: give --config-json FILE or --scenario NAME")
     if args.name == "plant":
-        from plant.node import main as plant_main
+        from forcerig.plant.node import main as plant_main
 
         return plant_main(scen, args.connect)
     if args.name == "sensor":
-        from sensor.node import main as sensor_main
+        from forcerig.sensor.node import main as sensor_main
 
         return sensor_main(scen, args.connect, args.can)
-    from controller.node import main as controller_main
+    from forcerig.controller.node import main as controller_main
 
     return controller_main(scen, args.connect, args.can)
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
     """forcerig paper: the whole claims table (or --only rows), table and report."""
-    from rig.paper import ROWS, markdown, run_paper, table
+    from forcerig.rig.paper import ROWS, markdown, run_paper, table
 
     rows = args.only or ROWS
     unknown = [r for r in rows if r not in ROWS]
@@ -274,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    p.add_argument("--version", action="version", version=f"forcerig {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def scenario_args(sp: argparse.ArgumentParser, default: str | None = None) -> None:

@@ -24,10 +24,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from rig import scenario as scen_mod
-from rig.analysis import force_metrics, loop_delays, merge_solver_gaps, read_log
-from rig.scenario import Scenario
+from forcerig.rig import scenario as scen_mod
+from forcerig.rig.analysis import force_metrics, loop_delays, merge_solver_gaps, read_log
+from forcerig.rig.scenario import Scenario
 
 LAW_NAMES = {"force_direct": "direct (5.20)", "force_integral": "integral (5.22)"}
 
@@ -104,8 +103,8 @@ def timing_envelope(v: Scenario, plant: dict[str, int], steps: int, delays: np.n
 
 def judge(v: Scenario, path: Path) -> DemoRow:
     """Measure one run's log and hold it against the paper and the sampled-data theory."""
-    from rig.analysis import latency
-    from rig.force_theory import force_prediction
+    from forcerig.rig.analysis import latency
+    from forcerig.rig.force_theory import force_prediction
 
     log = read_log(path)
     fm = force_metrics(log, v)
@@ -219,7 +218,7 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
 def run_demo(scen: Scenario, outdir: Path, *, can: str | None = None,
              progress: bool = True) -> tuple[list[DemoRow], Path, Any]:
     """Run every variant, judge each, write the figure: (rows, figure, run report)."""
-    from rig.experiment import run_scenario
+    from forcerig.rig.experiment import run_scenario
 
     outdir.mkdir(parents=True, exist_ok=True)
     report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", can=can, progress=progress)

@@ -14,12 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from controller import theory
-from controller.node import build_law
-from controller.runner import controller_model
-from rig import scenario as scen_mod
-from rig.scenario import Scenario
+from forcerig.controller import theory
+from forcerig.controller.node import build_law
+from forcerig.controller.runner import controller_model
+from forcerig.rig import scenario as scen_mod
+from forcerig.rig.scenario import Scenario
 
 Check = dict[str, Any]
 
@@ -52,7 +51,7 @@ def section_iv_v(scen: Scenario) -> bool:
 def predict(scen: Scenario) -> dict[str, Any]:
     """The theory's predictions for one (variant of a) scenario."""
     if section_iv_v(scen):
-        from rig.claims import predict_iv_v
+        from forcerig.rig.claims import predict_iv_v
 
         return predict_iv_v(scen)
     model = controller_model(scen)
@@ -118,7 +117,7 @@ def tracker_check(scen: Scenario) -> None:
     force loop that is unstable on purpose, as in V-4 and V-5, is not a tracker and is
     not refused.)
     """
-    from bus.errors import ConfigError
+    from forcerig.bus.errors import ConfigError
 
     radius, delay, law = tracker_radius(scen)
     if radius >= 1.0:
@@ -160,7 +159,7 @@ def compare(scen: Scenario, ss: dict[str, Any], log: Any) -> dict[str, Any]:
     if not ss:
         return {"checks": [], "note": "too short a log for a steady state"}
     if section_iv_v(scen):
-        from rig.claims import check_iv_v
+        from forcerig.rig.claims import check_iv_v
 
         return check_iv_v(scen, ss, log)
     pred = predict(scen)
@@ -224,7 +223,7 @@ def row_checks(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check
     """The claim of the row across variants: how the error scales."""
     names = list(results)
     if section_iv_v(scen):
-        from rig.claims import row_iv_v
+        from forcerig.rig.claims import row_iv_v
 
         return row_iv_v(scen, results)
     if len(names) < 2:
@@ -296,7 +295,7 @@ class Report:
         """The side-by-side table of predicted against measured."""
         s = self.scen
         lines = [f"{s.run.id}: {s.run.title}", f"  claim: {s.run.claim}"]
-        from rig.orchestrator import result_summary
+        from forcerig.rig.orchestrator import result_summary
 
         for name, r in self.runs.items():
             lines.append(f"-- {name}: " + result_summary(r).replace("\n", "\n   "))
@@ -337,8 +336,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                  external: tuple[str, ...] = (), port: int = 0,
                  progress: bool = True) -> Report:
     """Run every variant of a scenario, analyse each log, judge the row's claim."""
-    from rig.analysis import analyse_log, read_log
-    from rig.orchestrator import Orchestrator
+    from forcerig.rig.analysis import analyse_log, read_log
+    from forcerig.rig.orchestrator import Orchestrator
 
     names = list(scen.variants) or ["base"]
     for name in names:  # refuse what cannot work before anything starts
@@ -359,8 +358,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     if len(report.analyses) == len(names):
         report.row = row_checks(scen, report.analyses)
         if scen.bisect.key:
-            from rig.bisect import bisect
-            from rig.claims import threshold_checks
+            from forcerig.rig.bisect import bisect
+            from forcerig.rig.claims import threshold_checks
 
             targets = ([scen.bisect.variant] if scen.bisect.variant
                        else list(scen.variants) or [""])
@@ -370,7 +369,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                 report.bisections[v or "base"] = bisect(scen, out, v, progress=say, can=can)
             report.row += threshold_checks(scen, report.bisections)
     if report.analyses:
-        from rig.plot import plot_report
+        from forcerig.rig.plot import plot_report
 
         runs = {n: (scen if n == "base" else scen_mod.variant(scen, n), a["_log"],
                     a["theory"]["prediction"]) for n, a in report.analyses.items()}

@@ -16,13 +16,12 @@ import math
 from typing import Any
 
 import numpy as np
+from forcerig.bus.errors import RigError
+from forcerig.controller import theory_force as tf
+from forcerig.controller.runner import controller_model
+from forcerig.plant.make_urdf import TIP_RADIUS
+from forcerig.rig.scenario import Scenario, loop_delay_steps
 from scipy.optimize import root
-
-from bus.errors import RigError
-from controller import theory_force as tf
-from controller.runner import controller_model
-from plant.make_urdf import TIP_RADIUS
-from rig.scenario import Scenario, loop_delay_steps
 
 
 def force_direction(scen: Scenario) -> np.ndarray:

@@ -25,16 +25,15 @@ from pathlib import Path
 from typing import TextIO
 
 import zenoh
+from forcerig.bus import schema
+from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
+from forcerig.bus.errors import ChildFailedError, RigError, RigTimeoutError
+from forcerig.bus.node import node_priority
+from forcerig.bus.schema import Event, RunControl
+from forcerig.bus.session import open_session, wait_peers
+from forcerig.rig.recorder import Recorder
+from forcerig.rig.scenario import Scenario
 from tqdm import tqdm
-
-from bus import schema
-from bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
-from bus.errors import ChildFailedError, RigError, RigTimeoutError
-from bus.node import node_priority
-from bus.schema import Event, RunControl
-from bus.session import open_session, wait_peers
-from rig.recorder import Recorder
-from rig.scenario import Scenario
 
 NODES = ("plant", "sensor", "controller")
 READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
@@ -141,7 +140,7 @@ class Orchestrator:
 
     # -- children -------------------------------------------------------------------
     def _spawn(self, name: str, endpoint: str, cfg_path: Path, can_spec: str) -> None:
-        cmd = [sys.executable, "-m", "rig.cli", "node", name, "--connect", endpoint,
+        cmd = [sys.executable, "-m", "forcerig.rig.cli", "node", name, "--connect", endpoint,
                "--config-json", str(cfg_path), "--can", can_spec]
         self.logdir.mkdir(parents=True, exist_ok=True)
         out = (self.logdir / f"{name}.log").open("wb")
@@ -198,7 +197,7 @@ class Orchestrator:
     def _start_bus(self, can_hub: bool) -> tuple[str, str | None]:
         """Start the bus process (router, CAN hub); returns their addresses."""
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, 2)
-        cmd = [sys.executable, "-m", "bus.busproc", "--priority", str(prio),
+        cmd = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio),
                "--port", str(self.port)] + (["--can-hub"] if can_hub else [])
         self.hub = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     start_new_session=True)

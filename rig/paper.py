@@ -12,10 +12,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from forcerig.rig.pool import run_many
+from forcerig.rig.scenario import SCENARIO_DIR
 from tqdm import tqdm
-
-from rig.pool import run_many
-from rig.scenario import SCENARIO_DIR
 
 ROWS = ["III-1", "III-2", "III-3", "III-4", "III-5", "IV-1", "IV-2", "IV-3", "IV-4", "IV-5",
         "IV-6", "V-1", "V-2", "V-3", "V-4", "V-5", "V-6"]
@@ -32,7 +31,7 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
               ) -> list[dict[str, Any]]:
     """Run the rows (``workers`` at a time); always stops every child on the way out."""
     outdir.mkdir(parents=True, exist_ok=True)
-    jobs = {r: [sys.executable, "-m", "rig.cli", "run", r, "--json", "--no-progress",
+    jobs = {r: [sys.executable, "-m", "forcerig.rig.cli", "run", r, "--json", "--no-progress",
                 "--out", str(outdir / f"{r}.mcap")] for r in rows}
     bar = tqdm(total=len(rows), unit="row", disable=not progress, desc="paper")
 

@@ -11,9 +11,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt
 import numpy as np
-
-from rig.analysis import Log
-from rig.scenario import Scenario
+from forcerig.rig.analysis import Log
+from forcerig.rig.scenario import Scenario
 
 
 def error_series(log: Log, scen: Scenario, pred: dict[str, Any]) -> tuple[np.ndarray, np.ndarray,
@@ -94,7 +93,7 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
 
 def plot_latency(log: Log, path: Path) -> Path:
     """Histogram of every hop's latency, and the loop delay over the run, as a PNG."""
-    from rig.analysis import latency_samples, loop_delays
+    from forcerig.rig.analysis import latency_samples, loop_delays
 
     hops = latency_samples(log)
     fig, (ax, axd) = plt.subplots(2, 1, figsize=(8.5, 7), height_ratios=[3, 2])

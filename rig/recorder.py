@@ -20,10 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import can
+from forcerig.bus import schema
+from forcerig.bus.schema import CanFrame, send_ns_of
 from mcap.writer import CompressionType, Writer
-
-from bus import schema
-from bus.schema import CanFrame, send_ns_of
 
 
 class Recorder:

@@ -21,9 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.errors import ConfigError
-from bus.impair import LINKS, LinkImpairment, impairments_from_table
+from forcerig.bus.errors import ConfigError
+from forcerig.bus.impair import LINKS, LinkImpairment, impairments_from_table
 
+# scenarios/ beside rig/ in the repository; forcerig/scenarios beside forcerig/rig when
+# installed from a wheel (package data, pyproject.toml): the same relative place
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
 Vec3 = list[float]

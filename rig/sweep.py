@@ -30,10 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from bus.errors import ConfigError, RigError
-from rig import scenario as scen_mod
-from rig.scenario import Scenario
+from forcerig.bus.errors import ConfigError, RigError
+from forcerig.rig import scenario as scen_mod
+from forcerig.rig.scenario import Scenario
 
 _TIME_UNITS = {"": 1.0, "s": 1.0, "ms": 1e-3, "us": 1e-6}
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
@@ -133,7 +132,7 @@ _TRACKER: dict[str, float] = {}
 
 
 def _tracker_radius(s: Scenario) -> float:
-    from rig.experiment import tracker_radius
+    from forcerig.rig.experiment import tracker_radius
 
     c = dataclasses.asdict(s.controller)
     for name in ("k_f", "f_des", "d_des_n", "switch_force", "approach_speed"):
@@ -147,8 +146,8 @@ def _tracker_radius(s: Scenario) -> float:
 
 def predicted(s: Scenario) -> dict[str, Any]:
     """The paper's continuous verdict and the sampled-data one at a point."""
-    from controller import theory_force as tf
-    from rig.force_theory import arm_radius, force_loop, gains
+    from forcerig.controller import theory_force as tf
+    from forcerig.rig.force_theory import arm_radius, force_loop, gains
 
     loop = force_loop(s)
     g = gains(s)
@@ -164,9 +163,9 @@ def predicted(s: Scenario) -> dict[str, Any]:
 # -- one point, in a child process ---------------------------------------------------
 def run_point(s: Scenario, out: Path) -> dict[str, Any]:
     """Run one point (lockstep) and classify it from its log."""
-    from rig.analysis import force_metrics, read_log
-    from rig.bisect import stability
-    from rig.orchestrator import Orchestrator
+    from forcerig.rig.analysis import force_metrics, read_log
+    from forcerig.rig.bisect import stability
+    from forcerig.rig.orchestrator import Orchestrator
 
     r = Orchestrator(s, out, progress=False).run()
     if not r.ok:
@@ -179,7 +178,7 @@ def run_point(s: Scenario, out: Path) -> dict[str, Any]:
 
 
 def _point_main(argv: list[str]) -> int:
-    """``python -m rig.sweep point CONFIG.json OUT.mcap``: one point, JSON on stdout."""
+    """``python -m forcerig.rig.sweep point CONFIG.json OUT.mcap``: one point, JSON on stdout."""
     cfg, out = Path(argv[0]), Path(argv[1])
     s = scen_mod.from_json(cfg.read_text())
     try:
@@ -234,9 +233,8 @@ class Sweep:
 def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 2,
               progress: bool = True) -> Sweep:
     """Run every point of the grid (lockstep), ``workers`` at a time."""
+    from forcerig.rig.pool import run_many
     from tqdm import tqdm
-
-    from rig.pool import run_many
 
     base = scen_mod.with_overrides(base, {"run.clock": "lockstep"}, "sweep")
     outdir.mkdir(parents=True, exist_ok=True)
@@ -251,7 +249,7 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
         cfg.write_text(s.to_json())
         sw.points.append({"index": list(index), "values": values, "name": name,
                           "predicted": predicted(s), "measured": {}})
-        jobs[name] = [sys.executable, "-m", "rig.sweep", "point", str(cfg),
+        jobs[name] = [sys.executable, "-m", "forcerig.rig.sweep", "point", str(cfg),
                       str(outdir / f"{base.run.id}.{name}.mcap")]
     by_name = {p["name"]: p for p in sw.points}
     bar = tqdm(total=len(jobs), unit="run", desc=f"sweep {base.run.id}", disable=not progress)
@@ -416,13 +414,13 @@ def summary(sw: Sweep) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m rig.sweep point ...`` (the per-point child)."""
+    """Entry point of ``python -m forcerig.rig.sweep point ...`` (the per-point child)."""
     args = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C stops the point cleanly
     if len(args) == 3 and args[0] == "point":
         return _point_main(args[1:])
-    argparse.ArgumentParser(prog="python -m rig.sweep").error(
-        "usage: python -m rig.sweep point CONFIG.json OUT.mcap (use forcerig sweep)")
+    argparse.ArgumentParser(prog="python -m forcerig.rig.sweep").error(
+        "usage: python -m forcerig.rig.sweep point CONFIG.json OUT.mcap (use forcerig sweep)")
     return 2
 
 

@@ -3,7 +3,7 @@
 ``measure(state, wrench_true_S, noise, params, dt)`` does no I/O, reads no clock and
 draws no random numbers: the caller passes the noise as unit-variance draws (e.g.
 ``rng.standard_normal(6)`` from a seeded generator), so the same inputs always give the
-same counts and tests fix inputs and check one output (CONVENTIONS.md items 1-2).
+same counts and tests fix inputs and check one output.
 
 Order of operations per sample, and why:
 
@@ -33,9 +33,8 @@ from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
-
-from bus.errors import ConfigError
-from sensor.protocol import (
+from forcerig.bus.errors import ConfigError
+from forcerig.sensor.protocol import (
     COUNTS_PER_FORCE,
     COUNTS_PER_TORQUE,
     INT16_MAX,

@@ -18,14 +18,13 @@ import time
 
 import can
 import numpy as np
-
-from bus.canbus import CanInput, open_can
-from bus.linkrx import ReceivingEnd, receiving_end
-from bus.node import NodeRuntime, node_priority, run_node
-from bus.schema import PlantTruth, SensorSample
-from rig.scenario import Scenario
-from sensor import protocol
-from sensor.model import SensorParams, SensorState, clear_tare, measure, tare
+from forcerig.bus.canbus import CanInput, open_can
+from forcerig.bus.linkrx import ReceivingEnd, receiving_end
+from forcerig.bus.node import NodeRuntime, node_priority, run_node
+from forcerig.bus.schema import PlantTruth, SensorSample
+from forcerig.rig.scenario import Scenario
+from forcerig.sensor import protocol
+from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare
 
 SEED_STREAM = 0x5E  # the sensor's stream of the run's seed
 

@@ -37,8 +37,7 @@ import can
 import cantools
 import numpy as np
 from cantools.database.can import Database, Message, Signal
-
-from bus.errors import ProtocolError
+from forcerig.bus.errors import ProtocolError
 
 __all__ = [
     "CMD_BIAS",
@@ -76,7 +75,8 @@ DBC_RESOURCE: Final = "ft_sensor.dbc"
 
 def _load_db() -> Database:
     """Load the DBC shipped inside the ``sensor`` package (works from a wheel too)."""
-    text = resources.files("sensor").joinpath(DBC_RESOURCE).read_text(encoding="utf-8")
+    text = resources.files(__package__ or "forcerig.sensor").joinpath(DBC_RESOURCE)\
+        .read_text(encoding="utf-8")
     db = cantools.database.load_string(text, database_format="dbc")
     assert isinstance(db, Database)
     return db

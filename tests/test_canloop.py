@@ -8,13 +8,12 @@ import threading
 import time
 
 import can
+import forcerig.bus.canbus as canbus
 import numpy as np
 import pytest
-
-import bus.canbus as canbus
-from bus.canbus import open_can, resolve_can_spec, vcan_available
-from bus.canloop import RECORD, CanHub, LoopbackBus, LoopbackBusError
-from bus.errors import BusError, ConfigError
+from forcerig.bus.canbus import open_can, resolve_can_spec, vcan_available
+from forcerig.bus.canloop import RECORD, CanHub, LoopbackBus, LoopbackBusError
+from forcerig.bus.errors import BusError, ConfigError
 
 
 class Recorder:

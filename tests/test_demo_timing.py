@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
-from rig import scenario
-from rig.demo import timing_envelope
+from forcerig.rig import scenario
+from forcerig.rig.demo import timing_envelope
 
 RT = scenario.load("scenarios/demo.toml", {"run.clock": "realtime"})
 LS = scenario.load("scenarios/demo.toml", {"run.clock": "lockstep"})

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from controller import theory_force as tf
-from controller.runner import controller_model
-from rig import scenario
-from rig.force_theory import (
+from forcerig.controller import theory_force as tf
+from forcerig.controller.runner import controller_model
+from forcerig.rig import scenario
+from forcerig.rig.force_theory import (
     arm_radius,
     arm_threshold,
     contact_pd_steady_state,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
-from plant.gate import HOLD_NONE, HOLD_STALE, RUN, Gate
+from forcerig.plant.gate import HOLD_NONE, HOLD_STALE, RUN, Gate
 
 MS = 1_000_000  # ns
 

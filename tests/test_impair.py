@@ -16,10 +16,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from scipy.stats import norm
-
-from bus.errors import ConfigError
-from bus.impair import (
+from forcerig.bus.errors import ConfigError
+from forcerig.bus.impair import (
     JITTER_DISTS,
     LINKS,
     DelayLine,
@@ -30,6 +28,7 @@ from bus.impair import (
     impairments_from_table,
     parse_link_arg,
 )
+from scipy.stats import norm
 
 N = 100_000
 MS = 1e-3

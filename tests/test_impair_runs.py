@@ -11,10 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from rig import scenario
-from rig.analysis import analyse_log, loop_delay, read_log
-from rig.orchestrator import Orchestrator
+from forcerig.rig import scenario
+from forcerig.rig.analysis import analyse_log, loop_delay, read_log
+from forcerig.rig.orchestrator import Orchestrator
 
 pytestmark = pytest.mark.slow
 
@@ -94,7 +93,7 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
 
 
 def _forcerig(args: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rig.cli", *args], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "forcerig.rig.cli", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -7,12 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from bus.errors import ConfigError
-from controller import ftcomp, laws_force
-from controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
-from rig import scenario
-from rig.analysis import Log, force_metrics
+from forcerig.bus.errors import ConfigError
+from forcerig.controller import ftcomp, laws_force
+from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
+from forcerig.rig import scenario
+from forcerig.rig.analysis import Log, force_metrics
 
 DT = 0.001
 Z6 = np.zeros(6)
@@ -138,7 +137,7 @@ def test_a_tracker_that_cannot_be_stable_is_refused_before_the_run(tmp_path: Pat
     import sys
 
     out = tmp_path / "x.mcap"
-    p = subprocess.run([sys.executable, "-m", "rig.cli", "run", "III-2", "--set",
+    p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-2", "--set",
                         "controller.kv_task=[0.8,0.8,0.8,150,150,150]", "--out", str(out)],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2

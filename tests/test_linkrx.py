@@ -7,9 +7,8 @@ import time
 from collections import Counter
 
 import pytest
-
-from bus.impair import Impairer, LinkImpairment
-from bus.linkrx import Freshness, StepLink, WallLink, make_impairer
+from forcerig.bus.impair import Impairer, LinkImpairment
+from forcerig.bus.linkrx import Freshness, StepLink, WallLink, make_impairer
 
 DT = 1e-3
 
@@ -134,7 +133,7 @@ def test_wall_link_loss_is_counted() -> None:
 
 
 def test_can_frame_bits_and_bus_load_match_the_textbook() -> None:
-    from rig.analysis import bus_load, can_frame_bits
+    from forcerig.rig.analysis import bus_load, can_frame_bits
 
     assert can_frame_bits(8) == (111, 135)  # the classic 8-byte standard frame
     assert can_frame_bits(0) == (47, 55)

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import math
 
+import forcerig.plant.model as plant_model
 import numpy as np
 import pytest
-
-import plant.model as plant_model
-from bus.errors import ModelError
-from controller.arm_model import (
+from forcerig.bus.errors import ModelError
+from forcerig.controller.arm_model import (
     DEFAULT_TOOL,
     GRAVITY,
     NAMED_POINTS,
@@ -29,8 +28,8 @@ from controller.arm_model import (
     DHLink,
     Tool,
 )
-from plant.make_urdf import URDF_PATH, build_urdf
-from plant.model import load_arm, true_wrench_at_sensor
+from forcerig.plant.make_urdf import URDF_PATH, build_urdf
+from forcerig.plant.model import load_arm, true_wrench_at_sensor
 
 NO_TOOL = Tool(mass=0.0, inertia=np.zeros((3, 3)))
 ODD_TOOL = Tool(

@@ -15,14 +15,13 @@ import xml.etree.ElementTree as ET
 import dartpy as dart
 import numpy as np
 import pytest
-
-from controller.arm_model import ArmModel, Tool
-from plant.disturbance import disturbance_force
-from plant.environment import build_environment
-from plant.make_urdf import TIP_RADIUS
-from plant.model import URDF_PATH
-from plant.node import Plant
-from rig.scenario import DisturbanceCfg, EnvironmentCfg, from_dict
+from forcerig.controller.arm_model import ArmModel, Tool
+from forcerig.plant.disturbance import disturbance_force
+from forcerig.plant.environment import build_environment
+from forcerig.plant.make_urdf import TIP_RADIUS
+from forcerig.plant.model import URDF_PATH
+from forcerig.plant.node import Plant
+from forcerig.rig.scenario import DisturbanceCfg, EnvironmentCfg, from_dict
 
 F = [3.0, -4.0, 12.0]
 
@@ -155,7 +154,7 @@ def test_probe_on_msd_surface_settles_at_f_over_k():
     touching, f = _push(world, env, j, b, PUSH, 3000)[-1]
     assert touching
     np.testing.assert_allclose(f, [-PUSH, 0.0, 0.0], atol=1e-6)
-    # explicit spring (FACTS.md): the exact equilibrium K_E x = F, along the outward normal
+    # explicit spring (plant/environment.py): the exact equilibrium K_E x = F, along the normal
     assert env.displacement() == pytest.approx(-PUSH / 5000.0, abs=1e-6)
     # the face gave way by F/K_E, away from the probe (along +x, against the normal)
     assert j.getPosition(0) == pytest.approx(0.6 + PUSH / 5000.0 - PROBE_R, abs=1e-6)
@@ -307,7 +306,7 @@ def test_arm_pushed_into_wall_stops_at_the_plane_and_the_world_sees_the_contact(
     assert np.max(np.abs(p.dq())) < 1e-6
     assert r.tip_W[0] == pytest.approx(wall_x - TIP_RADIUS, abs=1e-6)
     np.testing.assert_allclose(r.f_dist_W, [PUSH, 0.0, 0.0])
-    # DART's own contact list: Contact.force acts on collisionObject1 (FACTS.md); the
+    # DART's own contact list: Contact.force acts on collisionObject1 (checked here); the
     # tool's collision shape is the tip sphere
     tool_shapes = {sn.getName() for sn in p.arm.tool.getShapeNodes()}
     total = np.zeros(3)

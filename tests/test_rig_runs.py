@@ -17,13 +17,12 @@ import jsonschema
 import numpy as np
 import pytest
 import zenoh
+from forcerig.bus.schema import Command, JointState
+from forcerig.bus.session import free_port, open_session
+from forcerig.rig import scenario
+from forcerig.rig.analysis import analyse, read_log
+from forcerig.rig.orchestrator import Orchestrator
 from mcap.reader import make_reader
-
-from bus.schema import Command, JointState
-from bus.session import free_port, open_session
-from rig import scenario
-from rig.analysis import analyse, read_log
-from rig.orchestrator import Orchestrator
 
 pytestmark = pytest.mark.slow
 
@@ -148,7 +147,7 @@ def test_a_child_that_dies_stops_the_run_and_the_log_survives(
 
 def test_ctrl_c_stops_everything_and_keeps_the_log(out: Path, no_leftovers: None) -> None:
     p = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "run", "III-1", "--set", "run.duration=60",
+        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
          "--out", str(out), "--no-progress"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert p.stderr is not None
@@ -208,7 +207,7 @@ def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
 def test_a_node_started_alone_joins_the_rig(tmp_path: Path, no_leftovers: None) -> None:
     out = tmp_path / "ext.mcap"
     p = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "run", "III-1", "--set", "run.duration=2",
+        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=2",
          "--external", "sensor", "--out", str(out), "--no-progress"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert p.stderr is not None
@@ -218,7 +217,7 @@ def test_a_node_started_alone_joins_the_rig(tmp_path: Path, no_leftovers: None) 
             m = re.search(r"forcerig node NAME --connect (\S+) --can (\S+)", line)
             if m:
                 node = subprocess.Popen(
-                    [sys.executable, "-m", "rig.cli", "node", "sensor", "--connect", m[1],
+                    [sys.executable, "-m", "forcerig.rig.cli", "node", "sensor", "--connect", m[1],
                      "--can", m[2], "--scenario", "III-1", "--set", "run.duration=2"],
                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
                 break
@@ -278,8 +277,7 @@ def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
 def test_sensor_obeys_a_tare_sent_on_the_can_bus(out: Path, no_leftovers: None) -> None:
     """Before the tare the sensor reads the tool's weight; after it, about zero."""
     import can
-
-    from sensor import protocol
+    from forcerig.sensor import protocol
 
     s = short(**{"run.duration": 1.0, "disturbance.kind": "none", "sensor.noise_force": 0.0,
                  "sensor.noise_torque": 0.0})
@@ -318,7 +316,7 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)
-    from controller.arm_model import ArmModel
+    from forcerig.controller.arm_model import ArmModel
 
     model = ArmModel()
     damping = np.asarray(s.plant.hold_damping)
@@ -367,9 +365,8 @@ def test_plant_does_not_apply_commands_computed_from_old_states(
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)
+    from forcerig.controller.arm_model import ArmModel
     from msgspec.structs import replace
-
-    from controller.arm_model import ArmModel
 
     model = ArmModel()
 

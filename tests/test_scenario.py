@@ -14,9 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
-
-from bus.errors import ConfigError
-from rig import scenario as sm
+from forcerig.bus.errors import ConfigError
+from forcerig.rig import scenario as sm
 
 SCENARIO_FILES = sorted(sm.SCENARIO_DIR.glob("*.toml"))
 
@@ -333,7 +332,7 @@ def test_n_steps_and_to_dict():
 
 
 def _forcerig(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rig.cli", *args], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "forcerig.rig.cli", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=30)
 
 
@@ -362,7 +361,7 @@ def test_cli_set_without_equals_exits_2(tmp_path):
 
 def test_cli_help_lists_subcommands(tmp_path):
     script = Path(sys.executable).with_name("forcerig")
-    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "rig.cli"]
+    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "forcerig.rig.cli"]
     r = subprocess.run([*cmd, "--help"], cwd=tmp_path, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 0
@@ -419,7 +418,7 @@ def test_link_overrides_win_and_keep_the_files_other_fields(tmp_path):
 
 
 def test_cli_link_arguments_become_link_overrides():
-    from rig.cli import _link_overrides
+    from forcerig.rig.cli import _link_overrides
 
     over = _link_overrides(["command.delay=2ms", "command.jitter=0.5ms:normal",
                             "can.burst=0.01:0.3", "state.loss=1%"])
@@ -448,7 +447,7 @@ def test_cli_bad_link_argument_exits_2_naming_what_is_allowed(tmp_path, arg, fra
 
 
 def test_sweep_axes_parse_with_units_and_refuse_bad_keys():
-    from rig.sweep import parse_vary
+    from forcerig.rig.sweep import parse_vary
 
     base = sm.load("sweep-direct")
     a = parse_vary("link.command.delay=0:5ms:6", base)

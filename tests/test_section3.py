@@ -11,12 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from controller import theory
-from controller.runner import controller_model
-from rig import scenario
-from rig.analysis import read_log
-from rig.experiment import run_scenario
+from forcerig.controller import theory
+from forcerig.controller.runner import controller_model
+from forcerig.rig import scenario
+from forcerig.rig.analysis import read_log
+from forcerig.rig.experiment import run_scenario
 
 pytestmark = pytest.mark.slow
 

@@ -12,10 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from rig import scenario
-from rig.analysis import force_metrics, read_log
-from rig.experiment import run_scenario
+from forcerig.rig import scenario
+from forcerig.rig.analysis import force_metrics, read_log
+from forcerig.rig.experiment import run_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -110,7 +109,7 @@ def test_v_6_integral_force_feedback(out: Path, no_leftovers: None) -> None:
 
 
 def test_forcerig_paper_quick_subset(tmp_path: Path, no_leftovers: None) -> None:
-    p = subprocess.run([sys.executable, "-m", "rig.cli", "paper", "--only", "III-1",
+    p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "paper", "--only", "III-1",
                         "--only", "V-5", "--out", str(tmp_path), "--no-progress"],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr

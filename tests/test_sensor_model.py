@@ -6,10 +6,9 @@ import math
 
 import numpy as np
 import pytest
-
-from bus.errors import ConfigError
-from sensor import protocol as proto
-from sensor.model import SensorParams, SensorState, clear_tare, measure, tare
+from forcerig.bus.errors import ConfigError
+from forcerig.sensor import protocol as proto
+from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare
 
 W0 = np.array([0.5, -0.25, 0.125, 10.0, -20.0, 30.0])  # [Tx, Ty, Tz, Fx, Fy, Fz]
 

@@ -8,9 +8,8 @@ import time
 import can
 import numpy as np
 import pytest
-
-from bus.errors import ProtocolError
-from sensor import protocol as proto
+from forcerig.bus.errors import ProtocolError
+from forcerig.sensor import protocol as proto
 
 # The layout as the brief documents it, packed independently of cantools: if the DBC
 # drifts from it, these tests say so.

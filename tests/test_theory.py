@@ -14,11 +14,10 @@ import math
 
 import numpy as np
 import pytest
-
-from controller import theory
-from controller.node import build_law
-from controller.runner import controller_model
-from rig.scenario import from_dict
+from forcerig.controller import theory
+from forcerig.controller.node import build_law
+from forcerig.controller.runner import controller_model
+from forcerig.rig.scenario import from_dict
 
 Q_D = np.array([0.0, 0.6, 2.6, 0.0, 0.6, 0.0])
 Q_D_TASK = np.array([0.0, 0.6, 2.6, 0.0, 1.2, 0.0])

@@ -30,16 +30,15 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-
-from bus import schema
-from bus.canbus import vcan_available
-from bus.schema import Event, JointState, PlantTruth, RunControl
-from bus.session import free_port, open_session, wait_peers
-from bus.vcan import HOW_TO, kernel_can, up
-from rig import scenario
-from rig.analysis import read_log
-from rig.orchestrator import Orchestrator
-from sensor import protocol
+from forcerig.bus import schema
+from forcerig.bus.canbus import vcan_available
+from forcerig.bus.schema import Event, JointState, PlantTruth, RunControl
+from forcerig.bus.session import free_port, open_session, wait_peers
+from forcerig.bus.vcan import HOW_TO, kernel_can, up
+from forcerig.rig import scenario
+from forcerig.rig.analysis import read_log
+from forcerig.rig.orchestrator import Orchestrator
+from forcerig.sensor import protocol
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]
 

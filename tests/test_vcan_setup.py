@@ -6,9 +6,8 @@ import subprocess
 import sys
 
 import pytest
-
-from bus import vcan
-from bus.errors import BusError, ConfigError
+from forcerig.bus import vcan
+from forcerig.bus.errors import BusError, ConfigError
 
 
 def test_interface_names_count_up_from_the_first() -> None:
@@ -45,7 +44,8 @@ def test_up_on_a_kernel_without_can_says_why_and_what_to_do() -> None:
 
 def test_cli_vcan_status_and_bad_arguments(tmp_path) -> None:
     def forcerig(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "rig.cli", "vcan", *args], cwd=tmp_path,
+        return subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "vcan", *args],
+                              cwd=tmp_path,
                               capture_output=True, text=True, timeout=60)
 
     r = forcerig("status")
