@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+
 from forcerig.bus.session import PEER_LISTEN, open_session, wait_peers
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Final
 
 import can
+
 from forcerig.bus.errors import BusError, ConfigError
 
 __all__ = [

@@ -45,6 +45,7 @@ from collections.abc import Callable
 from typing import Any, Final
 
 import can
+
 from forcerig.bus.errors import BusError
 
 __all__ = [

@@ -30,6 +30,7 @@ from types import FrameType
 from typing import Generic, TypeVar
 
 import zenoh
+
 from forcerig.bus import schema
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.errors import ProtocolError

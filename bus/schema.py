@@ -22,6 +22,7 @@ import struct
 from typing import Annotated, Any, ClassVar, Self
 
 import msgspec
+
 from forcerig.bus.errors import ProtocolError
 
 PREFIX = "forcerig"

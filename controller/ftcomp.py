@@ -12,8 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from forcerig.controller.laws import cross3
 from numpy.typing import NDArray
+
+from forcerig.controller.laws import cross3
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

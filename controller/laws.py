@@ -15,8 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from forcerig.bus.errors import ConfigError
 from numpy.typing import NDArray
+
+from forcerig.bus.errors import ConfigError
 
 
 def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -17,9 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
+
 from forcerig.bus.errors import ConfigError
 from forcerig.controller.laws import cross3, rotation_error
-from numpy.typing import NDArray
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

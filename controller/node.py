@@ -20,6 +20,8 @@ from collections.abc import Callable
 
 import can
 import numpy as np
+from numpy.typing import NDArray
+
 from forcerig.bus.canbus import CanInput, open_can
 from forcerig.bus.linkrx import (
     Freshness,
@@ -34,16 +36,15 @@ from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import Command, JointState
 from forcerig.controller import laws
 from forcerig.controller.arm_model import ArmModel
+from forcerig.controller.config import ControllerSetup
 from forcerig.controller.runner import LawRunner
-from forcerig.rig.scenario import Scenario
 from forcerig.sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
-from numpy.typing import NDArray
 
 Vec = NDArray[np.float64]
 Law = Callable[[Vec, Vec], tuple[Vec, Vec]]
 
 
-def build_law(scen: Scenario, model: ArmModel) -> Law:
+def build_law(scen: ControllerSetup, model: ArmModel) -> Law:
     """The scenario's law as ``(q, dq) -> (tau, err)``, closing over the model terms."""
     c = scen.controller
     s = c.kp_scale
@@ -91,7 +92,7 @@ def _report_bad_traffic(
     return dict(counters)
 
 
-def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
+def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
     runner = LawRunner(scen)
     model = runner.model
     last_ft_sample = -1
@@ -258,7 +259,7 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     return 0
 
 
-def main(scen: Scenario, connect: str, can_spec: str) -> int:
+def main(scen: ControllerSetup, connect: str, can_spec: str) -> int:
     """Run the controller process; returns its exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
     return run_node("controller", connect, lambda rt: _loop(rt, scen, can_spec), prio)

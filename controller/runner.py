@@ -11,11 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
+
 from forcerig.controller import ftcomp, laws_force
 from forcerig.controller.arm_model import ArmModel, Tool
+from forcerig.controller.config import ControllerSetup
 from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
-from forcerig.rig.scenario import Scenario
-from numpy.typing import NDArray
 
 Vec = NDArray[np.float64]
 
@@ -23,7 +24,7 @@ SECTION_III = ("joint_pd", "task_pd", "hybrid")
 FORCE_LAWS = ("force_impedance", "force_direct", "force_integral")
 
 
-def controller_model(scen: Scenario) -> ArmModel:
+def controller_model(scen: ControllerSetup) -> ArmModel:
     """The controller's model of the arm, with the tool it is told it carries."""
     return ArmModel(tool=Tool(mass=scen.plant.tool_mass))
 
@@ -40,7 +41,7 @@ class Output:
 class LawRunner:
     """The scenario's law, ready to be stepped."""
 
-    def __init__(self, scen: Scenario, model: ArmModel | None = None) -> None:
+    def __init__(self, scen: ControllerSetup, model: ArmModel | None = None) -> None:
         from forcerig.controller.node import build_law  # Section III laws, stateless
 
         self.scen = scen

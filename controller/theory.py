@@ -17,10 +17,11 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from forcerig.bus.errors import RigError
-from forcerig.controller.arm_model import ArmModel
 from numpy.typing import NDArray
 from scipy.optimize import root
+
+from forcerig.bus.errors import RigError
+from forcerig.controller.arm_model import ArmModel
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

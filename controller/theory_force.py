@@ -52,8 +52,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from forcerig.bus.errors import ConfigError
 from numpy.typing import NDArray
+
+from forcerig.bus.errors import ConfigError
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

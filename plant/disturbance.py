@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from forcerig.rig.scenario import DisturbanceCfg
 from numpy.typing import NDArray
+
+from forcerig.plant.config import DisturbanceCfg
 
 
 def disturbance_force(cfg: DisturbanceCfg, t: float) -> NDArray[np.float64]:

@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import dartpy as dart
 import numpy as np
-from forcerig.rig.scenario import EnvironmentCfg
 from numpy.typing import NDArray
+
+from forcerig.plant.config import EnvironmentCfg
 
 PLATE = (0.2, 0.6, 0.6)  # box size along (normal, t1, t2), m
 

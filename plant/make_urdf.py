@@ -45,6 +45,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
 from forcerig.controller.arm_model import (
     DEFAULT_TOOL,
     EFFORT_LIMITS,

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import dartpy as dart
 import numpy as np
+
 from forcerig.bus.errors import ModelError
 from forcerig.controller.arm_model import DEFAULT_TOOL, NAMED_POINTS, PUMA560, Tool
 from forcerig.plant.make_urdf import (

@@ -25,18 +25,19 @@ from dataclasses import dataclass
 
 import dartpy as dart
 import numpy as np
+from numpy.typing import NDArray
+
 from forcerig.bus.clock import make_clock
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import Command, JointState, PlantTruth
 from forcerig.controller.arm_model import Tool
+from forcerig.plant.config import PlantSetup
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import Environment, build_environment
 from forcerig.plant.gate import HOLD_NONE, Gate
 from forcerig.plant.model import Arm, load_arm, true_wrench_at_sensor
-from forcerig.rig.scenario import Scenario
-from numpy.typing import NDArray
 
 Vec = NDArray[np.float64]
 
@@ -61,7 +62,7 @@ def _world_point(body: dart.dynamics.BodyNode, offset: Vec) -> Vec:
 class Plant:
     """The simulated arm and environment, without any I/O."""
 
-    def __init__(self, scen: Scenario) -> None:
+    def __init__(self, scen: PlantSetup) -> None:
         self.scen = scen
         self.world = dart.simulation.World()
         self.world.setTimeStep(scen.run.dt)
@@ -143,7 +144,7 @@ class Plant:
         return self.last
 
 
-def _loop(rt: NodeRuntime, scen: Scenario) -> int:
+def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
     plant = Plant(scen)
     clock = make_clock(scen.run.clock, scen.run.dt)
     lockstep = not clock.realtime
@@ -284,7 +285,7 @@ def _loop(rt: NodeRuntime, scen: Scenario) -> int:
     return 0
 
 
-def main(scen: Scenario, connect: str) -> int:
+def main(scen: PlantSetup, connect: str) -> int:
     """Run the plant process until the scenario's duration or a stop; returns exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 0)
     return run_node("plant", connect, lambda rt: _loop(rt, scen), prio)

@@ -15,10 +15,11 @@ from typing import Any
 
 import can
 import numpy as np
+from mcap.reader import make_reader
+
 from forcerig.bus.errors import RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.sensor.protocol import FrameAssembler
-from mcap.reader import make_reader
 
 
 @dataclass

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
 from forcerig.rig.scenario import Scenario
 
 Check = dict[str, Any]

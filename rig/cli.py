@@ -14,10 +14,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from forcerig import __version__
 from forcerig.bus.errors import RigError
 from forcerig.rig import scenario as scen_mod
-
-from forcerig import __version__
 
 EXAMPLES = """
 examples:

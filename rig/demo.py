@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.analysis import force_metrics, loop_delays, merge_solver_gaps, read_log
 from forcerig.rig.scenario import Scenario

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from forcerig.controller import theory
 from forcerig.controller.node import build_law
 from forcerig.controller.runner import controller_model

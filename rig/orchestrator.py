@@ -25,6 +25,8 @@ from pathlib import Path
 from typing import TextIO
 
 import zenoh
+from tqdm import tqdm
+
 from forcerig.bus import schema
 from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
 from forcerig.bus.errors import ChildFailedError, RigError, RigTimeoutError
@@ -33,7 +35,6 @@ from forcerig.bus.schema import Event, RunControl
 from forcerig.bus.session import open_session, wait_peers
 from forcerig.rig.recorder import Recorder
 from forcerig.rig.scenario import Scenario
-from tqdm import tqdm
 
 NODES = ("plant", "sensor", "controller")
 READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow

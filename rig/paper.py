@@ -12,9 +12,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from forcerig.rig.pool import run_many
 from forcerig.rig.scenario import SCENARIO_DIR
-from tqdm import tqdm
 
 ROWS = ["III-1", "III-2", "III-3", "III-4", "III-5", "IV-1", "IV-2", "IV-3", "IV-4", "IV-5",
         "IV-6", "V-1", "V-2", "V-3", "V-4", "V-5", "V-6"]

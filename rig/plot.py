@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt
 import numpy as np
+
 from forcerig.rig.analysis import Log
 from forcerig.rig.scenario import Scenario
 

@@ -20,9 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import can
+from mcap.writer import CompressionType, Writer
+
 from forcerig.bus import schema
 from forcerig.bus.schema import CanFrame, send_ns_of
-from mcap.writer import CompressionType, Writer
 
 
 class Recorder:

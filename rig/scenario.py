@@ -21,149 +21,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from forcerig.bus.config import LinkCfg, RunCfg, Vec3, Vec6
 from forcerig.bus.errors import ConfigError
-from forcerig.bus.impair import LINKS, LinkImpairment, impairments_from_table
+from forcerig.bus.impair import LINKS, impairments_from_table
+from forcerig.controller.config import ControllerCfg
+from forcerig.plant.config import DisturbanceCfg, EnvironmentCfg, PlantCfg
+from forcerig.sensor.config import SensorCfg
+
+__all__ = ["ControllerCfg", "DisturbanceCfg", "EnvironmentCfg", "LinkCfg", "PlantCfg", "RunCfg",
+           "Scenario", "SensorCfg", "Vec3", "Vec6"]
 
 # scenarios/ beside rig/ in the repository; forcerig/scenarios beside forcerig/rig when
 # installed from a wheel (package data, pyproject.toml): the same relative place
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
-Vec3 = list[float]
-Vec6 = list[float]
-
-
-@dataclass(frozen=True)
-class RunCfg:
-    """What the experiment is and how long it runs."""
-
-    id: str = "custom"  # row of the claims table, e.g. "III-1"
-    title: str = ""  # one line for humans
-    claim: str = ""  # the paper's claim this scenario tests
-    duration: float = 3.0  # simulated seconds
-    seed: int = 1  # seeds every random source of the run (sensor noise, ...)
-    clock: str = "lockstep"  # lockstep (deterministic) | realtime (plant paced on the wall clock)
-    dt: float = 0.001  # plant step, s (1 kHz)
-    settle: float = 0.25  # fraction of the run at its end used for steady-state values
-    rt_priority: int = 50  # realtime clock: SCHED_FIFO priority asked for the nodes (0 = none)
-
-
-@dataclass(frozen=True)
-class PlantCfg:
-    """The DART plant: initial state, actuator limits, watchdog."""
-
-    q0: Vec6 = field(default_factory=lambda: [0.0, 0.6, 2.6, 0.0, 0.6, 0.0])  # rad
-    dq0: Vec6 = field(default_factory=lambda: [0.0] * 6)  # rad/s
-    tool_mass: float = 1.0  # kg, tool welded behind the F/T sensor
-    absurd_factor: float = 10.0  # commands above this times the torque limit are refused
-    watchdog: float = 0.05  # s without a fresh command (realtime) before the arm is held
-    stale_command: float = 0.1  # s: a command computed from an older state is not applied
-    lockstep_timeout: float = 5.0  # wall s a lockstep plant waits for a command
-    # watchdog hold: joint damping added to gravity compensation, N m s/rad
-    hold_damping: Vec6 = field(default_factory=lambda: [20.0, 20.0, 10.0, 0.5, 0.5, 0.2])
-    force_limit: float = 400.0  # N: a contact force above this stops the run (unstable)
-    speed_limit: float = 8.0  # rad/s: a joint faster than this stops the run (unstable)
-
-
-@dataclass(frozen=True)
-class EnvironmentCfg:
-    """What the tool tip can touch."""
-
-    kind: str = "free"  # free | wall | msd (mass-spring-damper surface)
-    point: Vec3 = field(default_factory=lambda: [0.6, 0.0, 0.0])  # a point of the surface, world, m
-    normal: Vec3 = field(default_factory=lambda: [-1.0, 0.0, 0.0])  # outward normal, to the arm
-    m_e: float = 1.0  # msd: surface mass M_E, kg
-    d_e: float = 50.0  # msd: surface damping D_E, N s/m
-    k_e: float = 5000.0  # msd: surface stiffness K_E, N/m
-    friction: float = 0.0  # Coulomb friction coefficient of the surface (0: normal force only)
-
-
-@dataclass(frozen=True)
-class DisturbanceCfg:
-    """External force at a named point of the arm (the unmodeled f of Section III)."""
-
-    kind: str = "none"  # none | constant | step | ramp | sinusoid | pulse
-    point: str = "tip"  # named point: tip | elbow | wrist | flange
-    force: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # N, world (sinusoid: amplitude)
-    offset: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # N, world, added (sinusoid mean)
-    t_on: float = 0.0  # s: step/ramp/pulse start
-    t_off: float = math.inf  # s: pulse end
-    ramp_time: float = 1.0  # s: ramp from 0 to force
-    freq: float = 1.0  # Hz: sinusoid
-
-
-@dataclass(frozen=True)
-class ControllerCfg:
-    """The control law and its gains."""
-
-    # joint_pd (3.3a) | task_pd (3.3b) | hybrid (3.10) | impedance (4.1) | compensated (4.2)
-    # | force_impedance (5.13) | force_direct (5.20) | force_integral (5.22)
-    law: str = "joint_pd"
-    q_d: Vec6 = field(default_factory=lambda: [0.0, 0.6, 2.6, 0.0, 0.6, 0.0])  # set point, rad
-    kp: Vec6 = field(default_factory=lambda: [400.0, 400.0, 200.0, 20.0, 20.0, 10.0])  # N m/rad
-    kv: Vec6 = field(default_factory=lambda: [40.0, 40.0, 15.0, 0.6, 0.5, 0.15])  # N m s/rad
-    # task-space gains [rotation x3; translation x3]: [N m/rad; N/m] and [N m s/rad; N s/m]
-    kp_task: Vec6 = field(default_factory=lambda: [80.0, 80.0, 80.0, 3000.0, 3000.0, 3000.0])
-    kv_task: Vec6 = field(default_factory=lambda: [0.4, 0.4, 0.4, 200.0, 200.0, 200.0])
-    kp_scale: float = 1.0  # multiplies kp / kp_task (III-3 uses x1, x2, x4)
-    point: str = "elbow"  # hybrid: the point of disturbance
-    kp1: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # hybrid: N/m at the point
-    kv1: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # hybrid: N s/m at the point
-    stale_samples: int = 5  # F/T reading older than this many samples is stale
-    ft_tare: bool = True  # tare the F/T reading at start (at rest) and remove the tool weight
-    ft_tare_window: list[int] = field(default_factory=lambda: [20, 120])  # samples averaged
-    # Section IV: impedance (4.1) at frame b, diagonal [rot x3; lin x3]
-    m_des: Vec6 = field(default_factory=lambda: [0.0] * 6)  # [kg m^2; kg]
-    d_des: Vec6 = field(default_factory=lambda: [5.0, 5.0, 5.0, 200.0, 200.0, 200.0])  # N s/m
-    k_des: Vec6 = field(default_factory=lambda: [50.0, 50.0, 50.0, 1000.0, 1000.0, 1000.0])
-    f_des_b: Vec6 = field(default_factory=lambda: [0.0] * 6)  # desired wrench at b [N m; N]
-    r_tb: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # tip -> b, tool frame, m
-    # (4.2) force compensation: none | exact | approx (f_appr = comp_scale f + comp_bias)
-    compensation: str = "none"
-    comp_scale: float = 1.0  # approx: scale of the measured force
-    comp_bias: Vec6 = field(default_factory=lambda: [0.0] * 6)  # approx: added wrench [N m; N]
-    # Section V: force along n = -environment.normal, position in the complement
-    f_des: float = 10.0  # N the arm should exert on the surface
-    d_des_n: float = 1000.0  # (5.13) N s/m
-    kp_n: float = 3000.0  # (5.13) N/m along n
-    kv_n: float = 100.0  # (5.13) N s/m along n
-    k_f: float = 0.5  # (5.20) unitless, (5.22) 1/s
-    approach_speed: float = 0.02  # (5.20)/(5.22): m/s of the position approach to contact
-    switch_force: float = 0.0  # N along n that ends the approach (0: f_des)
-
-
-@dataclass(frozen=True)
-class SensorCfg:
-    """The wrist F/T sensor model."""
-
-    rate_hz: float = 1000.0  # sample rate (a divisor of the plant rate)
-    noise_force: float = 0.05  # N, std of white noise on each force axis
-    noise_torque: float = 0.002  # N m, std on each torque axis
-    bias: Vec6 = field(default_factory=lambda: [0.0] * 6)  # [N m; N] offset of the raw reading
-    cutoff_hz: float = 0.0  # first-order low-pass; 0 = none
-    tare_at_start: bool = False  # tare once before the run (removes tool weight and bias)
-
-
-@dataclass(frozen=True)
-class LinkCfg:
-    """The links between processes: the lockstep structure, the CAN bus, the impairments.
-
-    ``state``, ``truth``, ``can`` and ``command`` are the network impairments of the four
-    links (:mod:`bus.impair`): tables such as ``[link.command] delay = "2ms"``, validated
-    by :func:`bus.impair.impairments_from_table`; empty = a perfect link.
-    """
-
-    command_delay: int = 1  # lockstep: the command of state k is applied at step k + delay
-    ft_delay: int = 0  # lockstep: the controller at state k uses the F/T sample of k - ft_delay
-    can_bus: str = "auto"  # auto | socketcan:IFACE | loopback:HOST:PORT | virtual:NAME
-    can_bitrate: float = 1e6  # bit/s of the CAN bus, for the bus load analyse reports
-    state: dict[str, Any] = field(default_factory=dict)  # plant -> controller joint state
-    truth: dict[str, Any] = field(default_factory=dict)  # plant -> sensor true wrench
-    can: dict[str, Any] = field(default_factory=dict)  # sensor -> controller CAN frames
-    command: dict[str, Any] = field(default_factory=dict)  # controller -> plant torque
-
-    def impairments(self) -> dict[str, LinkImpairment]:
-        """The validated impairment of every link, by name (:data:`bus.impair.LINKS`)."""
-        return impairments_from_table({n: getattr(self, n) for n in LINKS})
 
 
 @dataclass(frozen=True)

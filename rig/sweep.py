@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from forcerig.bus.errors import ConfigError, RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.scenario import Scenario
@@ -233,8 +234,9 @@ class Sweep:
 def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 2,
               progress: bool = True) -> Sweep:
     """Run every point of the grid (lockstep), ``workers`` at a time."""
-    from forcerig.rig.pool import run_many
     from tqdm import tqdm
+
+    from forcerig.rig.pool import run_many
 
     base = scen_mod.with_overrides(base, {"run.clock": "lockstep"}, "sweep")
     outdir.mkdir(parents=True, exist_ok=True)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
+
 from forcerig.bus.errors import ConfigError
 from forcerig.sensor.protocol import (
     COUNTS_PER_FORCE,

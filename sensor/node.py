@@ -18,18 +18,19 @@ import time
 
 import can
 import numpy as np
+
 from forcerig.bus.canbus import CanInput, open_can
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import PlantTruth, SensorSample
-from forcerig.rig.scenario import Scenario
 from forcerig.sensor import protocol
+from forcerig.sensor.config import SensorSetup
 from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare
 
 SEED_STREAM = 0x5E  # the sensor's stream of the run's seed
 
 
-def params_from(scen: Scenario) -> SensorParams:
+def params_from(scen: SensorSetup) -> SensorParams:
     """The sensor model's parameters from the scenario."""
     s = scen.sensor
     return SensorParams(rate_hz=s.rate_hz, noise_std_force=s.noise_force,
@@ -37,7 +38,7 @@ def params_from(scen: Scenario) -> SensorParams:
                         cutoff_hz=s.cutoff_hz or None)
 
 
-def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
+def _loop(rt: NodeRuntime, scen: SensorSetup, can_spec: str) -> int:
     params = params_from(scen)
     decim = round(1.0 / (scen.sensor.rate_hz * scen.run.dt))
     rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
@@ -138,7 +139,7 @@ def _loop(rt: NodeRuntime, scen: Scenario, can_spec: str) -> int:
     return 0
 
 
-def main(scen: Scenario, connect: str, can_spec: str) -> int:
+def main(scen: SensorSetup, connect: str, can_spec: str) -> int:
     """Run the sensor process; returns its exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
     return run_node("sensor", connect, lambda rt: _loop(rt, scen, can_spec), prio)

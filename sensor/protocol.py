@@ -37,6 +37,7 @@ import can
 import cantools
 import numpy as np
 from cantools.database.can import Database, Message, Signal
+
 from forcerig.bus.errors import ProtocolError
 
 __all__ = [

@@ -8,9 +8,10 @@ import threading
 import time
 
 import can
-import forcerig.bus.canbus as canbus
 import numpy as np
 import pytest
+
+import forcerig.bus.canbus as canbus
 from forcerig.bus.canbus import open_can, resolve_can_spec, vcan_available
 from forcerig.bus.canloop import RECORD, CanHub, LoopbackBus, LoopbackBusError
 from forcerig.bus.errors import BusError, ConfigError

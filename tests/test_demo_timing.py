@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from forcerig.rig import scenario
 from forcerig.rig.demo import timing_envelope
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario

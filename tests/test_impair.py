@@ -16,6 +16,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.stats import norm
+
 from forcerig.bus.errors import ConfigError
 from forcerig.bus.impair import (
     JITTER_DISTS,
@@ -28,7 +30,6 @@ from forcerig.bus.impair import (
     impairments_from_table,
     parse_link_arg,
 )
-from scipy.stats import norm
 
 N = 100_000
 MS = 1e-3

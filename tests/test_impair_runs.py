@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from forcerig.rig import scenario
 from forcerig.rig.analysis import analyse_log, loop_delay, read_log
 from forcerig.rig.orchestrator import Orchestrator

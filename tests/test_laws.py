@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from forcerig.bus.errors import ConfigError
 from forcerig.controller.laws import (
     Hybrid,
@@ -22,7 +24,6 @@ from forcerig.controller.laws import (
     rotation_error,
     task_pd,
 )
-from scipy.spatial.transform import Rotation
 
 KP = np.array([100.0, 200.0, 50.0, 10.0, 5.0, 2.0])
 KV = np.array([10.0, 20.0, 5.0, 1.0, 0.5, 0.2])

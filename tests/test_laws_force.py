@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from forcerig.bus.errors import ConfigError
 from forcerig.controller import ftcomp, laws_force
 from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState

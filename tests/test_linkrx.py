@@ -7,6 +7,7 @@ import time
 from collections import Counter
 
 import pytest
+
 from forcerig.bus.impair import Impairer, LinkImpairment
 from forcerig.bus.linkrx import Freshness, StepLink, WallLink, make_impairer
 

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import math
 
-import forcerig.plant.model as plant_model
 import numpy as np
 import pytest
+
+import forcerig.plant.model as plant_model
 from forcerig.bus.errors import ModelError
 from forcerig.controller.arm_model import (
     DEFAULT_TOOL,

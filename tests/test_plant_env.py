@@ -15,6 +15,7 @@ import xml.etree.ElementTree as ET
 import dartpy as dart
 import numpy as np
 import pytest
+
 from forcerig.controller.arm_model import ArmModel, Tool
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import build_environment

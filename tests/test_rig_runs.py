@@ -17,12 +17,13 @@ import jsonschema
 import numpy as np
 import pytest
 import zenoh
+from mcap.reader import make_reader
+
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
 from forcerig.rig.analysis import analyse, read_log
 from forcerig.rig.orchestrator import Orchestrator
-from mcap.reader import make_reader
 
 pytestmark = pytest.mark.slow
 
@@ -277,6 +278,7 @@ def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
 def test_sensor_obeys_a_tare_sent_on_the_can_bus(out: Path, no_leftovers: None) -> None:
     """Before the tare the sensor reads the tool's weight; after it, about zero."""
     import can
+
     from forcerig.sensor import protocol
 
     s = short(**{"run.duration": 1.0, "disturbance.kind": "none", "sensor.noise_force": 0.0,
@@ -365,8 +367,9 @@ def test_plant_does_not_apply_commands_computed_from_old_states(
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)
-    from forcerig.controller.arm_model import ArmModel
     from msgspec.structs import replace
+
+    from forcerig.controller.arm_model import ArmModel
 
     model = ArmModel()
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from forcerig.bus.errors import ConfigError
 from forcerig.rig import scenario as sm
 

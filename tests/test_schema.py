@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+
 from forcerig.bus.errors import ProtocolError
 from forcerig.bus.schema import Command, JointState, pack_log, send_ns_of, unpack_log
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from forcerig.controller import theory
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario

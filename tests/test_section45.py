@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from forcerig.rig import scenario
 from forcerig.rig.analysis import force_metrics, read_log
 from forcerig.rig.experiment import run_scenario

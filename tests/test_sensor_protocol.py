@@ -8,6 +8,7 @@ import time
 import can
 import numpy as np
 import pytest
+
 from forcerig.bus.errors import ProtocolError
 from forcerig.sensor import protocol as proto
 

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+
 from forcerig.controller import theory
 from forcerig.controller.node import build_law
 from forcerig.controller.runner import controller_model

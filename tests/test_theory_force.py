@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+
 from forcerig.bus.errors import ConfigError
 from forcerig.controller import theory_force as tf
 

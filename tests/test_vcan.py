@@ -30,6 +30,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
+
 from forcerig.bus import schema
 from forcerig.bus.canbus import vcan_available
 from forcerig.bus.schema import Event, JointState, PlantTruth, RunControl

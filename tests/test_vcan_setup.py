@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+
 from forcerig.bus import vcan
 from forcerig.bus.errors import BusError, ConfigError
 
