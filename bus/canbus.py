@@ -25,7 +25,7 @@ from typing import Any, Final
 
 import can
 
-from forcerig.bus.errors import BusError, ConfigError
+from forcerig.errors import BusError, ConfigError
 
 __all__ = [
     "ALLOWED_FORMS", "BACKENDS", "CanInput", "open_can", "resolve_can_spec", "vcan_available",

@@ -46,7 +46,7 @@ from typing import Any, Final
 
 import can
 
-from forcerig.bus.errors import BusError
+from forcerig.errors import BusError
 
 __all__ = [
     "RECORD",

@@ -104,6 +104,6 @@ def make_clock(kind: str, dt: float) -> LockstepClock | WallClock:
         return LockstepClock(dt)
     if kind == "realtime":
         return WallClock(dt)
-    from forcerig.bus.errors import ConfigError
+    from forcerig.errors import ConfigError
 
     raise ConfigError(f"bad clock {kind!r}; allowed: lockstep, realtime", key="clock")

@@ -28,7 +28,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, fields, replace
 
-from forcerig.bus.errors import ConfigError
+from forcerig.errors import ConfigError
 
 LINKS: tuple[str, ...] = ("state", "truth", "can", "command")
 """The rig's links: plant->controller, plant->sensor, sensor->controller, controller->plant."""

@@ -33,9 +33,9 @@ import zenoh
 
 from forcerig.bus import schema
 from forcerig.bus.clock import realtime_thread
-from forcerig.bus.errors import ProtocolError
 from forcerig.bus.schema import Event, Message, RunControl, Stats
 from forcerig.bus.session import open_session, wait_peers
+from forcerig.errors import ProtocolError
 
 M = TypeVar("M", bound=Message)
 

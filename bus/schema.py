@@ -23,7 +23,7 @@ from typing import Annotated, Any, ClassVar, Self
 
 import msgspec
 
-from forcerig.bus.errors import ProtocolError
+from forcerig.errors import ProtocolError
 
 PREFIX = "forcerig"
 

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 
 import zenoh
 
-from forcerig.bus.errors import BusError, ConfigError
+from forcerig.errors import BusError, ConfigError
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]", "::1")
 

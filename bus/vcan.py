@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from forcerig.bus.canbus import vcan_available
-from forcerig.bus.errors import BusError, ConfigError
+from forcerig.errors import BusError, ConfigError
 
 _NAME_RE = re.compile(r"^([A-Za-z_.-]*[A-Za-z_.-])(\d+)$")
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.bus.errors import ConfigError
 from forcerig.controller.laws import cross3, rotation_error
+from forcerig.errors import ConfigError
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
 
 import can
 import numpy as np
@@ -34,47 +33,11 @@ from forcerig.bus.linkrx import (
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import Command, JointState
-from forcerig.controller import laws
-from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.runner import LawRunner
 from forcerig.sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
 
 Vec = NDArray[np.float64]
-Law = Callable[[Vec, Vec], tuple[Vec, Vec]]
-
-
-def build_law(scen: ControllerSetup, model: ArmModel) -> Law:
-    """The scenario's law as ``(q, dq) -> (tau, err)``, closing over the model terms."""
-    c = scen.controller
-    s = c.kp_scale
-    q_d = np.asarray(c.q_d, dtype=float)
-    if c.law == "joint_pd":
-        p = laws.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv))
-        return lambda q, dq: laws.joint_pd(q, dq, model.gravity(q), p)
-    if c.law == "task_pd":
-        R_d, x_d = model.tip_pose(q_d)
-        pt = laws.TaskPD(R_d, x_d, s * np.asarray(c.kp_task), np.asarray(c.kv_task))
-
-        def task(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
-            R, x = model.tip_pose(q)
-            return laws.task_pd(R, x, model.point_jacobian(q, "tip"), dq, model.gravity(q), pt)
-
-        return task
-    if c.law == "hybrid":
-        ph = laws.Hybrid(
-            laws.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv)),
-            model.point_position(q_d, c.point),
-            np.asarray(c.kp1),
-            np.asarray(c.kv1),
-        )
-
-        def hyb(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
-            J1 = model.point_jacobian(q, c.point)[3:, :]
-            return laws.hybrid(q, dq, model.gravity(q), model.point_position(q, c.point), J1, ph)
-
-        return hyb
-    raise ValueError(f"unknown law {c.law!r}")
 
 
 BAD_TRAFFIC_EVERY = 100  # steps between checks of the CAN error counters

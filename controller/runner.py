@@ -8,20 +8,58 @@ a run is replayed by feeding it the same inputs.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.controller import ftcomp, laws_force
-from forcerig.controller.arm_model import ArmModel, Tool
+from forcerig.controller import ftcomp, laws, laws_force
+from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
+from forcerig.robot import Tool
 
 Vec = NDArray[np.float64]
 
 SECTION_III = ("joint_pd", "task_pd", "hybrid")
 FORCE_LAWS = ("force_impedance", "force_direct", "force_integral")
+
+Law = Callable[[Vec, Vec], tuple[Vec, Vec]]  # a Section III law: (q, dq) -> (tau, err)
+
+
+def build_law(scen: ControllerSetup, model: ArmModel) -> Law:
+    """The scenario's law as ``(q, dq) -> (tau, err)``, closing over the model terms."""
+    c = scen.controller
+    s = c.kp_scale
+    q_d = np.asarray(c.q_d, dtype=float)
+    if c.law == "joint_pd":
+        p = laws.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv))
+        return lambda q, dq: laws.joint_pd(q, dq, model.gravity(q), p)
+    if c.law == "task_pd":
+        R_d, x_d = model.tip_pose(q_d)
+        pt = laws.TaskPD(R_d, x_d, s * np.asarray(c.kp_task), np.asarray(c.kv_task))
+
+        def task(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
+            R, x = model.tip_pose(q)
+            return laws.task_pd(R, x, model.point_jacobian(q, "tip"), dq, model.gravity(q), pt)
+
+        return task
+    if c.law == "hybrid":
+        ph = laws.Hybrid(
+            laws.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv)),
+            model.point_position(q_d, c.point),
+            np.asarray(c.kp1),
+            np.asarray(c.kv1),
+        )
+
+        def hyb(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
+            J1 = model.point_jacobian(q, c.point)[3:, :]
+            return laws.hybrid(q, dq, model.gravity(q), model.point_position(q, c.point), J1, ph)
+
+        return hyb
+    raise ValueError(f"unknown law {c.law!r}")
+
 
 
 def controller_model(scen: ControllerSetup) -> ArmModel:
@@ -42,7 +80,6 @@ class LawRunner:
     """The scenario's law, ready to be stepped."""
 
     def __init__(self, scen: ControllerSetup, model: ArmModel | None = None) -> None:
-        from forcerig.controller.node import build_law  # Section III laws, stateless
 
         self.scen = scen
         self.model = model or controller_model(scen)

@@ -20,12 +20,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import root
 
-from forcerig.bus.errors import RigError
 from forcerig.controller.arm_model import ArmModel
+from forcerig.errors import RigError
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]
-# (q, dq) -> (tau, err), as built by controller.node.build_law
+# (q, dq) -> (tau, err), as built by controller.runner.build_law
 Law = Callable[[Vec, Vec], tuple[Vec, Vec]]
 
 

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.bus.errors import ConfigError
+from forcerig.errors import ConfigError
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]

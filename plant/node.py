@@ -32,12 +32,12 @@ from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import Command, JointState, PlantTruth
-from forcerig.controller.arm_model import Tool
 from forcerig.plant.config import PlantSetup
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import Environment, build_environment
 from forcerig.plant.gate import HOLD_NONE, Gate
 from forcerig.plant.model import Arm, load_arm, true_wrench_at_sensor
+from forcerig.robot import Tool
 
 Vec = NDArray[np.float64]
 

@@ -17,7 +17,7 @@ import can
 import numpy as np
 from mcap.reader import make_reader
 
-from forcerig.bus.errors import RigError
+from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.sensor.protocol import FrameAssembler
 

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from forcerig import __version__
-from forcerig.bus.errors import RigError
+from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
 
 EXAMPLES = """

@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from forcerig.controller import theory
-from forcerig.controller.node import build_law
-from forcerig.controller.runner import controller_model
+from forcerig.controller.runner import build_law, controller_model
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.scenario import Scenario
 
@@ -118,7 +117,7 @@ def tracker_check(scen: Scenario) -> None:
     force loop that is unstable on purpose, as in V-4 and V-5, is not a tracker and is
     not refused.)
     """
-    from forcerig.bus.errors import ConfigError
+    from forcerig.errors import ConfigError
 
     radius, delay, law = tracker_radius(scen)
     if radius >= 1.0:

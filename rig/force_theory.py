@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import root
 
-from forcerig.bus.errors import RigError
 from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
+from forcerig.errors import RigError
 from forcerig.plant.make_urdf import TIP_RADIUS
 from forcerig.rig.scenario import Scenario, loop_delay_steps
 

@@ -29,10 +29,10 @@ from tqdm import tqdm
 
 from forcerig.bus import schema
 from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
-from forcerig.bus.errors import ChildFailedError, RigError, RigTimeoutError
 from forcerig.bus.node import node_priority
 from forcerig.bus.schema import Event, RunControl
 from forcerig.bus.session import open_session, wait_peers
+from forcerig.errors import ChildFailedError, RigError, RigTimeoutError
 from forcerig.rig.recorder import Recorder
 from forcerig.rig.scenario import Scenario
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from forcerig.bus.errors import RigError
+from forcerig.errors import RigError
 from forcerig.rig.analysis import Log, read_log
 
 COMPARED = (("plant/state", "q"), ("plant/state", "cmd_step"), ("controller/command", "tau"),

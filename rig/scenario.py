@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from forcerig.bus.config import LinkCfg, RunCfg, Vec3, Vec6
-from forcerig.bus.errors import ConfigError
 from forcerig.bus.impair import LINKS, impairments_from_table
 from forcerig.controller.config import ControllerCfg
+from forcerig.errors import ConfigError
 from forcerig.plant.config import DisturbanceCfg, EnvironmentCfg, PlantCfg
 from forcerig.sensor.config import SensorCfg
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.bus.errors import ConfigError, RigError
+from forcerig.errors import ConfigError, RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.scenario import Scenario
 

@@ -34,7 +34,7 @@ from typing import Final
 
 import numpy as np
 
-from forcerig.bus.errors import ConfigError
+from forcerig.errors import ConfigError
 from forcerig.sensor.protocol import (
     COUNTS_PER_FORCE,
     COUNTS_PER_TORQUE,

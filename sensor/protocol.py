@@ -38,7 +38,7 @@ import cantools
 import numpy as np
 from cantools.database.can import Database, Message, Signal
 
-from forcerig.bus.errors import ProtocolError
+from forcerig.errors import ProtocolError
 
 __all__ = [
     "CMD_BIAS",

@@ -14,7 +14,7 @@ import pytest
 import forcerig.bus.canbus as canbus
 from forcerig.bus.canbus import open_can, resolve_can_spec, vcan_available
 from forcerig.bus.canloop import RECORD, CanHub, LoopbackBus, LoopbackBusError
-from forcerig.bus.errors import BusError, ConfigError
+from forcerig.errors import BusError, ConfigError
 
 
 class Recorder:

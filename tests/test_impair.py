@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from forcerig.bus.errors import ConfigError
 from forcerig.bus.impair import (
     JITTER_DISTS,
     LINKS,
@@ -30,6 +29,7 @@ from forcerig.bus.impair import (
     impairments_from_table,
     parse_link_arg,
 )
+from forcerig.errors import ConfigError
 
 N = 100_000
 MS = 1e-3

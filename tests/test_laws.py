@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from forcerig.bus.errors import ConfigError
 from forcerig.controller.laws import (
     Hybrid,
     JointPD,
@@ -24,6 +23,7 @@ from forcerig.controller.laws import (
     rotation_error,
     task_pd,
 )
+from forcerig.errors import ConfigError
 
 KP = np.array([100.0, 200.0, 50.0, 10.0, 5.0, 2.0])
 KV = np.array([10.0, 20.0, 5.0, 1.0, 0.5, 0.2])

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forcerig.bus.errors import ConfigError
 from forcerig.controller import ftcomp, laws_force
 from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
+from forcerig.errors import ConfigError
 from forcerig.rig import scenario
 from forcerig.rig.analysis import Log, force_metrics
 

@@ -15,8 +15,11 @@ import numpy as np
 import pytest
 
 import forcerig.plant.model as plant_model
-from forcerig.bus.errors import ModelError
-from forcerig.controller.arm_model import (
+from forcerig.controller.arm_model import ArmModel
+from forcerig.errors import ModelError
+from forcerig.plant.make_urdf import URDF_PATH, build_urdf
+from forcerig.plant.model import load_arm, true_wrench_at_sensor
+from forcerig.robot import (
     DEFAULT_TOOL,
     GRAVITY,
     NAMED_POINTS,
@@ -25,12 +28,9 @@ from forcerig.controller.arm_model import (
     QR,
     QS,
     QZ,
-    ArmModel,
     DHLink,
     Tool,
 )
-from forcerig.plant.make_urdf import URDF_PATH, build_urdf
-from forcerig.plant.model import load_arm, true_wrench_at_sensor
 
 NO_TOOL = Tool(mass=0.0, inertia=np.zeros((3, 3)))
 ODD_TOOL = Tool(

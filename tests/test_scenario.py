@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from forcerig.bus.errors import ConfigError
+from forcerig.errors import ConfigError
 from forcerig.rig import scenario as sm
 
 SCENARIO_FILES = sorted(sm.SCENARIO_DIR.glob("*.toml"))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from forcerig.bus.errors import ConfigError
+from forcerig.errors import ConfigError
 from forcerig.sensor import protocol as proto
 from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare
 

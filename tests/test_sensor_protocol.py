@@ -9,7 +9,7 @@ import can
 import numpy as np
 import pytest
 
-from forcerig.bus.errors import ProtocolError
+from forcerig.errors import ProtocolError
 from forcerig.sensor import protocol as proto
 
 # The layout as the brief documents it, packed independently of cantools: if the DBC

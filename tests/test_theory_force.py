@@ -15,8 +15,8 @@ import math
 import numpy as np
 import pytest
 
-from forcerig.bus.errors import ConfigError
 from forcerig.controller import theory_force as tf
+from forcerig.errors import ConfigError
 
 # the V-3 style numbers of the brief
 KP, KV, M_EFF, M_E, D_E = 3000.0, 200.0, 5.0, 0.5, 20.0

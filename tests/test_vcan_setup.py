@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from forcerig.bus import vcan
-from forcerig.bus.errors import BusError, ConfigError
+from forcerig.errors import BusError, ConfigError
 
 
 def test_interface_names_count_up_from_the_first() -> None:
