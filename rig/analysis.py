@@ -80,7 +80,8 @@ def _pct(values: list[float] | np.ndarray) -> dict[str, float]:
             "p99_us": float(np.percentile(a, 99) / 1e3), "max_us": float(a.max() / 1e3)}
 
 
-def _lost(msgs: list[dict[str, Any]]) -> dict[str, int]:
+def sequence_gaps(msgs: list[dict[str, Any]]) -> dict[str, int]:
+    """Messages received, lost (gaps in their seq) and duplicated, of one topic."""
     seqs = sorted(m["seq"] for m in msgs if "seq" in m)
     if not seqs:
         return {"received": 0, "lost": 0, "duplicates": 0}
@@ -281,42 +282,6 @@ def steady_state(log: Log, settle: float) -> dict[str, Any]:
            "tip_spread": float(np.max(np.linalg.norm(tip - tip.mean(axis=0), axis=1))),
            "p_dist": pd.mean(axis=0).tolist()}
     return out
-
-
-def analyse(path: Path) -> dict[str, Any]:
-    """Everything ``forcerig analyse`` reports, as a JSON-able dict."""
-    return analyse_log(read_log(path))
-
-
-def analyse_log(log: Log) -> dict[str, Any]:
-    """The analysis of a log already read."""
-    from forcerig.rig.experiment import compare
-
-    path = log.path
-    scen = log.scenario
-    counts = {t: len(v) for t, v in sorted(log.topics.items())}
-    lost = {t: _lost(v) for t, v in sorted(log.topics.items()) if not t.startswith("can/")
-            and t.split("/")[1] not in ("event", "stats", "control")}
-    events = [m for t, v in log.topics.items() if "/event/" in t for m in v]
-    stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
-             for m in log.get("stats")}
-    nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
-               else scen.link.command_delay)
-    res: dict[str, Any] = {
-        "file": str(path), "scenario": scen.run.id, "clock": scen.run.clock,
-        "seed": scen.run.seed, "can": log.metadata.get("forcerig", {}).get("can", "?"),
-        "failure": log.metadata.get("failure", {}).get("reason", ""),
-        "counts": counts, "lost": lost, "latency": latency(log),
-        "loop_delay": loop_delay(log, nominal), "links": links(log),
-        "can_check": can_check(log),
-        "steady_state": steady_state(log, scen.run.settle), "stats": stats,
-        "warnings": [f"{e['node']}@{e['step']}: {e['kind']}: {e['detail']}" for e in events
-                     if e["severity"] != "info"][:50],
-    }
-    if scen.environment.kind != "free":
-        res["force"] = force_metrics(log, scen)
-    res["theory"] = compare(scen, res["steady_state"], log)
-    return res
 
 
 def _fmt(v: Any) -> str:

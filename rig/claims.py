@@ -22,7 +22,7 @@ TOL_REL = 0.05  # relative agreement of a steady quantity with its prediction
 
 
 def _check(*args: Any, **kw: Any) -> Check:
-    from forcerig.rig.experiment import check
+    from forcerig.rig.checks import check
 
     return check(*args, **kw)
 
@@ -45,7 +45,7 @@ def row_of(scen: Scenario) -> str:
 
 
 def _push(scen: Scenario) -> np.ndarray:
-    from forcerig.rig.experiment import steady_force
+    from forcerig.rig.checks import steady_force
 
     return steady_force(scen)
 
@@ -99,7 +99,7 @@ def p_guarded(scen: Scenario) -> dict[str, Any]:
 
 def p_rcc(scen: Scenario) -> dict[str, Any]:
     """IV-5: with B != I the tool turns about b: tip moves by x_b + phi x (p_tip - p_b)."""
-    from forcerig.rig.experiment import controller_model
+    from forcerig.controller.runner import controller_model
 
     c = scen.controller
     F = _push(scen)

@@ -180,7 +180,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_analyse(args: argparse.Namespace) -> int:
     """forcerig analyse: figures from one MCAP log."""
-    from forcerig.rig.analysis import analyse_log, format_analysis, read_log
+    from forcerig.rig.analysis import format_analysis, read_log
+    from forcerig.rig.verdict import analyse_log
 
     log = read_log(Path(args.mcap))
     res = analyse_log(log)

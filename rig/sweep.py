@@ -133,7 +133,7 @@ _TRACKER: dict[str, float] = {}
 
 
 def _tracker_radius(s: Scenario) -> float:
-    from forcerig.rig.experiment import tracker_radius
+    from forcerig.rig.verdict import tracker_radius
 
     c = dataclasses.asdict(s.controller)
     for name in ("k_f", "f_des", "d_des_n", "switch_force", "approach_speed"):

@@ -1,4 +1,4 @@
-"""The architecture, checked: the layers of pyproject.toml and no import cycles below rig/.
+"""The architecture, checked: the layers of pyproject.toml and no import cycle anywhere.
 
 import-linter (grimp) builds its import graph from the package's files on disk; in this
 repository the subpackages of ``forcerig`` live in folders of their own (plant/, bus/...,
@@ -70,16 +70,13 @@ def test_imports_keep_to_the_layers_of_pyproject(layout: Path) -> None:
     r = _in(layout, str(Path(sys.executable).parent / "lint-imports"), "--config",
             str(ROOT / "pyproject.toml"), "--no-cache")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "1 kept, 0 broken" in r.stdout
+    assert "2 kept, 0 broken" in r.stdout
 
 
-def test_no_import_cycles_below_rig(layout: Path) -> None:
+def test_no_import_cycles_between_files(layout: Path) -> None:
     r = _in(layout, sys.executable, "-c", _CYCLES)
     assert r.returncode == 0, r.stderr
-    cycles = json.loads(r.stdout)
-    below = [c for c in cycles if not all(m.startswith("forcerig.rig.") for m in c)]
-    assert below == []
-    assert all(m.startswith("forcerig.") for c in cycles for m in c)
+    assert json.loads(r.stdout) == []
 
 
 def test_the_checks_see_the_whole_package(layout: Path) -> None:

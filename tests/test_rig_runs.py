@@ -22,8 +22,9 @@ from mcap.reader import make_reader
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
-from forcerig.rig.analysis import analyse, read_log
+from forcerig.rig.analysis import read_log
 from forcerig.rig.orchestrator import Orchestrator
+from forcerig.rig.verdict import analyse
 
 pytestmark = pytest.mark.slow
 

@@ -1,0 +1,53 @@
+"""One check of theory against measurement, and the facts of a scenario checks need.
+
+The lowest layer of the judging: ``check`` makes a verdict from a predicted and a
+measured value with its tolerance; ``steady_force`` and ``measured_bound`` are what
+both Section III (``rig/verdict.py``) and Sections IV-V (``rig/claims.py``) read.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from forcerig.rig.scenario import Scenario
+
+Check = dict[str, Any]
+
+
+def steady_force(scen: Scenario) -> np.ndarray:
+    """The disturbance force the arm feels at the end of the run (its mean for a sinusoid)."""
+    d = scen.disturbance
+    end = scen.run.duration
+    F = np.asarray(d.force, dtype=float)
+    if d.kind == "none":
+        return np.zeros(3)
+    if d.kind == "sinusoid":
+        return np.asarray(d.offset, dtype=float)
+    if d.kind == "pulse":
+        return F if d.t_on <= end < d.t_off else np.zeros(3)
+    if d.kind == "step":
+        return F if end >= d.t_on else np.zeros(3)
+    return F
+
+
+def section_iv_v(scen: Scenario) -> bool:
+    """Whether a scenario is judged by the Section IV/V claims (rig.claims)."""
+    return scen.run.id.startswith(("IV-", "V-")) or scen.controller.law.startswith("force_")
+
+
+def check(quantity: str, predicted: Any, measured: Any, error: float, tol: float,
+           unit: str = "") -> Check:
+    ok = bool(math.isfinite(error) and error <= tol)
+    return {"quantity": quantity, "predicted": predicted, "measured": measured,
+            "error": error, "tol": tol, "unit": unit, "verdict": "agrees" if ok else "DISAGREES"}
+
+
+def measured_bound(log: Any, settle: float) -> float:
+    """Largest distance of the disturbance point from its mean over the settle window."""
+    truths = log.get("plant/truth")
+    n0 = int(len(truths) * (1 - settle))
+    p = np.asarray([t["p_dist_W"] for t in truths[n0:]])
+    return float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1)))
