@@ -10,26 +10,18 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from forcerig.controller import theory
 from forcerig.controller.runner import build_law, controller_model
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.analysis import (
-    Log,
-    can_check,
-    force_metrics,
-    latency,
-    links,
-    loop_delay,
-    read_log,
-    sequence_gaps,
-    steady_state,
-)
 from forcerig.rig.checks import Check, check, measured_bound, section_iv_v, steady_force
 from forcerig.rig.scenario import Scenario
+
+if TYPE_CHECKING:
+    from forcerig.rig.analysis import Log
 
 TOL_THETA = 1e-3  # rad, III-1: |theta - theta_ss(3.5)|
 
@@ -240,11 +232,24 @@ def row_checks(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check
 
 def analyse(path: Path) -> dict[str, Any]:
     """Everything ``forcerig analyse`` reports, as a JSON-able dict."""
+    from forcerig.rig.analysis import read_log
+
     return analyse_log(read_log(path))
 
 
 def analyse_log(log: Log) -> dict[str, Any]:
     """The analysis of a log already read."""
+    # here, not at the top: predicting (``forcerig predict``) needs no log reader, MCAP or CAN
+    from forcerig.rig.analysis import (
+        can_check,
+        force_metrics,
+        latency,
+        links,
+        loop_delay,
+        sequence_gaps,
+        steady_state,
+    )
+
     path = log.path
     scen = log.scenario
     counts = {t: len(v) for t, v in sorted(log.topics.items())}

@@ -86,3 +86,17 @@ def test_the_checks_see_the_whole_package(layout: Path) -> None:
     assert r.returncode == 0, r.stderr
     on_disk = sum(1 for p in layout.rglob("*.py"))
     assert int(r.stdout) >= on_disk - 1 > 50
+
+
+def test_predicting_loads_no_transport_simulator_or_log_reader(tmp_path: Path) -> None:
+    # forcerig predict is a pure calculation: no Zenoh, CAN, DART or MCAP behind it
+    code = ("import sys, io, contextlib\n"
+            "from forcerig.rig.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    rc = main(['predict', 'III-1'])\n"
+            "print(rc, *[m for m in ('zenoh', 'can', 'cantools', 'dartpy', 'mcap')"
+            " if m in sys.modules])\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["0"]
