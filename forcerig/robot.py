@@ -70,6 +70,7 @@ __all__ = [
     "MOTOR_INERTIA",
     "MOTOR_INERTIA_REFLECTED",
     "NAMED_POINTS",
+    "POINT_NAMES",
     "PUMA560",
     "QN",
     "QR",
@@ -321,3 +322,7 @@ NAMED_POINTS: dict[str, tuple[int, tuple[float, float, float]]] = {
     "wrist": (4, (0.0, 0.0, 0.0)),
     "elbow": (2, (0.0, 0.0, 0.0)),
 }
+
+#: The names of the named points, in the order a config error lists them.
+POINT_NAMES: tuple[str, ...] = ("tip", "elbow", "wrist", "flange")
+assert set(POINT_NAMES) == set(NAMED_POINTS)

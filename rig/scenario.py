@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from forcerig.bus.config import LinkCfg, RunCfg, Vec3, Vec6
+from forcerig.bus.config import Bound, LinkCfg, MayBeInfinite, OneOf, RunCfg, Size, Vec3, Vec6
 from forcerig.bus.impair import LINKS, impairments_from_table
 from forcerig.controller.config import ControllerCfg
 from forcerig.errors import ConfigError
@@ -84,40 +84,6 @@ SECTIONS: dict[str, type] = {
     if f.name not in ("variants", "source", "overrides")
 }
 
-CHOICES: dict[str, tuple[str, ...]] = {
-    "run.clock": ("lockstep", "realtime"),
-    "environment.kind": ("free", "wall", "msd"),
-    "disturbance.kind": ("none", "constant", "step", "ramp", "sinusoid", "pulse"),
-    "disturbance.point": ("tip", "elbow", "wrist", "flange"),
-    "controller.law": ("joint_pd", "task_pd", "hybrid", "impedance", "compensated",
-                       "force_impedance", "force_direct", "force_integral"),
-    "controller.compensation": ("none", "exact", "approx"),
-    "controller.point": ("tip", "elbow", "wrist", "flange"),
-}
-
-POSITIVE = {
-    "run.duration", "run.dt", "sensor.rate_hz", "plant.absurd_factor", "plant.watchdog",
-    "plant.stale_command", "link.can_bitrate",
-    "plant.force_limit", "plant.speed_limit",
-    "plant.lockstep_timeout", "environment.m_e", "disturbance.ramp_time", "disturbance.freq",
-    "controller.kp_scale",
-}
-NONNEGATIVE = {
-    "environment.d_e", "environment.k_e", "sensor.noise_force", "sensor.noise_torque",
-    "sensor.cutoff_hz", "link.command_delay", "link.ft_delay", "environment.friction",
-    "plant.tool_mass",
-    "disturbance.t_on",
-    "controller.stale_samples", "run.rt_priority", "controller.f_des", "controller.d_des_n",
-    "controller.kp_n", "controller.kv_n", "controller.k_f", "controller.comp_scale",
-    "controller.approach_speed", "controller.switch_force",
-}
-NONNEGATIVE_VECTORS = {
-    "controller.kp", "controller.kv", "controller.kp_task", "controller.kv_task",
-    "controller.kp1", "controller.kv1", "plant.hold_damping", "controller.m_des",
-    "controller.d_des", "controller.k_des",
-}
-
-
 def _coerce(value: Any, tp: Any, file: str | None, key: str) -> Any:
     """Check ``value`` against the field type ``tp``, converting ints to floats."""
     origin = typing.get_origin(tp)
@@ -155,17 +121,19 @@ def _coerce(value: Any, tp: Any, file: str | None, key: str) -> Any:
     raise ConfigError(f"unsupported type {tp}", file=file, key=key)
 
 
-_SIZES = {"Vec3": 3, "Vec6": 6}
-
-
-def _field_size(section: type, name: str) -> int | None:
-    raw = {f.name: f.type for f in dataclasses.fields(section)}[name]
-    return _SIZES.get(str(raw))
+def _split(tp: Any) -> tuple[Any, list[Any]]:
+    """A field's type without its constraints, and the constraints (``Annotated`` extras,
+    nested ones included: ``Annotated[Vec6, GAINS]`` carries Size(6) and GAINS)."""
+    meta: list[Any] = []
+    while typing.get_origin(tp) is typing.Annotated:
+        meta = [*tp.__metadata__, *meta]
+        tp = tp.__origin__
+    return tp, meta
 
 
 def build_section(section: type, table: dict[str, Any], file: str | None, prefix: str) -> Any:
     """Build one section's dataclass from a table, validating every key and value."""
-    hints = typing.get_type_hints(section)
+    hints = typing.get_type_hints(section, include_extras=True)
     allowed = [f.name for f in dataclasses.fields(section)]
     kwargs: dict[str, Any] = {}
     for name, value in table.items():
@@ -174,26 +142,23 @@ def build_section(section: type, table: dict[str, Any], file: str | None, prefix
             raise ConfigError(
                 f"unknown key; allowed in [{prefix}]: {', '.join(allowed)}", file=file, key=key
             )
-        v = _coerce(value, hints[name], file, key)
-        size = _field_size(section, name)
-        if size is not None and len(v) != size:
-            raise ConfigError(f"expected {size} numbers, got {len(v)}", file=file, key=key)
-        if key in CHOICES and v not in CHOICES[key]:
-            raise ConfigError(
-                f"{v!r} is not allowed; allowed: {', '.join(CHOICES[key])}", file=file, key=key
-            )
-        if isinstance(v, float) and not math.isfinite(v) and not (key == "disturbance.t_off"):
+        tp, meta = _split(hints[name])
+        v = _coerce(value, tp, file, key)
+        for m in meta:  # the constraints the subsystem declared on its field
+            if isinstance(m, Size) and len(v) != m.n:
+                raise ConfigError(f"expected {m.n} numbers, got {len(v)}", file=file, key=key)
+            if isinstance(m, OneOf) and v not in m.choices:
+                raise ConfigError(f"{v!r} is not allowed; allowed: {', '.join(m.choices)}",
+                                  file=file, key=key)
+        infinite_ok = any(isinstance(m, MayBeInfinite) for m in meta)
+        if isinstance(v, float) and not math.isfinite(v) and not (infinite_ok and v > 0):
             raise ConfigError(f"must be finite, got {v!r}", file=file, key=key)
         if isinstance(v, list) and not all(math.isfinite(x) for x in v):
             raise ConfigError(f"every value must be finite, got {v!r}", file=file, key=key)
-        if key == "run.settle" and not 0.0 < v <= 1.0:
-            raise ConfigError(f"a fraction of the run in (0, 1], got {v!r}", file=file, key=key)
-        if key in POSITIVE and not v > 0:
-            raise ConfigError(f"must be > 0, got {v!r}", file=file, key=key)
-        if key in NONNEGATIVE and v < 0:
-            raise ConfigError(f"must be >= 0, got {v!r}", file=file, key=key)
-        if key in NONNEGATIVE_VECTORS and any(x < 0 for x in v):
-            raise ConfigError(f"gains must be >= 0, got {v!r}", file=file, key=key)
+        for m in meta:
+            if isinstance(m, Bound) and not all(m.holds(x) for x in (v if isinstance(v, list)
+                                                                     else [v])):
+                raise ConfigError(m.message(v), file=file, key=key)
         kwargs[name] = v
     return section(**kwargs)
 

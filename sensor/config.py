@@ -5,20 +5,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Annotated, Protocol
 
-from forcerig.bus.config import NodeSetup, Vec6
+from forcerig.bus.config import NONNEGATIVE, POSITIVE, NodeSetup, Vec6
 
 
 @dataclass(frozen=True)
 class SensorCfg:
     """The wrist F/T sensor model."""
 
-    rate_hz: float = 1000.0  # sample rate (a divisor of the plant rate)
-    noise_force: float = 0.05  # N, std of white noise on each force axis
-    noise_torque: float = 0.002  # N m, std on each torque axis
+    rate_hz: Annotated[float, POSITIVE] = 1000.0  # sample rate (a divisor of the plant rate)
+    noise_force: Annotated[float, NONNEGATIVE] = 0.05  # N, std of white noise on each force axis
+    noise_torque: Annotated[float, NONNEGATIVE] = 0.002  # N m, std on each torque axis
     bias: Vec6 = field(default_factory=lambda: [0.0] * 6)  # [N m; N] offset of the raw reading
-    cutoff_hz: float = 0.0  # first-order low-pass; 0 = none
+    cutoff_hz: Annotated[float, NONNEGATIVE] = 0.0  # first-order low-pass; 0 = none
     tare_at_start: bool = False  # tare once before the run (removes tool weight and bias)
 
 

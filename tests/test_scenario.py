@@ -11,11 +11,16 @@ import math
 import subprocess
 import sys
 import time
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import pytest
 
+from forcerig.bus.config import POSITIVE, Gains3, MayBeInfinite, OneOf
 from forcerig.errors import ConfigError
+from forcerig.plant.config import PlantCfg
 from forcerig.rig import scenario as sm
 
 SCENARIO_FILES = sorted(sm.SCENARIO_DIR.glob("*.toml"))
@@ -465,3 +470,38 @@ def test_sweep_axes_parse_with_units_and_refuse_bad_keys():
         with pytest.raises(ConfigError) as info:
             parse_vary(bad, base)
         assert frag in str(info.value), (bad, str(info.value))
+
+
+@dataclass(frozen=True)
+class _Section:
+    """A section of a subsystem's own, as plant/config.py declares them."""
+
+    gain: Annotated[float, POSITIVE] = 1.0
+    mode: Annotated[str, OneOf(("a", "b"))] = "a"
+    gains: Gains3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    end: Annotated[float, MayBeInfinite()] = math.inf
+
+
+def test_a_constraint_declared_on_a_field_is_enforced_by_the_loader() -> None:
+    # the loader knows no key of this section: what it refuses comes from the annotations
+    ok = sm.build_section(_Section, {"gain": 2, "mode": "b", "gains": [1, 2, 3],
+                                           "end": math.inf}, "x.toml", "mine")
+    assert ok == _Section(2.0, "b", [1.0, 2.0, 3.0], math.inf)
+    for table, key, words in [({"gain": 0.0}, "mine.gain", "must be > 0"),
+                              ({"mode": "c"}, "mine.mode", "allowed: a, b"),
+                              ({"gains": [1, 2]}, "mine.gains", "expected 3 numbers"),
+                              ({"gains": [1, -2, 3]}, "mine.gains", "gains must be >= 0"),
+                              ({"end": math.nan}, "mine.end", "must be finite"),
+                              ({"other": 1}, "mine.other", "allowed in [mine]: gain, mode")]:
+        with pytest.raises(ConfigError) as e:
+            sm.build_section(_Section, table, "x.toml", "mine")
+        assert e.value.key == key and words in str(e.value) and "x.toml" in str(e.value)
+
+
+def test_every_range_of_the_scenario_is_declared_on_its_subsystem_field() -> None:
+    # the scenario module keeps no table of keys and limits of its own
+    src = Path(sm.__file__).read_text()
+    for gone in ("POSITIVE = {", "NONNEGATIVE = {", "CHOICES", "_SIZES", "str(raw)"):
+        assert gone not in src
+    hints = typing.get_type_hints(PlantCfg, include_extras=True)
+    assert POSITIVE in hints["watchdog"].__metadata__
