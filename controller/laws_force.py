@@ -170,9 +170,11 @@ class ForceGains:
     k_f: float = 0.0  # (5.20): unitless; (5.22): 1/s
 
     def __post_init__(self) -> None:
+        # K_F may have either sign here: (5.20) is defined, and its theory evaluated, for any
+        # K_F (stable for |K_F| < 1); the rig's scenarios keep controller.k_f >= 0 (config)
         for name in ("d_des", "kp", "kv", "k_f"):
             v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
+            if not np.isfinite(v) or (v < 0 and name != "k_f"):
                 raise ConfigError(f"must be finite and >= 0, got {v}", key=f"controller.{name}")
 
 
@@ -206,3 +208,26 @@ def integral_force(st: ForceState, f_E: float, g: ForceGains, dt: float
     """(5.22) F_E = f_des - K_F * integral(f_E - f_des) dt."""
     integral = st.integral + dt * (f_E - g.f_des)
     return ForceState(st.x_des, integral), g.f_des - g.k_f * integral
+
+
+#: The force laws along n, by the name ``controller.law`` gives them.
+NORMAL_FORCE_LAWS = ("force_impedance", "force_direct", "force_integral")
+
+
+def normal_force(law: str, st: ForceState, f_E: float, x_E: float, v_E: float, g: ForceGains,
+                 dt: float) -> tuple[ForceState, float]:
+    """The force commanded along n by the law named ``law``: (5.13), (5.20) or (5.22).
+
+    The one place a force law is chosen: the controller runs it every sample, and both
+    theories (``controller/theory_force.py``, the 1-D loop; ``rig/force_theory.py``, the
+    whole arm) build their sampled-data models by calling it, so that they predict the
+    law the rig runs.
+    """
+    if law == "force_impedance":
+        return impedance_force(st, f_E, x_E, v_E, g, dt)
+    if law == "force_direct":
+        return st, direct_force(f_E, g)
+    if law == "force_integral":
+        return integral_force(st, f_E, g, dt)
+    raise ConfigError(f"{law!r} is not a force law; allowed: {', '.join(NORMAL_FORCE_LAWS)}",
+                      key="controller.law")

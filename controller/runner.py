@@ -192,13 +192,8 @@ class LawRunner:
         x_E = float(self.n @ x) - self.x0_n
         v_E = float(self.n @ (J @ dq)[3:])
         g = self.gains
-        if self.law == "force_impedance":
-            self.force_state, F_E = laws_force.impedance_force(self.force_state, f_E, x_E, v_E,
-                                                               g, self.dt)
-        elif self.law == "force_direct":
-            F_E = laws_force.direct_force(f_E, g)
-        else:
-            self.force_state, F_E = laws_force.integral_force(self.force_state, f_E, g, self.dt)
+        self.force_state, F_E = laws_force.normal_force(self.law, self.force_state, f_E, x_E,
+                                                        v_E, g, self.dt)
         F = laws_force.select(F_pos, self.n, F_E)
         return Output(J.T @ F + k, np.concatenate([dx, [f_E, F_E]]))
 

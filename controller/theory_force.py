@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from forcerig.controller import laws_force
 from forcerig.errors import ConfigError
 
 Vec = NDArray[np.float64]
@@ -319,6 +320,18 @@ def _has_memory(gains: Gains) -> bool:
     return not isinstance(gains, DirectGains)
 
 
+def _as_law(gains: Gains, c: float) -> tuple[str, laws_force.ForceGains, laws_force.ForceState]:
+    """The runtime law's name, gains and memory (``c``) for a theory's gains object."""
+    if isinstance(gains, ImpedanceGains):
+        return ("force_impedance",
+                laws_force.ForceGains(0.0, d_des=gains.D_des, kp=gains.Kp, kv=gains.Kv),
+                laws_force.ForceState(x_des=c))
+    if isinstance(gains, IntegralGains):
+        return ("force_integral", laws_force.ForceGains(0.0, k_f=gains.K_F),
+                laws_force.ForceState(integral=c))
+    return "force_direct", laws_force.ForceGains(0.0, k_f=gains.K_F), laws_force.ForceState()
+
+
 def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:
     """One sample of the homogeneous loop (f_des = 0), state z at plant state k.
 
@@ -337,15 +350,11 @@ def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:
         c = z[i]
         i += 1
     queue = list(z[i:i + delay])
-    # the controller at state k, on f_k, x_k, v_k
-    if isinstance(gains, ImpedanceGains):
-        c = c - dt * f / gains.D_des
-        F = gains.Kp * (c - x) - gains.Kv * v
-    elif isinstance(gains, IntegralGains):
-        c = c + dt * f
-        F = -gains.K_F * c
-    else:
-        F = gains.K_F * f
+    # the controller at state k, on f_k, x_k, v_k: the law the rig runs (deviations from
+    # the equilibrium, so f_des = 0; every law is affine, so this is exact)
+    law, g, st = _as_law(gains, c)
+    st, F = laws_force.normal_force(law, st, f, x, v, g, dt)
+    c = st.x_des if law == "force_impedance" else st.integral
     queue.append(F)
     u = queue.pop(0)  # applied over step k -> k+1 (zero-order hold)
     # the plant: DART's semi-implicit Euler, spring and damper from the step's start

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import root
 
+from forcerig.controller import laws_force
 from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
 from forcerig.errors import RigError
@@ -166,6 +167,7 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
     if rigid:  # the tip cannot move along n: project the motion onto Jn q = 0
         Minv_Jn = np.linalg.solve(M, Jn)
         Nproj = np.eye(6) - np.outer(Minv_Jn, Jn) / float(Jn @ Minv_Jn)
+    g_n = laws_force.ForceGains(0.0, d_des=gain, kp=c.kp_n, kv=c.kv_n, k_f=gain)
     size = 6 + 6 + 1 + 1 + 6 * d
     A = np.zeros((size, size))
     for i in range(size):
@@ -175,15 +177,10 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
         queue = [z[14 + 6 * j: 20 + 6 * j] for j in range(d)]
         x_n, v_n = float(Jn @ dq), float(Jn @ v)
         F_pos = -kp * (J @ dq) - kv * (J @ v)
-        if law == "force_integral":
-            cst_new = cst + dt * f
-            F_E = -gain * cst_new
-        elif law == "force_impedance":
-            cst_new = cst - dt * f / gain
-            F_E = -c.kp_n * (x_n - cst_new) - c.kv_n * v_n
-        else:
-            cst_new = cst
-            F_E = gain * f
+        # the force law along n as the controller runs it (deviations: f_des = 0)
+        st, F_E = laws_force.normal_force(
+            law, laws_force.ForceState(x_des=cst, integral=cst), f, x_n, v_n, g_n, dt)
+        cst_new = {"force_impedance": st.x_des, "force_integral": st.integral}.get(law, cst)
         F = F_pos.copy()
         F[3:] = P @ F_pos[3:] + n * F_E
         tau = J.T @ F

@@ -9,12 +9,14 @@ from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario
 from forcerig.rig.force_theory import (
+    _arm_step_matrix,
     arm_radius,
     arm_threshold,
     contact_pd_steady_state,
     force_loop,
     force_prediction,
 )
+from forcerig.rig.force_theory import gains as rig_gains
 
 
 def test_effective_mass_is_the_inverse_of_n_j_m_inv_j_t_n_less_the_tool() -> None:
@@ -64,3 +66,34 @@ def test_contact_pd_steady_state_balances_5_5() -> None:
     assert p["contact force (5.4), N"] == pytest.approx(
         s.environment.k_e * p["surface displacement, m"])
     assert 0 < p["surface displacement, m"] < 0.01
+
+
+@pytest.mark.parametrize("row, variant, law", [("V-5", "kf_0.5", "direct_force"),
+                                               ("V-6", "stiff_small_kf", "integral_force"),
+                                               ("V-2", None, "impedance_force")])
+def test_a_change_to_a_law_changes_both_theories(row: str, variant: str | None, law: str,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    # the theories call the law the controller runs (laws_force.normal_force): a law that
+    # pushes twice as hard must change the 1-D and the whole-arm predictions
+    from forcerig.controller import laws_force
+
+    s = scenario.load(row)
+    s = scenario.variant(s, variant) if variant else s
+    loop, g = force_loop(s), rig_gains(s)
+
+    def predicted() -> tuple[np.ndarray, np.ndarray]:
+        # the closed-loop poles (the whole spectrum: the largest may be a position mode)
+        return (np.sort_complex(tf.sampled_poles(loop, g, s.run.dt)),
+                np.sort_complex(np.linalg.eigvals(_arm_step_matrix(s))))
+
+    before = predicted()
+    real = getattr(laws_force, law)
+
+    def doubled(*args, **kw):  # type: ignore[no-untyped-def]
+        out = real(*args, **kw)
+        return (out[0], 2.0 * out[1]) if isinstance(out, tuple) else 2.0 * out
+
+    monkeypatch.setattr(laws_force, law, doubled)
+    after = predicted()
+    assert not np.allclose(after[0], before[0], rtol=1e-6)
+    assert not np.allclose(after[1], before[1], rtol=1e-6)

@@ -80,7 +80,11 @@ def test_force_laws_by_hand() -> None:
     assert st.x_des == pytest.approx(x_des)
     assert F == pytest.approx(-1000 * (0.001 - x_des) - 50 * 0.1)  # (5.13)
     with pytest.raises(ConfigError):
-        ForceGains(f_des=1.0, k_f=-1.0)
+        ForceGains(f_des=1.0, d_des=-1.0)
+    with pytest.raises(ConfigError):
+        ForceGains(f_des=1.0, k_f=math.nan)
+    # a negative K_F is (5.20) still (the theory scans it; the scenario refuses it: config)
+    assert laws_force.direct_force(14.0, ForceGains(f_des=10.0, k_f=-0.5)) == pytest.approx(8.0)
 
 
 def test_ft_compensation_leaves_the_external_force() -> None:
