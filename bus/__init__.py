@@ -1,1 +1,1 @@
-"""bus package."""
+"""forcerig.bus: the transport -- Zenoh sessions, the wire schema, CAN, clocks, impairments."""

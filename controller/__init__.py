@@ -1,1 +1,1 @@
-"""controller package."""
+"""forcerig.controller: the paper's control laws, their theory, the controller process."""

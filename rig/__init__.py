@@ -1,1 +1,1 @@
-"""rig package."""
+"""forcerig.rig: scenarios, orchestration, recording, analysis, the paper's rows, the CLI."""

@@ -1,1 +1,1 @@
-"""sensor package."""
+"""forcerig.sensor: the wrist F/T sensor, its model and its CAN protocol (the DBC)."""
