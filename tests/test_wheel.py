@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -28,8 +29,12 @@ pytestmark = pytest.mark.slow
 def wheel_env(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """(the wheel, a venv with only that wheel of the project installed)."""
     tmp = tmp_path_factory.mktemp("wheel")
+    # built from a copy: a build in place would leave build/ and *.egg-info in the tree
+    src = tmp / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "runs", "build", "*.egg-info", "__pycache__", ".*_cache"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w",
-                    str(tmp / "dist"), str(ROOT)], check=True, timeout=600)
+                    str(tmp / "dist"), str(src)], check=True, timeout=600)
     (whl,) = (tmp / "dist").glob("forcerig-*.whl")
     venv = tmp / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
