@@ -3,7 +3,7 @@
 For every row: ``predict`` says what the theory expects of one variant, ``check``
 holds that variant's log against it, and ``row`` judges the claim across variants
 (and, for V-2, V-3 and V-6, across a bisection of runs). Section III's live in
-``rig.experiment``. Tolerances are the project's targets for each row; a check that fails
+``rig.verdict``. Tolerances are the project's targets for each row; a check that fails
 says so, it is never loosened here to pass.
 """
 

@@ -1,8 +1,8 @@
 """An experiment of the claims table: run every variant, predict, measure, judge.
 
-``predict_scenario`` says what the theory expects for each variant; ``compare``
-holds one run's log against it; ``run_scenario`` runs the variants through the
-orchestrator and adds the row's own claim across variants (III-3's 1/Kp ratios,
+``predict_scenario`` says what the theory expects for each variant; ``run_scenario``
+runs the variants through the orchestrator, holds each log against its prediction
+(``rig.verdict``) and adds the row's own claim across variants (III-3's 1/Kp ratios,
 III-2's independence of configuration, ...), giving a verdict per check.
 """
 
