@@ -178,7 +178,33 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
     dump_path = tmp / "candump.log"
     dump = subprocess.Popen(["candump", "-L", vcan0], stdout=dump_path.open("w"),
                             stderr=subprocess.DEVNULL)
-    jump_counter = {}
+    jump: dict[str, Any] = {}
+    # the jump is made from the sensor's newest counter as the bus carries it (the sensor may
+    # lag the test's plant under emulation: a jump computed from the plant's step could read
+    # "backwards"), and sent by a watcher of the bus right after one of the sensor's samples
+    watching = threading.Event()
+    watch_bus = can.Bus(interface="socketcan", channel=vcan0)
+
+    def watch() -> None:
+        asm = protocol.FrameAssembler()
+        while not watching.is_set():
+            m = watch_bus.recv(0.1)
+            if m is not None and m.arbitration_id in (protocol.FT_DATA_A_ID,
+                                                      protocol.FT_DATA_B_ID):
+                r = asm.feed(m, 0)
+                if r is not None:
+                    if jump.get("requested") and "data" not in jump:
+                        # right after a sample of the sensor's, so that its next pair
+                        # cannot come between the two frames: a pair 100 ahead of it
+                        counts, _ = protocol.wrench_to_counts(W)
+                        c = (r.counter + 100) % 256
+                        pair = protocol.encode_sample(counts, 0, c)
+                        for f in pair:
+                            watch_bus.send(f)
+                        jump.update(counter=c, data=[bytes(f.data) for f in pair])
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
 
     def hook(k: int) -> None:
         if k == TARE_AT:
@@ -190,11 +216,7 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
             subprocess.run(["cangen", vcan0, "-I", "7A0", "-L", "8", "-n", "20", "-g", "1"],
                            check=True, timeout=60)
         elif k == JUMP_AT:  # a valid pair whose counter is 100 ahead of the sensor's
-            counts, _ = protocol.wrench_to_counts(W)
-            c = (k + 100) % 256
-            jump_counter["c"] = c
-            for m in protocol.encode_sample(counts, 0, c):
-                _cansend(_frame_text(m))
+            jump["requested"] = True  # sent by the watcher, after the sensor's next sample
         elif k == FLOOD_AT:
             subprocess.run(["cangen", vcan0, "-I", f"{protocol.FT_DATA_A_ID:03X}", "-L", "8",
                             "-D", "r", "-n", str(FLOOD_FRAMES), "-g", "0", "-i"], check=True,
@@ -203,6 +225,9 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
     try:
         res = _orchestrate(scen, tmp / "a.mcap", ("plant",), hook)
     finally:
+        watching.set()
+        watcher.join(5)
+        watch_bus.shutdown()
         dump.terminate()
         dump.wait(10)
     frames = []
@@ -214,7 +239,7 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
                                       data=bytes.fromhex(data)))
     log = read_log(tmp / "a.mcap")
     stats = {m["node"]: m["counters"] for m in log.get("stats")}
-    return {"res": res, "frames": frames, "log": log, "stats": stats}
+    return {"res": res, "frames": frames, "log": log, "stats": stats, "jump": jump}
 
 
 def _sensor_readings(frames: list[can.Message], until_id: int | None = None
@@ -280,7 +305,20 @@ def test_unknown_ids_are_counted_and_dropped(run_a: dict) -> None:
 
 def test_a_counter_that_jumps_is_counted_and_the_stream_resynchronises(run_a: dict) -> None:
     c = run_a["stats"]["controller"]
-    assert c["can_lost"] >= 99  # the injected pair: 100 ahead
+    # the samples the injected pair skips, as the bus carried them (candump, in bus order):
+    # from the sensor's last sample before the pair to the pair's counter; samples the sensor
+    # sent between the test's look at the bus and its cansend shorten the jump a little
+    frames, jump = run_a["frames"], run_a["jump"]
+    assert "data" in jump, "the jump was never sent"
+    at = next(i for i in range(len(frames)) if bytes(frames[i].data) == jump["data"][0])
+    assert bytes(frames[at + 1].data) == jump["data"][1], "a frame came between the pair"
+    before = _sensor_readings(frames[:at])[-1].counter
+    skipped = (jump["counter"] - before - 1) % 256
+    # 99 when the watcher kept up with the bus; fewer if the sensor sent more samples
+    # while the watcher was still reading (a slow, emulated machine): a jump forward all the
+    # same, which the controller must count to the sample
+    assert 50 <= skipped <= 99
+    assert c["can_lost"] >= skipped
     assert c["can_counter_jump"] >= 1  # and the sensor's next one, "backwards"
     # the controller still gets fresh readings after it: not stale at the end
     cmds = run_a["log"].get("controller/command")
