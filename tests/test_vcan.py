@@ -179,9 +179,10 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
     dump = subprocess.Popen(["candump", "-L", vcan0], stdout=dump_path.open("w"),
                             stderr=subprocess.DEVNULL)
     jump: dict[str, Any] = {}
+    newest: dict[str, Any] = {}
     # the jump is made from the sensor's newest counter as the bus carries it (the sensor may
     # lag the test's plant under emulation: a jump computed from the plant's step could read
-    # "backwards"), and sent by a watcher of the bus right after one of the sensor's samples
+    # "backwards"); a watcher of the bus keeps that counter
     watching = threading.Event()
     watch_bus = can.Bus(interface="socketcan", channel=vcan0)
 
@@ -193,15 +194,7 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
                                                       protocol.FT_DATA_B_ID):
                 r = asm.feed(m, 0)
                 if r is not None:
-                    if jump.get("requested") and "data" not in jump:
-                        # right after a sample of the sensor's, so that its next pair
-                        # cannot come between the two frames: a pair 100 ahead of it
-                        counts, _ = protocol.wrench_to_counts(W)
-                        c = (r.counter + 100) % 256
-                        pair = protocol.encode_sample(counts, 0, c)
-                        for f in pair:
-                            watch_bus.send(f)
-                        jump.update(counter=c, data=[bytes(f.data) for f in pair])
+                    newest.update(counter=r.counter, t=time.monotonic())
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
@@ -216,7 +209,17 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
             subprocess.run(["cangen", vcan0, "-I", "7A0", "-L", "8", "-n", "20", "-g", "1"],
                            check=True, timeout=60)
         elif k == JUMP_AT:  # a valid pair whose counter is 100 ahead of the sensor's
-            jump["requested"] = True  # sent by the watcher, after the sensor's next sample
+            # this hook holds the test's plant before step k: once the sensor has answered
+            # every truth so far the bus is quiet, and nothing can come between the two frames
+            deadline = time.monotonic() + 30
+            while time.monotonic() - newest.get("t", 0.0) < 0.2 < deadline - time.monotonic():
+                time.sleep(0.01)
+            counts, _ = protocol.wrench_to_counts(W)
+            c = (newest["counter"] + 100) % 256
+            pair = protocol.encode_sample(counts, 0, c)
+            for f in pair:
+                watch_bus.send(f)
+            jump.update(counter=c, data=[bytes(f.data) for f in pair])
         elif k == FLOOD_AT:
             subprocess.run(["cangen", vcan0, "-I", f"{protocol.FT_DATA_A_ID:03X}", "-L", "8",
                             "-D", "r", "-n", str(FLOOD_FRAMES), "-g", "0", "-i"], check=True,
@@ -314,10 +317,7 @@ def test_a_counter_that_jumps_is_counted_and_the_stream_resynchronises(run_a: di
     assert bytes(frames[at + 1].data) == jump["data"][1], "a frame came between the pair"
     before = _sensor_readings(frames[:at])[-1].counter
     skipped = (jump["counter"] - before - 1) % 256
-    # 99 when the watcher kept up with the bus; fewer if the sensor sent more samples
-    # while the watcher was still reading (a slow, emulated machine): a jump forward all the
-    # same, which the controller must count to the sample
-    assert 50 <= skipped <= 99
+    assert skipped == 99  # sent on a quiet bus: 100 ahead of the sensor's last sample
     assert c["can_lost"] >= skipped
     assert c["can_counter_jump"] >= 1  # and the sensor's next one, "backwards"
     # the controller still gets fresh readings after it: not stale at the end
