@@ -1,8 +1,9 @@
 """One check of theory against measurement, and the facts of a scenario checks need.
 
 The lowest layer of the judging: ``check`` makes a verdict from a predicted and a
-measured value with its tolerance; ``steady_force`` and ``measured_bound`` are what
-both Section III (``rig/verdict.py``) and Sections IV-V (``rig/claims.py``) read.
+measured value with its tolerance, ``verdict`` one without a number; ``steady_force``
+and ``measured_bound`` are what both Section III (``rig/section3.py``) and Sections IV-V
+(``rig/claims.py``) read.
 """
 
 from __future__ import annotations
@@ -33,16 +34,19 @@ def steady_force(scen: Scenario) -> np.ndarray:
     return F
 
 
-def section_iv_v(scen: Scenario) -> bool:
-    """Whether a scenario is judged by the Section IV/V claims (rig.claims)."""
-    return scen.run.id.startswith(("IV-", "V-")) or scen.controller.law.startswith("force_")
-
-
 def check(quantity: str, predicted: Any, measured: Any, error: float, tol: float,
-           unit: str = "") -> Check:
+          unit: str = "") -> Check:
+    """A verdict of a measured against a predicted value: agrees if ``error <= tol``."""
     ok = bool(math.isfinite(error) and error <= tol)
     return {"quantity": quantity, "predicted": predicted, "measured": measured,
             "error": error, "tol": tol, "unit": unit, "verdict": "agrees" if ok else "DISAGREES"}
+
+
+def verdict(quantity: str, predicted: Any, measured: Any, ok: bool) -> Check:
+    """A verdict with no number to hold against a tolerance (a class, a count, an order)."""
+    return {"quantity": quantity, "predicted": predicted, "measured": measured,
+            "error": 0.0 if ok else 1.0, "tol": 0.0, "unit": "",
+            "verdict": "agrees" if ok else "DISAGREES"}
 
 
 def measured_bound(log: Any, settle: float) -> float:

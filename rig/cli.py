@@ -255,12 +255,17 @@ def cmd_node(args: argparse.Namespace) -> int:
 
 def cmd_paper(args: argparse.Namespace) -> int:
     """forcerig paper: the whole claims table (or --only rows), table and report."""
-    from forcerig.rig.paper import ROWS, markdown, run_paper, table
+    from forcerig.rig.paper import listing, markdown, run_paper, table
+    from forcerig.rig.rows import paper_rows
 
-    rows = args.only or ROWS
-    unknown = [r for r in rows if r not in ROWS]
+    known = list(paper_rows())
+    if args.list:
+        print(listing())
+        return 0
+    rows = args.only or known
+    unknown = [r for r in rows if r not in known]
     if unknown:
-        raise RigError(f"--only {unknown[0]!r}: not a row; rows: {', '.join(ROWS)}")
+        raise RigError(f"--only {unknown[0]!r}: not a row; rows: {', '.join(known)}")
     outdir = Path(args.out)
     t0 = time.monotonic()
     results = run_paper(rows, outdir, workers=args.workers, progress=not args.no_progress)
@@ -361,7 +366,10 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Run every row of the claims table (lockstep, two at a "
                         "time), print row | claim | predicted | measured | verdict, write a "
                         "Markdown report with a plot per row; non-zero exit if a row "
-                        "disagrees.")
+                        "disagrees. The rows are the scenarios whose [row] table says "
+                        "paper = true.")
+    pp.add_argument("--list", action="store_true",
+                    help="list the rows, the kinds that judge each, and every kind there is")
     pp.add_argument("--only", action="append", metavar="ROW", help="run this row (repeatable)")
     pp.add_argument("--out", default="runs/paper", help="folder for logs, plots and report.md")
     pp.add_argument("--workers", type=int, default=2, help="rows run at the same time")

@@ -2,8 +2,9 @@
 
 ``predict_scenario`` says what the theory expects for each variant; ``run_scenario``
 runs the variants through the orchestrator, holds each log against its prediction
-(``rig.verdict``) and adds the row's own claim across variants (III-3's 1/Kp ratios,
-III-2's independence of configuration, ...), giving a verdict per check.
+(``rig/verdict.py``, by the kinds its row names in ``rig/rows.py``) and adds the row's
+own claim across variants (III-3's 1/Kp ratios, III-2's independence of configuration,
+...) and across its bisections, giving a verdict per check.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ from typing import Any
 
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.checks import Check
+from forcerig.rig.rows import row_of
 from forcerig.rig.scenario import Scenario
-from forcerig.rig.verdict import predict, row_checks, tracker_check
+from forcerig.rig.verdict import bisection_checks, predict, row_checks, tracker_check
 
 
 def predict_scenario(scen: Scenario) -> dict[str, dict[str, Any]]:
@@ -98,6 +100,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     from forcerig.rig.verdict import analyse_log
 
     names = list(scen.variants) or ["base"]
+    row_of(scen)  # a row naming a kind that does not exist is refused before anything starts
     for name in names:  # refuse what cannot work before anything starts
         tracker_check(scen if name == "base" else scen_mod.variant(scen, name))
     report = Report(scen)
@@ -117,7 +120,6 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
         report.row = row_checks(scen, report.analyses)
         if scen.bisect.key:
             from forcerig.rig.bisect import bisect
-            from forcerig.rig.claims import threshold_checks
 
             targets = ([scen.bisect.variant] if scen.bisect.variant
                        else list(scen.variants) or [""])
@@ -125,7 +127,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                 say = (lambda msg, v=v: print(f"[bisect {v or 'base'}] {msg}", flush=True)) \
                     if progress else None
                 report.bisections[v or "base"] = bisect(scen, out, v, progress=say, can=can)
-            report.row += threshold_checks(scen, report.bisections)
+            report.row += bisection_checks(scen, report.bisections)
     if report.analyses:
         from forcerig.rig.plot import plot_report
 

@@ -1,9 +1,11 @@
 """``forcerig paper``: every row of the claims table, run, judged, reported.
 
-Each row is a ``forcerig run ROW --json`` child process (its own process group, so a
-Ctrl-C stops it and everything it spawned cleanly), two at a time on the machine's
-two cores. The table ``row | claim | predicted | measured | verdict`` goes to the
-terminal, the full checks and one plot per row to a Markdown report.
+The rows are the scenarios whose ``[row]`` table says ``paper = true`` (``rig/rows.py``
+finds them), in the paper's order. Each row is a ``forcerig run ROW --json`` child
+process (its own process group, so a Ctrl-C stops it and everything it spawned
+cleanly), two at a time on the machine's two cores. The table ``row | claim |
+predicted | measured | verdict`` goes to the terminal, the full checks and one plot
+per row to a Markdown report.
 """
 
 from __future__ import annotations
@@ -15,10 +17,7 @@ from typing import Any
 from tqdm import tqdm
 
 from forcerig.rig.pool import run_many
-from forcerig.rig.scenario import SCENARIO_DIR
-
-ROWS = ["III-1", "III-2", "III-3", "III-4", "III-5", "IV-1", "IV-2", "IV-3", "IV-4", "IV-5",
-        "IV-6", "V-1", "V-2", "V-3", "V-4", "V-5", "V-6"]
+from forcerig.rig.rows import paper_rows
 
 
 def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
@@ -32,8 +31,9 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
               ) -> list[dict[str, Any]]:
     """Run the rows (``workers`` at a time); always stops every child on the way out."""
     outdir.mkdir(parents=True, exist_ok=True)
-    jobs = {r: [sys.executable, "-m", "forcerig.rig.cli", "run", r, "--json", "--no-progress",
-                "--out", str(outdir / f"{r}.mcap")] for r in rows}
+    known = paper_rows()
+    jobs = {r: [sys.executable, "-m", "forcerig.rig.cli", "run", str(known[r].path), "--json",
+                "--no-progress", "--out", str(outdir / f"{r}.mcap")] for r in rows}
     bar = tqdm(total=len(rows), unit="row", disable=not progress, desc="paper")
 
     def done(row: str, res: dict[str, Any]) -> None:
@@ -49,10 +49,29 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
 
 
 def _claim(row: str) -> str:
-    import tomllib
+    known = paper_rows()
+    return known[row].claim if row in known else ""
 
-    with (SCENARIO_DIR / f"{row}.toml").open("rb") as f:
-        return str(tomllib.load(f).get("run", {}).get("claim", ""))
+
+def listing() -> str:
+    """The rows and the kinds that judge each (``forcerig paper --list``), then the
+    catalogue of kinds a ``[row]`` table may name."""
+    from forcerig.rig import rows as reg
+
+    lines = [f"{'row':6s} {'scenario':18s} {'predict':13s} {'measure':28s} {'across':14s} "
+             f"{'bisection':19s} plot"]
+    for r in paper_rows().values():
+        k = r.kinds
+        lines.append(f"{r.id:6s} {r.path.name:18s} {k['predict']:13s} "
+                     f"{','.join(k['measure']):28s} {','.join(k['across']) or '-':14s} "
+                     f"{','.join(k['bisection']) or '-':19s} {k['plot']}")
+    lines.append("")
+    lines.append("kinds a scenario's [row] table may name (rig/rows.py):")
+    for key, table_ in (("predict", reg.PREDICT), ("measure", reg.MEASURE),
+                        ("across", reg.ACROSS), ("bisection", reg.BISECTION),
+                        ("plot", reg.PLOT)):
+        lines.append(f"  {key:10s} {', '.join(table_)}")
+    return "\n".join(lines)
 
 
 def table(results: list[dict[str, Any]]) -> str:

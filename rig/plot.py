@@ -1,5 +1,6 @@
-"""One picture per experiment: the error the claim is about, against time, with the
-theory's prediction overlaid, one panel per variant."""
+"""One picture per experiment: the quantity the claim is about (the row's ``plot`` kind,
+``rig/series.py``) against time, with the theory's value overlaid, one panel per
+variant; and the latency figure of a log."""
 
 from __future__ import annotations
 
@@ -13,47 +14,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from forcerig.rig.analysis import Log
+from forcerig.rig.rows import row_of
 from forcerig.rig.scenario import Scenario
-
-
-def error_series(log: Log, scen: Scenario, pred: dict[str, Any]) -> tuple[np.ndarray, np.ndarray,
-                                                                         str, float]:
-    """(t, error, label, predicted steady value) of the quantity the row is about."""
-    truths = log.get("plant/truth")
-    t = np.asarray([m["t"] for m in truths])
-    law = scen.controller.law
-    row = scen.run.id
-    force_row = (row.startswith("V-") or row == "IV-4" or law.startswith("force_"))
-    if force_row:
-        n = -np.asarray(scen.environment.normal, dtype=float)
-        n /= np.linalg.norm(n)
-        f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
-        target = (pred.get("contact force (5.4), N") or pred.get("contact force, N")
-                  or scen.controller.f_des)
-        return t, f, "force on the surface (N)", float(target)
-    if row.startswith("IV-"):
-        tip = np.asarray([m["tip_W"] for m in truths])
-        key = next(k for k in pred if "displacement" in k or "tip error" in k)
-        return (t, np.linalg.norm(tip - tip[0], axis=1), "|x_tip - x_tip(0)| (m)",
-                float(np.linalg.norm(pred[key])))
-    if scen.disturbance.kind == "sinusoid":
-        p = np.asarray([m["p_dist_W"] for m in truths])
-        ref = np.asarray(pred["point_ss"])
-        return (t, np.linalg.norm(p - ref, axis=1), "|x_point - x_ss| (m)",
-                float(pred["bound (3.11), linearised"]))
-    if law == "joint_pd":
-        q = np.asarray([m["q"] for m in log.get("plant/state")])
-        e = np.linalg.norm(q - np.asarray(scen.controller.q_d), axis=1)
-        th = np.asarray(pred["theta_ss (3.5)"])
-        return t[: len(e)], e, "|theta - theta_d| (rad)", float(
-            np.linalg.norm(th - np.asarray(scen.controller.q_d)))
-    if law == "task_pd":
-        x = np.asarray([m["tip_W"] for m in truths])
-        return (t, np.linalg.norm(x - np.asarray(pred["tip_d"]), axis=1), "|x_tip - x_d| (m)",
-                float(np.linalg.norm(pred["dx_ss (3.9b)"])))
-    p = np.asarray([m["p_dist_W"] for m in truths])
-    return (t, np.linalg.norm(p - np.asarray(pred["point_d"]), axis=1),
-            f"|x_{scen.disturbance.point} - x_d| (m)", float(pred["point_error"]))
 
 
 def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, Any]]],
@@ -62,17 +24,14 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
     n = len(runs)
     fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n + 0.6), squeeze=False, sharex=True)
     for ax, (name, (v, log, pred)) in zip(axes[:, 0], runs.items(), strict=True):
-        t, e, label, steady = error_series(log, v, pred)
-        ax.plot(t, e, lw=1.2, label="measured")
-        kind = ("bound" if v.disturbance.kind == "sinusoid" else
-                "f_des" if (v.run.id.startswith("V-") and v.run.id != "V-1")
-                or v.controller.law.startswith("force_") else "steady state")
-        ax.axhline(steady, color="C3", ls="--", lw=1, label=f"theory: {kind}")
-        ax.set_ylabel(label)
+        s = row_of(v).plot(log, v, pred)
+        t = s.t
+        ax.plot(t, s.y, lw=1.2, label="measured")
+        ax.axhline(s.steady, color="C3", ls="--", lw=1, label=f"theory: {s.steady_label}")
+        ax.set_ylabel(s.label)
         ax.set_title(f"{name}", fontsize=9, loc="left")
         f = np.asarray([np.linalg.norm(m["f_dist_W"]) for m in log.get("plant/truth")])
-        if (v.run.id.startswith(("V-", "IV-4"))
-                or v.controller.law.startswith("force_")):  # force rows: position too
+        if s.twin == "position":  # a force: where the tip is along the normal, too
             n = -np.asarray(v.environment.normal, dtype=float)
             n /= np.linalg.norm(n)
             tip = np.asarray([m["tip_W"] for m in log.get("plant/truth")])

@@ -49,6 +49,24 @@ class BisectCfg:
 
 
 @dataclass(frozen=True)
+class RowCfg:
+    """How the rig judges the scenario: its row of the paper's claims table.
+
+    Each field names kinds from the catalogue in ``rig/rows.py`` (``forcerig paper
+    --list`` lists them); "" or [] = the kinds of the controller's law (Section III laws: their
+    steady state; the Section V force laws: the force loop). A scenario with ``paper =
+    true`` is a row of the claims table, and ``forcerig paper`` runs it.
+    """
+
+    paper: bool = False  # a row of the paper's claims table: `forcerig paper` runs it
+    predict: str = ""  # the theory's prediction of one variant
+    measure: list[str] = field(default_factory=list)  # checks of one run against it
+    across: list[str] = field(default_factory=list)  # the claim across the variants
+    bisection: list[str] = field(default_factory=list)  # the claim across the bisections
+    plot: str = ""  # the quantity the row's figure shows against time
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole experiment: every section above plus its variants."""
 
@@ -60,6 +78,7 @@ class Scenario:
     sensor: SensorCfg = field(default_factory=SensorCfg)
     link: LinkCfg = field(default_factory=LinkCfg)
     bisect: BisectCfg = field(default_factory=BisectCfg)
+    row: RowCfg = field(default_factory=RowCfg)
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
     source: str = ""  # file it came from
     overrides: dict[str, Any] = field(default_factory=dict)  # --set values: win over variants
@@ -115,7 +134,8 @@ def _coerce(value: Any, tp: Any, file: str | None, key: str) -> Any:
         return dict(value)
     if origin is list:
         if not isinstance(value, list):
-            raise ConfigError(f"expected a list of numbers, got {value!r}", file=file, key=key)
+            what = "numbers" if typing.get_args(tp) == (float,) else "strings"
+            raise ConfigError(f"expected a list of {what}, got {value!r}", file=file, key=key)
         (item,) = typing.get_args(tp)
         return [_coerce(v, item, file, f"{key}[{i}]") for i, v in enumerate(value)]
     raise ConfigError(f"unsupported type {tp}", file=file, key=key)
@@ -153,7 +173,7 @@ def build_section(section: type, table: dict[str, Any], file: str | None, prefix
         infinite_ok = any(isinstance(m, MayBeInfinite) for m in meta)
         if isinstance(v, float) and not math.isfinite(v) and not (infinite_ok and v > 0):
             raise ConfigError(f"must be finite, got {v!r}", file=file, key=key)
-        if isinstance(v, list) and not all(math.isfinite(x) for x in v):
+        if isinstance(v, list) and not all(math.isfinite(x) for x in v if isinstance(x, float)):
             raise ConfigError(f"every value must be finite, got {v!r}", file=file, key=key)
         for m in meta:
             if isinstance(m, Bound) and not all(m.holds(x) for x in (v if isinstance(v, list)
