@@ -1,76 +1,164 @@
-"""The run's and the links' configuration: the clock, the step, the seed, the impairments.
+"""The run's and the links' configuration, and how every section of a scenario is typed.
 
-The scenario (``rig/scenario.py``) composes these with the plant's, the sensor's and the
-controller's own (``plant/config.py``, ``sensor/config.py``, ``controller/config.py``)
-and validates them on load; every node reads the run and its links from here.
+``RunCfg`` (the clock, the step, the seed) and ``LinkCfg`` (the lockstep structure, the
+CAN bus, the impairments) are the bus's own sections. Every section, these and the
+plant's, the sensor's and the controller's (``plant/config.py``, ``sensor/config.py``,
+``controller/config.py``), is a :class:`Config`: a msgspec Struct whose fields carry
+their constraints (``Annotated[float, POSITIVE]``, ``Vec6``, ``Literal[...]``).
+:func:`from_table` builds one from its TOML table and refuses what does not fit, naming
+the file, the key and what the field allows. The scenario (``rig/scenario.py``)
+composes the sections and keeps the variants, overrides and cross-field checks.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Annotated, Any, Protocol
+import math
+import re
+import typing
+from typing import Annotated, Any, Literal, Protocol, TypeVar
+
+import msgspec
 
 from forcerig.bus.impair import LINKS, LinkImpairment, impairments_from_table
+from forcerig.errors import ConfigError
 
-# -- the constraints a config field carries on its annotation ----------------------------
-# ``Annotated[float, POSITIVE]``: the scenario's loader (``rig/scenario.py``) reads them and
-# refuses a value outside them, naming the file, the key and what is allowed.
-
-
-@dataclass(frozen=True)
-class Size:
-    """A vector of exactly ``n`` numbers."""
-
-    n: int
+# -- every section of a scenario is a typed msgspec Struct with its constraints on its fields
+# msgspec checks the types, the ranges (``msgspec.Meta``), the choices (``Literal``) and
+# refuses unknown keys; :func:`from_table` turns what it refuses into a ConfigError that
+# names the file, the key and what the field allows, and adds the one rule msgspec has
+# not: every number is finite, but for a field marked ``MayBeInfinite``.
 
 
-@dataclass(frozen=True)
-class OneOf:
-    """One of the given strings."""
+class Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A section of a scenario: typed fields, each with its default and constraints."""
 
-    choices: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class Bound:
-    """A number (or every number of a vector) above ``lo`` (``> lo`` if strict, else
-    ``>=``) and, if ``hi`` is set, at most ``hi``; ``what`` names the numbers in the
-    message ("gains must be >= 0")."""
-
-    lo: float
-    strict: bool
-    hi: float | None = None
-    what: str = ""
-
-    def holds(self, v: float) -> bool:
-        """Whether ``v`` is within the bound."""
-        above = v > self.lo if self.strict else v >= self.lo
-        return above and (self.hi is None or v <= self.hi)
-
-    def message(self, v: object) -> str:
-        """The error for a value outside the bound."""
-        if self.hi is not None:
-            return f"a fraction of the run in ({self.lo:g}, {self.hi:g}], got {v!r}"
-        rel = ">" if self.strict else ">="
-        return f"{self.what + ' ' if self.what else ''}must be {rel} {self.lo:g}, got {v!r}"
+    def check(self) -> None:
+        """Rules of the section that its fields' types cannot say; raise a ConfigError
+        whose ``key`` is the field's name."""
 
 
 class MayBeInfinite:
     """A number that may be ``inf`` (every other number of a config must be finite)."""
 
 
-POSITIVE = Bound(0.0, strict=True)
-NONNEGATIVE = Bound(0.0, strict=False)
-GAINS = Bound(0.0, strict=False, what="gains")  # every element of a vector of gains >= 0
-FRACTION = Bound(0.0, strict=True, hi=1.0)
+POSITIVE = msgspec.Meta(gt=0)
+NONNEGATIVE = msgspec.Meta(ge=0)
+FRACTION = msgspec.Meta(gt=0, le=1)  # a fraction of the run in (0, 1]
 
-Vec3 = Annotated[list[float], Size(3)]
-Vec6 = Annotated[list[float], Size(6)]
-Gains3 = Annotated[Vec3, GAINS]  # three gains, each >= 0
-Gains6 = Annotated[Vec6, GAINS]  # six gains, each >= 0
+Gain = Annotated[float, NONNEGATIVE]
+Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+Vec6 = Annotated[list[float], msgspec.Meta(min_length=6, max_length=6)]
+Gains3 = Annotated[list[Gain], msgspec.Meta(min_length=3, max_length=3)]  # three gains >= 0
+Gains6 = Annotated[list[Gain], msgspec.Meta(min_length=6, max_length=6)]  # six gains >= 0
 
-@dataclass(frozen=True)
-class RunCfg:
+C = TypeVar("C", bound=Config)
+
+
+def vec(*values: float) -> Any:
+    """The default of a vector field: a fresh list of ``values`` for every section built."""
+    return msgspec.field(default_factory=lambda: list(values))
+
+
+def zeros(n: int) -> Any:
+    """The default of a vector field of ``n`` zeros."""
+    return msgspec.field(default_factory=lambda: [0.0] * n)
+
+
+def _bounds(t: Any) -> str:
+    """`` > 0``, `` in (0, 1]``, ... of a msgspec number type."""
+    lo = ("(", t.gt) if t.gt is not None else ("[", t.ge) if t.ge is not None else None
+    hi = (")", t.lt) if t.lt is not None else ("]", t.le) if t.le is not None else None
+    if lo and hi:
+        return f" in {lo[0]}{lo[1]:g}, {hi[1]:g}{hi[0]}"
+    if lo:
+        return f" {'>' if lo[0] == '(' else '>='} {lo[1]:g}"
+    if hi:
+        return f" {'<' if hi[0] == ')' else '<='} {hi[1]:g}"
+    return ""
+
+
+def describe(t: Any, infinite: bool = False) -> str:
+    """What a field of this msgspec type (``msgspec.inspect``) allows, in words."""
+    ins = msgspec.inspect
+    if isinstance(t, ins.FloatType):
+        return ("a number" if infinite else "a finite number") + _bounds(t) + (
+            ", or inf" if infinite else "")
+    if isinstance(t, ins.IntType):
+        return "an integer" + _bounds(t)
+    if isinstance(t, ins.BoolType):
+        return "true or false"
+    if isinstance(t, ins.StrType):
+        return "a string"
+    if isinstance(t, ins.LiteralType):
+        return "one of " + ", ".join(map(str, t.values))
+    if isinstance(t, ins.ListType):
+        n = (f"{t.min_length}" if t.min_length == t.max_length and t.min_length is not None
+             else "a list of")
+        item = t.item_type
+        if isinstance(item, ins.FloatType):
+            return f"{n} finite numbers" + (f", each{_bounds(item)}" if _bounds(item) else "")
+        if isinstance(item, ins.IntType):
+            return f"{n} integers" + (f", each{_bounds(item)}" if _bounds(item) else "")
+        return f"{n} strings" if isinstance(item, ins.StrType) else f"{n} values"
+    if isinstance(t, ins.DictType):
+        return "a table"
+    return str(t)
+
+
+def from_table(section: type[C], table: dict[str, Any], file: str | None, prefix: str) -> C:
+    """Build and validate one section from its table (a parsed TOML table).
+
+    Refuses, as a :class:`ConfigError` naming ``file``, the key (``prefix.field``) and
+    what the field allows: an unknown key, a wrong type, a value outside the field's
+    constraints, a number that is not finite, and what the section's ``check`` refuses.
+    """
+    info = {f.name: f for f in msgspec.inspect.type_info(section).fields}
+    hints = typing.get_type_hints(section, include_extras=True)
+
+    def infinite_ok(name: str) -> bool:
+        return any(isinstance(m, MayBeInfinite) for m in getattr(hints[name], "__metadata__", ()))
+
+    def refuse(name: str, value: Any, index: int | None = None) -> ConfigError:
+        t, inf, key = info[name].type, infinite_ok(name), f"{prefix}.{name}"
+        if index is not None:  # one element of a vector: what an element allows
+            t, key = t.item_type, f"{key}[{index}]"
+        got = f"{len(value)} values {value!r}" if isinstance(value, list) else repr(value)
+        choices = typing.get_args(hints[name]) if typing.get_origin(hints[name]) is Literal else ()
+        allowed = ("one of " + ", ".join(choices)) if choices else describe(t, inf)
+        return ConfigError(f"got {got}; allowed: {allowed}", file=file, key=key)
+
+    try:
+        cfg = msgspec.convert(table, section)
+    except msgspec.ValidationError as exc:
+        text = str(exc)
+        unknown = re.match(r"Object contains unknown field `(.+?)`", text)
+        if unknown:
+            raise ConfigError(f"unknown key; allowed in [{prefix}]: {', '.join(info)}",
+                              file=file, key=f"{prefix}.{unknown.group(1)}") from None
+        at = re.search(r" - at `\$\.(\w+)(?:\[(\d+)\])?", text)
+        if at is None or at.group(1) not in info:
+            raise ConfigError(text, file=file, key=prefix) from None
+        name, index = at.group(1), at.group(2)
+        value = table.get(name)
+        if index is not None and isinstance(value, list):
+            raise refuse(name, value[int(index)], int(index)) from None
+        raise refuse(name, value) from None
+    for name in info:
+        v = getattr(cfg, name)
+        nums = v if isinstance(v, list) else [v]
+        for x in nums:
+            if isinstance(x, float) and not math.isfinite(x) and not (
+                    infinite_ok(name) and x > 0):
+                raise refuse(name, v)
+    try:
+        cfg.check()
+    except ConfigError as exc:
+        raise ConfigError(exc.message, file=file,
+                          key=f"{prefix}.{exc.key}" if exc.key else prefix) from None
+    return cfg
+
+
+class RunCfg(Config, frozen=True):
     """What the experiment is and how long it runs."""
 
     id: str = "custom"  # row of the claims table, e.g. "III-1"
@@ -79,7 +167,7 @@ class RunCfg:
     duration: Annotated[float, POSITIVE] = 3.0  # simulated seconds
     seed: int = 1  # seeds every random source of the run (sensor noise, ...)
     # lockstep (deterministic) | realtime (plant paced on the wall clock)
-    clock: Annotated[str, OneOf(('lockstep', 'realtime'))] = "lockstep"
+    clock: Literal["lockstep", "realtime"] = "lockstep"
     dt: Annotated[float, POSITIVE] = 0.001  # plant step, s (1 kHz)
     # fraction of the run at its end used for steady-state values
     settle: Annotated[float, FRACTION] = 0.25
@@ -87,8 +175,7 @@ class RunCfg:
     rt_priority: Annotated[int, NONNEGATIVE] = 50
 
 
-@dataclass(frozen=True)
-class LinkCfg:
+class LinkCfg(Config, frozen=True):
     """The links between processes: the lockstep structure, the CAN bus, the impairments.
 
     ``state``, ``truth``, ``can`` and ``command`` are the network impairments of the four
@@ -103,10 +190,18 @@ class LinkCfg:
     can_bus: str = "auto"  # auto | socketcan:IFACE | loopback:HOST:PORT | virtual:NAME
     # bit/s of the CAN bus, for the bus load analyse reports
     can_bitrate: Annotated[float, POSITIVE] = 1e6
-    state: dict[str, Any] = field(default_factory=dict)  # plant -> controller joint state
-    truth: dict[str, Any] = field(default_factory=dict)  # plant -> sensor true wrench
-    can: dict[str, Any] = field(default_factory=dict)  # sensor -> controller CAN frames
-    command: dict[str, Any] = field(default_factory=dict)  # controller -> plant torque
+    state: dict[str, Any] = msgspec.field(default_factory=dict)  # plant -> controller state
+    truth: dict[str, Any] = msgspec.field(default_factory=dict)  # plant -> sensor wrench
+    can: dict[str, Any] = msgspec.field(default_factory=dict)  # sensor -> controller CAN
+    command: dict[str, Any] = msgspec.field(default_factory=dict)  # controller -> plant torque
+
+    def check(self) -> None:
+        """Each link's impairment, field by field, with its units (:mod:`bus.impair`)."""
+        for link in LINKS:
+            try:
+                impairments_from_table({link: getattr(self, link)})
+            except ConfigError as e:
+                raise ConfigError(e.message, key=e.key or link) from None
 
     def impairments(self) -> dict[str, LinkImpairment]:
         """The validated impairment of every link, by name (:data:`bus.impair.LINKS`)."""

@@ -4,48 +4,62 @@ scenario, ``rig/scenario.py``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Annotated, Protocol
+from typing import Annotated, Literal, Protocol
 
-from forcerig.bus.config import NONNEGATIVE, POSITIVE, Gains3, Gains6, NodeSetup, OneOf, Vec3, Vec6
+import msgspec
+
+from forcerig.bus.config import (
+    NONNEGATIVE,
+    POSITIVE,
+    Config,
+    Gains3,
+    Gains6,
+    NodeSetup,
+    Vec3,
+    Vec6,
+    vec,
+    zeros,
+)
 from forcerig.robot import POINT_NAMES
 
-LAWS = OneOf(("joint_pd", "task_pd", "hybrid", "impedance", "compensated",
-              "force_impedance", "force_direct", "force_integral"))
-POINTS = OneOf(POINT_NAMES)  # the named points of the arm (forcerig/robot.py)
+Law = Literal["joint_pd", "task_pd", "hybrid", "impedance", "compensated",
+              "force_impedance", "force_direct", "force_integral"]
+Point = Literal[POINT_NAMES]  # type: ignore[valid-type]  # the arm's named points (robot.py)
+SampleWindow = Annotated[list[Annotated[int, NONNEGATIVE]],
+                         msgspec.Meta(min_length=2, max_length=2)]
 
 
-@dataclass(frozen=True)
-class ControllerCfg:
+class ControllerCfg(Config, frozen=True):
     """The control law and its gains."""
 
     # joint_pd (3.3a) | task_pd (3.3b) | hybrid (3.10) | impedance (4.1) | compensated (4.2)
     # | force_impedance (5.13) | force_direct (5.20) | force_integral (5.22)
-    law: Annotated[str, LAWS] = "joint_pd"
-    q_d: Vec6 = field(default_factory=lambda: [0.0, 0.6, 2.6, 0.0, 0.6, 0.0])  # set point, rad
-    kp: Gains6 = field(default_factory=lambda: [400.0, 400.0, 200.0, 20.0, 20.0, 10.0])  # N m/rad
-    kv: Gains6 = field(default_factory=lambda: [40.0, 40.0, 15.0, 0.6, 0.5, 0.15])  # N m s/rad
+    law: Law = "joint_pd"
+    q_d: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # set point, rad
+    kp: Gains6 = vec(400.0, 400.0, 200.0, 20.0, 20.0, 10.0)  # N m/rad
+    kv: Gains6 = vec(40.0, 40.0, 15.0, 0.6, 0.5, 0.15)  # N m s/rad
     # task-space gains [rotation x3; translation x3]: [N m/rad; N/m] and [N m s/rad; N s/m]
-    kp_task: Gains6 = field(default_factory=lambda: [80.0, 80.0, 80.0, 3000.0, 3000.0, 3000.0])
-    kv_task: Gains6 = field(default_factory=lambda: [0.4, 0.4, 0.4, 200.0, 200.0, 200.0])
+    kp_task: Gains6 = vec(80.0, 80.0, 80.0, 3000.0, 3000.0, 3000.0)
+    kv_task: Gains6 = vec(0.4, 0.4, 0.4, 200.0, 200.0, 200.0)
     kp_scale: Annotated[float, POSITIVE] = 1.0  # multiplies kp / kp_task (III-3 uses x1, x2, x4)
-    point: Annotated[str, POINTS] = "elbow"  # hybrid: the point of disturbance
-    kp1: Gains3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # hybrid: N/m at the point
-    kv1: Gains3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # hybrid: N s/m at the point
+    point: Point = "elbow"  # hybrid: the point of disturbance
+    kp1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid: N/m at the point
+    kv1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid: N s/m at the point
     # F/T reading older than this many samples is stale
     stale_samples: Annotated[int, NONNEGATIVE] = 5
     ft_tare: bool = True  # tare the F/T reading at start (at rest) and remove the tool weight
-    ft_tare_window: list[int] = field(default_factory=lambda: [20, 120])  # samples averaged
+    # samples averaged: [first, last)
+    ft_tare_window: SampleWindow = msgspec.field(default_factory=lambda: [20, 120])
     # Section IV: impedance (4.1) at frame b, diagonal [rot x3; lin x3]
-    m_des: Gains6 = field(default_factory=lambda: [0.0] * 6)  # [kg m^2; kg]
-    d_des: Gains6 = field(default_factory=lambda: [5.0, 5.0, 5.0, 200.0, 200.0, 200.0])  # N s/m
-    k_des: Gains6 = field(default_factory=lambda: [50.0, 50.0, 50.0, 1000.0, 1000.0, 1000.0])
-    f_des_b: Vec6 = field(default_factory=lambda: [0.0] * 6)  # desired wrench at b [N m; N]
-    r_tb: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # tip -> b, tool frame, m
+    m_des: Gains6 = zeros(6)  # [kg m^2; kg]
+    d_des: Gains6 = vec(5.0, 5.0, 5.0, 200.0, 200.0, 200.0)  # N s/m
+    k_des: Gains6 = vec(50.0, 50.0, 50.0, 1000.0, 1000.0, 1000.0)
+    f_des_b: Vec6 = zeros(6)  # desired wrench at b [N m; N]
+    r_tb: Vec3 = vec(0.0, 0.0, 0.0)  # tip -> b, tool frame, m
     # (4.2) force compensation: none | exact | approx (f_appr = comp_scale f + comp_bias)
-    compensation: Annotated[str, OneOf(('none', 'exact', 'approx'))] = "none"
+    compensation: Literal["none", "exact", "approx"] = "none"
     comp_scale: Annotated[float, NONNEGATIVE] = 1.0  # approx: scale of the measured force
-    comp_bias: Vec6 = field(default_factory=lambda: [0.0] * 6)  # approx: added wrench [N m; N]
+    comp_bias: Vec6 = zeros(6)  # approx: added wrench [N m; N]
     # Section V: force along n = -environment.normal, position in the complement
     f_des: Annotated[float, NONNEGATIVE] = 10.0  # N the arm should exert on the surface
     d_des_n: Annotated[float, NONNEGATIVE] = 1000.0  # (5.13) N s/m

@@ -5,30 +5,30 @@ disturbance (composed and validated by the scenario, ``rig/scenario.py``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Annotated, Protocol
+from typing import Annotated, Literal, Protocol
 
 from forcerig.bus.config import (
     NONNEGATIVE,
     POSITIVE,
+    Config,
     Gains6,
     MayBeInfinite,
     NodeSetup,
-    OneOf,
     Vec3,
     Vec6,
+    vec,
+    zeros,
 )
 from forcerig.robot import POINT_NAMES
 
-POINTS = OneOf(POINT_NAMES)  # the named points of the arm (forcerig/robot.py)
+Point = Literal[POINT_NAMES]  # type: ignore[valid-type]  # the arm's named points (robot.py)
 
 
-@dataclass(frozen=True)
-class PlantCfg:
+class PlantCfg(Config, frozen=True):
     """The DART plant: initial state, actuator limits, watchdog."""
 
-    q0: Vec6 = field(default_factory=lambda: [0.0, 0.6, 2.6, 0.0, 0.6, 0.0])  # rad
-    dq0: Vec6 = field(default_factory=lambda: [0.0] * 6)  # rad/s
+    q0: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # rad
+    dq0: Vec6 = zeros(6)  # rad/s
     tool_mass: Annotated[float, NONNEGATIVE] = 1.0  # kg, tool welded behind the F/T sensor
     # commands above this times the torque limit are refused
     absurd_factor: Annotated[float, POSITIVE] = 10.0
@@ -39,21 +39,20 @@ class PlantCfg:
     # wall s a lockstep plant waits for a command
     lockstep_timeout: Annotated[float, POSITIVE] = 5.0
     # watchdog hold: joint damping added to gravity compensation, N m s/rad
-    hold_damping: Gains6 = field(default_factory=lambda: [20.0, 20.0, 10.0, 0.5, 0.5, 0.2])
+    hold_damping: Gains6 = vec(20.0, 20.0, 10.0, 0.5, 0.5, 0.2)
     # N: a contact force above this stops the run (unstable)
     force_limit: Annotated[float, POSITIVE] = 400.0
     # rad/s: a joint faster than this stops the run (unstable)
     speed_limit: Annotated[float, POSITIVE] = 8.0
 
 
-@dataclass(frozen=True)
-class EnvironmentCfg:
+class EnvironmentCfg(Config, frozen=True):
     """What the tool tip can touch."""
 
     # free | wall | msd (mass-spring-damper surface)
-    kind: Annotated[str, OneOf(('free', 'wall', 'msd'))] = "free"
-    point: Vec3 = field(default_factory=lambda: [0.6, 0.0, 0.0])  # a point of the surface, world, m
-    normal: Vec3 = field(default_factory=lambda: [-1.0, 0.0, 0.0])  # outward normal, to the arm
+    kind: Literal["free", "wall", "msd"] = "free"
+    point: Vec3 = vec(0.6, 0.0, 0.0)  # a point of the surface, world, m
+    normal: Vec3 = vec(-1.0, 0.0, 0.0)  # outward normal, to the arm
     m_e: Annotated[float, POSITIVE] = 1.0  # msd: surface mass M_E, kg
     d_e: Annotated[float, NONNEGATIVE] = 50.0  # msd: surface damping D_E, N s/m
     k_e: Annotated[float, NONNEGATIVE] = 5000.0  # msd: surface stiffness K_E, N/m
@@ -61,15 +60,14 @@ class EnvironmentCfg:
     friction: Annotated[float, NONNEGATIVE] = 0.0
 
 
-@dataclass(frozen=True)
-class DisturbanceCfg:
+class DisturbanceCfg(Config, frozen=True):
     """External force at a named point of the arm (the unmodeled f of Section III)."""
 
     # none | constant | step | ramp | sinusoid | pulse
-    kind: Annotated[str, OneOf(('none', 'constant', 'step', 'ramp', 'sinusoid', 'pulse'))] = "none"
-    point: Annotated[str, POINTS] = "tip"  # named point: tip | elbow | wrist | flange
-    force: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # N, world (sinusoid: amplitude)
-    offset: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # N, world, added (sinusoid mean)
+    kind: Literal["none", "constant", "step", "ramp", "sinusoid", "pulse"] = "none"
+    point: Point = "tip"  # named point: tip | elbow | wrist | flange
+    force: Vec3 = vec(0.0, 0.0, 0.0)  # N, world (sinusoid: amplitude)
+    offset: Vec3 = vec(0.0, 0.0, 0.0)  # N, world, added (sinusoid mean)
     t_on: Annotated[float, NONNEGATIVE] = 0.0  # s: step/ramp/pulse start
     t_off: Annotated[float, MayBeInfinite()] = math.inf  # s: pulse end
     ramp_time: Annotated[float, POSITIVE] = 1.0  # s: ramp from 0 to force

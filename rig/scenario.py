@@ -12,17 +12,17 @@ runs each variant (III-3 runs Kp x1, x2, x4 this way).
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 import math
 import tomllib
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from forcerig.bus.config import Bound, LinkCfg, MayBeInfinite, OneOf, RunCfg, Size, Vec3, Vec6
-from forcerig.bus.impair import LINKS, impairments_from_table
+import msgspec
+
+from forcerig.bus.config import Config, LinkCfg, RunCfg, Vec3, Vec6, from_table
+from forcerig.bus.impair import LINKS
 from forcerig.controller.config import ControllerCfg
 from forcerig.errors import ConfigError
 from forcerig.plant.config import DisturbanceCfg, EnvironmentCfg, PlantCfg
@@ -37,19 +37,18 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
 
 
-@dataclass(frozen=True)
-class BisectCfg:
+class BisectCfg(Config, frozen=True):
     """A stability threshold to measure by bisection over runs (V-2, V-3, V-6)."""
 
     key: str = ""  # the scalar to vary, e.g. controller.d_des_n; "" = none
     variant: str = ""  # run the bisection on this variant ("" = the scenario, or each variant)
     lo: float = 0.0  # the bracket: one end stable, the other unstable
     hi: float = 0.0
-    runs: int = 7  # bisection runs (the bracket shrinks 2^runs times, geometrically)
+    # bisection runs (the bracket shrinks 2^runs times, geometrically)
+    runs: Annotated[int, msgspec.Meta(ge=1)] = 7
 
 
-@dataclass(frozen=True)
-class RowCfg:
+class RowCfg(Config, frozen=True):
     """How the rig judges the scenario: its row of the paper's claims table.
 
     Each field names kinds from the catalogue in ``rig/rows.py`` (``forcerig paper
@@ -60,28 +59,27 @@ class RowCfg:
 
     paper: bool = False  # a row of the paper's claims table: `forcerig paper` runs it
     predict: str = ""  # the theory's prediction of one variant
-    measure: list[str] = field(default_factory=list)  # checks of one run against it
-    across: list[str] = field(default_factory=list)  # the claim across the variants
-    bisection: list[str] = field(default_factory=list)  # the claim across the bisections
+    measure: list[str] = msgspec.field(default_factory=list)  # checks of one run against it
+    across: list[str] = msgspec.field(default_factory=list)  # the claim across the variants
+    bisection: list[str] = msgspec.field(default_factory=list)  # across the bisections
     plot: str = ""  # the quantity the row's figure shows against time
 
 
-@dataclass(frozen=True)
-class Scenario:
+class Scenario(msgspec.Struct, frozen=True):
     """A whole experiment: every section above plus its variants."""
 
-    run: RunCfg = field(default_factory=RunCfg)
-    plant: PlantCfg = field(default_factory=PlantCfg)
-    environment: EnvironmentCfg = field(default_factory=EnvironmentCfg)
-    disturbance: DisturbanceCfg = field(default_factory=DisturbanceCfg)
-    controller: ControllerCfg = field(default_factory=ControllerCfg)
-    sensor: SensorCfg = field(default_factory=SensorCfg)
-    link: LinkCfg = field(default_factory=LinkCfg)
-    bisect: BisectCfg = field(default_factory=BisectCfg)
-    row: RowCfg = field(default_factory=RowCfg)
-    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    run: RunCfg = msgspec.field(default_factory=RunCfg)
+    plant: PlantCfg = msgspec.field(default_factory=PlantCfg)
+    environment: EnvironmentCfg = msgspec.field(default_factory=EnvironmentCfg)
+    disturbance: DisturbanceCfg = msgspec.field(default_factory=DisturbanceCfg)
+    controller: ControllerCfg = msgspec.field(default_factory=ControllerCfg)
+    sensor: SensorCfg = msgspec.field(default_factory=SensorCfg)
+    link: LinkCfg = msgspec.field(default_factory=LinkCfg)
+    bisect: BisectCfg = msgspec.field(default_factory=BisectCfg)
+    row: RowCfg = msgspec.field(default_factory=RowCfg)
+    variants: dict[str, dict[str, Any]] = msgspec.field(default_factory=dict)
     source: str = ""  # file it came from
-    overrides: dict[str, Any] = field(default_factory=dict)  # --set values: win over variants
+    overrides: dict[str, Any] = msgspec.field(default_factory=dict)  # --set: win over variants
 
     @property
     def n_steps(self) -> int:
@@ -90,97 +88,25 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-able; inf as a string) for nodes and MCAP metadata."""
-        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
+        return json.loads(json.dumps(msgspec.to_builtins(self), default=str))
 
     def to_json(self) -> str:
         """JSON text of :meth:`to_dict`, the form handed to child processes."""
-        return json.dumps(dataclasses.asdict(self))
+        return json.dumps(msgspec.to_builtins(self))
 
 
-SECTIONS: dict[str, type] = {
+SECTIONS: dict[str, type[Config]] = {
     f.name: typing.get_type_hints(Scenario)[f.name]
-    for f in dataclasses.fields(Scenario)
+    for f in msgspec.structs.fields(Scenario)
     if f.name not in ("variants", "source", "overrides")
 }
 
-def _coerce(value: Any, tp: Any, file: str | None, key: str) -> Any:
-    """Check ``value`` against the field type ``tp``, converting ints to floats."""
-    origin = typing.get_origin(tp)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"expected a number, got {value!r}", file=file, key=key)
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"expected an integer, got {value!r}", file=file, key=key)
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"expected true or false, got {value!r}", file=file, key=key)
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"expected a string, got {value!r}", file=file, key=key)
-        return value
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"expected a table of fields, got {value!r}", file=file, key=key)
-        link = key.rpartition(".")[2]
-        try:  # the impairment of one link: checked field by field, with units
-            impairments_from_table({link: value})
-        except ConfigError as e:
-            raise ConfigError(e.message, file=file,
-                              key=f"link.{e.key}" if e.key else key) from None
-        return dict(value)
-    if origin is list:
-        if not isinstance(value, list):
-            what = "numbers" if typing.get_args(tp) == (float,) else "strings"
-            raise ConfigError(f"expected a list of {what}, got {value!r}", file=file, key=key)
-        (item,) = typing.get_args(tp)
-        return [_coerce(v, item, file, f"{key}[{i}]") for i, v in enumerate(value)]
-    raise ConfigError(f"unsupported type {tp}", file=file, key=key)
 
-
-def _split(tp: Any) -> tuple[Any, list[Any]]:
-    """A field's type without its constraints, and the constraints (``Annotated`` extras,
-    nested ones included: ``Annotated[Vec6, GAINS]`` carries Size(6) and GAINS)."""
-    meta: list[Any] = []
-    while typing.get_origin(tp) is typing.Annotated:
-        meta = [*tp.__metadata__, *meta]
-        tp = tp.__origin__
-    return tp, meta
-
-
-def build_section(section: type, table: dict[str, Any], file: str | None, prefix: str) -> Any:
-    """Build one section's dataclass from a table, validating every key and value."""
-    hints = typing.get_type_hints(section, include_extras=True)
-    allowed = [f.name for f in dataclasses.fields(section)]
-    kwargs: dict[str, Any] = {}
-    for name, value in table.items():
-        key = f"{prefix}.{name}"
-        if name not in allowed:
-            raise ConfigError(
-                f"unknown key; allowed in [{prefix}]: {', '.join(allowed)}", file=file, key=key
-            )
-        tp, meta = _split(hints[name])
-        v = _coerce(value, tp, file, key)
-        for m in meta:  # the constraints the subsystem declared on its field
-            if isinstance(m, Size) and len(v) != m.n:
-                raise ConfigError(f"expected {m.n} numbers, got {len(v)}", file=file, key=key)
-            if isinstance(m, OneOf) and v not in m.choices:
-                raise ConfigError(f"{v!r} is not allowed; allowed: {', '.join(m.choices)}",
-                                  file=file, key=key)
-        infinite_ok = any(isinstance(m, MayBeInfinite) for m in meta)
-        if isinstance(v, float) and not math.isfinite(v) and not (infinite_ok and v > 0):
-            raise ConfigError(f"must be finite, got {v!r}", file=file, key=key)
-        if isinstance(v, list) and not all(math.isfinite(x) for x in v if isinstance(x, float)):
-            raise ConfigError(f"every value must be finite, got {v!r}", file=file, key=key)
-        for m in meta:
-            if isinstance(m, Bound) and not all(m.holds(x) for x in (v if isinstance(v, list)
-                                                                     else [v])):
-                raise ConfigError(m.message(v), file=file, key=key)
-        kwargs[name] = v
-    return section(**kwargs)
+def build_section(section: type[Config], table: dict[str, Any], file: str | None,
+                  prefix: str) -> Any:
+    """Build one section from its table, validating every key and value
+    (:func:`bus.config.from_table`)."""
+    return from_table(section, table, file, prefix)
 
 
 def parse_value(text: str) -> Any:
@@ -254,8 +180,6 @@ def check_consistency(s: Scenario, file: str | None) -> None:
         if not 0 < b.lo < b.hi:
             raise ConfigError(f"need 0 < lo < hi, got lo={b.lo:g}, hi={b.hi:g}", file=file,
                               key="bisect.lo")
-        if b.runs < 1:
-            raise ConfigError("must be >= 1", file=file, key="bisect.runs")
     ratio = 1.0 / (s.sensor.rate_hz * s.run.dt)
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ConfigError(
@@ -315,7 +239,8 @@ def load(name: str, overrides: dict[str, Any] | None = None) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", file=str(path)) from exc
     data = apply_overrides(data, overrides or {}, str(path), "--set")
-    return dataclasses.replace(from_dict(data, str(path)), overrides=dict(overrides or {}))
+    return msgspec.structs.replace(from_dict(data, str(path)),
+                                   overrides=dict(overrides or {}))
 
 
 def variant(s: Scenario, name: str) -> Scenario:
@@ -329,7 +254,7 @@ def variant(s: Scenario, name: str) -> Scenario:
 
 
 def _sections(s: Scenario) -> dict[str, Any]:
-    return {k: dataclasses.asdict(getattr(s, k)) for k in SECTIONS}
+    return {k: msgspec.to_builtins(getattr(s, k)) for k in SECTIONS}
 
 
 def with_overrides(s: Scenario, overrides: dict[str, Any], origin: str) -> Scenario:
@@ -344,4 +269,5 @@ def from_json(text: str) -> Scenario:
     variants = data.pop("variants", {})
     overrides = data.pop("overrides", {})
     scen = from_dict(data, source or None)
-    return dataclasses.replace(scen, variants=variants, source=source, overrides=overrides)
+    return msgspec.structs.replace(scen, variants=variants, source=source,
+                                   overrides=overrides)

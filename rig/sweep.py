@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import itertools
 import json
 import math
@@ -29,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from forcerig.errors import ConfigError, RigError
@@ -135,10 +135,10 @@ _TRACKER: dict[str, float] = {}
 def _tracker_radius(s: Scenario) -> float:
     from forcerig.rig.verdict import tracker_radius
 
-    c = dataclasses.asdict(s.controller)
+    c = msgspec.to_builtins(s.controller)
     for name in ("k_f", "f_des", "d_des_n", "switch_force", "approach_speed"):
         c.pop(name, None)  # the force law's values: not the tracker's
-    key = json.dumps([c, dataclasses.asdict(s.plant), s.run.dt,
+    key = json.dumps([c, msgspec.to_builtins(s.plant), s.run.dt,
                       scen_mod.tracker_delay_steps(s)], sort_keys=True, default=str)
     if key not in _TRACKER:
         _TRACKER[key] = tracker_radius(s)[0]

@@ -6,19 +6,18 @@ with a ConfigError naming the file, the key and what is allowed, before anything
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import subprocess
 import sys
 import time
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
+import msgspec
 import pytest
 
-from forcerig.bus.config import POSITIVE, Gains3, MayBeInfinite, OneOf
+from forcerig.bus.config import NONNEGATIVE, POSITIVE, Config, Gains3, MayBeInfinite, vec
 from forcerig.errors import ConfigError
 from forcerig.plant.config import PlantCfg
 from forcerig.rig import scenario as sm
@@ -37,7 +36,7 @@ def test_every_scenario_file_loads_and_each_variant_builds(path):
     assert scen.source == str(path)
     assert scen.run.id == path.stem  # each file is one row of the claims table
     by_name = sm.load(path.stem)
-    assert by_name == dataclasses.replace(scen, source=by_name.source)
+    assert by_name == msgspec.structs.replace(scen, source=by_name.source)
     for name, overrides in scen.variants.items():
         v = sm.variant(scen, name)
         assert v.variants == {}
@@ -83,27 +82,27 @@ BAD_CASES = {
     "wrong_type_number": (
         "[run]\nduration = 'long'\n",
         "run.duration",
-        ["expected a number", "'long'"],
+        ["got 'long'", "allowed: a finite number > 0"],
     ),
     "wrong_type_bool_for_number": (
         "[run]\ndt = true\n",
         "run.dt",
-        ["expected a number"],
+        ["got True", "allowed: a finite number > 0"],
     ),
     "wrong_type_int": (
         "[run]\nseed = 1.5\n",
         "run.seed",
-        ["expected an integer"],
+        ["got 1.5", "allowed: an integer"],
     ),
     "wrong_type_bool": (
         "[sensor]\ntare_at_start = 1\n",
         "sensor.tare_at_start",
-        ["expected true or false"],
+        ["got 1", "allowed: true or false"],
     ),
     "wrong_type_list_item": (
         "[controller]\nkp = [1, 2, 'x', 4, 5, 6]\n",
         "controller.kp[2]",
-        ["expected a number"],
+        ["got 'x'", "allowed: a finite number >= 0"],
     ),
     "not_a_table": (
         "run = 3\n",
@@ -128,21 +127,21 @@ BAD_CASES = {
     "wrong_length_vec6": (
         "[controller]\nkp = [1, 2, 3, 4, 5]\n",
         "controller.kp",
-        ["expected 6 numbers, got 5"],
+        ["got 5 values", "allowed: 6 finite numbers, each >= 0"],
     ),
     "wrong_length_vec3": (
         "[disturbance]\nforce = [1, 2, 3, 4]\n",
         "disturbance.force",
-        ["expected 3 numbers, got 4"],
+        ["got 4 values", "allowed: 3 finite numbers"],
     ),
     "negative_gain": (
         "[controller]\nkv = [40, 40, 15, 0.6, -0.5, 0.15]\n",
-        "controller.kv",
-        [">= 0"],
+        "controller.kv[4]",
+        ["got -0.5", ">= 0"],
     ),
     "negative_kp1": (
         "[controller]\nkp1 = [-1, 0, 0]\n",
-        "controller.kp1",
+        "controller.kp1[0]",
         [">= 0"],
     ),
     "non_positive_duration": (
@@ -472,27 +471,36 @@ def test_sweep_axes_parse_with_units_and_refuse_bad_keys():
         assert frag in str(info.value), (bad, str(info.value))
 
 
-@dataclass(frozen=True)
-class _Section:
+class _Section(Config, frozen=True):
     """A section of a subsystem's own, as plant/config.py declares them."""
 
     gain: Annotated[float, POSITIVE] = 1.0
-    mode: Annotated[str, OneOf(("a", "b"))] = "a"
-    gains: Gains3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    mode: Literal["a", "b"] = "a"
+    gains: Gains3 = vec(0.0, 0.0, 0.0)
     end: Annotated[float, MayBeInfinite()] = math.inf
+    count: Annotated[int, NONNEGATIVE] = 0
 
 
 def test_a_constraint_declared_on_a_field_is_enforced_by_the_loader() -> None:
     # the loader knows no key of this section: what it refuses comes from the annotations
     ok = sm.build_section(_Section, {"gain": 2, "mode": "b", "gains": [1, 2, 3],
                                            "end": math.inf}, "x.toml", "mine")
-    assert ok == _Section(2.0, "b", [1.0, 2.0, 3.0], math.inf)
-    for table, key, words in [({"gain": 0.0}, "mine.gain", "must be > 0"),
-                              ({"mode": "c"}, "mine.mode", "allowed: a, b"),
-                              ({"gains": [1, 2]}, "mine.gains", "expected 3 numbers"),
-                              ({"gains": [1, -2, 3]}, "mine.gains", "gains must be >= 0"),
-                              ({"end": math.nan}, "mine.end", "must be finite"),
-                              ({"other": 1}, "mine.other", "allowed in [mine]: gain, mode")]:
+    assert ok == _Section(gain=2.0, mode="b", gains=[1.0, 2.0, 3.0], end=math.inf)
+    assert isinstance(ok.gain, float) and all(isinstance(g, float) for g in ok.gains)
+    for table, key, words in [
+            ({"gain": 0.0}, "mine.gain", "got 0.0; allowed: a finite number > 0"),
+            ({"gain": True}, "mine.gain", "got True; allowed: a finite number > 0"),
+            ({"gain": math.inf}, "mine.gain", "allowed: a finite number > 0"),
+            ({"mode": "c"}, "mine.mode", "got 'c'; allowed: one of a, b"),
+            ({"gains": [1, 2]}, "mine.gains",
+             "got 2 values [1, 2]; allowed: 3 finite numbers, each >= 0"),
+            ({"gains": [1, -2, 3]}, "mine.gains[1]", "got -2; allowed: a finite number >= 0"),
+            ({"gains": [1, "x", 3]}, "mine.gains[1]", "got 'x'; allowed: a finite number >= 0"),
+            ({"gains": [1, math.nan, 3]}, "mine.gains[1]", "got nan; allowed: a finite number"),
+            ({"end": math.nan}, "mine.end", "got nan; allowed: a number, or inf"),
+            ({"count": 1.5}, "mine.count", "got 1.5; allowed: an integer >= 0"),
+            ({"count": -1}, "mine.count", "allowed: an integer >= 0"),
+            ({"other": 1}, "mine.other", "allowed in [mine]: gain, mode, gains, end, count")]:
         with pytest.raises(ConfigError) as e:
             sm.build_section(_Section, table, "x.toml", "mine")
         assert e.value.key == key and words in str(e.value) and "x.toml" in str(e.value)
@@ -505,3 +513,13 @@ def test_every_range_of_the_scenario_is_declared_on_its_subsystem_field() -> Non
         assert gone not in src
     hints = typing.get_type_hints(PlantCfg, include_extras=True)
     assert POSITIVE in hints["watchdog"].__metadata__
+
+
+def test_every_section_is_a_typed_struct_that_refuses_unknown_keys_by_itself() -> None:
+    # msgspec, not a loader of ours, checks each section: types, ranges, unknown keys
+    for name, cls in sm.SECTIONS.items():
+        assert issubclass(cls, Config) and issubclass(cls, msgspec.Struct), name
+        with pytest.raises(msgspec.ValidationError, match="unknown field `nope`"):
+            msgspec.convert({"nope": 1}, cls)
+    with pytest.raises(msgspec.ValidationError, match="> 0"):
+        msgspec.convert({"duration": -1.0}, sm.SECTIONS["run"])
