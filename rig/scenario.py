@@ -102,13 +102,6 @@ SECTIONS: dict[str, type[Config]] = {
 }
 
 
-def build_section(section: type[Config], table: dict[str, Any], file: str | None,
-                  prefix: str) -> Any:
-    """Build one section from its table, validating every key and value
-    (:func:`bus.config.from_table`)."""
-    return from_table(section, table, file, prefix)
-
-
 def parse_value(text: str) -> Any:
     """A command-line value as TOML (``2.5``, ``[1, 2]``, ``true``), else a string."""
     try:
@@ -152,7 +145,7 @@ def from_dict(data: dict[str, Any], file: str | None = None) -> Scenario:
         if not isinstance(value, dict):
             raise ConfigError("expected a table", file=file, key=name)
     sections = {
-        name: build_section(cls, data.get(name, {}), file, name) for name, cls in SECTIONS.items()
+        name: from_table(cls, data.get(name, {}), file, name) for name, cls in SECTIONS.items()
     }
     variants = data.get("variants", {})
     for vname, table in variants.items():

@@ -17,7 +17,15 @@ from typing import Annotated, Literal
 import msgspec
 import pytest
 
-from forcerig.bus.config import NONNEGATIVE, POSITIVE, Config, Gains3, MayBeInfinite, vec
+from forcerig.bus.config import (
+    NONNEGATIVE,
+    POSITIVE,
+    Config,
+    Gains3,
+    MayBeInfinite,
+    from_table,
+    vec,
+)
 from forcerig.errors import ConfigError
 from forcerig.plant.config import PlantCfg
 from forcerig.rig import scenario as sm
@@ -483,7 +491,7 @@ class _Section(Config, frozen=True):
 
 def test_a_constraint_declared_on_a_field_is_enforced_by_the_loader() -> None:
     # the loader knows no key of this section: what it refuses comes from the annotations
-    ok = sm.build_section(_Section, {"gain": 2, "mode": "b", "gains": [1, 2, 3],
+    ok = from_table(_Section, {"gain": 2, "mode": "b", "gains": [1, 2, 3],
                                            "end": math.inf}, "x.toml", "mine")
     assert ok == _Section(gain=2.0, mode="b", gains=[1.0, 2.0, 3.0], end=math.inf)
     assert isinstance(ok.gain, float) and all(isinstance(g, float) for g in ok.gains)
@@ -502,7 +510,7 @@ def test_a_constraint_declared_on_a_field_is_enforced_by_the_loader() -> None:
             ({"count": -1}, "mine.count", "allowed: an integer >= 0"),
             ({"other": 1}, "mine.other", "allowed in [mine]: gain, mode, gains, end, count")]:
         with pytest.raises(ConfigError) as e:
-            sm.build_section(_Section, table, "x.toml", "mine")
+            from_table(_Section, table, "x.toml", "mine")
         assert e.value.key == key and words in str(e.value) and "x.toml" in str(e.value)
 
 
