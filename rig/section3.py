@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -155,14 +156,21 @@ def configuration_across(scen: Scenario, results: Results) -> list[Check]:
     return out
 
 
+def _against_base(scen: Scenario, results: Results) -> Iterator[tuple[str, str, dict[
+        str, Scenario], dict[str, float], dict[str, float]]]:
+    """(base, variant, scenarios, measured errors, predicted errors) for every variant
+    after the first, which is the base the row compares them with."""
+    if len(results) < 2:
+        return
+    names, vs, e, p = _errors(scen, results)
+    for n in names[1:]:
+        yield names[0], n, vs, e, p
+
+
 def kp_ratio_across(scen: Scenario, results: Results) -> list[Check]:
     """III-3: the steady error scales as 1/K_p, and as (3.5) says exactly."""
-    if len(results) < 2:
-        return []
-    names, vs, e, p = _errors(scen, results)
-    base = names[0]
     out = []
-    for n in names[1:]:
+    for base, n, vs, e, p in _against_base(scen, results):
         k = vs[n].controller.kp_scale / vs[base].controller.kp_scale
         ratio = e[base] / e[n]
         out.append(check(f"error ratio {base}/{n} (1/Kp: {k:g})", k, round(ratio, 4),
@@ -175,12 +183,8 @@ def kp_ratio_across(scen: Scenario, results: Results) -> list[Check]:
 
 def force_ratio_across(scen: Scenario, results: Results) -> list[Check]:
     """III-4: the ultimate bound (3.11) grows in proportion to the force's variation."""
-    if len(results) < 2:
-        return []
-    names, vs, e, _ = _errors(scen, results)
-    base = names[0]
     out = []
-    for n in names[1:]:
+    for base, n, vs, e, _ in _against_base(scen, results):
         a = (np.linalg.norm(vs[n].disturbance.force) /
              np.linalg.norm(vs[base].disturbance.force))
         ratio = e[n] / e[base]
