@@ -105,14 +105,19 @@ def _pick(table: dict[str, Any], name: str, scen: Scenario, key: str) -> Any:
 
 def kinds(scen: Scenario) -> dict[str, Any]:
     """The kind names that judge ``scen``: its ``[row]`` table, else the same row's, else
-    its law's (every one the table leaves empty)."""
+    its law's (and its law's predict, measure and plot where the table leaves them out)."""
     r = scen.row
     named = {"predict": r.predict, "measure": list(r.measure), "across": list(r.across),
              "bisection": list(r.bisection), "plot": r.plot}
     if not any(named.values()) and scen.run.id in paper_rows():
         named = paper_rows()[scen.run.id].kinds  # a row's log from before [row] existed
     law = _by_law(scen)
-    return {k: v or law[k] for k, v in named.items()}
+    if not any(named.values()):
+        return law
+    # a row that names its kinds: what it leaves out of predict, measure and plot is its
+    # law's, but an empty across or bisection means no such claim
+    return {k: v or (law[k] if k in ("predict", "measure", "plot") else v)
+            for k, v in named.items()}
 
 
 def row_of(scen: Scenario) -> Row:

@@ -52,9 +52,12 @@ class RowCfg(Config, frozen=True):
     """How the rig judges the scenario: its row of the paper's claims table.
 
     Each field names kinds from the catalogue in ``rig/rows.py`` (``forcerig paper
-    --list`` lists them); "" or [] = the kinds of the controller's law (Section III laws: their
-    steady state; the Section V force laws: the force loop). A scenario with ``paper =
-    true`` is a row of the claims table, and ``forcerig paper`` runs it.
+    --list`` lists them). A table that names none leaves the judging to the controller's
+    law (Section III laws: their steady state; the Section V force laws: the force loop
+    and, across variants, the paper's claims of (5.20) and (5.22)); one that names some
+    gets its law's predict, measure and plot where it leaves them out, and no claims
+    across variants or bisections but those it names. A scenario with ``paper = true``
+    is a row of the claims table, and ``forcerig paper`` runs it.
     """
 
     paper: bool = False  # a row of the paper's claims table: `forcerig paper` runs it

@@ -77,6 +77,12 @@ def test_adding_a_row_is_adding_one_file(tmp_path: Path) -> None:
         section3.predict, (section3.measure,), (), series.section_iii)
 
 
+def test_a_row_has_only_the_claims_across_variants_it_names() -> None:
+    v6 = rows.row_of(sm.load("V-6"))  # integral feedback, three variants, no across claim
+    assert v6.across == () and v6.measure == (claims.m_force_loop,)
+    assert rows.row_of(sm.load("V-5")).across == (claims.force_laws_across,)
+
+
 def test_an_unknown_kind_is_refused_naming_file_key_and_the_kinds(tmp_path: Path) -> None:
     path = tmp_path / "mine.toml"
     path.write_text(NEW_ROW.replace('measure = ["section_iii"]', 'measure = ["theta_ss"]'))
