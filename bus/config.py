@@ -105,6 +105,22 @@ def describe(t: Any, infinite: bool = False) -> str:
     return str(t)
 
 
+def _plain(v: Any) -> Any:
+    """``v`` with numbers of numpy's (or any float/int subclass) as Python's own, which is
+    what msgspec's strict conversion takes (a value computed with numpy is a number)."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, float) and type(v) is not float:
+        return float(v)
+    if isinstance(v, int) and not isinstance(v, bool) and type(v) is not int:
+        return int(v)
+    if hasattr(v, "dtype") and getattr(v, "shape", None) == ():  # a numpy scalar
+        return v.item()
+    return v
+
+
 def from_table(section: type[C], table: dict[str, Any], file: str | None, prefix: str) -> C:
     """Build and validate one section from its table (a parsed TOML table).
 
@@ -127,6 +143,7 @@ def from_table(section: type[C], table: dict[str, Any], file: str | None, prefix
         allowed = ("one of " + ", ".join(choices)) if choices else describe(t, inf)
         return ConfigError(f"got {got}; allowed: {allowed}", file=file, key=key)
 
+    table = _plain(table)
     try:
         cfg = msgspec.convert(table, section)
     except msgspec.ValidationError as exc:
