@@ -43,6 +43,9 @@ M = TypeVar("M", bound=Message)
 #: loops take their inputs every step).
 INBOX_CAPACITY = 1 << 14
 ALARM_PERIOD = 0.02  # s: granularity of Inbox.wait timeouts (they guard against silence)
+PARENT_ENV = "FORCERIG_PARENT_PID"  # set by the orchestrator: the node dies with it
+ORCHESTRATOR = "orchestrator"  # its liveliness token: <prefix>/alive/orchestrator
+PR_SET_PDEATHSIG = 1  # prctl(2)
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 
@@ -131,9 +134,17 @@ class NodeRuntime:
         self._token: zenoh.LivelinessToken | None = None
         self._closers: list[Callable[[], None]] = []
         self.step = -1  # for events: the node's idea of the current plant step
+        self.signalled = 0  # the signal that stopped the node, 0 = none
+        self.orphaned = False  # the orchestrator's token went away: it is gone
+        self._orchestrator_seen = False
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
         self.session = open_session(connect)
+        # a node on another host has no parent-death signal: the orchestrator's liveliness
+        # token going away tells it the run is over (a callback: it fires twice a run)
+        self._orchestrator = self.session.liveliness().declare_subscriber(
+            schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", prefix), self._on_orchestrator,
+            history=True)
         self._control = self.inbox("control", RunControl)
         self._threads = [threading.Thread(target=fn, name=f"{name}-{fn.__name__}", daemon=True)
                          for fn in (self._watch_control, self._alarm)]
@@ -142,7 +153,15 @@ class NodeRuntime:
 
     # -- signals and control -------------------------------------------------------
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self.signalled = self.signalled or signum
         self.request_stop()
+
+    def _on_orchestrator(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._orchestrator_seen = True
+        elif self._orchestrator_seen and not self.stop.is_set():
+            self.orphaned = True
+            self.request_stop()
 
     def request_stop(self) -> None:
         """Stop the loop: set the flag and wake every input it may be blocked on."""
@@ -291,6 +310,7 @@ class NodeRuntime:
         try:
             if self._token is not None:
                 self._token.undeclare()
+            self._orchestrator.undeclare()
             self.stop.set()
             for box in self._inboxes:
                 box.wake()
@@ -303,6 +323,43 @@ class NodeRuntime:
             self.session.close()
         except Exception:
             traceback.print_exc()
+
+
+ORPHANED = 3  # exit code of a node whose orchestrator went away during the run
+
+
+def exit_code(body_code: int, signalled: int, orphaned: bool = False) -> int:
+    """A node's exit code: its body's, but ``128 + signal`` if a signal stopped it and
+    :data:`ORPHANED` if its orchestrator went away.
+
+    A node stopped so did not finish its run, whatever its loop returned: that must
+    read as a failure, never as success (a normal end is the node's last step or the
+    orchestrator's ``stop`` message).
+    """
+    if body_code == 0 and signalled:
+        return 128 + signalled
+    if body_code == 0 and orphaned:
+        return ORPHANED
+    return body_code
+
+
+def die_with_parent() -> None:
+    """Be sent SIGTERM when the orchestrator that started this node dies, however it dies.
+
+    The orchestrator puts its PID in ``FORCERIG_PARENT_PID``; the kernel's parent-death
+    signal (``prctl(PR_SET_PDEATHSIG)``) does the rest. If the orchestrator is already gone
+    (it died between fork and here), the node exits at once. A node started by hand has
+    no such variable and lives on its own.
+    """
+    want = os.environ.get(PARENT_ENV)
+    if not want:
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if str(os.getppid()) != want:
+        raise SystemExit(128 + signal.SIGTERM)
 
 
 def node_priority(clock: str, base: int, below: int = 0) -> int:
@@ -318,6 +375,7 @@ def run_node(
     ``rt_priority`` > 0 asks for SCHED_FIFO before the session opens, so that Zenoh's
     own threads inherit it (realtime clock only).
     """
+    die_with_parent()
     granted = realtime_thread(rt_priority) if rt_priority > 0 else ""
     rt = NodeRuntime(name, connect)
     if granted:
@@ -331,9 +389,16 @@ def run_node(
         try:
             if prof is not None:
                 prof.enable()
-            code[0] = body(rt)
+            code[0] = exit_code(body(rt), rt.signalled, rt.orphaned)
             if code[0] == 0:
                 rt.event("done", "finished normally")
+            elif rt.signalled:
+                rt.event("stopped", f"stopped by {signal.Signals(rt.signalled).name} before "
+                         "the run's end", "warning")
+            elif rt.orphaned:
+                rt.event("stopped", "the orchestrator went away before the run's end",
+                         "warning")
+                print(f"[{name}] the orchestrator went away: stopping", flush=True)
         except Exception as exc:
             traceback.print_exc()
             try:

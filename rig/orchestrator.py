@@ -24,15 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+import can
 import zenoh
 from tqdm import tqdm
 
 from forcerig.bus import schema
 from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
-from forcerig.bus.node import node_priority
+from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
 from forcerig.bus.schema import Event, RunControl
 from forcerig.bus.session import open_session, wait_peers
-from forcerig.errors import ChildFailedError, RigError, RigTimeoutError
+from forcerig.errors import BusError, ChildFailedError, RigError, RigTimeoutError
 from forcerig.rig.recorder import Recorder
 from forcerig.rig.scenario import Scenario
 
@@ -70,6 +71,21 @@ def _raise_terminated(_signum: int, _frame: object) -> None:
 def _note_signal(signum: int, _frame: object) -> None:
     print(f"[rig] signal {signum} during clean-up: finishing the clean-up first",
           file=sys.stderr, flush=True)
+
+
+def exit_cause(code: int) -> str:
+    """How a child ended, in words: ``killed by SIGKILL``, ``stopped by SIGTERM``, ..."""
+    def name(sig: int) -> str:
+        try:
+            return signal.Signals(sig).name
+        except ValueError:
+            return f"signal {sig}"
+
+    if code < 0:
+        return f"killed by {name(-code)}"
+    if code > 128 and code - 128 in {s.value for s in signal.Signals}:
+        return f"stopped by {name(code - 128)} (exit code {code})"
+    return f"exited with code {code}"
 
 
 def _tail(path: Path, n: int = 6) -> str:
@@ -114,6 +130,7 @@ class Orchestrator:
         self.can_spec = ""  # the resolved CAN bus, once the bus is up
         self._session: zenoh.Session | None = None
         self._stop_recording = threading.Event()
+        self.recording_error = ""  # a recorder thread that lost its input during the run
         self._threads: list[threading.Thread] = []
 
     def say(self, text: str) -> None:
@@ -145,7 +162,8 @@ class Orchestrator:
                "--config-json", str(cfg_path), "--can", can_spec]
         self.logdir.mkdir(parents=True, exist_ok=True)
         out = (self.logdir / f"{name}.log").open("wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # the node dies with this process, however it dies (bus.node.die_with_parent)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
         self.children[name] = subprocess.Popen(
             cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True, env=env,
@@ -153,11 +171,20 @@ class Orchestrator:
         out.close()
 
     def _dead_child(self) -> str | None:
-        """The first child that exited (or lost its token) while it should run."""
+        """The first child that ended badly (or lost its token) while it should run.
+
+        A node exits 0 only when it has done its run (its last step, or the orchestrator's
+        ``stop``); a signal gives ``128 + signal`` (``bus.node.exit_code``), so a SIGTERM
+        is a failure like any other. The bus process ending at any time is one too.
+        """
+        if self.hub is not None and (code := self.hub.poll()) is not None:
+            return f"bus (Zenoh router, CAN hub) {exit_cause(code)}"
+        if self.recording_error:
+            return self.recording_error
         for name, p in self.children.items():
             code = p.poll()
             if code is not None and code != 0:
-                return f"{name} exited with code {code}:\n{_tail(self.logdir / f'{name}.log')}"
+                return f"{name} {exit_cause(code)}:\n{_tail(self.logdir / f'{name}.log')}"
         with self._lock:
             done = {e.node for e in self.events if e.kind == "done"}
             # an external node says done, then closes: the two can arrive in either
@@ -274,6 +301,9 @@ class Orchestrator:
                             recorder.on_can(msg, recv_ns, name)
                     if stopping:
                         break  # stopped and drained
+            except (BusError, can.CanError, OSError) as exc:  # the bus went away: say so
+                if not self._stop_recording.is_set():
+                    self.recording_error = f"the CAN recorder lost the bus ({spec}): {exc}"
             finally:
                 bus.shutdown()
 
@@ -293,6 +323,7 @@ class Orchestrator:
         prefix = schema.PREFIX
         subs: list[zenoh.Subscriber] = []
         session: zenoh.Session | None = None
+        token: zenoh.LivelinessToken | None = None
         cfg_path: Path | None = None
         try:
             hub = spec == "loopback" or (spec == "auto" and not vcan_available())
@@ -300,6 +331,9 @@ class Orchestrator:
             endpoint, hub_address = self._start_bus(hub)
             session = open_session(endpoint)
             self._session = session
+            # nodes elsewhere stop when this token goes, however this process ends
+            token = session.liveliness().declare_token(
+                schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", prefix))
             spec = resolve_can_spec(f"loopback:{hub_address}" if hub else spec, None)
             self.can_spec = spec
             self._record_can(spec, recorder)
@@ -357,6 +391,8 @@ class Orchestrator:
                 t.join(2.0)
             for sub in subs:
                 sub.undeclare()
+            if token is not None:
+                token.undeclare()
             if session is not None:
                 session.close()
             self._stop_hub()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -80,3 +81,9 @@ def no_leftovers():
 def out(tmp_path: Path) -> Path:
     """Where a test's MCAP log goes."""
     return tmp_path / "run.mcap"
+
+
+@pytest.fixture
+def family() -> Callable[[int | None], dict[int, str]]:
+    """:func:`descendants`, for a test that follows the processes it started by PID."""
+    return descendants

@@ -140,7 +140,7 @@ def test_a_child_that_dies_stops_the_run_and_the_log_survives(
     assert not t.is_alive()
     res = result["r"]
     assert not res.ok
-    assert "controller" in res.failure and "-9" in res.failure
+    assert "controller" in res.failure and "killed by SIGKILL" in res.failure
     assert time.monotonic() - killed < 1.0 + 3.0 + 2.0  # detect < 1 s, grace, file close
     log = read_log(out)  # readable, with what happened before the crash
     assert len(log.get("plant/state")) > 100

@@ -1,0 +1,132 @@
+"""Supervision that cannot be fooled: a node, the bus or the orchestrator ending at any
+moment, by any signal, stops the run with the process's name and the cause, and leaves
+nothing running. Faults are injected by PID into processes the test started."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from forcerig.bus.node import ORPHANED, exit_code
+from forcerig.rig import scenario
+from forcerig.rig.analysis import read_log
+from forcerig.rig.orchestrator import Orchestrator, exit_cause
+
+LONG = {"run.duration": 60.0, "disturbance.kind": "constant"}
+
+
+def test_a_signal_or_a_lost_orchestrator_is_never_a_clean_exit() -> None:
+    assert exit_code(0, 0) == 0  # the run done
+    assert exit_code(0, signal.SIGTERM) == 143 and exit_code(0, signal.SIGINT) == 130
+    assert exit_code(0, 0, orphaned=True) == ORPHANED != 0
+    assert exit_code(1, signal.SIGTERM) == 1  # an error stays an error
+    assert exit_cause(-9) == "killed by SIGKILL"
+    assert exit_cause(143) == "stopped by SIGTERM (exit code 143)"
+    assert exit_cause(1) == "exited with code 1"
+
+
+def _wait(pred, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+def _run_in_thread(orch: Orchestrator) -> tuple[threading.Thread, dict]:
+    box: dict = {}
+    t = threading.Thread(target=lambda: box.update(r=orch.run()), daemon=True)
+    t.start()
+    return t, box
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("who, sig", [("plant", signal.SIGTERM), ("sensor", signal.SIGTERM),
+                                      ("controller", signal.SIGTERM), ("bus", signal.SIGKILL)])
+def test_a_process_that_ends_early_fails_the_run_naming_it_and_the_signal(
+        tmp_path: Path, no_leftovers: None, who: str, sig: signal.Signals) -> None:
+    out = tmp_path / "run.mcap"
+    orch = Orchestrator(scenario.load("III-1", LONG), out, progress=False)
+    t, box = _run_in_thread(orch)
+    _wait(lambda: orch.alive >= {"plant", "sensor", "controller"} and orch.hub is not None,
+          120, "the nodes")
+    time.sleep(0.5)
+    proc = orch.hub if who == "bus" else orch.children[who]
+    assert proc is not None
+    hit = time.monotonic()
+    proc.send_signal(sig)
+    t.join(30)
+    assert not t.is_alive(), "the run did not stop"
+    res = box["r"]
+    assert not res.ok and who in res.failure and sig.name in res.failure, res.failure
+    # seen within a second of the signal; then up to GRACE (3 s) to stop the others
+    assert time.monotonic() - hit < 1.0 + 3.0 + 2.0
+    log = read_log(out)
+    assert log.metadata["failure"]["reason"] == res.failure
+    assert len(log.get("plant/state")) > 50
+
+
+@pytest.mark.slow
+def test_killing_the_orchestrator_stops_every_node_it_started(
+        tmp_path: Path, no_leftovers: None, family) -> None:
+    p = subprocess.Popen(
+        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
+         "--out", str(tmp_path / "run.mcap"), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert p.stderr is not None
+    for line in p.stderr:
+        if "all nodes ready" in line:
+            break
+    kids = family(p.pid)  # bus, plant, sensor, controller (and their helpers)
+    assert len(kids) >= 4, kids
+    p.kill()  # SIGKILL: nothing of the orchestrator runs after this
+    p.wait()
+    t0 = time.monotonic()
+    _wait(lambda: not (set(family(None)) & set(kids)), 10, "the orphans to stop")
+    took = time.monotonic() - t0
+    print(f"every node of a SIGKILLed orchestrator gone after {took:.2f} s")
+    assert took < 3.0  # the parent-death signal; a node stops in well under a second
+
+
+@pytest.mark.slow
+def test_a_node_on_its_own_stops_when_the_orchestrators_token_goes(
+        tmp_path: Path, no_leftovers: None) -> None:
+    p = subprocess.Popen(
+        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
+         "--external", "sensor", "--out", str(tmp_path / "ext.mcap"), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert p.stderr is not None
+    node = None
+    try:
+        for line in p.stderr:
+            m = re.search(r"forcerig node NAME --connect (\S+) --can (\S+)", line)
+            if m:  # as on another host: no parent-death signal, only the token
+                node = subprocess.Popen(
+                    [sys.executable, "-m", "forcerig.rig.cli", "node", "sensor", "--connect",
+                     m[1], "--can", m[2], "--scenario", "III-1", "--set", "run.duration=60"],
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            if "all nodes ready" in line:
+                break
+        assert node is not None, "the orchestrator did not say how to start the node"
+        time.sleep(0.5)
+        p.kill()
+        p.wait()
+        t0 = time.monotonic()
+        code = node.wait(timeout=30)
+        took = time.monotonic() - t0
+        text = node.stdout.read() if node.stdout else ""
+        assert code == ORPHANED, text
+        assert "orchestrator went away" in text
+        print(f"an external node stopped {took:.2f} s after its orchestrator was killed")
+        assert took < 5.0
+    finally:
+        for proc in (p, node):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
