@@ -181,8 +181,10 @@ class RunCfg(Config, frozen=True):
     id: str = "custom"  # row of the claims table, e.g. "III-1"
     title: str = ""  # one line for humans
     claim: str = ""  # the paper's claim this scenario tests
-    duration: Annotated[float, POSITIVE] = 3.0  # simulated seconds
-    seed: int = 1  # seeds every random source of the run (sensor noise, ...)
+    # simulated seconds (at most a day)
+    duration: Annotated[float, msgspec.Meta(gt=0, le=86400)] = 3.0
+    # seeds every random source of the run (sensor noise, impairments, ...)
+    seed: Annotated[int, NONNEGATIVE] = 1
     # lockstep (deterministic) | realtime (plant paced on the wall clock)
     clock: Literal["lockstep", "realtime"] = "lockstep"
     dt: Annotated[float, POSITIVE] = 0.001  # plant step, s (1 kHz)

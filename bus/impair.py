@@ -48,17 +48,21 @@ DEFAULT_REORDER_GAP_S = 1e-3
 # --------------------------------------------------------------------------- parameters
 
 _TIME_FIELDS = ("delay", "jitter", "reorder_gap")
+MAX_TIME_S = 1.0  # the longest delay, jitter or hold-back of a link (1000 samples at 1 kHz)
 _PROB_FIELDS = ("loss", "ge_p", "ge_r", "ge_loss_bad", "ge_loss_good", "reorder", "duplicate")
 
 
 def _check_time(value: object, key: str, *, optional: bool = False) -> float | None:
-    """A duration in s, finite and >= 0 (None allowed when ``optional``)."""
+    """A duration in s, in [0, MAX_TIME_S] (None allowed when ``optional``): a longer one
+    is no network the rig models, and its theory would need a state per sample of it."""
     if value is None and optional:
         return None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"expected a duration in s (number >= 0), got {value!r}", key=key)
     if not math.isfinite(value) or value < 0:
         raise ConfigError(f"must be a finite duration >= 0 s, got {value!r}", key=key)
+    if value > MAX_TIME_S:
+        raise ConfigError(f"must be at most {MAX_TIME_S:g} s, got {value!r} s", key=key)
     return float(value)
 
 

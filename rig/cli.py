@@ -63,6 +63,42 @@ def _load(args: argparse.Namespace) -> scen_mod.Scenario:
     return scen_mod.load(args.scenario, over)
 
 
+def _port(text: str) -> int:
+    """``--port``: a TCP port, 0 (a free one) to 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a port number 0..65535, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {port}")
+    return port
+
+
+def _can(text: str) -> str:
+    """``--can``: a CAN bus spec of a known form (whether it exists is checked at start)."""
+    from forcerig.bus.canbus import resolve_can_spec
+
+    if text in ("auto", "loopback"):
+        return text
+    try:
+        resolve_can_spec(text, None)
+    except RigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _log_file(text: str) -> str:
+    """``--out`` of ``run``: the log's file name (its folder is made if missing)."""
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a directory; give the log's file name, "
+                                         "e.g. runs/mine.mcap")
+    if p.parent.exists() and not p.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{p.parent} is a file, not a directory")
+    return text
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """forcerig run: every variant of the scenario, then the verdict of its claim."""
     from forcerig.rig.experiment import run_scenario
@@ -315,11 +351,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "controller, run every variant of the scenario with a progress bar, "
                        "record everything to MCAP and compare with the theory.")
     scenario_args(r)
-    r.add_argument("--out", help="MCAP file (default runs/<id>.mcap; variants add .<name>)")
-    r.add_argument("--can", help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
+    r.add_argument("--out", type=_log_file,
+                   help="MCAP file (default runs/<id>.mcap; variants add .<name>)")
+    r.add_argument("--can", type=_can,
+                   help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
     r.add_argument("--external", action="append", choices=("plant", "sensor", "controller"),
                    help="do not spawn this node: wait for one started elsewhere")
-    r.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    r.add_argument("--port", type=_port, default=0, help="router port (default: a free one)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(fn=cmd_run)
 
@@ -333,7 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "Non-zero exit if a run disagrees with the paper.")
     scenario_args(dm, default="demo")
     dm.add_argument("--out", default="runs/demo", help="folder for the logs and the plot")
-    dm.add_argument("--can", help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
+    dm.add_argument("--can", type=_can,
+                    help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
     dm.add_argument("--no-progress", action="store_true", help="no progress bar")
     dm.set_defaults(fn=cmd_demo)
 
@@ -413,7 +452,8 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--config-json", help="resolved scenario as JSON (what the rig hands over)")
     n.add_argument("--scenario", help="or a scenario name/path")
     n.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
-    n.add_argument("--can", default="auto", help="CAN bus spec (sensor and controller)")
+    n.add_argument("--can", type=_can, default="auto",
+                   help="CAN bus spec (sensor and controller)")
     n.set_defaults(fn=cmd_node)
     return p
 

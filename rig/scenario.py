@@ -219,6 +219,8 @@ def resolve_path(name: str) -> Path:
     """A scenario file: a path, or a name (``III-1``) in the scenarios folder."""
     p = Path(name)
     if p.suffix == ".toml" and p.exists():
+        if p.is_dir():
+            raise ConfigError("is a directory, not a scenario file (a .toml)", file=str(p))
         return p
     for cand in (SCENARIO_DIR / f"{name}.toml", SCENARIO_DIR / name):
         if cand.is_file():
@@ -231,9 +233,16 @@ def load(name: str, overrides: dict[str, Any] | None = None) -> Scenario:
     """Load, override and validate a scenario by name or path."""
     path = resolve_path(name)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", file=str(path)) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text (TOML is UTF-8): {exc}", file=str(path)) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read it: {exc.strerror}", file=str(path)) from None
+    if not data:
+        raise ConfigError(f"the file is empty: a scenario has at least one of the sections "
+                          f"{', '.join(SECTIONS)}", file=str(path))
     data = apply_overrides(data, overrides or {}, str(path), "--set")
     return msgspec.structs.replace(from_dict(data, str(path)),
                                    overrides=dict(overrides or {}))

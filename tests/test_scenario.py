@@ -90,7 +90,7 @@ BAD_CASES = {
     "wrong_type_number": (
         "[run]\nduration = 'long'\n",
         "run.duration",
-        ["got 'long'", "allowed: a finite number > 0"],
+        ["got 'long'", "allowed: a finite number in (0, 86400]"],
     ),
     "wrong_type_bool_for_number": (
         "[run]\ndt = true\n",
@@ -155,7 +155,7 @@ BAD_CASES = {
     "non_positive_duration": (
         "[run]\nduration = 0\n",
         "run.duration",
-        ["> 0"],
+        ["got 0", "(0, 86400]"],
     ),
     "negative_stiffness": (
         "[environment]\nk_e = -10.0\n",
