@@ -15,7 +15,6 @@ from typing import Any
 
 import can
 import numpy as np
-from mcap.reader import make_reader
 
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
@@ -30,6 +29,8 @@ class Log:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     topics: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     log_ns: dict[str, list[int]] = field(default_factory=dict)
+    damage: str = ""  # what stopped the reading of an unfinished or damaged file ("" = none)
+    read: int = 0  # messages read
 
     def get(self, topic: str) -> list[dict[str, Any]]:
         """Messages of ``forcerig/<topic>`` (or a CAN topic), in log order."""
@@ -48,28 +49,104 @@ class Log:
         return np.asarray([m[name] for m in self.get(topic)], dtype=float)
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _records(path: Path) -> tuple[list[Any], str]:
+    """Every record of an MCAP file read front to back (chunks decompressed), and, for a
+    file that does not end properly (a crash, a cut copy), what stopped the reading.
+
+    Reading front to back needs no summary, so an unfinished log gives everything up to
+    its last whole chunk. A file that is not an MCAP log at all is a RigError.
+    """
+    from mcap.records import Footer
+    from mcap.stream_reader import StreamReader
+
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+        if size == 0:
+            raise RigError(f"{path}: an empty file, not an MCAP log")
+        if head != MCAP_MAGIC:
+            raise RigError(f"{path}: not an MCAP log (it starts with {head[:8]!r}, an MCAP "
+                           f"file with {MCAP_MAGIC!r})")
+        f.seek(0)
+        out: list[Any] = []
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                out.append(rec)
+        except Exception as exc:  # the damaged or unfinished end: keep what came before
+            where = f.tell()
+            if where >= size:  # the data stop in the middle of a record
+                return out, f"cut short: it ends inside a record (at byte {size})"
+            return out, (f"damaged at byte ~{where} of {size} "
+                         f"({type(exc).__name__}: {exc or 'unreadable record'})")
+    if not any(isinstance(r, Footer) for r in out[-3:]):
+        return out, "unfinished: no footer (the recorder did not close it)"
+    return out, ""
+
+
 def read_log(path: Path) -> Log:
-    """Read every message and metadata record of an MCAP file."""
+    """Read every message and metadata record of an MCAP file.
+
+    A log that is unfinished or damaged at its end is read up to there: ``log.damage``
+    says what stopped the reading (and ``forcerig recover`` writes a finished copy).
+    """
+    from mcap.records import Channel, Message, Metadata
+
     if not path.is_file():
         raise RigError(f"no such log: {path}")
     log = Log(path)
-    with path.open("rb") as f:
-        reader = make_reader(f)
-        try:
-            for rec in reader.iter_metadata():
-                log.metadata[rec.name] = dict(rec.metadata)
-        except Exception:  # a file cut short has no summary: metadata come inline
-            pass
-        f.seek(0)
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+    records, log.damage = _records(path)
+    channels: dict[int, str] = {}
+    for rec in records:
+        if isinstance(rec, Channel):
+            channels[rec.id] = rec.topic
+        elif isinstance(rec, Metadata):
+            log.metadata[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Message) and rec.channel_id in channels:
             try:
-                obj = json.loads(message.data)
+                obj = json.loads(rec.data)
             except ValueError:
                 continue
-            log.topics.setdefault(channel.topic, []).append(obj)
-            log.log_ns.setdefault(channel.topic, []).append(message.log_time)
+            topic = channels[rec.channel_id]
+            log.topics.setdefault(topic, []).append(obj)
+            log.log_ns.setdefault(topic, []).append(rec.log_time)
+    log.read = sum(len(v) for v in log.topics.values())
     return log
+
+
+def recover(path: Path, out: Path) -> tuple[int, str]:
+    """Write a finished copy of a log, unfinished or damaged at its end, to ``out`` (like
+    ``mcap recover``): every schema, channel, message, metadata and attachment that can
+    be read, in order. Returns (messages written, what was wrong with the original)."""
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    records, damage = _records(path)
+    n = 0
+    with out.open("wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="forcerig recover")
+        schemas: dict[int, int] = {0: 0}
+        channels: dict[int, int] = {}
+        for rec in records:
+            if isinstance(rec, Schema):
+                schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.schema_id in schemas:
+                channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                      schemas[rec.schema_id], rec.metadata)
+            elif isinstance(rec, Message) and rec.channel_id in channels:
+                w.add_message(channels[rec.channel_id], rec.log_time, rec.data,
+                              rec.publish_time, rec.sequence)
+                n += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
+                                 rec.data)
+        w.finish()
+    return n, damage
 
 
 def _pct(values: list[float] | np.ndarray) -> dict[str, float]:
@@ -296,6 +373,9 @@ def format_analysis(res: dict[str, Any]) -> str:
     """The analysis as text for a terminal."""
     lines = [f"{res['file']}: scenario {res['scenario']} ({res['clock']}, seed {res['seed']}, "
              f"CAN {res['can']})"]
+    if res.get("damage"):
+        lines.append(f"  DAMAGED LOG: {res['damage']}; recovered {res['read']} messages "
+                     "(forcerig recover LOG writes a finished copy)")
     if res["failure"]:
         lines.append(f"  RUN FAILED: {res['failure']}")
     lines.append("  messages: " + ", ".join(f"{k.replace('forcerig/', '')}={v}"

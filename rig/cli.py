@@ -220,6 +220,13 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     from forcerig.rig.verdict import analyse_log
 
     log = read_log(Path(args.mcap))
+    if "scenario" not in log.metadata.get("forcerig", {}):
+        raise RigError(f"{args.mcap}: no run's scenario in it ({log.read} messages read"
+                       + (f"; {log.damage}" if log.damage else "") + "): not a forcerig log, "
+                       "or one cut before its first metadata record")
+    if log.damage:
+        print(f"[analyse] {args.mcap}: {log.damage}; analysing the {log.read} messages "
+              "read (forcerig recover LOG writes a finished copy)", file=sys.stderr)
     res = analyse_log(log)
     if not args.no_plot:
         from forcerig.rig.plot import plot_latency
@@ -229,6 +236,22 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     print(json.dumps(res, indent=2) if args.json else format_analysis(res))
     if not args.json and res.get("latency_plot"):
         print(f"  latency plot: {res['latency_plot']}")
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    """forcerig recover: a finished copy of an unfinished or damaged log."""
+    from forcerig.rig.analysis import recover
+
+    src = Path(args.mcap)
+    if not src.is_file():
+        raise RigError(f"no such log: {src}")
+    out = Path(args.out) if args.out else src.with_name(f"{src.stem}.recovered{src.suffix}")
+    if out.resolve() == src.resolve():
+        raise RigError(f"--out {out}: that is the log itself; give another file")
+    n, damage = recover(src, out)
+    print(f"{src}: {damage or 'a finished log, nothing to recover'}; wrote {n} messages to "
+          f"{out}")
     return 0
 
 
@@ -422,6 +445,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "<name>.latency.png)")
     a.add_argument("--no-plot", action="store_true", help="do not write the latency plot")
     a.set_defaults(fn=cmd_analyse)
+
+    rc = sub.add_parser("recover", help="a finished copy of an unfinished or damaged log",
+                        description="Read an MCAP log front to back as far as it goes (a "
+                        "run killed mid-way, a copy cut short) and write every schema, "
+                        "channel, message and metadata record read to a finished, indexed "
+                        "MCAP file, like `mcap recover`.")
+    rc.add_argument("mcap", help="the damaged or unfinished .mcap file")
+    rc.add_argument("--out", help="the copy (default <name>.recovered.mcap beside it)")
+    rc.set_defaults(fn=cmd_recover)
 
     rp = sub.add_parser("replay", help="run a log's scenario again and compare",
                         description="Run the scenario recorded in a log's metadata again "

@@ -124,6 +124,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
         "file": str(path), "scenario": scen.run.id, "clock": scen.run.clock,
         "seed": scen.run.seed, "can": log.metadata.get("forcerig", {}).get("can", "?"),
         "failure": log.metadata.get("failure", {}).get("reason", ""),
+        "damage": log.damage, "read": log.read,
         "counts": counts, "lost": lost, "latency": latency(log),
         "loop_delay": loop_delay(log, nominal), "links": links(log),
         "can_check": can_check(log),
