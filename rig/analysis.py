@@ -474,6 +474,9 @@ def merge_solver_gaps(f: np.ndarray, contact: np.ndarray) -> tuple[np.ndarray, n
     return f, contact, gaps
 
 
+HELD_MAX = 0.05  # share of the settle window the arm may be held and a run still be judged
+
+
 def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
                   ) -> dict[str, Any]:
     """Contact-force figures: final error, oscillation, divergence, contact losses.
@@ -481,7 +484,9 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     The force is the one the arm exerts on the surface along -normal (truth from the
     plant), with DART's one-step contact gaps merged (:func:`merge_solver_gaps`).
     Classification, in order: ``diverging`` (the plant stopped at a limit, or
-    the force envelope grows), ``bouncing`` (contact broke and was made again at least
+    the force envelope grows), ``held`` (over more than :data:`HELD_MAX` of the settle
+    window the plant held the arm instead of applying a command: refused, stale or
+    missing commands), ``bouncing`` (contact broke and was made again at least
     three times after the first contact), ``oscillating`` (the force still swings by
     more than 10% of f_des over the settle window, 5-95 percentile range), else ``converged``.
     """
@@ -519,8 +524,16 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
         "stopped_by_limit": bool(limit),
         "duration_s": float(t[-1]),
     }
+    # the arm held (commands refused, stale or missing) over the window: whatever the force
+    # did, it is not the law's doing -- "converged" needs the commands to have been applied
+    states = log.get("plant/state")
+    modes = [m["mode"] for m in states[int(len(states) * (1 - scen.run.settle)):]]
+    held = sum(1 for m in modes if m != "run") / len(modes) if modes else 1.0
+    out["held_window"] = held
     if limit or grows:
         cls = "diverging"
+    elif held > HELD_MAX:
+        cls = "held"
     elif losses >= 3:
         cls = "bouncing"
     elif swing > 0.1 * max(abs(target), 1.0):

@@ -470,7 +470,10 @@ class Orchestrator:
 def result_summary(res: RunResult) -> str:
     """One paragraph about how the run ended."""
     counts = ", ".join(f"{k.split('/', 1)[-1]}={v}" for k, v in sorted(res.counts.items()))
-    head = "ok" if res.ok else f"FAILED: {res.failure}"
+    stops = [e for e in res.events if e.kind == "limit_stop"]
+    head = (f"FAILED: {res.failure}" if not res.ok else
+            f"stopped early by the plant's limits ({stops[0].detail})" if stops else
+            "ran to its end")
     warn = [e for e in res.events if e.severity != "info"]
     lines = [f"{head}  ({res.wall_s:.1f} s wall; log {res.out})", f"  messages: {counts}"]
     for e in warn[:10]:
