@@ -18,6 +18,7 @@ import numpy as np
 
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
+from forcerig.sensor import protocol
 from forcerig.sensor.protocol import FrameAssembler
 
 
@@ -331,7 +332,16 @@ def can_check(log: Log) -> dict[str, Any]:
         t = truth.get(s["step"])
         if t is not None:
             err.append(np.asarray(r.wrench_S) - np.asarray(t["wrench_S"]))
+    # every frame the sensor says it put on the bus must be in the log: the CAN records
+    # carry no sequence of the sender's, so the sensor's final count is the check
+    ids = (protocol.FT_DATA_A_ID, protocol.FT_DATA_B_ID)
+    recorded = sum(1 for fr in log.topics[topic] if fr["arbitration_id"] in ids)
+    stats = {m["node"]: m["counters"] for m in log.get("stats")}
+    sent_frames = stats.get("sensor", {}).get("can_frames_sent")
     out: dict[str, Any] = {"topic": topic, "frames": len(log.topics[topic]),
+                           "sensor_frames_sent": sent_frames, "sensor_frames_recorded": recorded,
+                           "missing_from_log": (None if sent_frames is None
+                                                else max(sent_frames - recorded, 0)),
                            "samples_decoded": len(readings),
                            "decoded_differs_from_sent": mismatch, "decoder": asm.counters,
                            "bus_load": bus_load(log.topics[topic],
@@ -406,6 +416,11 @@ def format_analysis(res: dict[str, Any]) -> str:
                if k not in ("frames", "samples") and v}
         lines.append(f"  CAN: {cc['frames']} frames, {cc['samples_decoded']} samples decoded "
                      f"with the DBC; decoder counters {bad or 'clean'}")
+        if cc.get("sensor_frames_sent") is not None:
+            miss = cc["missing_from_log"]
+            lines.append(f"    the sensor sent {cc['sensor_frames_sent']} frames; "
+                         f"{cc['sensor_frames_recorded']} are in the log"
+                         + (f": {miss} MISSING from the log" if miss else ", none missing"))
         bl = cc.get("bus_load") or {}
         if bl:
             lines.append(f"    bus load at {bl['bitrate'] / 1e3:g} kbit/s: "

@@ -121,6 +121,7 @@ def _loop(rt: NodeRuntime, scen: SensorSetup, can_spec: str) -> int:
                 else:
                     bus.send(a)
                     bus.send(b)
+                rt.counters["can_frames_sent"] += 2  # analyse holds the log's CAN against it
             except can.CanError as exc:
                 rt.counters["send_errors"] += 1
                 rt.event("can_send_failed", str(exc), "warn")
