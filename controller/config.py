@@ -1,5 +1,7 @@
-"""The controller's configuration: the law and its gains (composed and validated by the
-scenario, ``rig/scenario.py``).
+"""The controller's configuration: the law and its gains.
+
+A typed section (``bus.config.Config``) that the scenario (``rig/scenario.py``) composes
+and validates on load.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
-"""The controller process: reads joint state over Zenoh and the wrench from CAN, runs
-the scenario's law, publishes torque commands.
+"""The controller process: joint state and F/T wrench in, the law's torque command out.
+
+It reads the joint state over Zenoh and the wrench from CAN, runs the scenario's law
+and publishes torque commands.
 
 The arm model it uses (``controller.arm_model``) is its own, computed from the
 published parameter set, not DART's: a controller on real hardware has a model too.

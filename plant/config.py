@@ -1,5 +1,7 @@
-"""The plant's configuration: the arm's initial state and limits, the environment, the
-disturbance (composed and validated by the scenario, ``rig/scenario.py``).
+"""The plant's configuration: the arm's start and limits, the environment, the disturbance.
+
+Typed sections (``bus.config.Config``) that the scenario (``rig/scenario.py``) composes
+and validates on load.
 """
 
 from __future__ import annotations

@@ -1,6 +1,9 @@
-"""One picture per experiment: the quantity the claim is about (the row's ``plot`` kind,
+"""The figures: one per experiment, and the latency figure of a log.
+
+An experiment's figure shows the quantity its claim is about (the row's ``plot`` kind,
 ``rig/series.py``) against time, with the theory's value overlaid, one panel per
-variant; and the latency figure of a log."""
+variant.
+"""
 
 from __future__ import annotations
 

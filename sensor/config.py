@@ -1,5 +1,7 @@
-"""The wrist F/T sensor's configuration (composed and validated by the scenario,
-``rig/scenario.py``).
+"""The wrist F/T sensor's configuration: rate, noise, bias, filter, tare.
+
+A typed section (``bus.config.Config``) that the scenario (``rig/scenario.py``) composes
+and validates on load.
 """
 
 from __future__ import annotations
