@@ -18,6 +18,7 @@ import threading
 
 from forcerig.bus.canloop import CanHub
 from forcerig.bus.clock import realtime_thread
+from forcerig.bus.node import exit_code
 from forcerig.bus.session import start_router
 
 
@@ -31,8 +32,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.priority > 0:
         realtime_thread(args.priority)  # before the router: its threads inherit it
     stop = threading.Event()
+    signalled = [0]  # a signal's stop is reported in the exit code (bus.node.exit_code)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        signalled[0] = signalled[0] or signum
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
 
     def watch_stdin() -> None:
         sys.stdin.read()  # EOF: the parent is gone
@@ -55,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             hub.close()
             print(f"CANHUB closed {hub.stats}", flush=True)
         router.close()
-    return 0
+    return exit_code(0, signalled[0])
 
 
 if __name__ == "__main__":

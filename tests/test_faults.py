@@ -47,12 +47,16 @@ def _run_in_thread(orch: Orchestrator) -> tuple[threading.Thread, dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("who, sig", [("plant", signal.SIGTERM), ("sensor", signal.SIGTERM),
-                                      ("controller", signal.SIGTERM), ("bus", signal.SIGKILL)])
+@pytest.mark.parametrize("who, sig, clock", [
+    ("plant", signal.SIGTERM, "lockstep"), ("sensor", signal.SIGTERM, "lockstep"),
+    ("controller", signal.SIGTERM, "lockstep"), ("bus", signal.SIGKILL, "lockstep"),
+    ("controller", signal.SIGTERM, "realtime"), ("sensor", signal.SIGKILL, "realtime"),
+    ("bus", signal.SIGTERM, "realtime")])
 def test_a_process_that_ends_early_fails_the_run_naming_it_and_the_signal(
-        tmp_path: Path, no_leftovers: None, who: str, sig: signal.Signals) -> None:
+        tmp_path: Path, no_leftovers: None, who: str, sig: signal.Signals, clock: str) -> None:
     out = tmp_path / "run.mcap"
-    orch = Orchestrator(scenario.load("III-1", LONG), out, progress=False)
+    orch = Orchestrator(scenario.load("III-1", {**LONG, "run.clock": clock}), out,
+                        progress=False)
     t, box = _run_in_thread(orch)
     _wait(lambda: orch.alive >= {"plant", "sensor", "controller"} and orch.hub is not None,
           120, "the nodes")
@@ -130,3 +134,23 @@ def test_a_node_on_its_own_stops_when_the_orchestrators_token_goes(
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.mark.slow
+def test_a_node_stopped_for_3_s_in_lockstep_is_waited_for_and_the_run_ends_well(
+        tmp_path: Path, no_leftovers: None) -> None:
+    # lockstep: the plant waits for each command up to plant.lockstep_timeout (5 s)
+    out = tmp_path / "run.mcap"
+    orch = Orchestrator(scenario.load("III-1", {"run.duration": 2.0}), out, progress=False)
+    t, box = _run_in_thread(orch)
+    _wait(lambda: orch.alive >= {"plant", "sensor", "controller"}, 120, "the nodes")
+    time.sleep(0.3)
+    ctl = orch.children["controller"]
+    ctl.send_signal(signal.SIGSTOP)
+    time.sleep(3.0)
+    ctl.send_signal(signal.SIGCONT)
+    t.join(120)
+    assert not t.is_alive()
+    res = box["r"]
+    assert res.ok, res.failure
+    assert len(read_log(out).get("plant/state")) == 2001
