@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     signalled = [0]  # a signal's stop is reported in the exit code (bus.node.exit_code)
 
     def on_signal(signum: int, _frame: object) -> None:
+        # only a flag: setting the Event here could re-enter its lock and deadlock
         signalled[0] = signalled[0] or signum
-        stop.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"CANHUB {hub.address}", flush=True)
     clients = -1
     try:
-        while not stop.wait(0.005):
+        while not stop.wait(0.005) and not signalled[0]:
             if hub is not None and hub.n_clients != clients:
                 clients = hub.n_clients
                 print(f"CLIENTS {clients}", flush=True)

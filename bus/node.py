@@ -46,6 +46,7 @@ ALARM_PERIOD = 0.02  # s: granularity of Inbox.wait timeouts (they guard against
 PARENT_ENV = "FORCERIG_PARENT_PID"  # set by the orchestrator: the node dies with it
 ORCHESTRATOR = "orchestrator"  # its liveliness token: <prefix>/alive/orchestrator
 PR_SET_PDEATHSIG = 1  # prctl(2)
+SIGNAL_POLL = 0.02  # s: how often the main thread turns a signal into a stop
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 
@@ -153,8 +154,10 @@ class NodeRuntime:
 
     # -- signals and control -------------------------------------------------------
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        # only a flag: the main thread (run_node) does the stop. A handler that set an
+        # Event could be entered again inside that Event's lock and deadlock -- and a node
+        # gets the parent-death signal once per thread of its dying orchestrator
         self.signalled = self.signalled or signum
-        self.request_stop()
 
     def _on_orchestrator(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -417,7 +420,9 @@ def run_node(
     try:
         loop.start()
         while loop.is_alive():
-            loop.join(0.2)
+            loop.join(SIGNAL_POLL)
+            if rt.signalled and not rt.stop.is_set():
+                rt.request_stop()
     finally:
         rt.request_stop()
         loop.join(5.0)

@@ -543,11 +543,11 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     # did, it is not the law's doing -- "converged" needs the commands to have been applied
     states = log.get("plant/state")
     modes = [m["mode"] for m in states[int(len(states) * (1 - scen.run.settle)):]]
-    held = sum(1 for m in modes if m != "run") / len(modes) if modes else 1.0
-    out["held_window"] = held
+    held = sum(1 for m in modes if m != "run") / len(modes) if modes else None
+    out["held_window"] = held  # None: a log without the plant's states
     if limit or grows:
         cls = "diverging"
-    elif held > HELD_MAX:
+    elif held is not None and held > HELD_MAX:
         cls = "held"
     elif losses >= 3:
         cls = "bouncing"

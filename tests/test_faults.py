@@ -55,8 +55,10 @@ def _run_in_thread(orch: Orchestrator) -> tuple[threading.Thread, dict]:
 def test_a_process_that_ends_early_fails_the_run_naming_it_and_the_signal(
         tmp_path: Path, no_leftovers: None, who: str, sig: signal.Signals, clock: str) -> None:
     out = tmp_path / "run.mcap"
-    orch = Orchestrator(scenario.load("III-1", {**LONG, "run.clock": clock}), out,
-                        progress=False)
+    # realtime: the demo's force loop, made for the wall clock (III-1's joint PD is not)
+    scen = (scenario.load("III-1", LONG) if clock == "lockstep" else
+            scenario.load("sweep-direct", {"run.duration": 60.0, "run.clock": "realtime"}))
+    orch = Orchestrator(scen, out, progress=False)
     t, box = _run_in_thread(orch)
     _wait(lambda: orch.alive >= {"plant", "sensor", "controller"} and orch.hub is not None,
           120, "the nodes")

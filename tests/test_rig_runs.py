@@ -383,8 +383,11 @@ def test_plant_does_not_apply_commands_computed_from_old_states(
     assert result["r"].ok, result["r"].failure
     log = read_log(out)
     plant = next(m for m in log.get("stats") if m["node"] == "plant")["counters"]
-    assert plant["commands_stale"] > 300  # every step from ~100 on
     kinds = [e["kind"] for e in log.topics["forcerig/event/plant"]]
     assert "stale_command" in kinds
     states = log.get("plant/state")
-    assert all(m["mode"] == "hold" for m in states[150:])
+    assert all(m["mode"] == "hold" for m in states[150:])  # none applied once they are stale
+    # the plant held for stale commands at many steps; at how many (rather than for the
+    # watchdog, when the fake controller falls silent) is the test process's speed -- it
+    # shares the GIL with the recorder: 258 of ~500 in one CI run
+    assert plant["commands_stale"] > 50
