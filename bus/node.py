@@ -46,7 +46,8 @@ ALARM_PERIOD = 0.02  # s: granularity of Inbox.wait timeouts (they guard against
 PARENT_ENV = "FORCERIG_PARENT_PID"  # set by the orchestrator: the node dies with it
 ORCHESTRATOR = "orchestrator"  # its liveliness token: <prefix>/alive/orchestrator
 PR_SET_PDEATHSIG = 1  # prctl(2)
-SIGNAL_POLL = 0.02  # s: how often the main thread turns a signal into a stop
+SIGNAL_POLL = 0.2  # s: how often the main thread turns a signal into a stop (a wake-up
+# of its own: under the microVM's emulation 50/s per node cost the vcan tier its margins)
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 

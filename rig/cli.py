@@ -484,8 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--config-json", help="resolved scenario as JSON (what the rig hands over)")
     n.add_argument("--scenario", help="or a scenario name/path")
     n.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
-    n.add_argument("--can", type=_can, default="auto",
-                   help="CAN bus spec (sensor and controller)")
+    # not checked here: the orchestrator passes a resolved spec, and the plant, which needs
+    # no CAN, must not pay python-can's import (minutes under the microVM's emulation)
+    n.add_argument("--can", default="auto", help="CAN bus spec (sensor and controller)")
     n.set_defaults(fn=cmd_node)
     return p
 

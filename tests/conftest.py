@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -87,3 +90,49 @@ def out(tmp_path: Path) -> Path:
 def family() -> Callable[[int | None], dict[int, str]]:
     """:func:`descendants`, for a test that follows the processes it started by PID."""
     return descendants
+
+
+class RigCommand:
+    """A ``forcerig run ...`` a test started in the background, and the node it was told
+    to start by hand (``--external``); everything here is stopped by PID."""
+
+    def __init__(self, args: list[str], cwd: Path | None) -> None:
+        self.p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", *args],
+                                  cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True)
+        self.node: subprocess.Popen[str] | None = None
+
+    def wait_ready(self, node_args: list[str] | None = None) -> None:
+        """Read the run's stderr until its nodes are ready; if it asks for an external
+        node, start it (``forcerig node NAME --connect .. --can .. *node_args``)."""
+        assert self.p.stderr is not None
+        for line in self.p.stderr:
+            m = re.search(r"external node\(s\) (\w+).*--connect (\S+) --can (\S+)", line)
+            if m and node_args is not None:
+                self.node = subprocess.Popen(
+                    [sys.executable, "-m", "forcerig.rig.cli", "node", m[1], "--connect", m[2],
+                     "--can", m[3], *node_args],
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            if "all nodes ready" in line:
+                return
+        raise AssertionError(f"the run ended before its nodes were ready (exit {self.p.wait()})")
+
+    def stop(self) -> None:
+        for proc in (self.p, self.node):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture
+def forcerig_run() -> Iterator[Callable[..., RigCommand]]:
+    """Start ``forcerig run ARGS`` (``cwd=`` optional); stopped by PID after the test."""
+    started: list[RigCommand] = []
+
+    def start(args: list[str], cwd: Path | None = None) -> RigCommand:
+        started.append(RigCommand(args, cwd))
+        return started[-1]
+
+    yield start
+    for r in started:
+        r.stop()

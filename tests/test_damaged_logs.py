@@ -66,19 +66,14 @@ def test_a_cut_log_is_analysed_as_far_as_it_goes_and_recovered(
     assert not again.damage and again.topics == part.topics and again.metadata == part.metadata
 
 
-def test_the_log_of_a_killed_orchestrator_is_recovered(tmp_path: Path,
-                                                       no_leftovers: None) -> None:
-    p = subprocess.Popen(
-        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
-         "--out", "killed.mcap", "--no-progress"], cwd=tmp_path,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert p.stderr is not None
-    for line in p.stderr:
-        if "all nodes ready" in line:
-            break
+def test_the_log_of_a_killed_orchestrator_is_recovered(tmp_path: Path, no_leftovers: None,
+                                                       forcerig_run) -> None:
+    rig = forcerig_run(["III-1", "--set", "run.duration=60", "--out", "killed.mcap",
+                        "--no-progress"], cwd=tmp_path)
+    rig.wait_ready()
     time.sleep(2.0)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
+    rig.p.send_signal(signal.SIGKILL)
+    rig.p.wait()
     log = read_log(tmp_path / "killed.mcap")
     assert log.damage and len(log.get("plant/state")) > 0
     r = _cli("recover", "killed.mcap", cwd=tmp_path)

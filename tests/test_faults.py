@@ -4,10 +4,7 @@ nothing running. Faults are injected by PID into processes the test started."""
 
 from __future__ import annotations
 
-import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -80,19 +77,14 @@ def test_a_process_that_ends_early_fails_the_run_naming_it_and_the_signal(
 
 @pytest.mark.slow
 def test_killing_the_orchestrator_stops_every_node_it_started(
-        tmp_path: Path, no_leftovers: None, family) -> None:
-    p = subprocess.Popen(
-        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
-         "--out", str(tmp_path / "run.mcap"), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert p.stderr is not None
-    for line in p.stderr:
-        if "all nodes ready" in line:
-            break
-    kids = family(p.pid)  # bus, plant, sensor, controller (and their helpers)
+        tmp_path: Path, no_leftovers: None, family, forcerig_run) -> None:
+    rig = forcerig_run(["III-1", "--set", "run.duration=60", "--out",
+                        str(tmp_path / "run.mcap"), "--no-progress"])
+    rig.wait_ready()
+    kids = family(rig.p.pid)  # bus, plant, sensor, controller (and their helpers)
     assert len(kids) >= 4, kids
-    p.kill()  # SIGKILL: nothing of the orchestrator runs after this
-    p.wait()
+    rig.p.kill()  # SIGKILL: nothing of the orchestrator runs after this
+    rig.p.wait()
     t0 = time.monotonic()
     _wait(lambda: not (set(family(None)) & set(kids)), 10, "the orphans to stop")
     took = time.monotonic() - t0
@@ -102,40 +94,24 @@ def test_killing_the_orchestrator_stops_every_node_it_started(
 
 @pytest.mark.slow
 def test_a_node_on_its_own_stops_when_the_orchestrators_token_goes(
-        tmp_path: Path, no_leftovers: None) -> None:
-    p = subprocess.Popen(
-        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
-         "--external", "sensor", "--out", str(tmp_path / "ext.mcap"), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert p.stderr is not None
-    node = None
-    try:
-        for line in p.stderr:
-            m = re.search(r"forcerig node NAME --connect (\S+) --can (\S+)", line)
-            if m:  # as on another host: no parent-death signal, only the token
-                node = subprocess.Popen(
-                    [sys.executable, "-m", "forcerig.rig.cli", "node", "sensor", "--connect",
-                     m[1], "--can", m[2], "--scenario", "III-1", "--set", "run.duration=60"],
-                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            if "all nodes ready" in line:
-                break
-        assert node is not None, "the orchestrator did not say how to start the node"
-        time.sleep(0.5)
-        p.kill()
-        p.wait()
-        t0 = time.monotonic()
-        code = node.wait(timeout=30)
-        took = time.monotonic() - t0
-        text = node.stdout.read() if node.stdout else ""
-        assert code == ORPHANED, text
-        assert "orchestrator went away" in text
-        print(f"an external node stopped {took:.2f} s after its orchestrator was killed")
-        assert took < 5.0
-    finally:
-        for proc in (p, node):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        tmp_path: Path, no_leftovers: None, forcerig_run) -> None:
+    rig = forcerig_run(["III-1", "--set", "run.duration=60", "--external", "sensor", "--out",
+                        str(tmp_path / "ext.mcap"), "--no-progress"])
+    # as on another host: started by hand, so no parent-death signal, only the token
+    rig.wait_ready(["--scenario", "III-1", "--set", "run.duration=60"])
+    node = rig.node
+    assert node is not None, "the orchestrator did not say how to start the node"
+    time.sleep(0.5)
+    rig.p.kill()
+    rig.p.wait()
+    t0 = time.monotonic()
+    code = node.wait(timeout=30)
+    took = time.monotonic() - t0
+    text = node.stdout.read() if node.stdout else ""
+    assert code == ORPHANED, text
+    assert "orchestrator went away" in text
+    print(f"an external node stopped {took:.2f} s after its orchestrator was killed")
+    assert took < 5.0
 
 
 @pytest.mark.slow

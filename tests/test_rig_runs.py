@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -147,16 +144,13 @@ def test_a_child_that_dies_stops_the_run_and_the_log_survives(
     assert "failure" in log.metadata
 
 
-def test_ctrl_c_stops_everything_and_keeps_the_log(out: Path, no_leftovers: None) -> None:
-    p = subprocess.Popen(
-        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=60",
-         "--out", str(out), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert p.stderr is not None
-    for line in p.stderr:
-        if "all nodes ready" in line:
-            break
+def test_ctrl_c_stops_everything_and_keeps_the_log(out: Path, no_leftovers: None,
+                                                   forcerig_run) -> None:
+    rig = forcerig_run(["III-1", "--set", "run.duration=60", "--out", str(out),
+                        "--no-progress"])
+    rig.wait_ready()
     time.sleep(0.5)
+    p = rig.p
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=30)
     assert p.returncode != 0
@@ -206,34 +200,18 @@ def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
     assert "torque_refused" in kinds
 
 
-def test_a_node_started_alone_joins_the_rig(tmp_path: Path, no_leftovers: None) -> None:
+def test_a_node_started_alone_joins_the_rig(tmp_path: Path, no_leftovers: None,
+                                            forcerig_run) -> None:
     out = tmp_path / "ext.mcap"
-    p = subprocess.Popen(
-        [sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--set", "run.duration=2",
-         "--external", "sensor", "--out", str(out), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert p.stderr is not None
-    node = None
-    try:
-        for line in p.stderr:
-            m = re.search(r"forcerig node NAME --connect (\S+) --can (\S+)", line)
-            if m:
-                node = subprocess.Popen(
-                    [sys.executable, "-m", "forcerig.rig.cli", "node", "sensor", "--connect", m[1],
-                     "--can", m[2], "--scenario", "III-1", "--set", "run.duration=2"],
-                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-                break
-        assert node is not None, "the orchestrator did not say how to start the node"
-        stdout, stderr = p.communicate(timeout=120)
-        assert p.returncode == 0, stdout + stderr
-        assert node.wait(timeout=30) == 0
-        assert "REPRODUCED" in stdout
-        assert len(read_log(out).get("sensor/sample")) == 2001
-    finally:
-        for proc in (p, node):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait()
+    rig = forcerig_run(["III-1", "--set", "run.duration=2", "--external", "sensor", "--out",
+                        str(out), "--no-progress"])
+    rig.wait_ready(["--scenario", "III-1", "--set", "run.duration=2"])
+    assert rig.node is not None, "the orchestrator did not say how to start the node"
+    stdout, stderr = rig.p.communicate(timeout=120)
+    assert rig.p.returncode == 0, stdout + stderr
+    assert rig.node.wait(timeout=30) == 0
+    assert "REPRODUCED" in stdout
+    assert len(read_log(out).get("sensor/sample")) == 2001
 
 
 def _realtime_demo(out: Path) -> tuple[scenario.Scenario, dict, list[dict], int]:
