@@ -147,7 +147,7 @@ class FakePlant:
 
 
 def _orchestrate(scen: scenario.Scenario, out: Path, external: tuple[str, ...],
-                 hook: Callable[[int], None] | None) -> Any:
+                 hook: Callable[[int], None] | None, steps: int | None = None) -> Any:
     port = free_port()
     orch = Orchestrator(scen, out, can=f"socketcan:{IFACE}", external=external, port=port,
                         progress=False)
@@ -157,7 +157,7 @@ def _orchestrate(scen: scenario.Scenario, out: Path, external: tuple[str, ...],
     deadline = time.monotonic() + 300
     while orch.hub is None and t.is_alive() and time.monotonic() < deadline:
         time.sleep(0.2)  # the bus process (router) is up once the hub is
-    plant = FakePlant(f"tcp/127.0.0.1:{port}", scen.n_steps, hook, external)
+    plant = FakePlant(f"tcp/127.0.0.1:{port}", steps or scen.n_steps, hook, external)
     t.join(900)
     plant.thread.join(60)
     assert plant.error is None, plant.error
@@ -174,7 +174,11 @@ FLOOD_FRAMES = 2000
 def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One realtime run with candump recording, a tare and every kind of bad traffic."""
     tmp = tmp_path_factory.mktemp("vcan_a")
-    scen = scenario.load("sweep-direct", {**SENSOR, "run.duration": N_A * 1e-3})
+    # the test's plant plays N_A steps and ends the run by leaving; the scenario is longer
+    # only for the orchestrator's budget of a realtime run (5 x its duration + 60 s): under
+    # the microVM's emulation the test's plant, with its cansend/cangen hooks and the quiet
+    # bus it waits for, took more than the 65 s of a 1 s run (twice in CI)
+    scen = scenario.load("sweep-direct", {**SENSOR, "run.duration": 10.0})
     dump_path = tmp / "candump.log"
     dump = subprocess.Popen(["candump", "-L", vcan0], stdout=dump_path.open("w"),
                             stderr=subprocess.DEVNULL)
@@ -226,7 +230,7 @@ def run_a(vcan0: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any
                            timeout=120)  # -i: a full socket buffer drops, as a real bus would
 
     try:
-        res = _orchestrate(scen, tmp / "a.mcap", ("plant",), hook)
+        res = _orchestrate(scen, tmp / "a.mcap", ("plant",), hook, N_A)
     finally:
         watching.set()
         watcher.join(5)
