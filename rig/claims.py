@@ -10,6 +10,7 @@ loosened here to pass.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -268,8 +269,16 @@ ORDER_OF_MAGNITUDE = (10 ** 0.5, 10 ** 1.5)  # "about an order of magnitude"
 
 
 def _predicted_threshold(scen: Scenario, variant: str) -> dict[str, float]:
+    """The thresholds the theory predicts for a variant (computed once per scenario and
+    variant: the bisections' checks and V-3's ratio both ask)."""
+    return dict(_threshold_of(scen.to_json(), variant))
+
+
+@functools.lru_cache(maxsize=32)
+def _threshold_of(scen_json: str, variant: str) -> dict[str, float]:
     from forcerig.rig import scenario as scen_mod
 
+    scen = scen_mod.from_json(scen_json)
     v = scen_mod.variant(scen, variant) if variant else scen
     p = p_force(v)
     if scen.bisect.key == "controller.d_des_n":
