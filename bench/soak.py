@@ -80,7 +80,8 @@ def main() -> int:
     p.add_argument("--out", default="runs/soak.mcap", help="the run's log")
     p.add_argument("--json", help="write every figure to this JSON file")
     args = p.parse_args()
-    from forcerig.rig.analysis import can_check, read_log, sequence_gaps
+    from forcerig.rig.analysis import can_check, read_log
+    from forcerig.rig.verdict import analyse_log
 
     out = Path(args.out).resolve()
     seconds = args.minutes * 60
@@ -114,9 +115,7 @@ def main() -> int:
     first, last = samples[0][1], samples[-1][1]
     growth = {k: (last.get(k, 0.0) - v) / v for k, v in first.items() if v > 0}
     log = read_log(out)
-    lost = {t: sequence_gaps(v)["lost"] for t, v in sorted(log.topics.items())
-            if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats",
-                                                                     "control")}
+    lost = {t: v["lost"] for t, v in analyse_log(log)["lost"].items()}  # vs senders' counts
     cc = can_check(log)
     lag = _lag_ms(log)
     res = {"minutes": args.minutes, "exit": proc.returncode, "rss_first_mb": first,

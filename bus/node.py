@@ -238,6 +238,7 @@ class NodeRuntime:
             self._publisher(topic).put(payload)
         if topic in schema.LOGGED:
             self._log.append((topic, payload))
+            self.counters[schema.sent_counter(topic)] += 1  # held against the log
             now = time.monotonic()
             if now - self._log_at >= LOG_FLUSH:
                 self.flush_log(now)

@@ -81,20 +81,28 @@ _DECODERS: dict[type[Message], msgspec.json.Decoder[Any]] = {}
 
 class _Stamp(msgspec.Struct):
     send_ns: int = 0
+    seq: int = -1
 
 
 _STAMP = msgspec.json.Decoder(_Stamp)
 
 
 def send_ns_of(payload: bytes) -> int:
-    """The ``send_ns`` of any message's payload without decoding the rest (~1 us); 0 if none.
+    """The ``send_ns`` of any message's payload without decoding the rest; 0 if none."""
+    return stamp_of(payload)[0]
 
-    The recorder stamps each MCAP record with its sender's time this way.
+
+def stamp_of(payload: bytes) -> tuple[int, int]:
+    """The ``send_ns`` and ``seq`` of any message's payload in one partial decode (~1 us).
+
+    (0, -1) where a field is missing or the payload is not a JSON object: the recorder
+    stamps each record and follows each sender's sequence this way.
     """
     try:
-        return _STAMP.decode(payload).send_ns
+        st = _STAMP.decode(payload)
     except (msgspec.DecodeError, msgspec.ValidationError):
-        return 0
+        return 0, -1
+    return st.send_ns, st.seq
 
 
 def doc(text: str) -> msgspec.Meta:
@@ -241,6 +249,17 @@ LOGGED: frozenset[str] = frozenset(
     {"plant/state", "plant/truth", "controller/command", "sensor/sample"})
 
 _LOG_HEAD = struct.Struct("<HI")
+_SENT = {t: "sent_" + t.replace("/", "_") for t in LOGGED}
+
+
+def sent_counter(topic: str) -> str:
+    """The name of a node's counter of the messages it put in its log on ``topic``.
+
+    A node's final Stats say how many it sent (``sent_plant_state``...); the analysis holds
+    the log against them, so a message lost on its way to the recorder -- the last ones
+    included, which no sequence gap shows -- is counted.
+    """
+    return _SENT.get(topic) or "sent_" + topic.replace("/", "_")
 
 
 def pack_log(records: list[tuple[str, bytes]]) -> bytes:

@@ -158,14 +158,21 @@ def _pct(values: list[float] | np.ndarray) -> dict[str, float]:
             "p99_us": float(np.percentile(a, 99) / 1e3), "max_us": float(a.max() / 1e3)}
 
 
-def sequence_gaps(msgs: list[dict[str, Any]]) -> dict[str, int]:
-    """Messages received, lost (gaps in their seq) and duplicated, of one topic."""
+def sequence_gaps(msgs: list[dict[str, Any]], sent: int | None = None) -> dict[str, Any]:
+    """Messages received, lost and duplicated, of one topic.
+
+    Without ``sent`` a loss is a gap in the seqs; with it (the sender's own count, from its
+    final Stats) every message it sent and the log lacks is lost, the first and the last
+    ones included. ``sent`` is None in the result where the sender's count is unknown.
+    """
     seqs = sorted(m["seq"] for m in msgs if "seq" in m)
-    if not seqs:
-        return {"received": 0, "lost": 0, "duplicates": 0}
     uniq = len(set(seqs))
-    return {"received": len(seqs), "lost": seqs[-1] - seqs[0] + 1 - uniq,
-            "duplicates": len(seqs) - uniq}
+    if sent is not None:
+        lost = max(sent - uniq, 0)
+    else:
+        lost = seqs[-1] - seqs[0] + 1 - uniq if seqs else 0
+    return {"received": len(seqs), "lost": lost, "duplicates": len(seqs) - uniq,
+            "sent": sent}
 
 
 def latency(log: Log) -> dict[str, dict[str, float]]:
@@ -391,8 +398,15 @@ def format_analysis(res: dict[str, Any]) -> str:
     lines.append("  messages: " + ", ".join(f"{k.replace('forcerig/', '')}={v}"
                                              for k, v in res["counts"].items()))
     lost = {k: v for k, v in res["lost"].items() if v["lost"] or v["duplicates"]}
-    lines.append("  lost/duplicate: " + (", ".join(f"{k}: {v['lost']}/{v['duplicates']}"
-                                                    for k, v in lost.items()) or "none"))
+    unknown = sorted(k.replace("forcerig/", "") for k, v in res["lost"].items()
+                     if v.get("sent") is None)
+    lines.append("  lost/duplicate: " + (", ".join(
+        f"{k}: {v['lost']}/{v['duplicates']}" + (f" (sent {v['sent']})" if v.get("sent")
+                                                 is not None else "")
+        for k, v in lost.items()) or "none") + (
+        f"; held against the senders' counts except {', '.join(unknown)} (no final stats: "
+        "only gaps are seen)" if unknown else "; held against the senders' counts"
+        if res["lost"] else ""))
     lines.append("  latency per hop (p50 / p99 / max, us):")
     for hop, v in res["latency"].items():
         if v.get("n"):

@@ -43,6 +43,15 @@ GRACE = 3.0  # s between SIGINT and SIGKILL
 #: What the recorder subscribes to (the per-step topics arrive in the log batches).
 RECORDED = (f"{schema.LOG}/*", "event/*", "stats", "control")
 DRAIN_PERIOD = 0.005  # s between the recorder's drains of what has queued
+#: Zenoh samples each recorded key may hold for the recorder (a log batch is ~5 KB): a
+#: recorder that falls behind drops the oldest, and counts them from the senders' seq.
+RECORDER_QUEUE = 4096
+#: The recorder's SCHED_FIFO priority in realtime, below the rig's base priority: under
+#: the nodes (they keep the loop's timing), above everything else on the machine -- at
+#: normal priority it got ~0.05 core of a saturated 2-core machine, fell 50 s behind in
+#: 2 minutes and grew 3.5 MB/s.
+RECORDER_BELOW = 3
+RECORDER_DRAIN_WAIT = 10.0  # s the recording threads may take to write what is queued
 EXTERNAL_GRACE = 1.0  # s an external node's done may arrive after its token went
 
 
@@ -58,6 +67,7 @@ class RunResult:
     failure: str = ""
     counts: dict[str, int] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
+    missing: dict[str, int] = field(default_factory=dict)  # never reached the recorder
 
 
 class _TerminatedError(Exception):
@@ -132,6 +142,7 @@ class Orchestrator:
         self._stop_recording = threading.Event()
         self.recording_error = ""  # a recorder thread that lost its input during the run
         self._threads: list[threading.Thread] = []
+        self._rt = False  # this thread holds the recorder's SCHED_FIFO priority
 
     def say(self, text: str) -> None:
         """Print a line of the run's output."""
@@ -222,6 +233,28 @@ class Orchestrator:
             p.wait()
 
     # -- the run --------------------------------------------------------------------
+    def _recorder_priority(self, on: bool) -> str:
+        """Give this thread the recorder's SCHED_FIFO priority (realtime only), or take it back.
+
+        Zenoh's threads of the session opened meanwhile, and the recording threads started
+        meanwhile, inherit it; the nodes are spawned after it is taken back. Says what was
+        granted ("" when nothing was asked).
+        """
+        prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, RECORDER_BELOW)
+        if prio <= 0:
+            return ""
+        try:
+            if on:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+                self._rt = True
+                return f"SCHED_FIFO {prio}"
+            if self._rt:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                self._rt = False
+        except (PermissionError, OSError) as exc:
+            return f"normal priority ({type(exc).__name__})"
+        return ""
+
     def _start_bus(self, can_hub: bool) -> tuple[str, str | None]:
         """Start the bus process (router, CAN hub); returns their addresses."""
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, 2)
@@ -269,7 +302,8 @@ class Orchestrator:
         message, the recorder cost more than any node (a record's time is its sender's,
         so waiting a few ms changes nothing in the log).
         """
-        subs = [session.declare_subscriber(k, zenoh.handlers.FifoChannel(1 << 16)) for k in keys]
+        subs = [session.declare_subscriber(k, zenoh.handlers.RingChannel(RECORDER_QUEUE))
+                for k in keys]
 
         def drain() -> None:
             while True:
@@ -277,6 +311,7 @@ class Orchestrator:
                 for sub in subs:
                     while (sample := sub.try_recv()) is not None:
                         recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes())
+                recorder.tick()
                 if stopping:
                     break  # stopped and drained
             for sub in subs:
@@ -299,6 +334,7 @@ class Orchestrator:
                     while got := frames.drain():
                         for msg, recv_ns in got:
                             recorder.on_can(msg, recv_ns, name)
+                    recorder.tick()
                     if stopping:
                         break  # stopped and drained
             except (BusError, can.CanError, OSError) as exc:  # the bus went away: say so
@@ -329,6 +365,8 @@ class Orchestrator:
             hub = spec == "loopback" or (spec == "auto" and not vcan_available())
             self.can_hub = hub
             endpoint, hub_address = self._start_bus(hub)
+            # the session's threads and the recorder's inherit this thread's priority
+            rt_granted = self._recorder_priority(True)
             session = open_session(endpoint)
             self._session = session
             # nodes elsewhere stop when this token goes, however this process ends
@@ -351,6 +389,9 @@ class Orchestrator:
             })
             # the per-step messages come in the nodes' log batches; the rest as sent
             self._record(session, recorder, [schema.key(k, prefix) for k in RECORDED])
+            self._recorder_priority(False)  # the nodes start at normal priority
+            if rt_granted:
+                self.say(f"recorder: {rt_granted}")
             subs.append(session.declare_subscriber(f"{prefix}/event/*", self._on_event))
             subs.append(session.liveliness().declare_subscriber(
                 f"{prefix}/{schema.ALIVE}/*", self._on_alive, history=True))
@@ -384,11 +425,12 @@ class Orchestrator:
                 with contextlib.suppress(Exception):
                     session.put(f"{prefix}/control",
                                 RunControl("stop", time.monotonic_ns()).to_json())
+            self._recorder_priority(False)
             self._stop_children()
             time.sleep(0.1)  # let the last messages (stats) reach the recorder
             self._stop_recording.set()
             for t in self._threads:
-                t.join(2.0)
+                t.join(RECORDER_DRAIN_WAIT)
             for sub in subs:
                 sub.undeclare()
             if token is not None:
@@ -405,7 +447,7 @@ class Orchestrator:
                 signal.signal(signal.SIGTERM, old_term)
                 signal.signal(signal.SIGINT, old_int)
         return RunResult(self.out, not failure, spec, endpoint, time.monotonic() - t0,
-                         failure, dict(recorder.counts), list(self.events))
+                         failure, dict(recorder.counts), list(self.events), recorder.missing)
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + READY_TIMEOUT
@@ -476,6 +518,10 @@ def result_summary(res: RunResult) -> str:
             "ran to its end")
     warn = [e for e in res.events if e.severity != "info"]
     lines = [f"{head}  ({res.wall_s:.1f} s wall; log {res.out})", f"  messages: {counts}"]
+    if res.missing:
+        lines.append("  LOST before the recorder (gaps in the senders' seq; the log says so "
+                     "too): " + ", ".join(f"{k.split('/', 1)[-1]}={v}"
+                                          for k, v in sorted(res.missing.items())))
     for e in warn[:10]:
         lines.append(f"  {e.severity} from {e.node} at step {e.step}: {e.kind}: {e.detail}")
     if len(warn) > 10:
@@ -486,4 +532,5 @@ def result_summary(res: RunResult) -> str:
 def dump_json(res: RunResult) -> str:
     """The result as JSON."""
     return json.dumps({"out": str(res.out), "ok": res.ok, "failure": res.failure,
-                       "can": res.can_spec, "wall_s": res.wall_s, "counts": res.counts})
+                       "can": res.can_spec, "wall_s": res.wall_s, "counts": res.counts,
+                       "missing": res.missing})
