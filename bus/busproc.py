@@ -12,6 +12,7 @@ changes, and runs until SIGINT/SIGTERM or until its stdin closes (its parent die
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -20,6 +21,15 @@ from forcerig.bus.canloop import CanHub
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import exit_code
 from forcerig.bus.session import start_router
+
+
+def _say(line: str) -> None:
+    """Tell the parent a line on stdout; a parent gone (broken pipe) is no error here."""
+    try:
+        print(line, flush=True)
+    except (BrokenPipeError, OSError):
+        # nobody reads any more: stdout goes nowhere, so the exit's flush cannot fail
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,20 +57,20 @@ def main(argv: list[str] | None = None) -> int:
 
     threading.Thread(target=watch_stdin, daemon=True).start()
     router, endpoint = start_router(port=args.port)
-    print(f"ZENOH {endpoint}", flush=True)
+    _say(f"ZENOH {endpoint}")
     hub = CanHub() if args.can_hub else None
     if hub is not None:
-        print(f"CANHUB {hub.address}", flush=True)
+        _say(f"CANHUB {hub.address}")
     clients = -1
     try:
         while not stop.wait(0.005) and not signalled[0]:
             if hub is not None and hub.n_clients != clients:
                 clients = hub.n_clients
-                print(f"CLIENTS {clients}", flush=True)
+                _say(f"CLIENTS {clients}")
     finally:
         if hub is not None:
             hub.close()
-            print(f"CANHUB closed {hub.stats}", flush=True)
+            _say(f"CANHUB closed {hub.stats}")
         router.close()
     return exit_code(0, signalled[0])
 

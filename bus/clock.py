@@ -3,14 +3,21 @@
 No control law reads the wall clock: loops ask their clock. ``LockstepClock`` never
 sleeps (simulation time advances by dt per step, as fast as the peers allow);
 ``WallClock`` paces steps to absolute deadlines computed from ``perf_counter_ns`` so
-the period does not drift, and says by how much each deadline was missed.
+the period does not drift, and says by how much each deadline was missed. A step
+SLIP_AFTER late (the process was stopped, not jitter) gives up the missed deadlines
+instead of running them back to back: after a 3 s SIGSTOP the plant ran 3000 steps in
+a burst its controller could not follow, and the arm went unstable.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Final
+
+SLIP_AFTER: Final = 0.1  # s late: the clock slips (above the ~50 ms RT-throttling stalls)
 
 
 @dataclass
@@ -41,9 +48,14 @@ class WallClock:
 
     dt: float
     step: int = 0
+    now_ns: Callable[[], int] = time.perf_counter_ns  # injected in tests
+    sleep: Callable[[float], None] = time.sleep
+    slip_after: float = SLIP_AFTER
     realtime: bool = field(default=True, init=False)
     _t0_ns: int = field(default=0, init=False)
     overruns: int = field(default=0, init=False)
+    slips: int = field(default=0, init=False)  # times the deadlines were given up
+    slipped_ns: int = field(default=0, init=False)  # wall time given up, in all
 
     @property
     def t(self) -> float:
@@ -52,24 +64,30 @@ class WallClock:
 
     def start(self) -> None:
         """Fix the time origin: step k is due at t0 + k*dt."""
-        self._t0_ns = time.perf_counter_ns()
+        self._t0_ns = self.now_ns()
 
     def wait_step(self) -> int:
         """Sleep until the next step's deadline; returns how late we woke, ns.
 
         Sleeps to the absolute deadline (no spinning: on a 2-core machine a spin steals
         the peers' CPU); with a 1 us timer slack (``realtime_thread``) the wake-up comes
-        ~50-100 us after the deadline. A step overruns when it wakes more than dt late.
+        ~50-100 us after the deadline. A step overruns when it wakes more than dt late;
+        one ``slip_after`` late slips the clock: the next step is due dt after this one
+        (counted in ``slips``, the time given up in ``slipped_ns``).
         """
         self.step += 1
         deadline = self._t0_ns + round(self.step * self.dt * 1e9)
-        now = time.perf_counter_ns()
+        now = self.now_ns()
         if deadline > now:
-            time.sleep((deadline - now) / 1e9)
-            now = time.perf_counter_ns()
+            self.sleep((deadline - now) / 1e9)
+            now = self.now_ns()
         late = now - deadline
         if late > self.dt * 1e9:
             self.overruns += 1
+        if late > self.slip_after * 1e9:
+            self._t0_ns += late
+            self.slips += 1
+            self.slipped_ns += late
         return late
 
 

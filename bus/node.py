@@ -381,6 +381,7 @@ def run_node(
     own threads inherit it (realtime clock only).
     """
     die_with_parent()
+    zenoh.init_log_from_env_or("error")  # Zenoh's own errors into the node's log (RUST_LOG)
     granted = realtime_thread(rt_priority) if rt_priority > 0 else ""
     rt = NodeRuntime(name, connect)
     if granted:

@@ -265,7 +265,11 @@ def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
         tau_applied = tau
         plant.step(tau, t)
         if clock.realtime:
-            clock.wait_step()
+            slips = clock.slips
+            late = clock.wait_step()
+            if clock.slips > slips:
+                rt.event("clock_slip", f"{late / 1e6:.0f} ms late (the plant was stopped?): "
+                         "the missed steps are given up, not run in a burst", "warning")
         else:
             clock.step += 1
         k += 1
@@ -282,6 +286,8 @@ def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
         rt.values["late_fraction"] = float(np.mean(arr > delay))
     if clock.realtime:
         rt.counters["overruns"] = clock.overruns
+        rt.counters["clock_slips"] = clock.slips
+        rt.values["clock_slipped_s"] = clock.slipped_ns / 1e9
     return 0
 
 

@@ -9,6 +9,7 @@ own claim across variants (III-3's 1/Kp ratios, III-2's independence of configur
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,10 @@ class Report:
             lines += [_fmtcheck(c) for c in self.row]
         if self.plot is not None:
             lines.append(f"plot: {self.plot}")
-        lines.append(f"verdict: {'REPRODUCED' if self.ok else 'NOT REPRODUCED'}")
+        failed = [n for n, r in self.runs.items() if not r.ok]
+        lines.append("verdict: " + ("REPRODUCED" if self.ok else
+                                    f"NOT JUDGED (run {failed[0]} failed)" if failed else
+                                    "NOT REPRODUCED"))
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -89,6 +93,13 @@ class Report:
 def _fmtcheck(c: Check) -> str:
     return (f"   {c['verdict']:9s} {c['quantity']}: predicted {c['predicted']}, measured "
             f"{c['measured']}, error {c['error']:.3g} (tol {c['tol']:g} {c['unit']})")
+
+
+def incomplete(analysis: dict[str, Any]) -> str:
+    """What a run's log lacks of what its nodes say they sent ("" if nothing)."""
+    lost = {t.split("/", 1)[-1]: v for t, v in analysis["lost"].items() if v["lost"]}
+    return ", ".join(f"{t}: {v['lost']} of {v['sent'] if v.get('sent') is not None else '?'} "
+                     "missing" for t, v in sorted(lost.items()))
 
 
 def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
@@ -116,6 +127,11 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
         a = analyse_log(log)
         a["_log"] = log
         report.analyses[name] = a
+        gaps = incomplete(a)
+        if gaps:  # a claim judged on part of a run would be a guess: the run failed
+            report.runs[name] = dataclasses.replace(
+                res, ok=False, failure=f"the log is incomplete ({gaps}): not judged")
+            break
     if len(report.analyses) == len(names):
         report.row = row_checks(scen, report.analyses)
         if scen.bisect.key:

@@ -33,17 +33,19 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
         ax.axhline(s.steady, color="C3", ls="--", lw=1, label=f"theory: {s.steady_label}")
         ax.set_ylabel(s.label)
         ax.set_title(f"{name}", fontsize=9, loc="left")
-        f = np.asarray([np.linalg.norm(m["f_dist_W"]) for m in log.get("plant/truth")])
-        if s.twin == "position":  # a force: where the tip is along the normal, too
+        truths = log.get("plant/truth")  # the second axis on the truths' own times
+        tt = np.asarray([m["t"] for m in truths])
+        f = np.asarray([np.linalg.norm(m["f_dist_W"]) for m in truths])
+        if s.twin == "position" and truths:  # a force: where the tip is along the normal
             n = -np.asarray(v.environment.normal, dtype=float)
             n /= np.linalg.norm(n)
-            tip = np.asarray([m["tip_W"] for m in log.get("plant/truth")])
+            tip = np.asarray([m["tip_W"] for m in truths])
             ax2 = ax.twinx()
-            ax2.plot(t, 1000 * (tip[: len(t)] - tip[0]) @ n, color="0.6", lw=0.8)
+            ax2.plot(tt, 1000 * (tip - tip[0]) @ n, color="0.6", lw=0.8)
             ax2.set_ylabel("tip along n (mm)", color="0.5")
         elif np.any(f):  # the disturbance, where there is one
             ax2 = ax.twinx()
-            ax2.plot(t, f[: len(t)], color="0.6", lw=0.8)
+            ax2.plot(tt, f, color="0.6", lw=0.8)
             ax2.set_ylabel("|F| applied (N)", color="0.5")
         ax.legend(loc="lower right", fontsize=8)
     axes[-1, 0].set_xlabel("simulated time (s)")

@@ -79,11 +79,12 @@ def section_iii(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
         return Series(t, np.linalg.norm(p - np.asarray(pred["point_ss"]), axis=1),
                       "|x_point - x_ss| (m)", float(pred["bound (3.11), linearised"]), "bound",
                       "disturbance")
-    if law == "joint_pd":
-        q = np.asarray([m["q"] for m in log.get("plant/state")])
+    if law == "joint_pd":  # the states' own times: a log short of some truths still plots
+        states = log.get("plant/state")
+        q = np.asarray([m["q"] for m in states]).reshape(-1, 6)
         e = np.linalg.norm(q - np.asarray(scen.controller.q_d), axis=1)
         th = np.asarray(pred["theta_ss (3.5)"])
-        return Series(t[: len(e)], e, "|theta - theta_d| (rad)",
+        return Series(np.asarray([m["t"] for m in states]), e, "|theta - theta_d| (rad)",
                       float(np.linalg.norm(th - np.asarray(scen.controller.q_d))),
                       "steady state", "disturbance")
     if law == "task_pd":

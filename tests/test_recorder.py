@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -37,7 +38,7 @@ def test_records_each_message_of_a_batch_stamped_by_its_sender(tmp_path: Path) -
     assert [m["seq"] for m in log.get("plant/state")] == list(range(10))
     # log_time is the sender's send_ns (on the wall clock), not when it was written
     ns = log.log_ns["forcerig/plant/state"]
-    assert [b - a for a, b in zip(ns, ns[1:], strict=False)] == [1] * 9
+    assert [b - a for a, b in itertools.pairwise(ns)] == [1] * 9
     assert log.topics["can/loopback_127.0.0.1_1"][0]["data"] == [1, 2]
     assert json.loads(log.metadata["recorder"]["missing"]) == {}
 

@@ -1,0 +1,48 @@
+"""The realtime clock, on an injected time: pacing, overruns, and the slip after a stall."""
+
+from __future__ import annotations
+
+from forcerig.bus.clock import WallClock
+
+MS = 1_000_000
+
+
+class FakeTime:
+    """perf_counter_ns and sleep of a machine where only the test moves time on."""
+
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def now(self) -> int:
+        return self.ns
+
+    def sleep(self, s: float) -> None:
+        self.ns += round(s * 1e9) + 50_000  # every wake-up 50 us late
+
+
+def test_steps_are_paced_to_absolute_deadlines() -> None:
+    ft = FakeTime()
+    c = WallClock(0.001, now_ns=ft.now, sleep=ft.sleep)
+    c.start()
+    lates = [c.wait_step() for _ in range(100)]
+    assert all(la == 50_000 for la in lates)  # no drift: each deadline is t0 + k dt
+    assert ft.ns == 100 * MS + 50_000 and c.overruns == 0 and c.slips == 0
+
+
+def test_a_short_stall_is_caught_up_a_long_one_slips() -> None:
+    ft = FakeTime()
+    c = WallClock(0.001, now_ns=ft.now, sleep=ft.sleep)
+    c.start()
+    c.wait_step()
+    ft.ns += 20 * MS  # 20 ms of jitter: caught up, step by step, no sleeping
+    assert c.wait_step() > MS and c.overruns == 1 and c.slips == 0
+    for _ in range(30):
+        c.wait_step()
+    assert c.slips == 0
+    ft.ns += 3000 * MS  # stopped for 3 s
+    assert c.wait_step() > 2900 * MS
+    assert c.slips == 1 and c.slipped_ns > 2900 * MS
+    # the missed deadlines are given up: the next step is due dt after the late one
+    before = ft.ns
+    assert c.wait_step() == 50_000
+    assert ft.ns - before == MS + 50_000
