@@ -19,6 +19,7 @@ session sees; a wait with a timeout is woken the same way by the runtime's alarm
 from __future__ import annotations
 
 import cProfile
+import json
 import os
 import signal
 import threading
@@ -48,6 +49,7 @@ ORCHESTRATOR = "orchestrator"  # its liveliness token: <prefix>/alive/orchestrat
 PR_SET_PDEATHSIG = 1  # prctl(2)
 SIGNAL_POLL = 0.2  # s: how often the main thread turns a signal into a stop (a wake-up
 # of its own: under the microVM's emulation 50/s per node cost the vcan tier its margins)
+RECORD_WAIT = 10.0  # s a closing node waits for the recorder to confirm its log
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 
@@ -312,6 +314,7 @@ class NodeRuntime:
             )
         except Exception:
             traceback.print_exc()
+        self._wait_recorded()
         try:
             if self._token is not None:
                 self._token.undeclare()
@@ -328,6 +331,37 @@ class NodeRuntime:
             self.session.close()
         except Exception:
             traceback.print_exc()
+
+
+    def _wait_recorded(self) -> None:
+        """Close only once the recorder holds what this node logged and its Stats.
+
+        Zenoh drops what is still queued when a session closes: a node that ended while
+        its orchestrator was stopped (SIGSTOP) lost its last batches, and the run could not
+        be judged. The recorder answers ``<prefix>/recorder/seen``; this waits, up to
+        RECORD_WAIT, until that covers every message this node counted as sent. Without
+        an orchestrator (or once it is gone) there is nothing to wait for.
+        """
+        if not self._orchestrator_seen:
+            return
+        want = {t: n for t in schema.LOGGED if (n := self.counters.get(schema.sent_counter(t)))}
+        key = schema.key(schema.RECORDER_SEEN, self.prefix)
+        deadline = time.monotonic() + RECORD_WAIT
+        while not self.orphaned and time.monotonic() < deadline:
+            try:
+                for reply in self.session.get(key, timeout=0.5):
+                    if reply.ok is None:
+                        continue
+                    seen = json.loads(reply.ok.payload.to_bytes())
+                    if self.name in seen["stats"] and all(
+                            seen["topics"].get(t, 0) >= n for t, n in want.items()):
+                        return
+            except (zenoh.ZError, ValueError, KeyError, TypeError):
+                return
+            time.sleep(0.01)
+        if not self.orphaned:
+            print(f"[{self.name}] warning: the recorder did not confirm this node's log "
+                  f"within {RECORD_WAIT:g} s", flush=True)
 
 
 ORPHANED = 3  # exit code of a node whose orchestrator went away during the run

@@ -243,6 +243,7 @@ TOPICS: dict[str, type[Message]] = {
 
 ALIVE = "alive"  # liveliness tokens: <prefix>/alive/<node>
 LOG = "log"  # log batches: <prefix>/log/<node> (see pack_log)
+RECORDER_SEEN = "recorder/seen"  # query: what the recorder holds (rig.recorder.Recorder.seen)
 
 #: Per-step topics that reach the recorder in log batches, not one sample each.
 LOGGED: frozenset[str] = frozenset(

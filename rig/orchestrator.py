@@ -357,7 +357,7 @@ class Orchestrator:
         spec = self.can_choice
         endpoint = ""
         prefix = schema.PREFIX
-        subs: list[zenoh.Subscriber] = []
+        subs: list[zenoh.Subscriber | zenoh.Queryable] = []
         session: zenoh.Session | None = None
         token: zenoh.LivelinessToken | None = None
         cfg_path: Path | None = None
@@ -393,6 +393,10 @@ class Orchestrator:
             if rt_granted:
                 self.say(f"recorder: {rt_granted}")
             subs.append(session.declare_subscriber(f"{prefix}/event/*", self._on_event))
+            # a closing node asks what is recorded of it, and waits for it (bus.node)
+            subs.append(session.declare_queryable(
+                schema.key(schema.RECORDER_SEEN, prefix),
+                lambda q: q.reply(q.key_expr, json.dumps(recorder.seen()))))
             subs.append(session.liveliness().declare_subscriber(
                 f"{prefix}/{schema.ALIVE}/*", self._on_alive, history=True))
             with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:

@@ -23,6 +23,7 @@ before it. The rig's configuration, seed and transports go into the file's metad
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -30,12 +31,20 @@ from pathlib import Path
 from typing import Any, Final
 
 import can
+import msgspec
 from mcap.writer import CompressionType, Writer
 
 from forcerig.bus import schema
 from forcerig.bus.schema import CanFrame, stamp_of
 
 FLUSH_PERIOD: Final = 0.25  # s: the most a SIGKILL of the recorder's process can lose
+
+
+class _Node(msgspec.Struct):
+    node: str = ""
+
+
+_NODE = msgspec.json.Decoder(_Node)  # who sent a Stats, without decoding the rest
 
 
 class _Channel:
@@ -73,6 +82,8 @@ class Recorder:
         self._flush_period = flush_period
         self._flushed_at = time.monotonic()
         self._state_channel: _Channel | None = None
+        self._stats_key = schema.key("stats", prefix)
+        self._stats_from: set[str] = set()  # nodes whose final Stats are recorded
 
     # -- what was recorded ------------------------------------------------------------
     @property
@@ -88,6 +99,16 @@ class Recorder:
         with self._lock:
             return {t: c.missing for t, c in self._channels.items()
                     if c is not None and c.missing}
+
+    def seen(self) -> dict[str, Any]:
+        """What a closing node asks before it closes (``<prefix>/recorder/seen``): per topic
+        (``plant/state``...), the messages recorded plus those known lost (seq gaps), and the
+        nodes whose final Stats are in the file."""
+        n = len(self._topic_prefix)
+        with self._lock:
+            return {"topics": {t[n:]: c.n + c.missing for t, c in self._channels.items()
+                               if c is not None and t.startswith(self._topic_prefix)},
+                    "stats": sorted(self._stats_from)}
 
     @property
     def state_count(self) -> int:
@@ -171,6 +192,9 @@ class Recorder:
                 return
             if topic.endswith("/plant/state"):
                 self._state_channel = ch
+        if topic == self._stats_key:
+            with contextlib.suppress(msgspec.MsgspecError):
+                self._stats_from.add(_NODE.decode(payload).node)
         send_ns, seq = stamp_of(payload)
         if seq >= 0:
             if ch.last_seq >= 0 and seq > ch.last_seq + 1:
