@@ -141,6 +141,7 @@ class NodeRuntime:
         self.signalled = 0  # the signal that stopped the node, 0 = none
         self.orphaned = False  # the orchestrator's token went away: it is gone
         self._orchestrator_seen = False
+        self._orchestrator_gone = False
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
         self.session = open_session(connect)
@@ -165,9 +166,16 @@ class NodeRuntime:
     def _on_orchestrator(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._orchestrator_seen = True
-        elif self._orchestrator_seen and not self.stop.is_set():
-            self.orphaned = True
-            self.request_stop()
+        elif self._orchestrator_seen:
+            self._orchestrator_gone = True  # even while closing: nothing to wait for
+            if not self.stop.is_set():
+                self.orphaned = True
+                self.request_stop()
+
+    def _orchestrator_lost(self) -> bool:
+        """The orchestrator is gone: its token went, or the parent that started us died."""
+        parent = os.environ.get(PARENT_ENV)
+        return self._orchestrator_gone or (parent is not None and str(os.getppid()) != parent)
 
     def request_stop(self) -> None:
         """Stop the loop: set the flag and wake every input it may be blocked on."""
@@ -347,7 +355,7 @@ class NodeRuntime:
         want = {t: n for t in schema.LOGGED if (n := self.counters.get(schema.sent_counter(t)))}
         key = schema.key(schema.RECORDER_SEEN, self.prefix)
         deadline = time.monotonic() + RECORD_WAIT
-        while not self.orphaned and time.monotonic() < deadline:
+        while not self._orchestrator_lost() and time.monotonic() < deadline:
             try:
                 for reply in self.session.get(key, timeout=0.5):
                     if reply.ok is None:
@@ -359,7 +367,7 @@ class NodeRuntime:
             except (zenoh.ZError, ValueError, KeyError, TypeError):
                 return
             time.sleep(0.01)
-        if not self.orphaned:
+        if not self._orchestrator_lost():
             print(f"[{self.name}] warning: the recorder did not confirm this node's log "
                   f"within {RECORD_WAIT:g} s", flush=True)
 

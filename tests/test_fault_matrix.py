@@ -27,6 +27,7 @@ import pytest
 
 from forcerig.rig.analysis import read_log
 from forcerig.rig.orchestrator import GRACE
+from forcerig.rig.recorder import FLUSH_PERIOD
 
 WHO = ("bus", "plant", "sensor", "controller", "orchestrator")
 HOW = ("SIGKILL", "SIGTERM", "SIGSTOP")
@@ -78,7 +79,7 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
     assert set(procs) == {"bus", "plant", "sensor", "controller"}, procs
     pid = rig.p.pid if who == "orchestrator" else procs[who]
     sig = getattr(signal, how)
-    hit = time.monotonic()
+    hit, hit_wall_ns = time.monotonic(), time.time_ns()
     os.kill(pid, sig)
     if how == "SIGSTOP":
         time.sleep(STOPPED_FOR)
@@ -125,8 +126,12 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
     log = read_log(out)
     states = log.get("plant/state")
     assert len(states) > 50, f"{len(states)} states in the log"
+    lost_s = 0.0
     if who == "orchestrator" and how == "SIGKILL":
         assert log.damage, "an unfinished log must say so"
+        # the recorder puts its chunk on disk every FLUSH_PERIOD: the file ends near the kill
+        lost_s = (hit_wall_ns - log.log_ns["forcerig/plant/state"][-1]) / 1e9
+        assert lost_s < FLUSH_PERIOD + 1.0, f"the log ends {lost_s:.2f} s before the kill"
     else:
         assert not log.damage, log.damage
     if how == "SIGSTOP" and clock == "lockstep" and code == 0:
@@ -137,5 +142,6 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
     if os.environ.get("FAULT_SAY"):
         print(said)
     print(f"\nFAULT {who:12s} {how:7s} {clock:8s}: exit {code} after {took:5.2f} s, "
-          f"{len(states)} states logged{' (recovered)' if log.damage else ''}, "
+          f"{len(states)} states logged"
+          f"{f' (recovered, ends {lost_s:.2f} s before the kill)' if log.damage else ''}, "
           f"{trips} watchdog trips, 0 left {verdict}")
