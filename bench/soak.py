@@ -15,6 +15,7 @@ prints:
 Everything it starts is its own child and is stopped by PID.
 
     .venv/bin/python bench/soak.py [--minutes 10] [--every 10] [--out runs/soak.mcap]
+    .venv/bin/python bench/soak.py --log runs/soak.mcap   # the log figures again, no run
 """
 
 from __future__ import annotations
@@ -71,20 +72,10 @@ def _lag_ms(log: Any) -> np.ndarray:
     return np.asarray(lags)
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--minutes", type=float, default=10.0, help="length of the run")
-    p.add_argument("--every", type=float, default=10.0, help="s between RSS samples")
-    p.add_argument("--warmup", type=float, default=20.0, help="s before the first RSS sample")
-    p.add_argument("--out", default="runs/soak.mcap", help="the run's log")
-    p.add_argument("--json", help="write every figure to this JSON file")
-    args = p.parse_args()
-    from forcerig.rig.analysis import can_check, read_log
-    from forcerig.rig.verdict import analyse_log
-
-    out = Path(args.out).resolve()
+def _run(args: argparse.Namespace, out: Path) -> tuple[int, str, list[Any]]:
+    """The soak run itself: its exit code, its last line, the RSS samples."""
     seconds = args.minutes * 60
+    samples: list[tuple[float, dict[str, float]]] = []
     with tempfile.TemporaryDirectory() as tmp:
         scen = base_scenario(Path(tmp))
         cmd = [sys.executable, "-m", "forcerig.rig.cli", "run", str(scen), "--clock",
@@ -93,7 +84,6 @@ def main() -> int:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 text=True, cwd=ROOT)
         assert proc.stdout is not None
-        samples: list[tuple[float, dict[str, float]]] = []
         try:
             for line in proc.stdout:
                 if "all nodes ready" in line:
@@ -106,33 +96,77 @@ def main() -> int:
                       + ", ".join(f"{k} {v:.0f}" for k, v in sorted(samples[-1][1].items())),
                       flush=True)
                 time.sleep(args.every)
+            print("[soak] the run is over; forcerig run analyses its log...", flush=True)
             tail = proc.stdout.read()
             proc.wait()
         finally:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
                 proc.wait(60)
-    first, last = samples[0][1], samples[-1][1]
-    growth = {k: (last.get(k, 0.0) - v) / v for k, v in first.items() if v > 0}
+    last = tail.strip().splitlines()[-1] if tail.strip() else ""
+    return proc.returncode, last, samples
+
+
+def _log_figures(out: Path) -> dict[str, Any]:
+    """Loss per channel against the senders' counts, CAN included; the recorder's CAN lag."""
+    from forcerig.rig.analysis import can_check, read_log, sent_count, sequence_gaps
+
+    print(f"[soak] reading {out} ...", flush=True)
     log = read_log(out)
-    lost = {t: v["lost"] for t, v in analyse_log(log)["lost"].items()}  # vs senders' counts
+    stats = {m["node"]: m for m in log.get("stats")}
+    lost = {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
+            if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats",
+                                                                     "control")}
     cc = can_check(log)
     lag = _lag_ms(log)
-    res = {"minutes": args.minutes, "exit": proc.returncode, "rss_first_mb": first,
-           "rss_last_mb": last, "rss_growth": growth, "lost": lost,
-           "can_missing_from_log": cc.get("missing_from_log"),
-           "can_sent": cc.get("sensor_frames_sent"),
-           "recorder_can_lag_ms": {"p50": float(np.median(lag)), "p99": float(
-               np.percentile(lag, 99)), "max": float(lag.max())} if lag.size else {}}
-    print(f"soak: {args.minutes:g} min realtime, exit {proc.returncode}"
-          + (f" ({tail.strip().splitlines()[-1]})" if tail.strip() else ""))
-    for k in sorted(first):
-        print(f"  RSS {k:10s} {first[k]:7.1f} -> {last.get(k, 0.0):7.1f} MB "
-              f"({100 * growth.get(k, 0.0):+.1f}%)")
-    print("  lost per channel: " + (", ".join(f"{t}: {n}" for t, n in lost.items() if n)
-                                    or "none") + f"; CAN frames missing from the log: "
-          f"{res['can_missing_from_log']} of {res['can_sent']}")
-    if lag.size:
+    return {"lost": {t: v["lost"] for t, v in lost.items()},
+            "sent": {t: v["sent"] for t, v in lost.items()},
+            "can_missing_from_log": cc.get("missing_from_log"),
+            "can_sent": cc.get("sensor_frames_sent"),
+            "recorder_missing": json.loads(log.metadata.get("recorder", {}).get("missing",
+                                                                                 "{}")),
+            "recorder_can_lag_ms": {"p50": float(np.median(lag)), "p99": float(
+                np.percentile(lag, 99)), "max": float(lag.max())} if lag.size else {}}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--minutes", type=float, default=10.0, help="length of the run")
+    p.add_argument("--every", type=float, default=10.0, help="s between RSS samples")
+    p.add_argument("--warmup", type=float, default=20.0, help="s before the first RSS sample")
+    p.add_argument("--out", default="runs/soak.mcap", help="the run's log")
+    p.add_argument("--json", help="write every figure to this JSON file")
+    p.add_argument("--log", help="no run: the log figures of an earlier soak's log")
+    args = p.parse_args()
+    res: dict[str, Any] = {"minutes": args.minutes}
+    if args.log:
+        out = Path(args.log).resolve()
+    else:
+        out = Path(args.out).resolve()
+        code, last, samples = _run(args, out)
+        if not samples:
+            print(f"soak: the run ended before its first RSS sample (exit {code}): {last}")
+            return 1
+        first, final = samples[0][1], samples[-1][1]
+        growth = {k: (final.get(k, 0.0) - v) / v for k, v in first.items() if v > 0}
+        res |= {"exit": code, "said": last, "rss_first_mb": first, "rss_last_mb": final,
+                "rss_growth": growth, "rss_span_s": samples[-1][0] - samples[0][0]}
+        print(f"soak: {args.minutes:g} min realtime, exit {code} ({last})")
+        for k in sorted(first):
+            print(f"  RSS {k:10s} {first[k]:7.1f} -> {final.get(k, 0.0):7.1f} MB "
+                  f"({100 * growth.get(k, 0.0):+.1f}%) over {res['rss_span_s']:.0f} s",
+                  flush=True)
+        if args.json:  # what the run gave, before the (long) reading of its log
+            Path(args.json).write_text(json.dumps(res, indent=1))
+    res |= _log_figures(out)
+    lost = res["lost"]
+    print("  lost per channel (against the senders' counts): "
+          + (", ".join(f"{t}: {n}" for t, n in lost.items() if n) or "none")
+          + f"; CAN frames missing from the log: {res['can_missing_from_log']} of "
+          f"{res['can_sent']}; the recorder's own count of what never reached it: "
+          f"{res['recorder_missing'] or 'none'}")
+    if res["recorder_can_lag_ms"]:
         r = res["recorder_can_lag_ms"]
         print(f"  recorder lag on CAN: p50 {r['p50']:.1f} ms, p99 {r['p99']:.1f} ms, "
               f"max {r['max']:.1f} ms")

@@ -16,6 +16,7 @@ from typing import Any
 import can
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.sensor import protocol
@@ -156,6 +157,14 @@ def _pct(values: list[float] | np.ndarray) -> dict[str, float]:
         return {"n": 0}
     return {"n": int(a.size), "p50_us": float(np.percentile(a, 50) / 1e3),
             "p99_us": float(np.percentile(a, 99) / 1e3), "max_us": float(a.max() / 1e3)}
+
+
+def sent_count(stats: dict[str, Any], topic: str) -> int | None:
+    """How many messages on ``topic`` its sender says it logged (its final Stats, as
+    ``{node: {"counters": ...}}``); None where no sender said."""
+    name = schema.sent_counter(topic.split("/", 1)[1] if "/" in topic else topic)
+    found = [s["counters"][name] for s in stats.values() if name in s["counters"]]
+    return sum(found) if found else None
 
 
 def sequence_gaps(msgs: list[dict[str, Any]], sent: int | None = None) -> dict[str, Any]:

@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forcerig.bus import schema
 from forcerig.controller import theory
 from forcerig.controller.runner import build_law, controller_model
 from forcerig.rig import scenario as scen_mod
@@ -98,14 +97,6 @@ def analyse(path: Path) -> dict[str, Any]:
     return analyse_log(read_log(path))
 
 
-def _sent(stats: dict[str, Any], topic: str) -> int | None:
-    """How many messages on ``topic`` its sender says it logged (final Stats); None: unknown."""
-    rel = topic.split("/", 1)[1] if "/" in topic else topic
-    name = schema.sent_counter(rel)
-    found = [s["counters"][name] for s in stats.values() if name in s["counters"]]
-    return sum(found) if found else None
-
-
 def analyse_log(log: Log) -> dict[str, Any]:
     """The analysis of a log already read."""
     # here, not at the top: predicting (``forcerig predict``) needs no log reader, MCAP or CAN
@@ -115,6 +106,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
         latency,
         links,
         loop_delay,
+        sent_count,
         sequence_gaps,
         steady_state,
     )
@@ -125,7 +117,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
     events = [m for t, v in log.topics.items() if "/event/" in t for m in v]
     stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
              for m in log.get("stats")}
-    lost = {t: sequence_gaps(v, _sent(stats, t)) for t, v in sorted(log.topics.items())
+    lost = {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
             if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats", "control")}
     nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
                else scen.link.command_delay)
