@@ -109,14 +109,11 @@ def _run(args: argparse.Namespace, out: Path) -> tuple[int, str, list[Any]]:
 
 def _log_figures(out: Path) -> dict[str, Any]:
     """Loss per channel against the senders' counts, CAN included; the recorder's CAN lag."""
-    from forcerig.rig.analysis import can_check, read_log, sent_count, sequence_gaps
+    from forcerig.rig.analysis import can_check, log_losses, read_log
 
     print(f"[soak] reading {out} ...", flush=True)
     log = read_log(out)
-    stats = {m["node"]: m for m in log.get("stats")}
-    lost = {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
-            if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats",
-                                                                     "control")}
+    lost = log_losses(log)
     cc = can_check(log)
     lag = _lag_ms(log)
     return {"lost": {t: v["lost"] for t, v in lost.items()},

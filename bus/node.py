@@ -174,8 +174,7 @@ class NodeRuntime:
 
     def _orchestrator_lost(self) -> bool:
         """The orchestrator is gone: its token went, or the parent that started us died."""
-        parent = os.environ.get(PARENT_ENV)
-        return self._orchestrator_gone or (parent is not None and str(os.getppid()) != parent)
+        return self._orchestrator_gone or parent_gone()
 
     def request_stop(self) -> None:
         """Stop the loop: set the flag and wake every input it may be blocked on."""
@@ -248,7 +247,6 @@ class NodeRuntime:
             self._publisher(topic).put(payload)
         if topic in schema.LOGGED:
             self._log.append((topic, payload))
-            self.counters[schema.sent_counter(topic)] += 1  # held against the log
             now = time.monotonic()
             if now - self._log_at >= LOG_FLUSH:
                 self.flush_log(now)
@@ -309,6 +307,10 @@ class NodeRuntime:
                 fn()
             except Exception:
                 traceback.print_exc()
+        # what this node sent per logged topic (its seq counters), held against the log
+        for t in schema.LOGGED:
+            if self._seq[t]:
+                self.counters[schema.sent_counter(t)] = self._seq[t]
         try:
             self.flush_log()
             self.publish(
@@ -398,15 +400,21 @@ def die_with_parent() -> None:
     (it died between fork and here), the node exits at once. A node started by hand has
     no such variable and lives on its own.
     """
-    want = os.environ.get(PARENT_ENV)
-    if not want:
+    if not os.environ.get(PARENT_ENV):
         return
     import ctypes
 
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    if str(os.getppid()) != want:
+    if parent_gone():
         raise SystemExit(128 + signal.SIGTERM)
+
+
+def parent_gone() -> bool:
+    """The orchestrator that started this node (``FORCERIG_PARENT_PID``) is no longer its
+    parent: it died. False for a node started by hand."""
+    want = os.environ.get(PARENT_ENV)
+    return bool(want) and str(os.getppid()) != want
 
 
 def node_priority(clock: str, base: int, below: int = 0) -> int:

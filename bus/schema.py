@@ -250,7 +250,6 @@ LOGGED: frozenset[str] = frozenset(
     {"plant/state", "plant/truth", "controller/command", "sensor/sample"})
 
 _LOG_HEAD = struct.Struct("<HI")
-_SENT = {t: "sent_" + t.replace("/", "_") for t in LOGGED}
 
 
 def sent_counter(topic: str) -> str:
@@ -260,7 +259,7 @@ def sent_counter(topic: str) -> str:
     the log against them, so a message lost on its way to the recorder -- the last ones
     included, which no sequence gap shows -- is counted.
     """
-    return _SENT.get(topic) or "sent_" + topic.replace("/", "_")
+    return "sent_" + topic.replace("/", "_")
 
 
 def pack_log(records: list[tuple[str, bytes]]) -> bytes:

@@ -167,6 +167,13 @@ def sent_count(stats: dict[str, Any], topic: str) -> int | None:
     return sum(found) if found else None
 
 
+def log_losses(log: Log) -> dict[str, dict[str, Any]]:
+    """:func:`sequence_gaps` of every sequenced topic of a log, against its senders' counts."""
+    stats = {m["node"]: m for m in log.get("stats")}
+    return {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
+            if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats", "control")}
+
+
 def sequence_gaps(msgs: list[dict[str, Any]], sent: int | None = None) -> dict[str, Any]:
     """Messages received, lost and duplicated, of one topic.
 

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from forcerig.bus import schema
 from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
+from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
 from forcerig.bus.schema import Event, RunControl
 from forcerig.bus.session import open_session, wait_peers
@@ -243,16 +244,14 @@ class Orchestrator:
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, RECORDER_BELOW)
         if prio <= 0:
             return ""
-        try:
-            if on:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-                self._rt = True
-                return f"SCHED_FIFO {prio}"
-            if self._rt:
+        if on:
+            granted = realtime_thread(prio)
+            self._rt = "SCHED_FIFO" in granted
+            return granted
+        if self._rt:
+            with contextlib.suppress(PermissionError, OSError):
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-                self._rt = False
-        except (PermissionError, OSError) as exc:
-            return f"normal priority ({type(exc).__name__})"
+            self._rt = False
         return ""
 
     def _start_bus(self, can_hub: bool) -> tuple[str, str | None]:

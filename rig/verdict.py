@@ -105,9 +105,8 @@ def analyse_log(log: Log) -> dict[str, Any]:
         force_metrics,
         latency,
         links,
+        log_losses,
         loop_delay,
-        sent_count,
-        sequence_gaps,
         steady_state,
     )
 
@@ -117,8 +116,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
     events = [m for t, v in log.topics.items() if "/event/" in t for m in v]
     stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
              for m in log.get("stats")}
-    lost = {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
-            if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats", "control")}
+    lost = log_losses(log)
     nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
                else scen.link.command_delay)
     res: dict[str, Any] = {
