@@ -11,6 +11,17 @@ has) and they connect directly, so each message crosses one hop, not two. Measur
 bare peers against ~1.6 when every hop goes through the router, whose own share drops
 from ~0.4-0.6 core to ~0.02.
 Where two peers cannot reach each other directly, the router still relays for them.
+
+Shared memory is off (``transport/shared_memory/enabled = false``). Zenoh 1.x puts any
+payload over 3 KB (the nodes' log batches) into a 16 MB shared-memory pool on its own and
+sends only a reference. When a receiver stalls (SIGSTOP, or the kernel's realtime
+throttling) the sender's pool runs out, its watchdog takes back buffers the stalled
+receiver still holds, and that receiver then reads *later* messages in place of the ones
+it was sent: the recorder got the same batch twice and never the ones in between (920
+plant states of one realtime run, a controller batch of the 10-min soak), with no error
+anywhere. Over TCP a stalled receiver instead slows its senders down (reliable, BLOCK),
+and nothing is lost. ``tests/test_zenoh_stall.py`` holds it, and
+``tests/zenoh_stall.py --shm`` shows the fault itself.
 """
 
 from __future__ import annotations
@@ -58,6 +69,8 @@ def zenoh_config(
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     # gossip is unicast over established sessions: it is how peers learn each other
     cfg.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
+    # shared memory loses messages under a stalled receiver (the module's doc)
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return cfg

@@ -8,7 +8,8 @@ What every case must show:
   orchestrator's own end is its exit status); it ends within GRACE of the signal plus a
   margin (the failure is seen within a second; the others get GRACE to stop);
 - SIGSTOP for 3 s, then SIGCONT: the run goes on (or stops, as a watchdog says, naming
-  why); a lockstep run loses no step;
+  why); nothing it sent is missing from the log or there twice, in either clock; a
+  lockstep run loses no step;
 - always: the log reads (recovered, and said so, if the orchestrator died before finishing
   it) and holds the run up to the fault; no process of the run is left 2 s after the end.
 
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from forcerig.rig.analysis import read_log
+from forcerig.rig.analysis import log_losses, read_log
 from forcerig.rig.orchestrator import GRACE
 from forcerig.rig.recorder import FLUSH_PERIOD
 
@@ -135,6 +136,10 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
         assert lost_s < FLUSH_PERIOD + 1.0, f"the log ends {lost_s:.2f} s before the kill"
     else:
         assert not log.damage, log.damage
+    if how == "SIGSTOP":  # a stall loses nothing, in either clock: every message is logged
+        assert "the log is incomplete" not in said, said
+        lost = {t: g for t, g in log_losses(log).items() if g["lost"] or g["duplicates"]}
+        assert not lost, lost
     if how == "SIGSTOP" and clock == "lockstep" and code == 0:
         n = round(float(log.scenario.run.duration) / log.scenario.run.dt)
         assert [s["step"] for s in states] == list(range(n + 1))  # no step lost
@@ -146,8 +151,3 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
           f"{len(states)} states logged"
           f"{f' (recovered, ends {lost_s:.2f} s before the kill)' if log.damage else ''}, "
           f"{trips} watchdog trips, 0 left {verdict}")
-    if how == "SIGSTOP" and clock == "realtime" and "the log is incomplete" in said:
-        # counted, named and not judged -- but lost: the open finding of the 10-min soak
-        pytest.xfail("known bug, open: in realtime Zenoh sometimes loses a node's log "
-                     "batches around a stall (seen in CI: 15 sensor samples; 107 commands "
-                     "and 34 samples), though the publishers are reliable and blocking")

@@ -241,9 +241,6 @@ def test_realtime_run_paces_the_plant_and_reports_lateness(
     assert os.path.getsize(out) > 0
 
 
-@pytest.mark.xfail(strict=False, reason="known bug, open: in realtime the plant's log "
-                   "batches of the first ~0.25 s are sometimes lost (seen: states 16-260 of "
-                   "1501 missing from the log, the run itself complete)")
 def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
         out: Path, no_leftovers: None) -> None:
     _s, a, states, steps = _realtime_demo(out)
