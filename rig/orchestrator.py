@@ -48,9 +48,10 @@ DRAIN_PERIOD = 0.005  # s between the recorder's drains of what has queued
 #: recorder that falls behind drops the oldest, and counts them from the senders' seq.
 RECORDER_QUEUE = 4096
 #: The recorder's SCHED_FIFO priority in realtime, below the rig's base priority: under
-#: the nodes (they keep the loop's timing), above everything else on the machine -- at
-#: normal priority it got ~0.05 core of a saturated 2-core machine, fell 50 s behind in
-#: 2 minutes and grew 3.5 MB/s.
+#: the plant (the base, it keeps the loop's timing) and the bus (base - 2), above the
+#: sensor and the controller (base - 5) and everything else on the machine -- at normal
+#: priority it got ~0.05 core of a saturated 2-core machine, fell 50 s behind in 2
+#: minutes and grew 3.5 MB/s; at priority 1, under every node, it lost 38% of the states.
 RECORDER_BELOW = 3
 RECORDER_DRAIN_WAIT = 10.0  # s the recording threads may take to write what is queued
 EXTERNAL_GRACE = 1.0  # s an external node's done may arrive after its token went
