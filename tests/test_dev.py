@@ -1,0 +1,56 @@
+"""``./dev check``: the system packages the project needs, found or named.
+
+A fresh Debian 12 lacks two of them: python3-venv (Debian's python3 has no ensurepip)
+and libgl1 (dartpy links libGL and libX11). ``./dev setup`` installs them as root and
+otherwise names them; ``./dev check`` only says.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _check(env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["bash", str(ROOT / "dev"), "check"], capture_output=True,
+                          text=True, timeout=60, env=env)
+
+
+def test_dev_check_finds_what_this_machine_has() -> None:
+    p = _check(dict(os.environ))
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "system packages: all there" in p.stdout
+
+
+def test_dev_check_names_each_missing_package(tmp_path: Path) -> None:
+    """A python without ensurepip and no libGL known to the loader: both named, exit 1."""
+    stub_py = tmp_path / "python3"
+    stub_py.write_text("#!/bin/sh\nexit 1\n")  # `import ensurepip` fails
+    ldconfig = tmp_path / "ldconfig"
+    ldconfig.write_text("#!/bin/sh\necho '1 libs found in cache'\n")  # no libGL.so.1
+    for f in (stub_py, ldconfig):
+        f.chmod(0o755)
+    env = dict(os.environ, PYTHON=str(stub_py), PATH=f"{tmp_path}:{os.environ['PATH']}")
+    p = _check(env)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "missing system packages: python3-venv libgl1" in p.stdout
+    assert "apt-get install python3-venv libgl1" in p.stdout
+
+
+def test_dev_setup_without_root_names_the_packages_and_stops(tmp_path: Path) -> None:
+    """Not root: nothing is installed, the packages and the command are named, exit 1."""
+    stubs = {"python3": "exit 1", "ldconfig": "echo '1 libs found in cache'", "id": "echo 1000"}
+    for name, body in stubs.items():
+        (tmp_path / name).write_text(f"#!/bin/sh\n{body}\n")
+        (tmp_path / name).chmod(0o755)
+    env = dict(os.environ, PYTHON=str(tmp_path / "python3"),
+               PATH=f"{tmp_path}:{os.environ['PATH']}")
+    p = subprocess.run(["bash", str(ROOT / "dev"), "setup"], capture_output=True, text=True,
+                       timeout=60, env=env)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "missing system packages: python3-venv libgl1" in p.stderr
+    assert "apt-get install python3-venv libgl1" in p.stderr
+    assert "installing" not in p.stdout  # neither apt-get nor pip ran
