@@ -41,7 +41,9 @@ def test_dev_check_names_each_missing_package(tmp_path: Path) -> None:
 
 
 def test_dev_setup_without_root_names_the_packages_and_stops(tmp_path: Path) -> None:
-    """Not root: nothing is installed, the packages and the command are named, exit 1."""
+    """Not root: nothing is installed, the packages and the command are named, exit 1.
+
+    (``./dev`` runs in the repo, whose .venv this test leaves alone: it stops first.)"""
     stubs = {"python3": "exit 1", "ldconfig": "echo '1 libs found in cache'", "id": "echo 1000"}
     for name, body in stubs.items():
         (tmp_path / name).write_text(f"#!/bin/sh\n{body}\n")
@@ -50,7 +52,9 @@ def test_dev_setup_without_root_names_the_packages_and_stops(tmp_path: Path) -> 
                PATH=f"{tmp_path}:{os.environ['PATH']}")
     p = subprocess.run(["bash", str(ROOT / "dev"), "setup"], capture_output=True, text=True,
                        timeout=60, env=env)
+    # python3-venv is needed (and checked) only while .venv is still to be made
+    want = "libgl1" if (ROOT / ".venv" / "bin" / "python").exists() else "python3-venv libgl1"
     assert p.returncode == 1, p.stdout + p.stderr
-    assert "missing system packages: python3-venv libgl1" in p.stderr
-    assert "apt-get install python3-venv libgl1" in p.stderr
+    assert f"missing system packages: {want} --" in p.stderr
+    assert f"apt-get install {want})" in p.stderr
     assert "installing" not in p.stdout  # neither apt-get nor pip ran
