@@ -15,13 +15,14 @@ Where two peers cannot reach each other directly, the router still relays for th
 Shared memory is off (``transport/shared_memory/enabled = false``). Zenoh 1.x puts any
 payload over 3 KB (the nodes' log batches) into a 16 MB shared-memory pool on its own and
 sends only a reference. When a receiver stalls (SIGSTOP, or the kernel's realtime
-throttling) the sender's pool runs out, its watchdog takes back buffers the stalled
-receiver still holds, and that receiver then reads *later* messages in place of the ones
-it was sent: the recorder got the same batch twice and never the ones in between (920
-plant states of one realtime run, a controller batch of the 10-min soak), with no error
-anywhere. Over TCP a stalled receiver instead slows its senders down (reliable, BLOCK),
-and nothing is lost. ``tests/test_zenoh_stall.py`` holds it, and
-``tests/zenoh_stall.py --shm`` shows the fault itself.
+throttling) the sender's pool wraps around and reuses buffers the stalled receiver still
+holds, and that receiver then reads *later* messages in place of the ones it was sent
+(message n + 838 for n, with 20 KB payloads: 838 = 16 MB / 20 KB). The recorder got the
+same batch twice and never the ones in between (920 plant states of one realtime run, a
+controller batch of the 10-min soak), with no error anywhere. Over TCP a stalled receiver
+instead slows its senders down (reliable, BLOCK), and nothing is lost.
+``tests/test_zenoh_stall.py`` holds it, and ``tests/zenoh_stall.py --shm`` shows the
+fault itself.
 """
 
 from __future__ import annotations

@@ -101,9 +101,7 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
     elif how == "SIGSTOP":
         # it goes on to its end and is judged (a claim the stall spoiled is NOT REPRODUCED,
         # said with exit 1); if it stops, a watchdog or a limit said why, by name
-        assert code in (0, 1), said[-2000:]
-        if clock == "lockstep":  # nothing lost (realtime: see the end of the test)
-            assert "the log is incomplete" not in said, said[-2000:]
+        assert code in (0, 1), said[-2000:]  # nothing lost: see the log's checks below
         assert code == 0 or any(w in said for w in ("FAILED", "stopped early",
                                                      "NOT REPRODUCED")), said[-2000:]
     else:

@@ -8,7 +8,7 @@ permitted, as the rig's realtime processes do. It prints one JSON line: what was
 what arrived, and which payloads came twice or not at all.
 
 ``--shm`` turns Zenoh's shared memory back on, which the rig turns off: on this machine
-it replaced a run of messages with copies of later ones in 4 of 6 tries (the module doc
+it put later messages in place of earlier ones in 4 runs of 5 (the module doc
 of ``forcerig.bus.session`` says why). ``tests/test_zenoh_stall.py`` runs it without.
 
     python tests/zenoh_stall.py [--shm] [--size 20000] [--rate 300] [--seconds 6]
@@ -82,7 +82,7 @@ def subscribe(endpoint: str, shm: bool, seconds: float) -> None:
             runs[-1] = (runs[-1][0], g)
         else:
             runs.append((g, g))
-    print(json.dumps({"got": len(got), "runs": runs[:20]}), flush=True)
+    print(json.dumps({"got": len(got), "runs": runs}), flush=True)
     s.close()
 
 
@@ -115,7 +115,7 @@ def run(shm: bool, size: int, rate: float, seconds: float, stall: float) -> dict
                 p.kill()
                 p.wait()
         router.close()
-    seqs = [n for a, b in rx["runs"] for n in range(a, b + 1)]  # complete if < 20 runs
+    seqs = [n for a, b in rx["runs"] for n in range(a, b + 1)]
     counts = Counter(seqs)
     return {**sent, **rx, "shm": shm,
             "twice": sorted(n for n, c in counts.items() if c > 1)[:10],
