@@ -117,8 +117,9 @@ def resolve_can_spec(spec: str, hub_address: str | None) -> str:
 def open_can(spec: str, **kwargs: Any) -> can.BusABC:
     """Open the python-can bus of a resolved spec; BusError (naming the spec) on failure.
 
-    ``kwargs`` go to the backend (e.g. ``receive_own_messages`` for virtual,
-    ``can_filters`` for any).
+    ``kwargs`` go to the backend, python-can's options as for any bus (e.g.
+    ``receive_own_messages``, ``fd=True`` for CAN FD on socketcan and loopback,
+    ``can_filters``).
     """
     kind, sep, channel = str(spec).partition(":")
     if not sep or kind not in BACKENDS or not channel:

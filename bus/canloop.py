@@ -3,32 +3,64 @@
 The machines the rig runs on have no ``AF_CAN`` (errno 97), and python-can's own
 network buses are either in-process (``virtual``) or multicast (``udp_multicast``,
 forbidden here). So a :class:`CanHub` plays the bus: a TCP server on 127.0.0.1 that
-relays every frame a client sends to every *other* client, in the order it read them
-(like a real bus, a sender does not get its own frame back), and can hand every frame
-to a callback (the recorder). :class:`LoopbackBus` is the python-can client; it is
-registered as interface ``forcerig_loopback`` (entry point in pyproject.toml), so
-``can.Bus(interface="forcerig_loopback", channel="127.0.0.1:PORT")`` works.
+relays every frame a client sends to every *other* client, in the order it read them,
+and can hand every frame to a callback. :class:`LoopbackBus` is the python-can client; it
+is registered as interface ``forcerig_loopback`` (entry point in pyproject.toml), so
+``can.Bus(interface="forcerig_loopback", channel="127.0.0.1:PORT")`` works, and it
+behaves as a SocketCAN bus does for python-can users:
 
-Wire format, both directions: a stream of fixed-size 24-byte records,
-``struct.Struct("<QIBB2x8s")``:
+- ``msg.timestamp`` of a received frame is the *sender's* ``time.time()`` at send (from
+  ``time.time_ns()``, carried in the record), the same on every receiver and on the
+  hub's callback: when the frame was on the bus, not when a (possibly lagging) reader
+  got to it. SocketCAN stamps in the kernel, microseconds after the send on one host;
+  the hub's TCP hop can take milliseconds, so stamping at the receiver would say when
+  the reader read. As on SocketCAN and python-can's virtual bus, the timestamp of the
+  Message passed to ``send`` is ignored: a forwarded or replayed frame is stamped anew.
+- CAN FD with ``fd=True`` (as ``can.Bus(..., fd=True)`` for SocketCAN): up to 64 data
+  bytes, bit-rate switch and error state indicator kept. A payload whose length is no
+  FD length is padded with zeros to the next one (12, 16, 20, 24, 32, 48, 64), as
+  SocketCAN and a CAN FD controller do. Without ``fd=True`` a bus sends classic frames
+  only and skips FD frames it receives (counted in ``fd_frames_skipped``), as a CAN_RAW
+  socket without CAN_RAW_FD_FRAMES does.
+- ``receive_own_messages=True`` gets the bus its own frames back, with ``is_rx=False``,
+  in the hub's order (every client sees one order, as on a bus); frames from others have
+  ``is_rx=True``; ``channel`` is the hub's address. Default: a sender does not get its own
+  frames (SocketCAN's default is the other way; the rig's nodes rely on this one). On a
+  vcan, python-can marks every frame sent from the same host ``is_rx=False`` (the kernel
+  flags them MSG_DONTROUTE); here, as on a real bus and python-can's virtual bus, only a
+  bus's own frames are.
+
+Wire format, both directions: a stream of records, each a 16-byte header and its data
+(little endian). The kind gives the size, as SocketCAN's 16-byte ``can_frame`` and
+72-byte ``canfd_frame`` do: a classic record is 24 bytes (``RECORD``,
+``struct.Struct("<QIBBBB8s")``, as big as the version-1 record it replaces), an FD
+record 80 (``RECORD_FD``, ``"<QIBBBB64s"``), so the 1 kHz sensor's frames cost no more
+than before and a reader finds the next record from the header alone.
 
 ====== ====== ===============================================================
 offset size   field
 ====== ====== ===============================================================
 0      8      timestamp_ns: sender's ``time.time_ns()`` at send (uint64)
 8      4      arbitration_id (uint32; 11 or 29 bits)
-12     1      dlc: number of data bytes, 0..8
-13     1      flags: bit 0 extended id, bit 1 remote frame, bit 2 error frame
-14     2      zero padding
-16     8      data, the first dlc bytes used, the rest zero
+12     1      length: data bytes; classic 0..8 (a remote frame: the DLC asked
+              for), FD one of 0..8, 12, 16, 20, 24, 32, 48, 64
+13     1      flags: bit 0 extended id, 1 remote frame, 2 error frame, 3 CAN FD,
+              4 bit-rate switch, 5 error state indicator (4 and 5 only with 3;
+              no remote FD frame), 6 echo (client -> hub: send this frame back
+              to me too; hub -> client: this is your own frame)
+14     1      version: WIRE_VERSION = 2 (version 1 had zero padding here, so its
+              records are refused)
+15     1      reserved, zero
+16     8|64   data: 8 bytes (classic) or 64 (FD), the first ``length`` used,
+              the rest zero
 ====== ====== ===============================================================
 
-Only classic CAN: a frame with more than 8 data bytes (CAN FD) is refused with an error,
-never cut. A client that sends a malformed record (dlc > 8, unknown flags) is
-disconnected: the stream cannot be trusted after it. A client that stops reading gets
-frames dropped once MAX_BACKLOG bytes are queued for it (counted in
-``CanHub.stats["dropped"]``), as a CAN controller overruns, instead of stalling the hub
-for everyone.
+A frame that cannot be sent unchanged is refused with an error, never cut (more than
+8 bytes without FD, more than 64, an id out of range). A client that sends a malformed
+record (bad version, length, flags or reserved byte) is disconnected: the stream cannot
+be trusted after it. A client that stops reading gets frames dropped once MAX_BACKLOG
+bytes are queued for it (counted in ``CanHub.stats["dropped"]``), as a CAN controller
+overruns, instead of stalling the hub for everyone.
 """
 
 from __future__ import annotations
@@ -49,7 +81,10 @@ import can
 from forcerig.errors import BusError
 
 __all__ = [
+    "FD_LENGTHS",
     "RECORD",
+    "RECORD_FD",
+    "WIRE_VERSION",
     "CanHub",
     "LoopbackBus",
     "LoopbackBusError",
@@ -60,13 +95,53 @@ __all__ = [
 
 LOG = logging.getLogger(__name__)
 
-RECORD: Final = struct.Struct("<QIBB2x8s")
+WIRE_VERSION: Final = 2
+HEADER_SIZE: Final = 16
+RECORD: Final = struct.Struct("<QIBBBB8s")  # classic frame, 24 bytes
+RECORD_FD: Final = struct.Struct("<QIBBBB64s")  # CAN FD frame, 80 bytes
+_CLASSIC_SIZE: Final = RECORD.size
+_FD_SIZE: Final = RECORD_FD.size
 FLAG_EXTENDED: Final = 0x01
 FLAG_REMOTE: Final = 0x02
 FLAG_ERROR: Final = 0x04
-_FLAGS_KNOWN: Final = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
-#: Bytes queued for one slow client before its frames are dropped (~170k frames).
+FLAG_FD: Final = 0x08
+FLAG_BRS: Final = 0x10
+FLAG_ESI: Final = 0x20
+FLAG_ECHO: Final = 0x40
+#: The data lengths a CAN FD frame can have (its 4-bit DLC codes 0..15).
+FD_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+#: Bytes queued for one slow client before its frames are dropped (~170k classic frames).
 MAX_BACKLOG: Final = 4 << 20
+
+
+def _record_kinds() -> dict[bytes, tuple[struct.Struct, bool, bool, bool, bool]]:
+    """Header bytes 12..15 (length, flags, version, reserved) of every valid record -> its
+    layout and (extended, remote, error, FD or echo) from its flags.
+
+    One dict lookup validates a header and decodes its flags (the hot path's cost).
+    """
+    kinds = {}
+    tail = bytes((WIRE_VERSION, 0))
+    for flags in range(FLAG_ECHO << 1):
+        if flags & FLAG_FD:
+            if flags & FLAG_REMOTE:
+                continue
+            lengths, layout = FD_LENGTHS, RECORD_FD
+        else:
+            if flags & (FLAG_BRS | FLAG_ESI):
+                continue
+            lengths, layout = range(9), RECORD
+        kind = (layout, bool(flags & FLAG_EXTENDED), bool(flags & FLAG_REMOTE),
+                bool(flags & FLAG_ERROR), bool(flags & (FLAG_FD | FLAG_ECHO)))
+        for n in lengths:
+            kinds[bytes((n, flags)) + tail] = kind
+    return kinds
+
+
+_KINDS: Final = _record_kinds()
+#: Header bytes 12..15 -> record size, for the hub (which only relays).
+_SIZES: Final = {key: kind[0].size for key, kind in _KINDS.items()}
+_FD_PAD: Final = tuple(min(n for n in FD_LENGTHS if n >= k) for k in range(65))
 
 FrameCallback = Callable[[can.Message, int], None]
 
@@ -79,49 +154,75 @@ class LoopbackBusError(BusError, can.CanOperationError):
     """
 
 
-def pack_frame(msg: can.Message, timestamp_ns: int | None = None) -> bytes:
-    """One wire record for ``msg``; LoopbackBusError if it cannot be sent unchanged."""
-    data = bytes(msg.data or b"")
-    if msg.is_fd or len(data) > 8 or msg.dlc > 8:
-        raise LoopbackBusError(
-            f"loopback CAN carries classic frames only (<= 8 data bytes), got dlc={msg.dlc} "
-            f"with {len(data)} bytes, is_fd={msg.is_fd}"
-        )
-    dlc = msg.dlc if msg.is_remote_frame else len(data)
+def pack_frame(msg: can.Message, timestamp_ns: int | None = None, echo: bool = False) -> bytes:
+    """One wire record for ``msg``; LoopbackBusError if it cannot be sent unchanged.
+
+    ``timestamp_ns`` is the record's bus time (default: ``time.time_ns()`` now;
+    ``msg.timestamp`` is not used). ``echo`` asks the hub to send the frame back to its
+    sender too (receive_own_messages). An FD payload is padded to the next FD length.
+    """
+    data = msg.data or b""
+    n = len(data)
     flags = (
         (FLAG_EXTENDED if msg.is_extended_id else 0)
         | (FLAG_REMOTE if msg.is_remote_frame else 0)
         | (FLAG_ERROR if msg.is_error_frame else 0)
+        | (FLAG_ECHO if echo else 0)
     )
+    if msg.is_fd:
+        if msg.is_remote_frame:
+            raise LoopbackBusError("CAN FD has no remote frames")
+        if n > 64:
+            raise LoopbackBusError(f"a CAN FD frame carries at most 64 data bytes, got {n}")
+        flags |= (
+            FLAG_FD
+            | (FLAG_BRS if msg.bitrate_switch else 0)
+            | (FLAG_ESI if msg.error_state_indicator else 0)
+        )
+        layout, length = RECORD_FD, _FD_PAD[n]
+    else:
+        if n > 8 or msg.dlc > 8:
+            raise LoopbackBusError(
+                f"a classic CAN frame carries at most 8 data bytes, got dlc={msg.dlc} with "
+                f"{n} bytes (is_fd=True and a bus opened with fd=True send CAN FD)"
+            )
+        layout, length = RECORD, (msg.dlc if msg.is_remote_frame else n)
     limit = 0x1FFFFFFF if msg.is_extended_id else 0x7FF
     if not 0 <= msg.arbitration_id <= limit:
         raise LoopbackBusError(f"arbitration id {msg.arbitration_id:#x} out of range")
     ts = time.time_ns() if timestamp_ns is None else timestamp_ns
-    return RECORD.pack(ts, msg.arbitration_id, dlc, flags, data.ljust(8, b"\0"))
+    return layout.pack(ts, msg.arbitration_id, length, flags, WIRE_VERSION, 0, data)
 
 
-def unpack_frame(record: bytes | memoryview, channel: str | None = None) -> can.Message:
-    """The message in one wire record (timestamp = the sender's); ValueError if malformed."""
-    ts, aid, dlc, flags, data = RECORD.unpack(record)
-    if dlc > 8 or flags & ~_FLAGS_KNOWN:
-        raise ValueError(f"malformed loopback CAN record: dlc={dlc} flags={flags:#x}")
-    remote = bool(flags & FLAG_REMOTE)
-    return can.Message(
+def unpack_frame(record: bytes, channel: str | None = None) -> can.Message:
+    """The message in one wire record; ValueError if malformed.
+
+    ``timestamp`` is the sender's (the record's, in s); ``is_rx`` is False only for a
+    frame the hub echoed to its own sender.
+    """
+    kind = _KINDS.get(record[12:16])
+    if kind is None or kind[0].size != len(record):
+        raise ValueError(f"malformed loopback CAN record: header {record[:16].hex()}, "
+                         f"{len(record)} bytes")
+    layout, extended, remote, error, special = kind
+    ts, aid, length, flags, _version, _reserved, data = layout.unpack(record)
+    msg = can.Message(
         timestamp=ts / 1e9,
         arbitration_id=aid,
-        is_extended_id=bool(flags & FLAG_EXTENDED),
+        is_extended_id=extended,
         is_remote_frame=remote,
-        is_error_frame=bool(flags & FLAG_ERROR),
-        dlc=dlc,
-        data=b"" if remote else data[:dlc],
+        is_error_frame=error,
+        dlc=length,
+        data=None if remote else data[:length],
         channel=channel,
         check=False,
     )
-
-
-def _valid_record(record: bytes) -> bool:
-    dlc, flags = record[12], record[13]
-    return dlc <= 8 and not flags & ~_FLAGS_KNOWN
+    if special:  # set after: the common classic frame pays nothing for them
+        msg.is_fd = bool(flags & FLAG_FD)
+        msg.bitrate_switch = bool(flags & FLAG_BRS)
+        msg.error_state_indicator = bool(flags & FLAG_ESI)
+        msg.is_rx = not flags & FLAG_ECHO
+    return msg
 
 
 def parse_loopback_address(address: str) -> tuple[str, int]:
@@ -160,10 +261,12 @@ class _Client:
 class CanHub:
     """The bus: relays each frame from one client to all the others, in arrival order.
 
-    Runs a selectors loop in a daemon thread. ``on_frame(msg, recv_ns)`` is called in that
-    thread for every frame the hub reads (recv_ns = ``time.monotonic_ns()``, msg.timestamp
-    the sender's wall time); it must be quick, and an exception in it is logged and
-    counted, never allowed to stop the bus. Use as a context manager or call close().
+    A frame whose record asks for an echo also goes back to its sender, at the same place
+    in the order. Runs a selectors loop in a daemon thread. ``on_frame(msg, recv_ns)`` is
+    called in that thread for every frame the hub reads (recv_ns = ``time.monotonic_ns()``
+    when the hub read it, msg.timestamp the sender's wall time); it must be quick, and an
+    exception in it is logged and counted, never allowed to stop the bus. Use as a context
+    manager or call close().
     """
 
     def __init__(
@@ -189,6 +292,9 @@ class CanHub:
         )
         self._listener = socket.create_server((host, port), backlog=16)
         self._listener.setblocking(False)
+        bound_host, bound_port = self._listener.getsockname()[:2]
+        self._port = int(bound_port)
+        self._address = f"{bound_host}:{bound_port}"
         self._sel.register(self._listener, selectors.EVENT_READ, None)
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -201,12 +307,12 @@ class CanHub:
     @property
     def port(self) -> int:
         """The TCP port the hub listens on."""
-        return int(self._listener.getsockname()[1])
+        return self._port
 
     @property
     def address(self) -> str:
         """``"127.0.0.1:PORT"``, the channel for LoopbackBus / ``loopback:`` specs."""
-        return f"{self._listener.getsockname()[0]}:{self.port}"
+        return self._address
 
     @property
     def n_clients(self) -> int:
@@ -289,42 +395,60 @@ class CanHub:
             self._drop(client)
             return
         recv_ns = time.monotonic_ns()
-        buf = client.inbuf
-        buf += chunk
-        n = len(buf) - len(buf) % RECORD.size
-        if n == 0:
-            return
-        records = bytes(buf[:n])
-        del buf[:n]
+        if client.inbuf:  # the rest of a record the last read cut
+            client.inbuf += chunk
+            data = bytes(client.inbuf)
+        else:
+            data = chunk
+        size_of, on_frame = _SIZES, self._on_frame
         others = [c for c in self._clients.values() if c is not client]
+        n_data = len(data)
+        off = n_frames = 0
+        echoed = False
         try:
-            for off in range(0, n, RECORD.size):
-                rec = records[off : off + RECORD.size]
-                if not _valid_record(rec):
+            while off + HEADER_SIZE <= n_data:
+                size = size_of.get(data[off + 12 : off + 16])
+                if size is None:
                     self.stats["bad_records"] += 1
-                    LOG.warning("CanHub: malformed record from %s, disconnecting it",
-                                client.name)
+                    LOG.warning("CanHub: malformed record from %s (header %s), disconnecting it",
+                                client.name, data[off : off + HEADER_SIZE].hex())
                     self._drop(client)
                     return
-                self.stats["frames"] += 1
+                end = off + size
+                if end > n_data:
+                    break
+                rec = data[off:end]
+                flags = data[off + 13]
+                if flags & FLAG_ECHO:  # the sender's copy keeps the bit: "your own frame"
+                    self._queue(client, rec)
+                    echoed = True
+                    rec = rec[:13] + bytes((flags & ~FLAG_ECHO,)) + rec[14:]
                 for other in others:
                     self._queue(other, rec)
-                self._notify(rec, recv_ns)
+                if on_frame is not None:
+                    self._notify(rec, recv_ns)
+                n_frames += 1
+                off = end
         finally:
+            if off < n_data or client.inbuf:
+                client.inbuf = bytearray(data[off:])
             # one send per client for all the records of this read (a sensor's A and B
             # frames usually come in one read): syscalls, not Python, were the hub's cost
-            for other in others:
+            for other in (*others, client) if echoed else others:
                 if other.outbuf and not other.want_write:
                     self._flush(other)
+            # counted once handed to the receivers' sockets (or queued for a slow one):
+            # a test that sees the count can wait on the receivers' kernel buffers alone
+            self.stats["frames"] += n_frames
 
     def _notify(self, rec: bytes, recv_ns: int) -> None:
-        """Hand one frame to ``on_frame``, if any (its failures are counted, never raised)."""
-        if self._on_frame is not None:
-            try:
-                self._on_frame(unpack_frame(rec, channel=self.address), recv_ns)
-            except Exception:
-                self.stats["callback_errors"] += 1
-                LOG.exception("CanHub on_frame callback failed")
+        """Hand one frame to ``on_frame`` (its failures are counted, never raised)."""
+        assert self._on_frame is not None
+        try:
+            self._on_frame(unpack_frame(rec, channel=self._address), recv_ns)
+        except Exception:
+            self.stats["callback_errors"] += 1
+            LOG.exception("CanHub on_frame callback failed")
 
     def _queue(self, client: _Client, rec: bytes) -> None:
         if len(client.outbuf) + len(rec) > MAX_BACKLOG:
@@ -365,15 +489,18 @@ class LoopbackBus(can.BusABC):
     """python-can client of a :class:`CanHub` (interface ``forcerig_loopback``).
 
     ``channel`` is the hub address ``"127.0.0.1:PORT"``; any other host is refused so
-    that bus traffic stays on this machine. Received messages carry the receiver's
-    ``time.time()`` as timestamp (as SocketCAN stamps on reception); frames this bus
-    sends are not echoed back to it.
+    that bus traffic stays on this machine. Received messages carry the sender's
+    timestamp, ``is_rx`` and ``channel``; ``receive_own_messages=True`` gets this bus's
+    own frames back (``is_rx=False``), ``fd=True`` sends and receives CAN FD frames (see
+    the module doc). Other python-can options (bitrate, ...) are accepted and ignored.
     """
 
     def __init__(
         self,
         channel: str,
         can_filters: can.typechecking.CanFilters | None = None,
+        receive_own_messages: bool = False,
+        fd: bool = False,
         connect_timeout: float = 5.0,
         **kwargs: Any,
     ) -> None:
@@ -390,18 +517,30 @@ class LoopbackBus(can.BusABC):
         self._recv_lock = threading.Lock()  # held while a recv is in progress
         self._sel = selectors.DefaultSelector()
         self._sel.register(sock, selectors.EVENT_READ)
-        self.channel_info = f"forcerig loopback CAN {channel}"
+        self.channel_info = f"forcerig loopback CAN {channel}" + (" (CAN FD)" if fd else "")
         self._channel = str(channel)
+        self._receive_own = bool(receive_own_messages)
+        self._fd = bool(fd)
+        self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
+        #: FD frames received and skipped because this bus was opened without fd=True.
+        self.fd_frames_skipped = 0
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send one frame to the hub (all other clients get it).
+        """Send one frame to the hub (all other clients get it), stamped now.
 
         ``timeout`` bounds the wait for socket buffer space before the record starts; once
         a record has started it is always completed, since a partial record would
         corrupt the stream. Raises LoopbackBusError (a can.CanOperationError too).
         """
-        self._send_record(pack_frame(msg), timeout)
+        self._send_record(self._pack(msg), timeout)
+
+    def _pack(self, msg: can.Message) -> bytes:
+        if msg.is_fd and not self._fd:
+            raise LoopbackBusError(
+                f"a CAN FD frame needs the bus opened with fd=True ({self._channel})"
+            )
+        return pack_frame(msg, echo=self._receive_own)
 
     def _send_record(self, record: bytes, timeout: float | None) -> None:
         if self._is_shutdown:
@@ -431,7 +570,7 @@ class LoopbackBus(can.BusABC):
 
     def send_many(self, msgs: list[can.Message], timeout: float | None = None) -> None:
         """Send frames back to back in one write (the hub relays them in one read too)."""
-        record = b"".join(pack_frame(m) for m in msgs)
+        record = b"".join([self._pack(m) for m in msgs])
         self._send_record(record, timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -441,7 +580,23 @@ class LoopbackBus(can.BusABC):
 
     def _recv_locked(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
-        while len(self._rbuf) < RECORD.size:
+        rbuf = self._rbuf
+        while True:
+            if len(rbuf) >= _CLASSIC_SIZE:  # a header, and maybe a whole record
+                fd = rbuf[13] & FLAG_FD
+                size = _FD_SIZE if fd else _CLASSIC_SIZE
+                if len(rbuf) >= size:
+                    rec = bytes(rbuf[:size])
+                    del rbuf[:size]
+                    if fd and not self._fd:
+                        self.fd_frames_skipped += 1
+                        continue
+                    try:
+                        return unpack_frame(rec, channel=self._channel), False
+                    except ValueError as exc:
+                        raise LoopbackBusError(
+                            f"CAN hub {self._channel} sent a bad record: {exc}"
+                        ) from exc
             if self._is_shutdown:
                 raise LoopbackBusError(f"loopback CAN bus {self._channel} is shut down")
             wait = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -463,15 +618,7 @@ class LoopbackBus(can.BusABC):
                 ) from exc
             if not chunk:
                 raise LoopbackBusError(f"CAN hub {self._channel} closed the connection")
-            self._rbuf += chunk
-        rec = bytes(self._rbuf[: RECORD.size])
-        del self._rbuf[: RECORD.size]
-        try:
-            msg = unpack_frame(rec, channel=self._channel)
-        except ValueError as exc:
-            raise LoopbackBusError(f"CAN hub {self._channel} sent a bad record: {exc}") from exc
-        msg.timestamp = time.time()
-        return msg, False
+            rbuf += chunk
 
     def shutdown(self) -> None:
         """Close the connection to the hub (idempotent)."""

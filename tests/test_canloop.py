@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import socket
 import struct
 import threading
@@ -13,7 +14,16 @@ import pytest
 
 import forcerig.bus.canbus as canbus
 from forcerig.bus.canbus import open_can, resolve_can_spec, vcan_available
-from forcerig.bus.canloop import RECORD, CanHub, LoopbackBus, LoopbackBusError
+from forcerig.bus.canloop import (
+    RECORD,
+    RECORD_FD,
+    WIRE_VERSION,
+    CanHub,
+    LoopbackBus,
+    LoopbackBusError,
+    pack_frame,
+    unpack_frame,
+)
 from forcerig.errors import BusError, ConfigError
 
 
@@ -159,8 +169,14 @@ def test_a_client_disconnecting_does_not_break_the_hub(hub, clients):
     # a peer that breaks the protocol is disconnected, the others carry on
     raw = socket.create_connection(("127.0.0.1", hub.port))
     assert hub.wait_for_clients(3)
-    raw.sendall(RECORD.pack(0, 0x123, 9, 0, bytes(8)))  # dlc 9
+    raw.sendall(RECORD.pack(0, 0x123, 9, 0, WIRE_VERSION, 0, bytes(8)))  # dlc 9
     assert wait_until(lambda: hub.stats["bad_records"] == 1 and hub.n_clients == 2)
+    raw.close()
+    # a client of the 24-byte version-1 format (zero padding where the version now is)
+    raw = socket.create_connection(("127.0.0.1", hub.port))
+    assert hub.wait_for_clients(3)
+    raw.sendall(struct.pack("<QIBB2x8s", 0, 0x123, 8, 0, bytes(8)))
+    assert wait_until(lambda: hub.stats["bad_records"] == 2 and hub.n_clients == 2)
     raw.close()
     d = LoopbackBus(hub.address)
     try:
@@ -207,11 +223,19 @@ def test_no_truncation_and_loopback_only(hub):
     b = LoopbackBus(hub.address)
     try:
         fd = can.Message(arbitration_id=0x1B5, data=bytes(12), is_fd=True, is_extended_id=False)
-        with pytest.raises(LoopbackBusError) as info:
-            b.send(fd)
+        with pytest.raises(LoopbackBusError, match="fd=True") as info:
+            b.send(fd)  # a classic bus (as SocketCAN without fd=True)
         assert isinstance(info.value, BusError) and isinstance(info.value, can.CanError)
+        with pytest.raises(LoopbackBusError, match="at most 8"):
+            b.send(can.Message(arbitration_id=0x1B5, data=bytes(9), is_extended_id=False))
     finally:
         b.shutdown()
+    with pytest.raises(LoopbackBusError, match="at most 64"):
+        pack_frame(can.Message(arbitration_id=1, data=bytes(65), is_fd=True))
+    with pytest.raises(LoopbackBusError, match="remote"):
+        pack_frame(can.Message(arbitration_id=1, is_remote_frame=True, is_fd=True))
+    with pytest.raises(LoopbackBusError, match="out of range"):
+        pack_frame(can.Message(arbitration_id=0x800, is_extended_id=False))
     with pytest.raises(BusError, match=r"127\.0\.0\.0/8"):
         LoopbackBus("10.1.2.3:4567")
     with pytest.raises(BusError):
@@ -350,3 +374,321 @@ def test_open_can_loopback_and_failures(hub):
     if not vcan_available("vcan0"):
         with pytest.raises(BusError, match="socketcan:vcan0"):
             open_can("socketcan:vcan0")
+
+
+# ----------------------------------------------------------------------------- records
+
+
+@pytest.mark.parametrize(
+    "m",
+    [
+        can.Message(arbitration_id=0x1B5, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDEF0, data=b"\x01", is_extended_id=True),
+        can.Message(arbitration_id=0x200, is_remote_frame=True, dlc=4, is_extended_id=False),
+        can.Message(arbitration_id=0, is_error_frame=True, data=bytes(8)),
+        can.Message(arbitration_id=0x123, is_fd=True, data=bytes(range(64)), is_extended_id=False),
+        can.Message(arbitration_id=0x98765, is_fd=True, bitrate_switch=True,
+                    error_state_indicator=True, data=b"\xff" * 48),
+        can.Message(arbitration_id=0x7, is_fd=True, data=b"\x05" * 8, is_extended_id=False),
+    ],
+    ids=["std", "ext", "remote", "error", "fd64", "fd48-brs-esi", "fd8"],
+)
+def test_record_round_trip(m):
+    rec = pack_frame(m, timestamp_ns=1_700_000_000_123_456_789)
+    assert len(rec) == (RECORD_FD.size if m.is_fd else RECORD.size)
+    assert rec[14] == WIRE_VERSION
+    got = unpack_frame(rec, channel="127.0.0.1:1")
+    for attr in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+                 "is_fd", "bitrate_switch", "error_state_indicator", "dlc"):
+        assert getattr(got, attr) == getattr(m, attr), attr
+    assert bytes(got.data) == bytes(m.data) and got.is_rx and got.channel == "127.0.0.1:1"
+    # float seconds: within the resolution of a float64 at 1.7e9 s (2**-22 s ~ 0.24 us)
+    assert abs(got.timestamp * 1e9 - 1_700_000_000_123_456_789) < 300
+    echoed = unpack_frame(pack_frame(m, echo=True))
+    assert not echoed.is_rx
+
+
+def test_fd_payloads_are_padded_to_an_fd_length():
+    for n, padded in ((9, 12), (13, 16), (21, 24), (25, 32), (33, 48), (49, 64), (64, 64)):
+        got = unpack_frame(pack_frame(can.Message(arbitration_id=1, is_fd=True,
+                                                  data=b"\x11" * n)))
+        assert got.dlc == padded and bytes(got.data) == b"\x11" * n + bytes(padded - n)
+
+
+@pytest.mark.parametrize(
+    ("length", "flags", "version", "reserved", "size"),
+    [
+        (9, 0x00, WIRE_VERSION, 0, 24),  # classic with 9 bytes
+        (8, 0x10, WIRE_VERSION, 0, 24),  # BRS without FD
+        (10, 0x08, WIRE_VERSION, 0, 80),  # not an FD length
+        (8, 0x0A, WIRE_VERSION, 0, 80),  # remote FD frame
+        (8, 0x80, WIRE_VERSION, 0, 24),  # unknown flag
+        (8, 0x00, 1, 0, 24),  # another version
+        (8, 0x00, WIRE_VERSION, 1, 24),  # reserved byte set
+    ],
+)
+def test_malformed_records_are_refused(length, flags, version, reserved, size):
+    layout = RECORD if size == 24 else RECORD_FD
+    with pytest.raises(ValueError, match="malformed"):
+        unpack_frame(layout.pack(0, 0x10, length, flags, version, reserved, b""))
+
+
+def test_a_malformed_fd_record_disconnects_its_sender(hub, clients):
+    a, b, _ = clients
+    raw = socket.create_connection(("127.0.0.1", hub.port))
+    assert hub.wait_for_clients(4)
+    good = pack_frame(can.Message(arbitration_id=0x10, is_fd=True, data=bytes(64)))
+    raw.sendall(good + RECORD_FD.pack(0, 0x10, 10, 0x08, WIRE_VERSION, 0, b""))
+    assert wait_until(lambda: hub.stats["bad_records"] == 1 and hub.n_clients == 3)
+    raw.close()
+    # the good record before it was relayed (counted once flushed: wait for that too)
+    assert wait_until(lambda: hub.stats["frames"] == 1), hub.stats
+    a.send(msg(1))
+    got = b.recv(2.0)  # b was opened without fd=True: it skipped the FD frame
+    assert got is not None and not got.is_fd and b.fd_frames_skipped == 1
+
+
+def test_records_split_across_reads_are_reassembled(hub, recorder):
+    """A record cut between TCP segments (a header alone, an FD record in 3 pieces)."""
+    b = LoopbackBus(hub.address, fd=True)
+    raw = socket.create_connection(("127.0.0.1", hub.port))
+    raw.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    try:
+        assert hub.wait_for_clients(2)
+        fd = pack_frame(can.Message(arbitration_id=0x55, is_fd=True, data=bytes(range(64))))
+        classic = pack_frame(msg(7))
+        stream = fd + classic
+        for piece in (stream[:10], stream[10:16], stream[16:50], stream[50:90], stream[90:]):
+            raw.sendall(piece)
+            time.sleep(0.02)
+        first, second = b.recv(2.0), b.recv(2.0)
+        assert first is not None and first.is_fd and bytes(first.data) == bytes(range(64))
+        assert second is not None and bytes(second.data) == bytes(msg(7).data)
+        assert recorder.wait_for(2) == 2 and hub.stats["bad_records"] == 0
+    finally:
+        raw.close()
+        b.shutdown()
+
+
+# ----------------------------------------------------------------------------- back to back
+
+
+class Back2BackTest:
+    """Buses on one CAN, tested against each other, in the style of python-can's
+    test/back2back_test.py: one suite, re-run per backend by the class attributes.
+
+    python-can's ``virtual`` bus is the reference (it too stamps a frame at send and gives
+    its own frames is_rx=False); the loopback hub must behave the same.
+    """
+
+    INTERFACE = "virtual"
+    TIMEOUT = 2.0
+
+    @pytest.fixture(autouse=True)
+    def _bus_channel(self, request):
+        self.channel = f"forcerig_b2b_{request.node.name}"
+        self.hub: CanHub | None = None
+        self.buses: list[can.BusABC] = []
+        yield
+        for bus_ in self.buses:
+            bus_.shutdown()
+
+    def open(self, **kw) -> can.BusABC:
+        """One more bus on the test's CAN (connected before this returns)."""
+        bus_ = can.Bus(interface=self.INTERFACE, channel=self.channel, fd=True,
+                       bitrate=500_000, single_handle=True, **kw)
+        self.buses.append(bus_)
+        if self.hub is not None:
+            assert self.hub.wait_for_clients(len(self.buses))
+        return bus_
+
+    def check_received(self, got: can.Message | None, sent: can.Message) -> None:
+        assert got is not None, f"no message received on {self.INTERFACE}"
+        for attr in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+                     "is_fd", "bitrate_switch", "error_state_indicator", "dlc"):
+            assert getattr(got, attr) == getattr(sent, attr), attr
+        if not sent.is_remote_frame:
+            assert bytes(got.data) == bytes(sent.data)
+        assert got.channel == self.channel
+
+    def send_and_receive(self, m: can.Message) -> None:
+        bus1, bus2 = self.open(), self.open()
+        bus1.send(m)
+        got = bus2.recv(self.TIMEOUT)
+        self.check_received(got, m)
+        assert got.is_rx
+        m2 = copy.deepcopy(m)
+        m2.arbitration_id += 1  # the other way, another frame
+        bus2.send(m2)
+        self.check_received(bus1.recv(self.TIMEOUT), m2)
+        assert bus1.recv(0.05) is None and bus2.recv(0.05) is None  # no own frames
+
+    def test_no_message(self):
+        assert self.open().recv(0.1) is None
+
+    def test_standard_message(self):
+        self.send_and_receive(can.Message(is_extended_id=False, arbitration_id=0x100,
+                                          data=[1, 2, 3, 4, 5, 6, 7, 8]))
+
+    def test_extended_message(self):
+        self.send_and_receive(can.Message(is_extended_id=True, arbitration_id=0x123456,
+                                          data=[10, 11, 12, 13, 14, 15, 16, 17]))
+
+    def test_remote_message(self):
+        self.send_and_receive(can.Message(is_extended_id=False, arbitration_id=0x200,
+                                          is_remote_frame=True, dlc=4))
+
+    def test_remote_extended_message(self):
+        self.send_and_receive(can.Message(is_extended_id=True, arbitration_id=0x1FFFFFFE,
+                                          is_remote_frame=True, dlc=0))
+
+    def test_dlc_less_than_eight(self):
+        self.send_and_receive(can.Message(is_extended_id=False, arbitration_id=0x300,
+                                          data=[4, 5, 6]))
+
+    def test_empty_message(self):
+        self.send_and_receive(can.Message(is_extended_id=False, arbitration_id=0x7FE))
+
+    def test_fd_message(self):
+        self.send_and_receive(can.Message(is_fd=True, is_extended_id=True,
+                                          arbitration_id=0x56789, data=[0xFF] * 64))
+
+    def test_fd_message_with_brs(self):
+        self.send_and_receive(can.Message(is_fd=True, bitrate_switch=True, is_extended_id=True,
+                                          arbitration_id=0x98765, data=[0xFF] * 48))
+
+    def test_fd_message_with_brs_esi_64_bytes_std_id(self):
+        self.send_and_receive(can.Message(is_fd=True, bitrate_switch=True,
+                                          error_state_indicator=True, is_extended_id=False,
+                                          arbitration_id=0x7F0, data=bytes(range(64))))
+
+    def test_fd_message_of_every_fd_length(self):
+        bus1, bus2 = self.open(), self.open()
+        sent = [can.Message(is_fd=True, is_extended_id=False, arbitration_id=0x10 + n,
+                            data=bytes(range(n)))
+                for n in (0, 1, 5, 8, 12, 16, 20, 24, 32, 48, 64)]
+        for m in sent:
+            bus1.send(m)
+        for m in sent:
+            self.check_received(bus2.recv(self.TIMEOUT), m)
+
+    def test_timestamp_is_the_senders(self):
+        """The frame keeps the time it was sent at, however late it is read."""
+        bus1, bus2, bus3 = self.open(), self.open(), self.open(receive_own_messages=True)
+        t0 = time.time()
+        bus3.send(can.Message(arbitration_id=0x42, is_extended_id=False, data=b"t",
+                              timestamp=12.5))  # a sender's own stamp is not kept
+        t1 = time.time()
+        time.sleep(0.3)  # the receivers read 0.3 s later
+        got = [bus_.recv(self.TIMEOUT) for bus_ in (bus1, bus2, bus3)]
+        read_at = time.time()
+        assert all(g is not None for g in got)
+        ts = {g.timestamp for g in got}
+        assert len(ts) == 1, f"receivers and the sender's echo differ: {ts}"
+        (stamp,) = ts
+        assert t0 - 1e-6 <= stamp <= t1 + 1e-6 and read_at - stamp > 0.25
+
+    def test_timestamps_step_with_the_sender(self):
+        bus1, bus2 = self.open(), self.open()
+        bus2.send(can.Message(arbitration_id=1, is_extended_id=False))
+        time.sleep(0.2)
+        bus2.send(can.Message(arbitration_id=2, is_extended_id=False))
+        first, second = bus1.recv(self.TIMEOUT), bus1.recv(self.TIMEOUT)
+        assert first is not None and second is not None
+        assert 0.18 <= second.timestamp - first.timestamp <= 1.0
+
+    def test_message_direction(self):
+        """Others' frames come with is_rx=True, a bus's own echo with is_rx=False."""
+        bus1, bus2 = self.open(), self.open()
+        bus3 = self.open(receive_own_messages=True)
+        m = can.Message(is_extended_id=False, arbitration_id=0x300, data=[2, 1, 3])
+        bus3.send(m)
+        got1, got2, own = (bus_.recv(self.TIMEOUT) for bus_ in (bus1, bus2, bus3))
+        for g in (got1, got2, own):
+            self.check_received(g, m)
+        assert got1.is_rx and got2.is_rx and not own.is_rx
+        assert got1 is not got2 and got1 is not own
+        bus1.send(m)  # an own-message bus gets the others' frames as is_rx=True
+        from_1 = bus3.recv(self.TIMEOUT)
+        self.check_received(from_1, m)
+        assert from_1.is_rx and bus3.recv(0.05) is None
+
+    def test_a_sender_does_not_get_its_own_frame_by_default(self):
+        bus1, bus2, bus3 = self.open(), self.open(), self.open()
+        bus1.send(msg(1))
+        assert bus2.recv(self.TIMEOUT) is not None and bus3.recv(self.TIMEOUT) is not None
+        assert bus1.recv(0.2) is None
+
+    def test_three_buses_see_one_order(self):
+        """Every bus sees the frames of all senders (its own ones too, when asked) in one
+        order, each sender's in the order it sent them."""
+        buses = [self.open(receive_own_messages=True) for _ in range(3)]
+        n = 300
+        for i in range(n):
+            for k, bus_ in enumerate(buses):
+                bus_.send(msg(i, aid=0x100 * (k + 1)))
+        seen = []
+        for bus_ in buses:
+            got = [bus_.recv(self.TIMEOUT) for _ in range(3 * n)]
+            assert all(g is not None for g in got)
+            seq = [(g.arbitration_id, struct.unpack("<I", bytes(g.data[:4]))[0]) for g in got]
+            for k in range(3):
+                aid = 0x100 * (k + 1)
+                assert [i for a, i in seq if a == aid] == list(range(n))
+            assert sum(not g.is_rx for g in got) == n  # its own n frames, marked as sent
+            assert bus_.recv(0.05) is None
+            seen.append(seq)
+        assert seen[0] == seen[1] == seen[2]
+
+
+class TestBack2BackVirtual(Back2BackTest):
+    """The reference: python-can's in-process virtual bus."""
+
+
+class TestBack2BackLoopback(Back2BackTest):
+    """The rig's hub, through python-can's entry point, exactly as a python-can user opens it."""
+
+    INTERFACE = "forcerig_loopback"
+
+    @pytest.fixture(autouse=True)
+    def _bus_channel(self):
+        self.hub = CanHub()
+        self.channel = self.hub.address
+        self.buses = []
+        yield
+        for bus_ in self.buses:
+            bus_.shutdown()
+        self.hub.close()
+
+    def test_fd_frames_need_fd_true(self):
+        """As a SocketCAN socket without CAN_RAW_FD_FRAMES: an FD frame is refused on send
+        and skipped (counted) on receive; classic frames pass."""
+        fd_bus = self.open()
+        classic = can.Bus(interface=self.INTERFACE, channel=self.channel)
+        self.buses.append(classic)
+        assert self.hub.wait_for_clients(2)
+        assert classic.protocol == can.CanProtocol.CAN_20
+        assert fd_bus.protocol == can.CanProtocol.CAN_FD
+        fd_bus.send(can.Message(is_fd=True, arbitration_id=1, data=bytes(64)))
+        fd_bus.send(msg(2))
+        got = classic.recv(self.TIMEOUT)
+        assert got is not None and bytes(got.data) == bytes(msg(2).data)
+        assert classic.fd_frames_skipped == 1
+        with pytest.raises(can.CanError, match="fd=True"):
+            classic.send(can.Message(is_fd=True, arbitration_id=1, data=bytes(8)))
+
+    def test_received_timestamp_is_the_records(self):
+        """Exactly the record's sender stamp, to the float's resolution."""
+        bus1 = self.open()
+        raw = socket.create_connection(("127.0.0.1", self.hub.port))
+        try:
+            assert self.hub.wait_for_clients(2)
+            stamps = [1_700_000_000_000_000_001, 1_700_000_000_999_999_999, 1]
+            for ts in stamps:
+                raw.sendall(pack_frame(msg(0), timestamp_ns=ts))
+            for ts in stamps:
+                got = bus1.recv(self.TIMEOUT)
+                assert got is not None and got.timestamp == ts / 1e9
+                assert abs(got.timestamp * 1e9 - ts) < 300
+        finally:
+            raw.close()
