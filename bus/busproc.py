@@ -7,6 +7,9 @@ at normal priority behind the SCHED_FIFO nodes. ``python -m forcerig.bus.busproc
 them, prints ``ZENOH tcp/127.0.0.1:PORT`` and (with ``--can-hub``) ``CANHUB
 127.0.0.1:PORT`` on stdout, then ``CLIENTS n`` whenever the number of CAN clients
 changes, and runs until SIGINT/SIGTERM or until its stdin closes (its parent died).
+The router listens on loopback only, and on more endpoints only when given them on
+purpose (``--listen``); ``--no-zenoh`` runs the CAN hub alone, for a rig that uses a
+router of its own (``forcerig run --router``).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from forcerig.bus.canloop import CanHub
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import exit_code
 from forcerig.bus.session import start_router
+from forcerig.errors import BusError
 
 
 def _say(line: str) -> None:
@@ -36,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run router (and hub) until told to stop."""
     p = argparse.ArgumentParser(prog="python -m forcerig.bus.busproc", description=__doc__)
     p.add_argument("--port", type=int, default=0, help="router TCP port on 127.0.0.1 (0 = free)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="the router also listens here (repeatable), e.g. tcp/0.0.0.0:7448")
+    p.add_argument("--no-zenoh", action="store_true",
+                   help="no router (the rig uses one of its own): the CAN hub only")
     p.add_argument("--can-hub", action="store_true", help="also run the loopback CAN hub")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = none)")
     args = p.parse_args(argv)
@@ -56,8 +64,14 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
 
     threading.Thread(target=watch_stdin, daemon=True).start()
-    router, endpoint = start_router(port=args.port)
-    _say(f"ZENOH {endpoint}")
+    router = None
+    if not args.no_zenoh:
+        try:
+            router, endpoint = start_router(port=args.port, listen=args.listen)
+        except BusError as exc:  # a port taken, an address not of this host: say why
+            _say(f"ERROR {exc}")
+            return 1
+        _say(f"ZENOH {endpoint}")
     hub = CanHub() if args.can_hub else None
     if hub is not None:
         _say(f"CANHUB {hub.address}")
@@ -71,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         if hub is not None:
             hub.close()
             _say(f"CANHUB closed {hub.stats}")
-        router.close()
+        if router is not None:
+            router.close()
     return exit_code(0, signalled[0])
 
 

@@ -35,7 +35,7 @@ import zenoh
 from forcerig.bus import schema
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.schema import Event, Message, RunControl, Stats
-from forcerig.bus.session import open_session, wait_peers
+from forcerig.bus.session import encoding_for, open_session, wait_peers
 from forcerig.errors import ProtocolError
 
 M = TypeVar("M", bound=Message)
@@ -228,6 +228,7 @@ class NodeRuntime:
         if pub is None:
             pub = self.session.declare_publisher(
                 schema.key(topic, self.prefix),
+                encoding=encoding_for(topic),  # once here, not per put (bench/encoding.py)
                 express=True,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
@@ -423,17 +424,19 @@ def node_priority(clock: str, base: int, below: int = 0) -> int:
 
 
 def run_node(
-    name: str, connect: str, body: Callable[[NodeRuntime], int], rt_priority: int = 0
+    name: str, connect: str, body: Callable[[NodeRuntime], int], rt_priority: int = 0,
+    prefix: str = schema.PREFIX,
 ) -> int:
     """Run a node's body with a runtime; report a crash as an event; always close.
 
     ``rt_priority`` > 0 asks for SCHED_FIFO before the session opens, so that Zenoh's
-    own threads inherit it (realtime clock only).
+    own threads inherit it (realtime clock only). ``prefix`` heads every key of the rig
+    the node belongs to (``--prefix``: rigs that share a router).
     """
     die_with_parent()
     zenoh.init_log_from_env_or("error")  # Zenoh's own errors into the node's log (RUST_LOG)
     granted = realtime_thread(rt_priority) if rt_priority > 0 else ""
-    rt = NodeRuntime(name, connect)
+    rt = NodeRuntime(name, connect, schema.check_prefix(prefix))
     if granted:
         print(f"[{name}] realtime: {granted}", flush=True)
         rt.values["sched_fifo"] = float(rt_priority if "SCHED_FIFO" in granted else 0)

@@ -34,24 +34,41 @@ from collections.abc import Sequence
 
 import zenoh
 
+from forcerig.bus import schema
 from forcerig.errors import BusError, ConfigError
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]", "::1")
 
 
-def check_endpoint(endpoint: str, *, allow_remote: bool = False) -> str:
-    """Validate a Zenoh endpoint ``tcp/HOST:PORT``; remote hosts need ``allow_remote``."""
+def is_loopback(host: str) -> bool:
+    """``host`` (of an endpoint) is this machine's loopback: 127.0.0.0/8, ::1, localhost."""
+    return host in LOOPBACK_HOSTS or host.startswith("127.")
+
+
+def endpoint_host_port(endpoint: str, flag: str = "--connect") -> tuple[str, int]:
+    """The host and port of ``tcp/HOST:PORT`` (or ``udp/``); ConfigError naming ``flag``."""
     if not endpoint.startswith(("tcp/", "udp/")) or ":" not in endpoint:
-        raise ConfigError(
-            f"bad Zenoh endpoint {endpoint!r}; allowed: tcp/HOST:PORT", key="connect"
-        )
-    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0]
-    if not allow_remote and host not in LOOPBACK_HOSTS and not host.startswith("127."):
-        raise ConfigError(
-            f"endpoint {endpoint!r} is not on loopback; pass --allow-remote to join a rig "
-            "on another host",
-            key="connect",
-        )
+        raise ConfigError(f"{flag} {endpoint!r}: not a Zenoh endpoint; allowed: "
+                          "tcp/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+    if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"{flag} {endpoint!r}: not a Zenoh endpoint; allowed: "
+                          "tcp/HOST:PORT with PORT 0..65535, e.g. tcp/127.0.0.1:7447")
+    return host, int(port)
+
+
+def check_endpoint(endpoint: str, *, allow_remote: bool = False, flag: str = "--connect"
+                   ) -> str:
+    """Validate a Zenoh endpoint ``tcp/HOST:PORT``; remote hosts need ``allow_remote``.
+
+    The rig's traffic stays on loopback unless someone asks otherwise on purpose: a router
+    or rig on another host is refused without ``--allow-remote``, and the refusal names
+    the option (``flag``) and the value that were given.
+    """
+    host, _ = endpoint_host_port(endpoint, flag)
+    if not allow_remote and not is_loopback(host):
+        raise ConfigError(f"{flag} {endpoint}: not on loopback; pass --allow-remote to use a "
+                          "router or rig on another host")
     return endpoint
 
 
@@ -92,7 +109,8 @@ def open_session(connect: str, *, mode: str = "peer", listen: str = PEER_LISTEN
         return zenoh.open(zenoh_config(mode, connect=[connect],
                                        listen=[listen] if mode == "peer" else []))
     except zenoh.ZError as exc:
-        raise BusError(f"cannot open a Zenoh session to {connect}: {exc}") from exc
+        why = str(exc).split(" at /", 1)[0].rstrip()  # not the Rust source's path
+        raise BusError(f"cannot open a Zenoh session to {connect}: {why}") from exc
 
 
 def wait_peers(session: zenoh.Session, n: int, timeout: float) -> int:
@@ -117,9 +135,12 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def start_router(host: str = "127.0.0.1", port: int = 0) -> tuple[zenoh.Session, str]:
+def start_router(host: str = "127.0.0.1", port: int = 0, listen: Sequence[str] = ()
+                 ) -> tuple[zenoh.Session, str]:
     """Start an in-process Zenoh router listening on ``tcp/host:port`` (0 = a free port).
 
+    ``listen`` are more endpoints it listens on, given on purpose (``--listen``: another
+    interface, or another loopback address); the rig's own processes use the first.
     Returns the session and the endpoint the nodes connect to.
     """
     last: Exception | None = None
@@ -127,9 +148,44 @@ def start_router(host: str = "127.0.0.1", port: int = 0) -> tuple[zenoh.Session,
         p = port or free_port(host)
         endpoint = f"tcp/{host}:{p}"
         try:
-            return zenoh.open(zenoh_config("router", listen=[endpoint])), endpoint
+            return zenoh.open(zenoh_config("router", listen=[endpoint, *listen])), endpoint
         except zenoh.ZError as exc:  # port taken between free_port() and listen
             last = exc
-            if port:
+            if port or listen:
                 break
-    raise BusError(f"cannot start a Zenoh router on {host}:{port or 'a free port'}: {last}")
+    also = f" and {', '.join(listen)}" if listen else ""
+    raise BusError(f"cannot start a Zenoh router on {host}:{port or 'a free port'}{also}: "
+                   f"{last}")
+
+
+def wait_router(session: zenoh.Session, timeout: float) -> bool:
+    """Wait until ``session`` is linked to a Zenoh router (True), or ``timeout`` s (False).
+
+    A peer session opens even when nothing answers at the endpoint it connects to (it
+    keeps trying in the background), so a rig told to use an existing router checks
+    that one is there before it starts anything.
+    """
+    deadline = time.monotonic() + timeout
+    while not any(True for _ in session.info.routers_zid()):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+#: The Zenoh encoding of every message of ``bus.schema`` (compact UTF-8 JSON).
+JSON = zenoh.Encoding.APPLICATION_JSON
+#: The encoding of a log batch (``bus.schema.pack_log``): binary, with the packing named.
+LOG_BATCH = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("forcerig.LogBatch")
+
+
+def encoding_for(topic: str) -> zenoh.Encoding:
+    """The Zenoh encoding of what is published on ``topic`` (under the rig's prefix): a log
+    batch (``log/<node>``) or JSON (everything else).
+
+    Set once on the declared publisher (``declare_publisher(encoding=...)``), never per
+    put: passed to every put it cost the caller +0.4-0.7 us of CPU a put, on the
+    publisher nothing measurable (bench/encoding.py; a put costs the caller ~1.2 us with
+    no subscriber, ~12 us with one).
+    """
+    return LOG_BATCH if topic.split("/", 1)[0] == schema.LOG else JSON

@@ -34,7 +34,7 @@ from forcerig.bus.linkrx import (
 )
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
-from forcerig.bus.schema import Command, JointState
+from forcerig.bus.schema import PREFIX, Command, JointState
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.runner import LawRunner
 from forcerig.sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
@@ -224,7 +224,8 @@ def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
     return 0
 
 
-def main(scen: ControllerSetup, connect: str, can_spec: str) -> int:
-    """Run the controller process; returns its exit code."""
+def main(scen: ControllerSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:
+    """Run the controller process (its keys under ``prefix``); returns its exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
-    return run_node("controller", connect, lambda rt: _loop(rt, scen, can_spec), prio)
+    return run_node("controller", connect, lambda rt: _loop(rt, scen, can_spec), prio,
+                    prefix)

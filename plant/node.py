@@ -31,7 +31,7 @@ from forcerig.bus.clock import make_clock
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
-from forcerig.bus.schema import Command, JointState, PlantTruth
+from forcerig.bus.schema import PREFIX, Command, JointState, PlantTruth
 from forcerig.plant.config import PlantSetup
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import Environment, build_environment
@@ -291,7 +291,10 @@ def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
     return 0
 
 
-def main(scen: PlantSetup, connect: str) -> int:
-    """Run the plant process until the scenario's duration or a stop; returns exit code."""
+def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:
+    """Run the plant process until the scenario's duration or a stop; returns exit code.
+
+    ``prefix`` heads the keys of the rig it belongs to (``forcerig node --prefix``).
+    """
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 0)
-    return run_node("plant", connect, lambda rt: _loop(rt, scen), prio)
+    return run_node("plant", connect, lambda rt: _loop(rt, scen), prio, prefix)

@@ -217,12 +217,17 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
 
 
 def run_demo(scen: Scenario, outdir: Path, *, can: str | None = None,
-             progress: bool = True) -> tuple[list[DemoRow], Path, Any]:
-    """Run every variant, judge each, write the figure: (rows, figure, run report)."""
+             progress: bool = True, **zenoh_setup: Any) -> tuple[list[DemoRow], Path, Any]:
+    """Run every variant, judge each, write the figure: (rows, figure, run report).
+
+    ``zenoh_setup``: ``port``, ``router``, ``listen``, ``prefix`` of every run
+    (``rig.experiment.run_scenario``).
+    """
     from forcerig.rig.experiment import run_scenario
 
     outdir.mkdir(parents=True, exist_ok=True)
-    report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", can=can, progress=progress)
+    report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", can=can, progress=progress,
+                          **zenoh_setup)
     rows = []
     for name, res in report.runs.items():
         if not res.ok:

@@ -121,7 +121,8 @@ def analyse_log(log: Log) -> dict[str, Any]:
                else scen.link.command_delay)
     res: dict[str, Any] = {
         "file": str(path), "scenario": scen.run.id, "clock": scen.run.clock,
-        "seed": scen.run.seed, "can": log.metadata.get("forcerig", {}).get("can", "?"),
+        "seed": scen.run.seed, "prefix": log.prefix,
+        "can": log.metadata.get("forcerig", {}).get("can", "?"),
         "failure": log.metadata.get("failure", {}).get("reason", ""),
         "damage": log.damage, "read": log.read,
         "counts": counts, "lost": lost, "latency": latency(log),

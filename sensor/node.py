@@ -22,7 +22,7 @@ import numpy as np
 from forcerig.bus.canbus import CanInput, open_can
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
-from forcerig.bus.schema import PlantTruth, SensorSample
+from forcerig.bus.schema import PREFIX, PlantTruth, SensorSample
 from forcerig.sensor import protocol
 from forcerig.sensor.config import SensorSetup
 from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare
@@ -140,7 +140,7 @@ def _loop(rt: NodeRuntime, scen: SensorSetup, can_spec: str) -> int:
     return 0
 
 
-def main(scen: SensorSetup, connect: str, can_spec: str) -> int:
-    """Run the sensor process; returns its exit code."""
+def main(scen: SensorSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:
+    """Run the sensor process (its keys under ``prefix``); returns its exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
-    return run_node("sensor", connect, lambda rt: _loop(rt, scen, can_spec), prio)
+    return run_node("sensor", connect, lambda rt: _loop(rt, scen, can_spec), prio, prefix)
