@@ -98,14 +98,16 @@ def base_scenario(tmp: Path) -> Path:
 
 
 def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: int,
-            out: Path) -> dict[str, Any]:
-    """One realtime run of the rig: CPU per process over the window, loop figures."""
+            out: Path, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    """One realtime run of the rig: CPU per process over the window, loop figures.
+    ``extra``: more ``forcerig run`` arguments (bench/foxglove.py)."""
     from forcerig.rig.analysis import latency, loop_delays, read_log
 
     cmd = [sys.executable, "-m", "forcerig.rig.cli", "run", str(scen), "--clock", "realtime",
            "--set", f"run.duration={warmup + seconds + 1.0}", "--set", f"run.dt={dt}",
            "--set", f"sensor.rate_hz={round(1 / dt)}",  # a sample per step, as at 1 kHz
-           "--set", f"run.rt_priority={rt_priority}", "--out", str(out), "--no-progress"]
+           "--set", f"run.rt_priority={rt_priority}", "--out", str(out), "--no-progress",
+           *extra]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          cwd=ROOT)
     assert p.stdout is not None
@@ -151,6 +153,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
         # stop), its CPU figures cover less than the window and are not comparable
         "ended_early": gone,
         "stops": [ln.strip() for ln in said if "limit_stop" in ln or "error" in ln][:3],
+        "tail": [ln.rstrip() for ln in said[-6:]],  # what the run said last (an early end)
     }
 
 

@@ -18,14 +18,34 @@ Conventions (see README "Wire protocol"):
 
 from __future__ import annotations
 
+import re
 import struct
 from typing import Annotated, Any, ClassVar, Self
 
 import msgspec
 
-from forcerig.errors import ProtocolError
+from forcerig.errors import ConfigError, ProtocolError
 
-PREFIX = "forcerig"
+PREFIX = "forcerig"  # the default; a rig's own is ``--prefix`` (rigs that share a router)
+#: What a prefix may not hold: it is one chunk of a Zenoh key expression, so no chunk
+#: separator, no wildcard (``*``, ``$*``), none of Zenoh's reserved ``?`` and ``#``, and no
+#: whitespace (a key a shell or a log line would split).
+_PREFIX_BAD = re.compile(r"[/*$?#\s]")
+
+
+def check_prefix(name: str, flag: str = "--prefix") -> str:
+    """``name`` if it is one Zenoh key chunk that can head a rig's keys, else ConfigError.
+
+    Two rigs on one router cross unless their prefixes differ; a prefix with a ``/`` or a
+    wildcard would make one rig's keys match another's, so it is refused, naming ``flag``.
+    """
+    bad = _PREFIX_BAD.search(name)
+    if not name or bad or name.startswith("@"):
+        why = ("it is empty" if not name else
+               f"it holds {bad.group()!r}" if bad else "a leading '@' is Zenoh's (verbatim chunks)")
+        raise ConfigError(f"{flag} {name!r}: not a Zenoh key chunk ({why}); allowed: letters, "
+                          "digits and punctuation but / * $ ? # and no spaces, e.g. rig-a")
+    return name
 
 
 def key(name: str, prefix: str = PREFIX) -> str:
@@ -67,12 +87,26 @@ class Message(msgspec.Struct, frozen=True):
         (_ref,), comps = msgspec.json.schema_components([cls])
         body = dict(comps[cls.__name__])
         body.pop("title", None)
-        return {
+        return _with_properties({
             "$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": cls.TYPE,
             "description": cls.DOC or (cls.__doc__ or "").strip().split("\n")[0],
             **{k: v for k, v in body.items() if k != "description"},
-        }
+        })
+
+
+def _with_properties(node: Any) -> Any:
+    """``node`` with ``"properties": {}`` on every object schema that has none (a dict
+    field: ``additionalProperties`` only). Foxglove's JSON Schema parser refuses an object
+    without ``properties``, and with it refused the whole channel (``forcerig.Stats``)."""
+    if isinstance(node, dict):
+        out = {k: _with_properties(v) for k, v in node.items()}
+        if out.get("type") == "object" and "properties" not in out:
+            out["properties"] = {}
+        return out
+    if isinstance(node, list):
+        return [_with_properties(v) for v in node]
+    return node
 
 
 _ENCODER = msgspec.json.Encoder()
@@ -82,6 +116,7 @@ _DECODERS: dict[type[Message], msgspec.json.Decoder[Any]] = {}
 class _Stamp(msgspec.Struct):
     send_ns: int = 0
     seq: int = -1
+    step: int = -1
 
 
 _STAMP = msgspec.json.Decoder(_Stamp)
@@ -92,17 +127,19 @@ def send_ns_of(payload: bytes) -> int:
     return stamp_of(payload)[0]
 
 
-def stamp_of(payload: bytes) -> tuple[int, int]:
-    """The ``send_ns`` and ``seq`` of any message's payload in one partial decode (~1 us).
+def stamp_of(payload: bytes) -> tuple[int, int, int]:
+    """The ``send_ns``, ``seq`` and ``step`` of any message's payload in one partial decode
+    (~1 us).
 
-    (0, -1) where a field is missing or the payload is not a JSON object: the recorder
-    stamps each record and follows each sender's sequence this way.
+    (0, -1, -1) where a field is missing or the payload is not a JSON object: the recorder
+    stamps each record (by its sender's time, or by its step in lockstep) and follows each
+    sender's sequence this way.
     """
     try:
         st = _STAMP.decode(payload)
     except (msgspec.DecodeError, msgspec.ValidationError):
-        return 0, -1
-    return st.send_ns, st.seq
+        return 0, -1, -1
+    return st.send_ns, st.seq, st.step
 
 
 def doc(text: str) -> msgspec.Meta:
@@ -228,6 +265,39 @@ class CanFrame(Message, frozen=True):
     dlc: Annotated[int, doc("data length")]
     data: Annotated[list[int], doc("payload bytes")]
     channel: Annotated[str, doc("bus the frame was seen on, e.g. socketcan:vcan0")]
+    send_ns: Annotated[int, doc(
+        "the bus's timestamp of the frame, on the recorder's monotonic clock, ns: the "
+        "sender's (loopback hub) or the kernel's (SocketCAN); 0 if unknown")] = 0
+
+
+class WrenchViz(Message, frozen=True):
+    """Log only (Foxglove's plots): the measured wrench in the world frame, and the force
+    along the surface's normal beside the true one and f_des."""
+
+    TYPE: ClassVar[str] = "forcerig.WrenchViz"
+    step: Annotated[int, doc("plant step the sensor sampled at")]
+    fx: Annotated[float, doc("measured force of the tool on the flange, world, N")]
+    fy: Annotated[float, doc("measured force, world, N")]
+    fz: Annotated[float, doc("measured force, world, N")]
+    tx: Annotated[float, doc("measured torque, world, N m")]
+    ty: Annotated[float, doc("measured torque, world, N m")]
+    tz: Annotated[float, doc("measured torque, world, N m")]
+    f_n: Annotated[float, doc(
+        "measured force of the arm on the surface along its normal (pressing > 0), the "
+        "tool's weight taken out, N")]
+    f_n_true: Annotated[float, doc("true contact force along the normal (pressing > 0), N")]
+    f_des: Annotated[float, doc("the force law's target, N (0 for the other laws)")]
+
+
+class LoopViz(Message, frozen=True):
+    """Log only (Foxglove's plots): how late the command the plant applied was."""
+
+    TYPE: ClassVar[str] = "forcerig.LoopViz"
+    step: Annotated[int, doc("plant step")]
+    delay_steps: Annotated[int, doc(
+        "step - cmd_step: how many steps old the state the applied command answered is; "
+        "-1: no command")]
+    hold: Annotated[bool, doc("the watchdog holds the arm")]
 
 
 #: Topic name (under PREFIX) -> message type. Events are "event/<node>".
@@ -248,6 +318,9 @@ RECORDER_SEEN = "recorder/seen"  # query: what the recorder holds (rig.recorder.
 #: Per-step topics that reach the recorder in log batches, not one sample each.
 LOGGED: frozenset[str] = frozenset(
     {"plant/state", "plant/truth", "controller/command", "sensor/sample"})
+#: Logged topics that travel only in log batches (no node reads them): a reader of the
+#: live rig (``forcerig echo``) takes them out of the batches.
+LOG_ONLY: frozenset[str] = frozenset({"sensor/sample"})
 
 _LOG_HEAD = struct.Struct("<HI")
 

@@ -31,12 +31,19 @@ class Log:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     topics: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     log_ns: dict[str, list[int]] = field(default_factory=dict)
+    pub_ns: dict[str, list[int]] = field(default_factory=dict)  # when the recorder got each
     damage: str = ""  # what stopped the reading of an unfinished or damaged file ("" = none)
-    read: int = 0  # messages read
+    read: int = 0  # messages read, of every channel (Foxglove's not decoded)
+
+    @property
+    def prefix(self) -> str:
+        """The key prefix of the run (``--prefix``; ``forcerig`` by default and in logs
+        written before the prefix was recorded)."""
+        return self.metadata.get("forcerig", {}).get("prefix", schema.PREFIX)
 
     def get(self, topic: str) -> list[dict[str, Any]]:
-        """Messages of ``forcerig/<topic>`` (or a CAN topic), in log order."""
-        return self.topics.get(f"forcerig/{topic}", self.topics.get(topic, []))
+        """Messages of ``<prefix>/<topic>`` (or a CAN topic), in log order."""
+        return self.topics.get(f"{self.prefix}/{topic}", self.topics.get(topic, []))
 
     @property
     def scenario(self) -> scen_mod.Scenario:
@@ -101,12 +108,16 @@ def read_log(path: Path) -> Log:
     log = Log(path)
     records, log.damage = _records(path)
     channels: dict[int, str] = {}
+    other = 0  # messages of channels that are not JSON (Foxglove's protobuf view)
     for rec in records:
         if isinstance(rec, Channel):
-            channels[rec.id] = rec.topic
+            if rec.message_encoding == "json":
+                channels[rec.id] = rec.topic
         elif isinstance(rec, Metadata):
             log.metadata[rec.name] = dict(rec.metadata)
-        elif isinstance(rec, Message) and rec.channel_id in channels:
+        elif isinstance(rec, Message) and rec.channel_id not in channels:
+            other += 1
+        elif isinstance(rec, Message):
             try:
                 obj = json.loads(rec.data)
             except ValueError:
@@ -114,7 +125,8 @@ def read_log(path: Path) -> Log:
             topic = channels[rec.channel_id]
             log.topics.setdefault(topic, []).append(obj)
             log.log_ns.setdefault(topic, []).append(rec.log_time)
-    log.read = sum(len(v) for v in log.topics.values())
+            log.pub_ns.setdefault(topic, []).append(rec.publish_time)
+    log.read = sum(len(v) for v in log.topics.values()) + other
     return log
 
 
@@ -171,7 +183,8 @@ def log_losses(log: Log) -> dict[str, dict[str, Any]]:
     """:func:`sequence_gaps` of every sequenced topic of a log, against its senders' counts."""
     stats = {m["node"]: m for m in log.get("stats")}
     return {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
-            if not t.startswith("can/") and t.split("/")[1] not in ("event", "stats", "control")}
+            if not t.startswith("can/")
+            and t.split("/")[1] not in ("event", "stats", "control", "viz")}
 
 
 def sequence_gaps(msgs: list[dict[str, Any]], sent: int | None = None) -> dict[str, Any]:
@@ -310,22 +323,48 @@ def can_frame_bits(dlc: int, extended: bool = False) -> tuple[int, int]:
     return base, base + (stuffed_span - 1) // 4
 
 
-def bus_load(frames: list[dict[str, Any]], bitrate: float) -> dict[str, float]:
+def bus_load(frames: list[dict[str, Any]], bitrate: float, sample_rate_hz: float | None = None,
+             lockstep: bool = False) -> dict[str, Any]:
     """The share of the bus's time the recorded frames took, at ``bitrate`` bit/s.
 
     An estimate from the log (the frames are not spaced on the rig's buses): between no
-    stuffing and the worst case, over the span from the first frame to the last.
+    stuffing and the worst case, over the bus time the frames span, the first of these
+    the log has (``time_base`` in the result says which):
+
+    - ``sample_rate``, in lockstep: the sensor's n samples (its FT_DATA_B frames) at its
+      configured ``sample_rate_hz`` take n / rate s of the simulation's time, the bus's
+      time there; the senders' clocks say only how fast the simulation ran;
+    - ``send_ns``: the frames' own timestamps (the sender's on the loopback hub, the
+      kernel's on SocketCAN), when every frame carries one (nonzero);
+    - ``sample_rate``, for a log whose frames carry none;
+    - ``recv_ns``: when the recorder read them. A recorder that lagged and caught up
+      squeezes this span and the load reads high (29-35% in a demo log where the
+      sensor's rate gives 22-27%).
     """
     if len(frames) < 2 or not bitrate > 0:
         return {}
-    span_s = (frames[-1]["recv_ns"] - frames[0]["recv_ns"]) / 1e9
+    rate_span = 0.0
+    if sample_rate_hz is not None and sample_rate_hz > 0:
+        n_samples = sum(1 for f in frames if f.get("arbitration_id") == protocol.FT_DATA_B_ID)
+        rate_span = n_samples / sample_rate_hz
+    if lockstep and rate_span > 0:
+        span_s, base = rate_span, "sample_rate"
+    elif all(f.get("send_ns") for f in frames):
+        sent = [f["send_ns"] for f in frames]
+        span_s, base = (max(sent) - min(sent)) / 1e9, "send_ns"
+    elif rate_span > 0:
+        span_s, base = rate_span, "sample_rate"
+    else:
+        got = [f["recv_ns"] for f in frames]
+        span_s, base = (max(got) - min(got)) / 1e9, "recv_ns"
     if span_s <= 0:
         return {}
     lo = hi = 0
     for f in frames:
         a, b = can_frame_bits(min(int(f["dlc"]), 8), bool(f["is_extended_id"]))
         lo, hi = lo + a, hi + b
-    return {"bitrate": bitrate, "span_s": span_s, "frames_per_s": len(frames) / span_s,
+    return {"bitrate": bitrate, "span_s": span_s, "time_base": base,
+            "frames_per_s": len(frames) / span_s,
             "load_min": lo / bitrate / span_s, "load_max": hi / bitrate / span_s}
 
 
@@ -368,7 +407,9 @@ def can_check(log: Log) -> dict[str, Any]:
                            "samples_decoded": len(readings),
                            "decoded_differs_from_sent": mismatch, "decoder": asm.counters,
                            "bus_load": bus_load(log.topics[topic],
-                                                log.scenario.link.can_bitrate)}
+                                                log.scenario.link.can_bitrate,
+                                                log.scenario.sensor.rate_hz,
+                                                lockstep=log.scenario.run.clock == "lockstep")}
     if err:
         e = np.asarray(err)
         out["measured_minus_true_mean"] = e.mean(axis=0).round(5).tolist()
@@ -411,10 +452,11 @@ def format_analysis(res: dict[str, Any]) -> str:
                      "(forcerig recover LOG writes a finished copy)")
     if res["failure"]:
         lines.append(f"  RUN FAILED: {res['failure']}")
-    lines.append("  messages: " + ", ".join(f"{k.replace('forcerig/', '')}={v}"
+    head = res.get("prefix", schema.PREFIX) + "/"
+    lines.append("  messages: " + ", ".join(f"{k.removeprefix(head)}={v}"
                                              for k, v in res["counts"].items()))
     lost = {k: v for k, v in res["lost"].items() if v["lost"] or v["duplicates"]}
-    unknown = sorted(k.replace("forcerig/", "") for k, v in res["lost"].items()
+    unknown = sorted(k.removeprefix(head) for k, v in res["lost"].items()
                      if v.get("sent") is None)
     lines.append("  lost/duplicate: " + (", ".join(
         f"{k}: {v['lost']}/{v['duplicates']}" + (f" (sent {v['sent']})" if v.get("sent")

@@ -7,10 +7,13 @@ a validated configuration.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +33,9 @@ examples:
   forcerig sweep sweep-direct --vary controller.k_f=0.25:2:8 --vary link.command.delay=0:5ms:6
   forcerig analyse runs/III-1.mcap --json  # what the log says
   forcerig node plant --connect tcp/127.0.0.1:7447 --config-json cfg.json
+  forcerig run III-1 --prefix rig-a --router tcp/127.0.0.1:7447  # share a router
+  forcerig topics                          # a running rig's keys, rates, types
+  forcerig echo plant/state --count 3      # its messages as JSON lines
 """
 
 
@@ -99,14 +105,74 @@ def _log_file(text: str) -> str:
     return text
 
 
+def _prefix(text: str) -> str:
+    """``--prefix``: one Zenoh key chunk (bus.schema.check_prefix)."""
+    from forcerig.bus.schema import check_prefix
+
+    try:
+        return check_prefix(text)
+    except RigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _listen(text: str) -> str:
+    """``--listen``: ``tcp/HOST:PORT`` with a port of its own (the rig must know where)."""
+    from forcerig.bus.session import endpoint_host_port
+
+    try:
+        _, port = endpoint_host_port(text, "--listen")
+    except RigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if port == 0:
+        raise argparse.ArgumentTypeError(f"--listen {text}: give the port (0 would be a "
+                                         "random one nobody could be told)")
+    return text
+
+
+def _zenoh_setup(args: argparse.Namespace) -> dict[str, Any]:
+    """The Zenoh set-up of ``run`` and ``demo``: ``--router`` (loopback unless
+    ``--allow-remote``), ``--listen``, ``--prefix``, ``--port``."""
+    from forcerig.bus.session import check_endpoint
+
+    router = ""
+    if args.router:
+        router = check_endpoint(args.router, allow_remote=args.allow_remote, flag="--router")
+        if args.port or args.listen:
+            raise RigError(f"--router {router}: the rig then spawns no router of its own, so "
+                           f"{'--port' if args.port else '--listen'} (its router's) cannot apply")
+    return {"router": router, "listen": tuple(args.listen or ()), "prefix": args.prefix,
+            "port": args.port}
+
+
+@contextlib.contextmanager
+def _live(args: argparse.Namespace) -> Iterator[Any]:
+    """``--foxglove [HOST:PORT]``: Foxglove's live server for the whole command (every
+    variant's run on it, one after the other), stopped when the command ends."""
+    if not args.foxglove:
+        yield None
+        return
+    from forcerig.rig.liveview import LiveServer, parse_address
+
+    host, port = parse_address(args.foxglove, allow_remote=bool(args.listen))
+    server = LiveServer(host, port)
+    print(f"[rig] Foxglove live: {server.address} (Foxglove: Open connection -> Foxglove "
+          "WebSocket)", file=sys.stderr, flush=True)
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """forcerig run: every variant of the scenario, then the verdict of its claim."""
     from forcerig.rig.experiment import run_scenario
 
     scen = _load(args)
     out = Path(args.out) if args.out else Path("runs") / f"{scen.run.id}.mcap"
-    report = run_scenario(scen, out, can=args.can, external=tuple(args.external or ()),
-                          port=args.port, progress=not args.no_progress)
+    setup = _zenoh_setup(args)
+    with _live(args) as live:
+        report = run_scenario(scen, out, can=args.can, external=tuple(args.external or ()),
+                              progress=not args.no_progress, live=live, **setup)
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:
@@ -120,8 +186,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     scen = _load(args)
     t0 = time.monotonic()
-    rows, fig, report = run_demo(scen, Path(args.out), can=args.can,
-                                 progress=not args.no_progress)
+    setup = _zenoh_setup(args)
+    with _live(args) as live:
+        rows, fig, report = run_demo(scen, Path(args.out), can=args.can,
+                                     progress=not args.no_progress, live=live, **setup)
     failed = [f"{n}: {r.failure}" for n, r in report.runs.items() if not r.ok]
     if args.json:
         print(json.dumps({"rows": [r.to_dict() for r in rows], "plot": str(fig),
@@ -302,14 +370,68 @@ def cmd_node(args: argparse.Namespace) -> int:
     if args.name == "plant":
         from forcerig.plant.node import main as plant_main
 
-        return plant_main(scen, args.connect)
+        return plant_main(scen, args.connect, args.prefix)
     if args.name == "sensor":
         from forcerig.sensor.node import main as sensor_main
 
-        return sensor_main(scen, args.connect, args.can)
+        return sensor_main(scen, args.connect, args.can, args.prefix)
     from forcerig.controller.node import main as controller_main
 
-    return controller_main(scen, args.connect, args.can)
+    return controller_main(scen, args.connect, args.can, args.prefix)
+
+
+def _live_rig(args: argparse.Namespace) -> tuple[str, str, Any]:
+    """The rig ``topics`` and ``echo`` look at: endpoint, prefix, its state file or None."""
+    from forcerig.rig.watch import find_rig
+
+    return find_rig(port=args.port, connect=args.connect, prefix=args.prefix, pid=args.pid,
+                    allow_remote=args.allow_remote, directory=Path(args.live_dir))
+
+
+def cmd_topics(args: argparse.Namespace) -> int:
+    """forcerig topics: the keys of a running rig, their rates, types and encodings."""
+    from forcerig.rig.watch import connect_reader, format_topics, topics_json, watch_topics
+
+    if not 0 < args.seconds <= 3600:
+        raise RigError(f"--seconds {args.seconds:g}: allowed: more than 0, at most 3600")
+    endpoint, prefix, rig = _live_rig(args)
+    session = connect_reader(endpoint)
+    try:
+        seen, alive = watch_topics(session, prefix, args.seconds)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps(topics_json(seen, alive, prefix, args.seconds, rig, endpoint),
+                         indent=2))
+    else:
+        print(format_topics(seen, alive, prefix, args.seconds, rig.describe() if rig else
+                            f"rig {prefix!r} at {endpoint}"))
+    return 0
+
+
+def cmd_echo(args: argparse.Namespace) -> int:
+    """forcerig echo TOPIC: every message on a topic of a running rig, as JSON lines."""
+    from forcerig.rig.watch import connect_reader, echo, topic_key
+
+    if args.count < 0:
+        raise RigError(f"--count {args.count}: allowed: 0 (no end) or more")
+    endpoint, prefix, rig = _live_rig(args)
+    key = topic_key(prefix, args.topic)  # a bad key expression is refused before connecting
+    session = connect_reader(endpoint)
+    print(f"[echo] {key} of {rig.describe() if rig else f'the rig at {endpoint}'}",
+          file=sys.stderr, flush=True)
+    why = ""
+    try:
+        why = echo(session, prefix, args.topic, count=args.count, with_key=args.with_key)
+    except BrokenPipeError:  # | head: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
+        why = "the output was closed"
+    finally:
+        session.close()
+    print(f"[echo] {key}: {why}", file=sys.stderr)
+    return 0
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
@@ -337,6 +459,43 @@ def cmd_paper(args: argparse.Namespace) -> int:
     if bad:
         print(f"rows that disagree or failed: {', '.join(bad)}")
     return 1 if bad else 0
+
+
+def _zenoh_args(sp: argparse.ArgumentParser) -> None:
+    """The Zenoh options of ``run`` and ``demo`` (README, "Routers, prefixes and live
+    topics")."""
+    sp.add_argument("--port", type=_port, default=0,
+                    help="the spawned router's port on 127.0.0.1 (default: a free one)")
+    sp.add_argument("--router", metavar="tcp/HOST:PORT",
+                    help="use this existing Zenoh router (e.g. zenohd) instead of spawning "
+                    "one; on another host only with --allow-remote")
+    sp.add_argument("--allow-remote", action="store_true",
+                    help="allow a --router that is not on loopback (127.0.0.0/8, ::1)")
+    sp.add_argument("--listen", action="append", type=_listen, metavar="tcp/HOST:PORT",
+                    help="the spawned router also listens here (repeatable), on purpose, e.g. "
+                    "tcp/0.0.0.0:7448 for nodes on other hosts; it always listens on "
+                    "127.0.0.1 too (--port)")
+    sp.add_argument("--prefix", type=_prefix, default="forcerig", metavar="NAME",
+                    help="the first chunk of every key of this rig (default forcerig): rigs "
+                    "on one router with different prefixes do not cross")
+    sp.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                    help="serve the run live to Foxglove (WebSocket) on HOST:PORT (default "
+                    "127.0.0.1:8765); not loopback only with --listen")
+
+
+def _rig_args(sp: argparse.ArgumentParser) -> None:
+    """How ``topics`` and ``echo`` find a running rig."""
+    g = sp.add_argument_group("which rig (default: the one whose state file is in runs/.live)")
+    g.add_argument("--port", type=_port, help="its router's port on 127.0.0.1")
+    g.add_argument("--connect", metavar="tcp/HOST:PORT", help="its router's endpoint")
+    g.add_argument("--allow-remote", action="store_true",
+                   help="allow a --connect that is not on loopback")
+    g.add_argument("--prefix", type=_prefix, metavar="NAME",
+                   help="its key prefix (default: from its state file, else forcerig)")
+    g.add_argument("--pid", type=int, help="the rig whose orchestrator has this PID")
+    g.add_argument("--live-dir", default="runs/.live", metavar="DIR",
+                   help="where the running rigs' state files are (default runs/.live, "
+                   "relative to where they were started)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -370,9 +529,11 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     r = sub.add_parser("run", help="run an experiment across the three processes",
-                       description="Start a Zenoh router on loopback, spawn plant, sensor and "
-                       "controller, run every variant of the scenario with a progress bar, "
-                       "record everything to MCAP and compare with the theory.")
+                       description="Start a Zenoh router on loopback (or use --router's), "
+                       "spawn plant, sensor and controller, run every variant of the scenario "
+                       "with a progress bar, record everything to MCAP and compare with the "
+                       "theory. While it runs, forcerig topics and forcerig echo (from the "
+                       "same folder) show its messages.")
     scenario_args(r)
     r.add_argument("--out", type=_log_file,
                    help="MCAP file (default runs/<id>.mcap; variants add .<name>)")
@@ -380,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
     r.add_argument("--external", action="append", choices=("plant", "sensor", "controller"),
                    help="do not spawn this node: wait for one started elsewhere")
-    r.add_argument("--port", type=_port, default=0, help="router port (default: a free one)")
+    _zenoh_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(fn=cmd_run)
 
@@ -396,6 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--out", default="runs/demo", help="folder for the logs and the plot")
     dm.add_argument("--can", type=_can,
                     help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
+    _zenoh_args(dm)
     dm.add_argument("--no-progress", action="store_true", help="no progress bar")
     dm.set_defaults(fn=cmd_demo)
 
@@ -487,7 +649,40 @@ def build_parser() -> argparse.ArgumentParser:
     # not checked here: the orchestrator passes a resolved spec, and the plant, which needs
     # no CAN, must not pay python-can's import (minutes under the microVM's emulation)
     n.add_argument("--can", default="auto", help="CAN bus spec (sensor and controller)")
+    n.add_argument("--prefix", type=_prefix, default="forcerig", metavar="NAME",
+                   help="the rig's key prefix (its run's --prefix; default forcerig)")
     n.set_defaults(fn=cmd_node)
+
+    tp = sub.add_parser("topics", help="list a running rig's keys: rate, type, encoding",
+                        description="Listen to a running rig for a second (--seconds) and "
+                        "list every key seen under its prefix with its rate, its message type "
+                        "(bus/schema.py) and its Zenoh encoding, and the nodes that are up "
+                        "(their liveliness tokens). The messages that travel only inside the "
+                        "log batches (sensor/sample) are counted from the batches. The rig is "
+                        "found by its state file in runs/.live, or by --port / --connect.")
+    _rig_args(tp)
+    tp.add_argument("--seconds", type=float, default=1.0, help="how long to listen (1 s)")
+    tp.add_argument("--json", action="store_true", help="machine-readable output")
+    tp.set_defaults(fn=cmd_topics)
+
+    ec = sub.add_parser("echo", help="print a running rig's messages on a topic, as JSON lines",
+                        description="Print every message on TOPIC of a running rig, one JSON "
+                        "object a line, exactly as sent, until --count messages, Ctrl-C or "
+                        "the end of the run. TOPIC is relative to the rig's prefix "
+                        "(plant/state, event/*, '**') or a whole key. A log batch "
+                        "(log/NODE) is decoded into the messages it carries; messages that "
+                        "travel only in batches (sensor/sample) are taken from them. A reader "
+                        "too slow for the rig drops the oldest on its own side rather than "
+                        "slow the rig down.")
+    ec.add_argument("topic", metavar="TOPIC", help="e.g. plant/state, controller/command, "
+                    "sensor/sample, event/*, log/plant, '**'")
+    _rig_args(ec)
+    ec.add_argument("--count", "-n", type=int, default=0, metavar="N",
+                    help="stop after N messages (default: until Ctrl-C or the run's end)")
+    ec.add_argument("--with-key", action="store_true",
+                    help='print {"key": ..., "msg": ...} (and "via": the log batch a message '
+                    "came in) instead of the bare message")
+    ec.set_defaults(fn=cmd_echo)
     return p
 
 

@@ -12,13 +12,17 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from forcerig.bus.schema import PREFIX
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.checks import Check
 from forcerig.rig.rows import row_of
 from forcerig.rig.scenario import Scenario
 from forcerig.rig.verdict import bisection_checks, predict, row_checks, tracker_check
+
+if TYPE_CHECKING:
+    from forcerig.rig.recorder import LiveSink
 
 
 def predict_scenario(scen: Scenario) -> dict[str, dict[str, Any]]:
@@ -104,8 +108,15 @@ def incomplete(analysis: dict[str, Any]) -> str:
 
 def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                  external: tuple[str, ...] = (), port: int = 0,
-                 progress: bool = True) -> Report:
-    """Run every variant of a scenario, analyse each log, judge the row's claim."""
+                 progress: bool = True, router: str = "", listen: tuple[str, ...] = (),
+                 prefix: str = PREFIX, live: LiveSink | None = None) -> Report:
+    """Run every variant of a scenario, analyse each log, judge the row's claim.
+
+    ``live``: a live viewer every run's records go to as well (``--foxglove``).
+
+    ``router``, ``listen`` and ``prefix`` are the Zenoh set-up of every run, bisection
+    probes included (``rig.orchestrator.Orchestrator``).
+    """
     from forcerig.rig.analysis import read_log
     from forcerig.rig.orchestrator import Orchestrator
     from forcerig.rig.verdict import analyse_log
@@ -115,11 +126,13 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     for name in names:  # refuse what cannot work before anything starts
         tracker_check(scen if name == "base" else scen_mod.variant(scen, name))
     report = Report(scen)
+    zenoh_setup: dict[str, Any] = {"router": router, "listen": listen, "prefix": prefix,
+                                   "live": live}
     for name in names:
         v = scen if name == "base" else scen_mod.variant(scen, name)
         path = out if name == "base" else out.with_name(f"{out.stem}.{name}{out.suffix}")
         res = Orchestrator(v, path, can=can, external=external, port=port,
-                           progress=progress).run()
+                           progress=progress, **zenoh_setup).run()
         report.runs[name] = res
         if not res.ok:
             break
@@ -142,7 +155,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
             for v in targets:
                 say = (lambda msg, v=v: print(f"[bisect {v or 'base'}] {msg}", flush=True)) \
                     if progress else None
-                report.bisections[v or "base"] = bisect(scen, out, v, progress=say, can=can)
+                report.bisections[v or "base"] = bisect(scen, out, v, progress=say, can=can,
+                                                        **zenoh_setup)
             report.row += bisection_checks(scen, report.bisections)
     if report.analyses:
         from forcerig.rig.plot import plot_report

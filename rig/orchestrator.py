@@ -6,6 +6,11 @@ what is left after a grace period): no process outlives a command. Readiness is
 awaited on Zenoh liveliness tokens (no fixed sleeps); a token that disappears, or a
 child that exits early, stops the run within a second with the child's name, exit
 code and last words, and a non-zero exit. The MCAP file is finished in every case.
+
+The router is the run's own (on loopback, and where ``--listen`` says) or an existing
+one (``--router``); every key is under the run's prefix (``--prefix``), so that rigs on
+one router do not cross. While it runs, a state file in ``runs/.live`` says where its
+router is, for ``forcerig topics`` and ``echo`` (``rig/watch.py``).
 """
 
 from __future__ import annotations
@@ -33,10 +38,20 @@ from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_avail
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
 from forcerig.bus.schema import Event, RunControl
-from forcerig.bus.session import open_session, wait_peers
-from forcerig.errors import BusError, ChildFailedError, RigError, RigTimeoutError
-from forcerig.rig.recorder import Recorder
+from forcerig.bus.session import JSON, is_loopback, open_session, wait_peers, wait_router
+from forcerig.errors import (
+    BusError,
+    ChildFailedError,
+    ConfigError,
+    RigError,
+    RigTimeoutError,
+)
+from forcerig.plant.make_urdf import URDF_PATH
+from forcerig.rig.recorder import LiveSink, Recorder, add_view
 from forcerig.rig.scenario import Scenario
+from forcerig.rig.viz import Viz
+from forcerig.rig.watch import LIVE_DIR, LiveFile, write_live
+from forcerig.sensor.protocol import DBC_PATH, DBC_RESOURCE
 
 NODES = ("plant", "sensor", "controller")
 READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
@@ -55,6 +70,7 @@ RECORDER_QUEUE = 4096
 RECORDER_BELOW = 3
 RECORDER_DRAIN_WAIT = 10.0  # s the recording threads may take to write what is queued
 EXTERNAL_GRACE = 1.0  # s an external node's done may arrive after its token went
+ROUTER_WAIT = 5.0  # s for an existing router (--router) to answer
 
 
 @dataclass
@@ -121,12 +137,28 @@ class Orchestrator:
         port: int = 0,
         progress: bool = True,
         log: TextIO = sys.stderr,
+        router: str = "",
+        listen: tuple[str, ...] = (),
+        prefix: str = schema.PREFIX,
+        live: LiveSink | None = None,
     ) -> None:
+        """``router``: an existing Zenoh router's endpoint to use instead of spawning one
+        (checked by the caller: loopback unless allowed); ``listen``: more endpoints the
+        spawned router listens on, on purpose; ``prefix``: the head of every key of this
+        rig, so that rigs sharing a router do not cross; ``live``: where every record goes
+        as well as the log (``rig.liveview.LiveServer``, ``--foxglove``)."""
         self.scen = scen
         self.out = out
         self.can_choice = can or scen.link.can_bus
         self.external = external
         self.port = port
+        self.router = router
+        self.listen = listen
+        self.prefix = schema.check_prefix(prefix)
+        if router and (port or listen):
+            raise ConfigError(f"--router {router}: the rig spawns no router of its own, so "
+                              "--port and --listen (which are its router's) do not apply")
+        self.live_dir = LIVE_DIR  # where the run's state file goes (forcerig topics)
         self.progress = progress
         self.log = log
         self.logdir = out.with_suffix(".logs")
@@ -138,6 +170,8 @@ class Orchestrator:
         self._lock = threading.Lock()
         self.hub: subprocess.Popen[bytes] | None = None
         self.hub_clients = 0
+        self.live = live
+        self._view_after: Viz | None = None  # realtime: Foxglove's view, after the run
         self.can_hub = False
         self.can_spec = ""  # the resolved CAN bus, once the bus is up
         self._session: zenoh.Session | None = None
@@ -172,7 +206,9 @@ class Orchestrator:
     # -- children -------------------------------------------------------------------
     def _spawn(self, name: str, endpoint: str, cfg_path: Path, can_spec: str) -> None:
         cmd = [sys.executable, "-m", "forcerig.rig.cli", "node", name, "--connect", endpoint,
-               "--config-json", str(cfg_path), "--can", can_spec]
+               "--config-json", str(cfg_path), "--can", can_spec, "--prefix", self.prefix]
+        if not is_loopback(endpoint.split("/", 1)[1].rpartition(":")[0]):
+            cmd.append("--allow-remote")  # --router elsewhere, allowed by the user
         self.logdir.mkdir(parents=True, exist_ok=True)
         out = (self.logdir / f"{name}.log").open("wb")
         # the node dies with this process, however it dies (bus.node.die_with_parent)
@@ -256,16 +292,26 @@ class Orchestrator:
         return ""
 
     def _start_bus(self, can_hub: bool) -> tuple[str, str | None]:
-        """Start the bus process (router, CAN hub); returns their addresses."""
+        """Start the bus process (router, CAN hub); returns their addresses.
+
+        With ``--router`` it runs the CAN hub alone (none at all where the CAN bus is
+        SocketCAN), and the nodes use that router.
+        """
+        if self.router and not can_hub:
+            return self.router, None
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, 2)
         cmd = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio),
                "--port", str(self.port)] + (["--can-hub"] if can_hub else [])
+        cmd += ["--no-zenoh"] if self.router else [f"--listen={e}" for e in self.listen]
         self.hub = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     start_new_session=True)
         assert self.hub.stdout is not None
-        said: dict[str, str] = {}
-        for _ in range(2 if can_hub else 1):
-            words = self.hub.stdout.readline().decode().split()
+        said: dict[str, str] = {"ZENOH": self.router} if self.router else {}
+        for _ in range(int(can_hub) + int(not self.router)):
+            line = self.hub.stdout.readline().decode()
+            words = line.split()
+            if words[:1] == ["ERROR"]:  # e.g. a --listen address taken or not of this host
+                raise BusError(f"the bus process did not start: {line[6:].strip()}")
             if len(words) != 2 or words[0] not in ("ZENOH", "CANHUB"):
                 raise ChildFailedError(f"the bus process did not start (said {words!r})")
             said[words[0]] = words[1]
@@ -347,16 +393,64 @@ class Orchestrator:
         t.start()
         self._threads.append(t)
 
+    def _check_prefix_free(self) -> None:
+        """Refuse a shared router (``--router``) where another rig runs under this prefix.
+
+        Two rigs under one prefix cross without an error anywhere: tried, each log held
+        both controllers' commands and six nodes' Stats, and both verdicts still read
+        REPRODUCED. Another rig's orchestrator token under the prefix gives it away. The
+        router is asked, by a client session of a moment: the run's peer session, just
+        opened, answered an empty list before the router's declarations reached it.
+        """
+        key = schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", self.prefix)
+        ask = open_session(self.router, mode="client")
+        try:
+            taken = any(r.ok is not None for r in ask.liveliness().get(key, timeout=2.0))
+        finally:
+            ask.close()
+        if taken:
+            raise BusError(f"--prefix {self.prefix}: another rig runs under this prefix on "
+                           f"the router {self.router}; give this one another --prefix")
+
+    def _write_live(self, endpoint: str) -> LiveFile | None:
+        """The run's state file (``forcerig topics`` and ``echo`` find the rig by it); a
+        folder that cannot be written costs the run nothing but that."""
+        try:
+            return write_live(directory=self.live_dir, endpoint=endpoint, prefix=self.prefix,
+                              scenario=self.scen.run.id, clock=self.scen.run.clock,
+                              log=str(self.out), listen=self.listen,
+                              router="external" if self.router else "spawned",
+                              started_unix_ns=time.time_ns())
+        except OSError as exc:
+            self.say(f"no state file in {self.live_dir} ({exc}): forcerig topics needs --port")
+            return None
+
+    def _new_recorder(self, prefix: str) -> Recorder:
+        """The run's recorder: its time base from the scenario's clock, Foxglove's view of
+        the arm, the live server if asked for, and the URDF and the DBC in the file."""
+        run = self.scen.run
+        viz = Viz.for_scenario(self.scen, URDF_PATH, prefix, run.viz_rate) if run.viz_rate \
+            else None
+        # in realtime, drawing the arm during the run would take CPU from the loops: the
+        # view is added to the finished log after it (add_view), unless it is watched live
+        self._view_after = viz if run.clock == "realtime" and self.live is None else None
+        rec = Recorder(self.out, prefix, clock=run.clock, dt=run.dt,
+                       viz=None if self._view_after else viz, live=self.live)
+        rec.attach("puma560.urdf", "application/xml", URDF_PATH.read_bytes())
+        rec.attach(DBC_RESOURCE, "text/x-dbc", DBC_PATH.read_bytes())
+        return rec
+
     def run(self) -> RunResult:
         """Run the scenario; always cleans up; never raises for a child's failure."""
         t0 = time.monotonic()
         in_main = threading.current_thread() is threading.main_thread()
         old_term = signal.signal(signal.SIGTERM, _raise_terminated) if in_main else None
-        recorder = Recorder(self.out)
         failure = ""
         spec = self.can_choice
         endpoint = ""
-        prefix = schema.PREFIX
+        prefix = self.prefix
+        recorder = self._new_recorder(prefix)
+        live: LiveFile | None = None
         subs: list[zenoh.Subscriber | zenoh.Queryable] = []
         session: zenoh.Session | None = None
         token: zenoh.LivelinessToken | None = None
@@ -369,16 +463,28 @@ class Orchestrator:
             rt_granted = self._recorder_priority(True)
             session = open_session(endpoint)
             self._session = session
+            if self.router and not wait_router(session, ROUTER_WAIT):
+                raise BusError(f"--router {endpoint}: no Zenoh router answered there within "
+                               f"{ROUTER_WAIT:g} s (is it running, and is it a router?)")
+            if self.router:
+                self._check_prefix_free()
             # nodes elsewhere stop when this token goes, however this process ends
             token = session.liveliness().declare_token(
                 schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", prefix))
             spec = resolve_can_spec(f"loopback:{hub_address}" if hub else spec, None)
             self.can_spec = spec
             self._record_can(spec, recorder)
-            self.say(f"zenoh router {endpoint} (multicast scouting off); CAN bus: {spec}")
+            self.say(f"zenoh router {endpoint}" + (" (--router: not the rig's own)"
+                     if self.router else " (multicast scouting off)")
+                     + "".join(f", also listening on {e}" for e in self.listen)
+                     + (f"; key prefix {prefix}" if prefix != schema.PREFIX else "")
+                     + f"; CAN bus: {spec}")
+            live = self._write_live(endpoint)
             recorder.metadata("forcerig", {
                 "scenario": self.scen.to_dict(), "seed": str(self.scen.run.seed),
                 "clock": self.scen.run.clock, "can": spec, "zenoh": endpoint,
+                "prefix": prefix, "router": "external" if self.router else "spawned",
+                "listen": json.dumps(list(self.listen)),
                 "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
             })
             # what the network does to each link, resolved, and the seed that replays it
@@ -396,7 +502,7 @@ class Orchestrator:
             # a closing node asks what is recorded of it, and waits for it (bus.node)
             subs.append(session.declare_queryable(
                 schema.key(schema.RECORDER_SEEN, prefix),
-                lambda q: q.reply(q.key_expr, json.dumps(recorder.seen()))))
+                lambda q: q.reply(q.key_expr, json.dumps(recorder.seen()), encoding=JSON)))
             subs.append(session.liveliness().declare_subscriber(
                 f"{prefix}/{schema.ALIVE}/*", self._on_alive, history=True))
             with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
@@ -407,11 +513,13 @@ class Orchestrator:
                     self._spawn(name, endpoint, cfg_path, spec)
             if self.external:
                 self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
-                         f"with  forcerig node NAME --connect {endpoint} --can {spec}")
+                         f"with  forcerig node NAME --connect {endpoint} --can {spec}"
+                         + (f" --prefix {prefix}" if prefix != schema.PREFIX else ""))
             self._wait_ready()
             peers = wait_peers(session, len(NODES), 3.0)
             self.say(f"all nodes ready ({peers} direct Zenoh links to the recorder): start")
-            session.put(f"{prefix}/control", RunControl("start", time.monotonic_ns()).to_json())
+            session.put(f"{prefix}/control", RunControl("start", time.monotonic_ns()).to_json(),
+                        encoding=JSON)
             failure = self._supervise(recorder)
         except KeyboardInterrupt:
             failure = "interrupted (Ctrl-C)"
@@ -425,10 +533,15 @@ class Orchestrator:
             old_int = signal.signal(signal.SIGINT, _note_signal) if in_main else None
             if in_main:
                 signal.signal(signal.SIGTERM, _note_signal)
-            if session is not None:
+            if live is not None:
+                live.remove()  # the run is ending: forcerig topics no longer finds it
+            # only once it holds the prefix (its token): a run refused because another
+            # rig runs under it (--router) must not stop that rig's nodes
+            if session is not None and token is not None:
                 with contextlib.suppress(Exception):
                     session.put(f"{prefix}/control",
-                                RunControl("stop", time.monotonic_ns()).to_json())
+                                RunControl("stop", time.monotonic_ns()).to_json(),
+                                encoding=JSON)
             self._recorder_priority(False)
             self._stop_children()
             time.sleep(0.1)  # let the last messages (stats) reach the recorder
@@ -445,6 +558,13 @@ class Orchestrator:
             if failure:
                 recorder.metadata("failure", {"reason": failure})
             recorder.close()
+            if self._view_after is not None and recorder.finished:
+                try:
+                    n = add_view(self.out, self._view_after)
+                    self.say(f"Foxglove's view added to the log ({n} records)")
+                except Exception as exc:  # the log is whole without it: say, do not fail
+                    self.say(f"Foxglove's view could not be added ({type(exc).__name__}: "
+                             f"{exc}); the log is as recorded")
             if cfg_path is not None:
                 cfg_path.unlink(missing_ok=True)
             if in_main:
@@ -498,8 +618,9 @@ class Orchestrator:
                     # to stop once they answered what they had
                     time.sleep(0.2)
                     if self._session is not None:
-                        self._session.put(f"{schema.PREFIX}/control",
-                                          RunControl("stop", time.monotonic_ns()).to_json())
+                        self._session.put(f"{self.prefix}/control",
+                                          RunControl("stop", time.monotonic_ns()).to_json(),
+                                          encoding=JSON)
                     end = time.monotonic() + 5.0
                     while time.monotonic() < end and any(
                             p.poll() is None for p in self.children.values()):

@@ -1,12 +1,21 @@
 """Records every Zenoh message and every CAN frame of a run into one MCAP file.
 
 Zenoh payloads are already JSON with a JSON Schema (``bus.schema``), so they are
-stored verbatim, never decoded and encoded again; each record's ``log_time`` is its
-sender's ``send_ns`` (read from the payload with its ``seq`` in one partial decode), so
-the log's time line is when things happened, not when the recorder got to them. CAN
-frames are stored as ``forcerig.CanFrame`` JSON, stamped when the recorder read them off
-the bus. The writer is called straight from the recording threads, under a lock: a queue
-and a writer thread of its own cost a thread wake-up per message.
+stored verbatim, never decoded and encoded again. Each record's ``log_time`` is when it
+happened, so Foxglove's time axis is the run's: in realtime the sender's clock (its
+``send_ns``, read with its ``seq`` and ``step`` in one partial decode), in lockstep the
+simulation's time base (``started + step * dt``: a lockstep run is as slow or fast as
+its slowest node, and its wall clock says nothing of the simulated arm). ``publish_time``
+is when the recorder got it, so the log also says how far behind the recorder was. CAN
+frames are stored as ``forcerig.CanFrame`` JSON with the sender's timestamp the bus
+carries (``send_ns``) beside the recorder's (``recv_ns``); in lockstep a frame is put at
+the step of the plant state sent last before it, so it waits for the next state. The
+writer is called straight from the recording threads, under a lock: a queue and a writer
+thread of its own cost a thread wake-up per message.
+
+Beside the rig's channels it writes Foxglove's (``rig.viz``: the arm's transforms, the
+scene, the events as log lines, the wrench to plot), the URDF and the DBC as attachments
+(``attach``), and hands every record to a live sink if there is one (``rig.live``).
 
 What can be lost is counted, never silent:
 
@@ -27,8 +36,9 @@ import contextlib
 import json
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import can
 import msgspec
@@ -36,8 +46,16 @@ from mcap.writer import CompressionType, Writer
 
 from forcerig.bus import schema
 from forcerig.bus.schema import CanFrame, stamp_of
+from forcerig.rig.viz import Channel as VizChannel
+from forcerig.rig.viz import Viz
 
 FLUSH_PERIOD: Final = 0.25  # s: the most a SIGKILL of the recorder's process can lose
+#: Lockstep CAN frames held for the next plant state before they are put at the newest
+#: step known (a plant that stopped sending states must not grow this without bound).
+MAX_PENDING_CAN: Final = 4096
+
+#: ``live(topic, channel, data, log_time)``: a record for a live viewer (``rig.live``).
+LiveSink = Callable[[str, "VizChannel", bytes, int], None]
 
 
 class _Node(msgspec.Struct):
@@ -50,20 +68,27 @@ _NODE = msgspec.json.Decoder(_Node)  # who sent a Stats, without decoding the re
 class _Channel:
     """One MCAP channel and what the recorder has seen on it."""
 
-    __slots__ = ("id", "last_seq", "missing", "n")
+    __slots__ = ("desc", "id", "last_seq", "missing", "n", "topic", "viz")
 
-    def __init__(self, channel_id: int) -> None:
+    def __init__(self, channel_id: int, topic: str, desc: VizChannel) -> None:
         self.id = channel_id
+        self.topic = topic
+        self.desc = desc  # its schema, for a live sink
         self.n = 0  # records written: the next record's MCAP sequence
         self.last_seq = -1  # the sender's last seq seen (-1: none yet, or no seq)
         self.missing = 0  # sender seqs skipped over: messages that never reached us
+        self.viz = ""  # the topic under the prefix, when Foxglove's view draws from it
 
 
 class Recorder:
     """An MCAP writer fed from any thread."""
 
     def __init__(self, path: Path, prefix: str = schema.PREFIX, chunk_size: int = 256 * 1024,
-                 flush_period: float = FLUSH_PERIOD):
+                 flush_period: float = FLUSH_PERIOD, *,
+                 clock: Literal["realtime", "lockstep"] = "realtime", dt: float = 1e-3,
+                 viz: Viz | None = None, live: LiveSink | None = None):
+        """``clock`` and ``dt`` set the time base of ``log_time`` (see the module doc);
+        ``viz`` adds Foxglove's channels; ``live`` gets every record as it is written."""
         self.path = path
         self.prefix = prefix
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -84,6 +109,16 @@ class Recorder:
         self._state_channel: _Channel | None = None
         self._stats_key = schema.key("stats", prefix)
         self._stats_from: set[str] = set()  # nodes whose final Stats are recorded
+        self._lockstep = clock == "lockstep"
+        self._dt_ns = round(dt * 1e9)
+        self._t0 = time.time_ns()  # lockstep: the wall time of step 0
+        self._step = 0  # lockstep: the newest plant step written
+        self._state_send = -1  # lockstep: send_ns of the newest plant state written
+        self._pending_can: list[tuple[_Channel, bytes, int, int]] = []  # (.., send_ns, recv)
+        self._viz = viz
+        self._live = live
+        self._viz_channels: dict[str, _Channel] = {}
+        self.finished = False  # the file has its summary (close() ran to its end)
 
     # -- what was recorded ------------------------------------------------------------
     @property
@@ -130,17 +165,26 @@ class Recorder:
                 self._problem("bad_log_batches")
                 return
             tp = self._topic_prefix
+            recv = time.time_ns()
             with self._lock:
                 for topic, data in records:
-                    self._add(tp + topic, data)
+                    self._add(tp + topic, data, recv)
             return
+        recv = time.time_ns()
         with self._lock:
-            self._add(key_expr, payload)
+            self._add(key_expr, payload, recv)
 
     def on_can(self, msg: can.Message, recv_ns: int, channel: str) -> None:
-        """Write one CAN frame (topic ``can/<channel>``), stamped when it was read."""
+        """Write one CAN frame (topic ``can/<channel>``), stamped by the bus's timestamp.
+
+        ``msg.timestamp`` is the sender's (the loopback hub carries it) or the kernel's
+        (SocketCAN); ``recv_ns`` is this process's monotonic time it was read.
+        """
+        send_ns = (round(msg.timestamp * 1e9) - self._wall_minus_mono
+                   if msg.timestamp else recv_ns)
         frame = CanFrame(
             recv_ns=recv_ns,
+            send_ns=send_ns,
             arbitration_id=int(msg.arbitration_id),
             is_extended_id=bool(msg.is_extended_id),
             dlc=int(msg.dlc),
@@ -148,10 +192,26 @@ class Recorder:
             channel=channel,
         )
         topic = f"can/{channel.replace(':', '_')}"
+        recv = recv_ns + self._wall_minus_mono
         with self._lock:
             ch = self._channel(topic, CanFrame)
-            if ch is not None:
-                self._put(ch, frame.to_json(), recv_ns)
+            if ch is None:
+                return
+            if not self._lockstep:
+                self._put(ch, frame.to_json(), send_ns + self._wall_minus_mono, recv)
+            elif send_ns < self._state_send:  # sent before the newest state: at its step
+                self._put(ch, frame.to_json(), self._t0 + self._step * self._dt_ns, recv)
+            else:  # its step is known once the next state is in
+                self._pending_can.append((ch, frame.to_json(), send_ns, recv))
+                if len(self._pending_can) > MAX_PENDING_CAN:
+                    self._flush_can(None)
+
+    def attach(self, name: str, media_type: str, data: bytes) -> None:
+        """Put a file into the log (the URDF, the DBC), so the log alone can be read."""
+        with self._lock:
+            if not self._closed:
+                now = time.time_ns()
+                self._w.add_attachment(now, now, name, media_type, data)
 
     def metadata(self, name: str, data: dict[str, Any]) -> None:
         """Write a metadata record (values are stored as strings)."""
@@ -175,7 +235,7 @@ class Recorder:
         with self._lock:
             self.problems[kind] = self.problems.get(kind, 0) + 1
 
-    def _add(self, topic: str, payload: bytes) -> None:
+    def _add(self, topic: str, payload: bytes, recv: int) -> None:
         ch = self._channels.get(topic)
         if ch is None:
             if topic in self._channels:  # known to be unknown
@@ -195,38 +255,78 @@ class Recorder:
         if topic == self._stats_key:
             with contextlib.suppress(msgspec.MsgspecError):
                 self._stats_from.add(_NODE.decode(payload).node)
-        send_ns, seq = stamp_of(payload)
+        send_ns, seq, step = stamp_of(payload)
         if seq >= 0:
             if ch.last_seq >= 0 and seq > ch.last_seq + 1:
                 ch.missing += seq - ch.last_seq - 1
             if seq > ch.last_seq:
                 ch.last_seq = seq
-        self._put(ch, payload, send_ns or time.monotonic_ns())
+        if not self._lockstep:
+            t = (send_ns + self._wall_minus_mono) if send_ns else recv
+        else:
+            if ch is self._state_channel and step >= 0:
+                if self._pending_can:
+                    self._flush_can(send_ns)
+                if step >= self._step:
+                    self._step, self._state_send = step, send_ns
+            t = self._t0 + (step if step >= 0 else self._step) * self._dt_ns
+        self._put(ch, payload, t, recv)
+        if self._viz is not None and ch.viz:
+            for vc, data, t_v in self._viz.feed(ch.viz, payload, t, step):
+                vch = self._viz_channels.get(vc.topic)
+                if vch is None:
+                    vch = self._raw_channel(vc.topic, vc)
+                if vch is not None:
+                    self._put(vch, data, t_v, recv)
+
+    def _flush_can(self, before_send_ns: int | None) -> None:
+        """Write the held lockstep CAN frames sent before ``before_send_ns`` (all: None),
+        at the newest step written so far (the state they were sent after)."""
+        t = self._t0 + self._step * self._dt_ns
+        keep = []
+        for ch, data, send_ns, recv in self._pending_can:
+            if before_send_ns is None or send_ns < before_send_ns:
+                self._put(ch, data, t, recv)
+            else:
+                keep.append((ch, data, send_ns, recv))
+        self._pending_can = keep
 
     def _channel(self, topic: str, kind: type[schema.Message]) -> _Channel | None:
         ch = self._channels.get(topic)
         if ch is not None:
             return ch
+        desc = VizChannel(topic, kind.TYPE, "jsonschema",
+                          json.dumps(kind.json_schema()).encode(), "json")
+        ch = self._raw_channel(topic, desc)
+        if ch is not None:
+            self._channels[topic] = ch
+            if topic.startswith(self._topic_prefix):
+                ch.viz = topic[len(self._topic_prefix):]
+        return ch
+
+    def _raw_channel(self, topic: str, desc: VizChannel) -> _Channel | None:
         if self._closed:
             self.problems["after_close"] = self.problems.get("after_close", 0) + 1
             return None
-        sid = self._schemas.get(kind.TYPE)
+        sid = self._schemas.get(desc.schema_name)
         if sid is None:
-            sid = self._w.register_schema(
-                kind.TYPE, "jsonschema", json.dumps(kind.json_schema()).encode())
-            self._schemas[kind.TYPE] = sid
-        ch = _Channel(self._w.register_channel(topic, "json", sid))
-        self._channels[topic] = ch
+            sid = self._w.register_schema(desc.schema_name, desc.schema_encoding,
+                                          desc.schema_data)
+            self._schemas[desc.schema_name] = sid
+        ch = _Channel(self._w.register_channel(topic, desc.message_encoding, sid), topic, desc)
+        if topic.startswith(self._topic_prefix + "viz/"):
+            self._viz_channels[topic] = ch
         return ch
 
-    def _put(self, ch: _Channel, payload: bytes, t_ns: int) -> None:
+    def _put(self, ch: _Channel, payload: bytes, log_time: int, publish_time: int) -> None:
         if self._closed:
             self.problems["after_close"] = self.problems.get("after_close", 0) + 1
             return
-        t = t_ns + self._wall_minus_mono
-        self._w.add_message(channel_id=ch.id, log_time=t, publish_time=t, data=payload,
-                            sequence=ch.n)
+        self._w.add_message(channel_id=ch.id, log_time=log_time, publish_time=publish_time,
+                            data=payload, sequence=ch.n)
         ch.n += 1
+        if self._live is not None:
+            self._live(ch.topic, ch.desc, payload, log_time)
 
     def close(self) -> None:
         """Say what was lost (``recorder`` metadata), finish the file (summary, index)."""
@@ -235,9 +335,66 @@ class Recorder:
         with self._lock:
             if self._closed:
                 return
+            self._flush_can(None)
             self._w.add_metadata("recorder", {
                 "missing": json.dumps(missing), "problems": json.dumps(problems),
-                "flush_period_s": json.dumps(self._flush_period)})
+                "flush_period_s": json.dumps(self._flush_period),
+                "time_base": "lockstep: started + step * dt" if self._lockstep
+                else "realtime: the sender's clock"})
             self._closed = True
             self._w.finish()
             self._file.close()
+            self.finished = True
+
+
+def add_view(path: Path, viz: Viz) -> int:
+    """Write Foxglove's view (``rig.viz``) into a finished log, after its run: every record
+    copied as it is, in file order, with the view's records beside them, as the recorder
+    writes them during a run. A realtime run without a live viewer is recorded without the
+    view and gets it here, so that drawing the arm costs its loops nothing (on a saturated
+    machine ~0.07 core of the recorder, taken from the nodes). The copy replaces the file
+    only once it is whole; returns the records added."""
+    from mcap.reader import make_reader
+
+    tmp = path.with_name(path.name + ".view-tmp")
+    added = 0
+    head = viz.prefix + "/"
+    try:
+        with path.open("rb") as f_in, tmp.open("wb") as f_out:
+            reader = make_reader(f_in)
+            w = Writer(f_out, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+            w.start(profile="", library="forcerig")
+            schemas: dict[tuple[str, str, bytes], int] = {}
+            channels: dict[str, tuple[int, int]] = {}  # topic -> (channel id, next sequence)
+
+            def channel(topic: str, name: str, enc: str, data: bytes, msg_enc: str) -> int:
+                got = channels.get(topic)
+                if got is None:
+                    sid = schemas.get((name, enc, data))
+                    if sid is None:
+                        sid = schemas[(name, enc, data)] = w.register_schema(name, enc, data)
+                    got = channels[topic] = (w.register_channel(topic, msg_enc, sid), 0)
+                return got[0]
+
+            for sc, ch, m in reader.iter_messages(log_time_order=False):
+                cid = channel(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
+                              sc.data if sc else b"", ch.message_encoding)
+                w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
+                if not ch.topic.startswith(head) or ch.message_encoding != "json":
+                    continue
+                for vc, data, t in viz.feed(ch.topic[len(head):], m.data, m.log_time):
+                    vid = channel(vc.topic, vc.schema_name, vc.schema_encoding,
+                                  vc.schema_data, vc.message_encoding)
+                    n = channels[vc.topic][1]
+                    w.add_message(vid, t, data, m.publish_time, n)
+                    channels[vc.topic] = (vid, n + 1)
+                    added += 1
+            for a in reader.iter_attachments():
+                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+            for md in reader.iter_metadata():
+                w.add_metadata(md.name, dict(md.metadata))
+            w.finish()
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return added

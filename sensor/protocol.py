@@ -31,6 +31,7 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
 from typing import Final
 
 import can
@@ -72,6 +73,7 @@ __all__ = [
 ]
 
 DBC_RESOURCE: Final = "ft_sensor.dbc"
+DBC_PATH: Final = Path(__file__).resolve().with_name(DBC_RESOURCE)  # the recorder attaches it
 
 
 def _load_db() -> Database:

@@ -130,7 +130,7 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
     if who == "orchestrator" and how == "SIGKILL":
         assert log.damage, "an unfinished log must say so"
         # the recorder puts its chunk on disk every FLUSH_PERIOD: the file ends near the kill
-        lost_s = (hit_wall_ns - log.log_ns["forcerig/plant/state"][-1]) / 1e9
+        lost_s = (hit_wall_ns - log.pub_ns["forcerig/plant/state"][-1]) / 1e9
         assert lost_s < FLUSH_PERIOD + 1.0, f"the log ends {lost_s:.2f} s before the kill"
     else:
         assert not log.damage, log.damage

@@ -59,11 +59,18 @@ def test_log_has_every_message_with_registered_schemas(out: Path, no_leftovers: 
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None
-        schemas = {sid: json.loads(sc.data) for sid, sc in summary.schemas.items()}
-        assert all(sc.encoding == "jsonschema" for sc in summary.schemas.values())
+        schemas = {sid: json.loads(sc.data) for sid, sc in summary.schemas.items()
+                   if sc.encoding == "jsonschema"}
+        # the rig's own channels are JSON; Foxglove's view (viz/*) is foxglove-sdk's
+        # protobuf where Foxglove has a schema of its own (tests/test_foxglove.py)
+        assert {sc.encoding for sc in summary.schemas.values()} == {"jsonschema", "protobuf"}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         seen: dict[str, int] = {}
         for schema, channel, message in reader.iter_messages():
+            if schema.encoding == "protobuf":
+                assert channel.topic.startswith("forcerig/viz/")
+                seen[channel.topic] = seen.get(channel.topic, 0) + 1
+                continue
             assert channel.message_encoding == "json"
             obj = json.loads(message.data)
             if seen.get(channel.topic, 0) < 20:  # validate a sample of every channel
