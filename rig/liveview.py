@@ -16,6 +16,7 @@ from typing import Final
 
 import foxglove
 
+from forcerig.bus.session import is_loopback
 from forcerig.errors import ConfigError, RigError
 from forcerig.rig.viz import Channel
 
@@ -31,11 +32,11 @@ def parse_address(text: str, allow_remote: bool = False) -> tuple[str, int]:
         port = int(port_s)
         if not sep or not 0 <= port <= 65535:
             raise ValueError
-        ip = ipaddress.ip_address(host)
+        ipaddress.ip_address(host)  # an address: the server binds it as given
     except ValueError:
         raise ConfigError(f"--foxglove {text!r}: allowed HOST:PORT with an IP address and a "
                           f"port 0..65535, e.g. {DEFAULT}") from None
-    if not ip.is_loopback and not allow_remote:
+    if not is_loopback(host) and not allow_remote:
         raise ConfigError(f"--foxglove {text!r}: {host} is not a loopback address; the live "
                           "server listens on loopback unless --listen exposes the rig")
     return host, port

@@ -15,7 +15,7 @@ thread of its own cost a thread wake-up per message.
 
 Beside the rig's channels it writes Foxglove's (``rig.viz``: the arm's transforms, the
 scene, the events as log lines, the wrench to plot), the URDF and the DBC as attachments
-(``attach``), and hands every record to a live sink if there is one (``rig.live``).
+(``attach``), and hands every record to a live sink if there is one (``rig.liveview``).
 
 What can be lost is counted, never silent:
 
@@ -54,7 +54,7 @@ FLUSH_PERIOD: Final = 0.25  # s: the most a SIGKILL of the recorder's process ca
 #: step known (a plant that stopped sending states must not grow this without bound).
 MAX_PENDING_CAN: Final = 4096
 
-#: ``live(topic, channel, data, log_time)``: a record for a live viewer (``rig.live``).
+#: ``live(topic, channel, data, log_time)``: a record for a live viewer (``rig.liveview``).
 LiveSink = Callable[[str, "VizChannel", bytes, int], None]
 
 
@@ -68,12 +68,11 @@ _NODE = msgspec.json.Decoder(_Node)  # who sent a Stats, without decoding the re
 class _Channel:
     """One MCAP channel and what the recorder has seen on it."""
 
-    __slots__ = ("desc", "id", "last_seq", "missing", "n", "topic", "viz")
+    __slots__ = ("desc", "id", "last_seq", "missing", "n", "viz")
 
-    def __init__(self, channel_id: int, topic: str, desc: VizChannel) -> None:
+    def __init__(self, channel_id: int, desc: VizChannel) -> None:
         self.id = channel_id
-        self.topic = topic
-        self.desc = desc  # its schema, for a live sink
+        self.desc = desc  # its topic and schema, for a live sink
         self.n = 0  # records written: the next record's MCAP sequence
         self.last_seq = -1  # the sender's last seq seen (-1: none yet, or no seq)
         self.missing = 0  # sender seqs skipped over: messages that never reached us
@@ -197,12 +196,13 @@ class Recorder:
             ch = self._channel(topic, CanFrame)
             if ch is None:
                 return
+            data = frame.to_json()
             if not self._lockstep:
-                self._put(ch, frame.to_json(), send_ns + self._wall_minus_mono, recv)
+                self._put(ch, data, send_ns + self._wall_minus_mono, recv)
             elif send_ns < self._state_send:  # sent before the newest state: at its step
-                self._put(ch, frame.to_json(), self._t0 + self._step * self._dt_ns, recv)
+                self._put(ch, data, self._t0 + self._step * self._dt_ns, recv)
             else:  # its step is known once the next state is in
-                self._pending_can.append((ch, frame.to_json(), send_ns, recv))
+                self._pending_can.append((ch, data, send_ns, recv))
                 if len(self._pending_can) > MAX_PENDING_CAN:
                     self._flush_can(None)
 
@@ -313,7 +313,7 @@ class Recorder:
             sid = self._w.register_schema(desc.schema_name, desc.schema_encoding,
                                           desc.schema_data)
             self._schemas[desc.schema_name] = sid
-        ch = _Channel(self._w.register_channel(topic, desc.message_encoding, sid), topic, desc)
+        ch = _Channel(self._w.register_channel(topic, desc.message_encoding, sid), desc)
         if topic.startswith(self._topic_prefix + "viz/"):
             self._viz_channels[topic] = ch
         return ch
@@ -326,7 +326,7 @@ class Recorder:
                             data=payload, sequence=ch.n)
         ch.n += 1
         if self._live is not None:
-            self._live(ch.topic, ch.desc, payload, log_time)
+            self._live(ch.desc.topic, ch.desc, payload, log_time)
 
     def close(self) -> None:
         """Say what was lost (``recorder`` metadata), finish the file (summary, index)."""
@@ -353,7 +353,10 @@ def add_view(path: Path, viz: Viz) -> int:
     writes them during a run. A realtime run without a live viewer is recorded without the
     view and gets it here, so that drawing the arm costs its loops nothing (on a saturated
     machine ~0.07 core of the recorder, taken from the nodes). The copy replaces the file
-    only once it is whole; returns the records added."""
+    only once it is whole; returns the records added.
+
+    Not ``analysis.recover`` with a hook: that reads the whole file into memory to get past
+    a damaged end; a finished log is streamed here, however long the run was."""
     from mcap.reader import make_reader
 
     tmp = path.with_name(path.name + ".view-tmp")
