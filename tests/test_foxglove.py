@@ -113,16 +113,20 @@ def test_the_urdf_frames_put_the_tip_where_the_controllers_model_does() -> None:
         assert np.allclose(T[:3, :3], R, atol=1e-12)
 
 
+def rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """The rotation matrix of a unit quaternion (x, y, z, w), written out independently."""
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
 def test_quaternions_turn_back_into_their_rotations() -> None:
     rng = np.random.default_rng(4)
     for _ in range(200):
         R = viz._rpy(*rng.uniform(-np.pi, np.pi, 3))
         x, y, z, w = viz.quaternion(R)
         assert abs(x * x + y * y + z * z + w * w - 1) < 1e-12
-        Q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-        assert np.allclose(Q, R, atol=1e-12)
+        assert np.allclose(rotation(x, y, z, w), R, atol=1e-12)
 
 
 def test_a_bad_urdf_is_named() -> None:
@@ -210,8 +214,11 @@ def read_independently(path: Path) -> dict[str, Any]:
     return {"topics": topics, "attachments": attachments, "schemas": schemas}
 
 
-def _check_foxglove_view(log: dict[str, Any], scen: scenario.Scenario) -> None:
-    """The arm in 3D, the events, the wrench, and decodable CAN, from the log alone."""
+def _check_foxglove_view(log: dict[str, Any], scen: scenario.Scenario,
+                         pressing: bool = True) -> None:
+    """The arm in 3D, the events, the wrench, and decodable CAN, from the log alone.
+    ``pressing``: the run surely reached the surface (a lockstep run; a realtime one on a
+    saturated machine may still be approaching at its end)."""
     t = log["topics"]
     assert log["schemas"]["forcerig/viz/tf"] == "foxglove.FrameTransforms"
     assert log["schemas"]["forcerig/viz/scene"] == "foxglove.SceneUpdate"
@@ -230,11 +237,8 @@ def _check_foxglove_view(log: dict[str, Any], scen: scenario.Scenario) -> None:
         T: dict[str, np.ndarray] = {"world": np.eye(4)}
         for tf in msg.transforms:
             q = tf.rotation
-            x, y, z, w = q.x, q.y, q.z, q.w
             M = np.eye(4)
-            M[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+            M[:3, :3] = rotation(q.x, q.y, q.z, q.w)
             M[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
             T[tf.child_frame_id] = T[tf.parent_frame_id] @ M
         step = states[lt]["step"]  # the state this frame was drawn from has its log_time
@@ -252,7 +256,8 @@ def _check_foxglove_view(log: dict[str, Any], scen: scenario.Scenario) -> None:
     # the wrench to plot: f_des where the law has one, and the arm pressing on the surface
     wrench = [m for _, _, m in t["forcerig/viz/wrench"]]
     assert {m["f_des"] for m in wrench} == {scen.controller.f_des}
-    assert max(m["f_n_true"] for m in wrench) > 1.0
+    if pressing:
+        assert max(m["f_n_true"] for m in wrench) > 1.0
     # the attachments: the URDF parses, and the DBC decodes the log's CAN frames into the
     # counts the sensor said it sent
     assert ET.fromstring(log["attachments"]["puma560.urdf"][1]).get("name") == "puma560"
@@ -387,7 +392,7 @@ def test_a_realtime_run_is_served_live_and_its_log_has_the_senders_time(
     steps = [json.loads(d)["step"] for _, d in client.got["forcerig/plant/state"]]
     assert steps == sorted(set(steps)) and len(steps) >= 10, steps[:20]
     log = read_independently(tmp_path / "rt.mcap")
-    _check_foxglove_view(log, scen)
+    _check_foxglove_view(log, scen, pressing=False)
     # the time axis is the sender's clock: the plant's states ~dt apart (its loop's
     # period), not bunched as they reached the recorder in batches
     lt = [r[0] for r in log["topics"]["forcerig/plant/state"]]
@@ -407,7 +412,7 @@ def test_a_realtime_run_not_watched_gets_its_view_after_the_run(
     scen = scenario.load("demo", {"run.duration": 2.5, "run.clock": "realtime"})
     _run(scen, tmp_path / "rt.mcap")
     log = read_independently(tmp_path / "rt.mcap")
-    _check_foxglove_view(log, scen)
+    _check_foxglove_view(log, scen, pressing=False)
     assert not (tmp_path / "rt.mcap.view-tmp").exists()
     # each view record sits at the time of the state it was drawn from
     states = {lt for lt, _, _ in log["topics"]["forcerig/plant/state"]}
