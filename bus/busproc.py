@@ -7,7 +7,8 @@ at normal priority behind the SCHED_FIFO nodes. ``python -m forcerig.bus.busproc
 them, prints ``ZENOH tcp/127.0.0.1:PORT`` and (with ``--can-hub``) ``CANHUB
 127.0.0.1:PORT`` on stdout, then ``CLIENTS n`` whenever the number of CAN clients
 changes, and runs until SIGINT/SIGTERM or until its stdin closes (its parent died).
-The router listens on loopback only, and on more endpoints only when given them on
+The router listens on loopback only (or, with ``--host``, on the one address of its
+host given: ``--hosts netns``), and on more endpoints only when given them on
 purpose (``--listen``); ``--no-zenoh`` runs the CAN hub alone, for a rig that uses a
 router of its own (``forcerig run --router``).
 """
@@ -39,7 +40,10 @@ def _say(line: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run router (and hub) until told to stop."""
     p = argparse.ArgumentParser(prog="python -m forcerig.bus.busproc", description=__doc__)
-    p.add_argument("--port", type=int, default=0, help="router TCP port on 127.0.0.1 (0 = free)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="the address the router listens on for the rig (default 127.0.0.1; "
+                   "another host's address under --hosts netns)")
+    p.add_argument("--port", type=int, default=0, help="router TCP port on --host (0 = free)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="the router also listens here (repeatable), e.g. tcp/0.0.0.0:7448")
     p.add_argument("--no-zenoh", action="store_true",
@@ -67,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     router = None
     if not args.no_zenoh:
         try:
-            router, endpoint = start_router(port=args.port, listen=args.listen)
+            router, endpoint = start_router(args.host, port=args.port, listen=args.listen)
         except BusError as exc:  # a port taken, an address not of this host: say why
             _say(f"ERROR {exc}")
             return 1

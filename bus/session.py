@@ -98,13 +98,46 @@ def zenoh_config(
 PEER_LISTEN = "tcp/127.0.0.1:0"
 
 
-def open_session(connect: str, *, mode: str = "peer", listen: str = PEER_LISTEN
+def local_address_towards(host: str, port: int) -> str:
+    """This host's address on the interface that leads to ``host`` (the kernel's route).
+
+    No packet is sent: connecting a UDP socket only picks the route and its source.
+    """
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    with socket.socket(family, socket.SOCK_DGRAM) as s:
+        s.connect((host.strip("[]"), port or 9))
+        return str(s.getsockname()[0])
+
+
+def peer_listen_for(connect: str) -> str:
+    """Where a peer of the rig at ``connect`` listens for its peers' direct links.
+
+    On loopback, loopback (``PEER_LISTEN``); with a router on another host (the plant on
+    a simulation host, ``--hosts netns``), the address of the interface that reaches the
+    router, so that the peers there can reach this one directly too, and nothing listens
+    on any other interface.
+    """
+    host, port = endpoint_host_port(connect)
+    if is_loopback(host):
+        return PEER_LISTEN
+    try:
+        addr = local_address_towards(host, port)
+    except OSError as exc:
+        raise BusError(f"cannot open a Zenoh session to {connect}: no route to {host} "
+                       f"({exc})") from exc
+    return f"tcp/[{addr}]:0" if ":" in addr else f"tcp/{addr}:0"
+
+
+def open_session(connect: str, *, mode: str = "peer", listen: str = ""
                  ) -> zenoh.Session:
     """Open a session to the rig's router at ``connect`` (``tcp/HOST:PORT``).
 
-    ``mode="peer"`` (default) also listens on ``listen`` so that the other processes
-    connect directly; ``mode="client"`` sends everything through the router.
+    ``mode="peer"`` (default) also listens on ``listen`` (by default
+    ``peer_listen_for(connect)``) so that the other processes connect directly;
+    ``mode="client"`` sends everything through the router.
     """
+    if mode == "peer" and not listen:
+        listen = peer_listen_for(connect)
     try:
         return zenoh.open(zenoh_config(mode, connect=[connect],
                                        listen=[listen] if mode == "peer" else []))

@@ -140,8 +140,14 @@ def _zenoh_setup(args: argparse.Namespace) -> dict[str, Any]:
         if args.port or args.listen:
             raise RigError(f"--router {router}: the rig then spawns no router of its own, so "
                            f"{'--port' if args.port else '--listen'} (its router's) cannot apply")
+    if args.hosts:
+        from forcerig.rig.hosts import check_possible
+
+        check_possible()  # root, ip, nsenter: refused before anything starts
+    elif args.router_host != "rig":
+        raise RigError(f"--router-host {args.router_host}: only with --hosts netns")
     return {"router": router, "listen": tuple(args.listen or ()), "prefix": args.prefix,
-            "port": args.port}
+            "port": args.port, "hosts": args.hosts or "", "router_host": args.router_host}
 
 
 @contextlib.contextmanager
@@ -478,6 +484,14 @@ def _zenoh_args(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--prefix", type=_prefix, default="forcerig", metavar="NAME",
                     help="the first chunk of every key of this rig (default forcerig): rigs "
                     "on one router with different prefixes do not cross")
+    sp.add_argument("--hosts", choices=("netns",),
+                    help="spread the rig over network hosts made for the run (root): the "
+                    "plant on one, the controller and the sensor with their CAN bus on "
+                    "another, joined by veth links on a LAN of their own; removed after the "
+                    "run, however it ends (README, \"Across hosts\")")
+    sp.add_argument("--router-host", choices=("rig", "plant", "controller"), default="rig",
+                    help="with --hosts netns: the host the router runs on (default rig: this "
+                    "machine, with the recorder)")
     sp.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
                     help="serve the run live to Foxglove (WebSocket) on HOST:PORT (default "
                     "127.0.0.1:8765); not loopback only with --listen")

@@ -109,13 +109,15 @@ def incomplete(analysis: dict[str, Any]) -> str:
 def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                  external: tuple[str, ...] = (), port: int = 0,
                  progress: bool = True, router: str = "", listen: tuple[str, ...] = (),
-                 prefix: str = PREFIX, live: LiveSink | None = None) -> Report:
+                 prefix: str = PREFIX, live: LiveSink | None = None, hosts: str = "",
+                 router_host: str = "rig") -> Report:
     """Run every variant of a scenario, analyse each log, judge the row's claim.
 
     ``live``: a live viewer every run's records go to as well (``--foxglove``).
 
     ``router``, ``listen`` and ``prefix`` are the Zenoh set-up of every run, bisection
-    probes included (``rig.orchestrator.Orchestrator``).
+    probes included (``rig.orchestrator.Orchestrator``); ``hosts`` ("netns") and
+    ``router_host`` spread every run over network hosts of its own (``rig.hosts``).
     """
     from forcerig.rig.analysis import read_log
     from forcerig.rig.orchestrator import Orchestrator
@@ -127,7 +129,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
         tracker_check(scen if name == "base" else scen_mod.variant(scen, name))
     report = Report(scen)
     zenoh_setup: dict[str, Any] = {"router": router, "listen": listen, "prefix": prefix,
-                                   "live": live}
+                                   "live": live, "hosts": hosts, "router_host": router_host}
     for name in names:
         v = scen if name == "base" else scen_mod.variant(scen, name)
         path = out if name == "base" else out.with_name(f"{out.stem}.{name}{out.suffix}")

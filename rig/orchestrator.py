@@ -11,6 +11,11 @@ The router is the run's own (on loopback, and where ``--listen`` says) or an exi
 one (``--router``); every key is under the run's prefix (``--prefix``), so that rigs on
 one router do not cross. While it runs, a state file in ``runs/.live`` says where its
 router is, for ``forcerig topics`` and ``echo`` (``rig/watch.py``).
+
+With ``hosts="netns"`` (``--hosts netns``) the run is spread over network hosts made
+for it (``rig/hosts.py``): the plant on one, the controller and the sensor with their
+CAN bus on another, the router where ``router_host`` says, the recorder here; the
+hosts are removed after the run, however it ends.
 """
 
 from __future__ import annotations
@@ -25,9 +30,10 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import TextIO, TypeVar
 
 import can
 import zenoh
@@ -47,12 +53,14 @@ from forcerig.errors import (
     RigTimeoutError,
 )
 from forcerig.plant.make_urdf import URDF_PATH
+from forcerig.rig.hosts import NODE_HOST, Hosts, HostsError
 from forcerig.rig.recorder import LiveSink, Recorder, add_view
 from forcerig.rig.scenario import Scenario
 from forcerig.rig.viz import Viz
 from forcerig.rig.watch import LIVE_DIR, LiveFile, write_live
 from forcerig.sensor.protocol import DBC_PATH, DBC_RESOURCE
 
+T = TypeVar("T")
 NODES = ("plant", "sensor", "controller")
 READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
 GRACE = 3.0  # s between SIGINT and SIGKILL
@@ -141,12 +149,16 @@ class Orchestrator:
         listen: tuple[str, ...] = (),
         prefix: str = schema.PREFIX,
         live: LiveSink | None = None,
+        hosts: str = "",
+        router_host: str = "rig",
     ) -> None:
         """``router``: an existing Zenoh router's endpoint to use instead of spawning one
         (checked by the caller: loopback unless allowed); ``listen``: more endpoints the
         spawned router listens on, on purpose; ``prefix``: the head of every key of this
         rig, so that rigs sharing a router do not cross; ``live``: where every record goes
-        as well as the log (``rig.liveview.LiveServer``, ``--foxglove``)."""
+        as well as the log (``rig.liveview.LiveServer``, ``--foxglove``); ``hosts``:
+        "" (every process on this machine's loopback) or "netns" (``rig.hosts``), with
+        the router on ``router_host`` (rig, plant or controller)."""
         self.scen = scen
         self.out = out
         self.can_choice = can or scen.link.can_bus
@@ -158,6 +170,14 @@ class Orchestrator:
         if router and (port or listen):
             raise ConfigError(f"--router {router}: the rig spawns no router of its own, so "
                               "--port and --listen (which are its router's) do not apply")
+        if hosts not in ("", "netns"):
+            raise ConfigError(f"--hosts {hosts!r}: allowed: netns (or leave it out: loopback)")
+        if hosts and (router or listen or external):
+            flag = "--router" if router else "--listen" if listen else "--external"
+            raise ConfigError(f"--hosts netns makes the run's own network, so {flag} (which "
+                              "joins hosts of your own) does not apply; see the README's "
+                              "two-machine recipe for that")
+        self.net: Hosts | None = Hosts(router_host) if hosts else None
         self.live_dir = LIVE_DIR  # where the run's state file goes (forcerig topics)
         self.progress = progress
         self.log = log
@@ -169,6 +189,7 @@ class Orchestrator:
         self.events: list[Event] = []
         self._lock = threading.Lock()
         self.hub: subprocess.Popen[bytes] | None = None
+        self.can_proc: subprocess.Popen[bytes] | None = None  # the CAN hub on its own host
         self.hub_clients = 0
         self.live = live
         self._view_after: Viz | None = None  # realtime: Foxglove's view, after the run
@@ -213,6 +234,8 @@ class Orchestrator:
         out = (self.logdir / f"{name}.log").open("wb")
         # the node dies with this process, however it dies (bus.node.die_with_parent)
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
+        if self.net is not None:
+            cmd = self.net.command(NODE_HOST[name], cmd)  # nsenter: it runs on its host
         self.children[name] = subprocess.Popen(
             cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True, env=env,
@@ -228,6 +251,8 @@ class Orchestrator:
         """
         if self.hub is not None and (code := self.hub.poll()) is not None:
             return f"bus (Zenoh router, CAN hub) {exit_cause(code)}"
+        if self.can_proc is not None and (code := self.can_proc.poll()) is not None:
+            return f"bus (the CAN hub on the controller's host) {exit_cause(code)}"
         if self.recording_error:
             return self.recording_error
         for name, p in self.children.items():
@@ -295,20 +320,42 @@ class Orchestrator:
         """Start the bus process (router, CAN hub); returns their addresses.
 
         With ``--router`` it runs the CAN hub alone (none at all where the CAN bus is
-        SocketCAN), and the nodes use that router.
+        SocketCAN), and the nodes use that router. Across hosts (``--hosts netns``) the
+        router runs on its host, listening on that host's address, and the CAN hub on
+        the controller's host (one process where the two are the same host).
         """
         if self.router and not can_hub:
             return self.router, None
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, 2)
-        cmd = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio),
-               "--port", str(self.port)] + (["--can-hub"] if can_hub else [])
+        base = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio)]
+        if self.net is not None:
+            on = self.net.router_on
+            both = can_hub and on == "controller"
+            self.hub, said = self._launch_bus(self.net.command(on, [
+                *base, "--host", self.net.address(on), "--port", str(self.port),
+                *(["--can-hub"] if both else [])]), zenoh_=True, can_hub=both)
+            if can_hub and not both:
+                self.can_proc, hub_said = self._launch_bus(self.net.command("controller", [
+                    *base, "--no-zenoh", "--can-hub"]), zenoh_=False, can_hub=True)
+                said.update(hub_said)
+            return said["ZENOH"], said.get("CANHUB")
+        cmd = [*base, "--port", str(self.port)] + (["--can-hub"] if can_hub else [])
         cmd += ["--no-zenoh"] if self.router else [f"--listen={e}" for e in self.listen]
-        self.hub = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                    start_new_session=True)
-        assert self.hub.stdout is not None
-        said: dict[str, str] = {"ZENOH": self.router} if self.router else {}
-        for _ in range(int(can_hub) + int(not self.router)):
-            line = self.hub.stdout.readline().decode()
+        self.hub, said = self._launch_bus(cmd, zenoh_=not self.router, can_hub=can_hub)
+        if self.router:
+            said["ZENOH"] = self.router
+        return said["ZENOH"], said.get("CANHUB")
+
+    def _launch_bus(self, cmd: list[str], *, zenoh_: bool, can_hub: bool
+                    ) -> tuple[subprocess.Popen[bytes], dict[str, str]]:
+        """Start one bus process; the addresses it says (ZENOH, CANHUB), and a thread that
+        follows its CAN hub's client count."""
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                start_new_session=True)
+        assert proc.stdout is not None
+        said: dict[str, str] = {}
+        for _ in range(int(can_hub) + int(zenoh_)):
+            line = proc.stdout.readline().decode()
             words = line.split()
             if words[:1] == ["ERROR"]:  # e.g. a --listen address taken or not of this host
                 raise BusError(f"the bus process did not start: {line[6:].strip()}")
@@ -317,27 +364,28 @@ class Orchestrator:
             said[words[0]] = words[1]
 
         def watch() -> None:
-            assert self.hub is not None and self.hub.stdout is not None
-            for raw in self.hub.stdout:
+            assert proc.stdout is not None
+            for raw in proc.stdout:
                 words = raw.decode().split()
                 if words[:1] == ["CLIENTS"]:
                     self.hub_clients = int(words[1])
 
         threading.Thread(target=watch, name="bus-stdout", daemon=True).start()
-        return said["ZENOH"], said.get("CANHUB")
+        return proc, said
 
     def _stop_hub(self) -> None:
-        if self.hub is None:
-            return
-        if self.hub.poll() is None:
-            os.killpg(self.hub.pid, signal.SIGINT)
-            try:
-                self.hub.wait(GRACE)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.hub.pid, signal.SIGKILL)
-                self.hub.wait()
-        assert self.hub.stdin is not None
-        self.hub.stdin.close()
+        for proc in (self.can_proc, self.hub):
+            if proc is None:
+                continue
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGINT)
+                try:
+                    proc.wait(GRACE)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+            assert proc.stdin is not None
+            proc.stdin.close()
 
     def _record(self, session: zenoh.Session, recorder: Recorder, keys: list[str]) -> None:
         """Write every Zenoh message to the recorder from a thread of our own.
@@ -368,8 +416,12 @@ class Orchestrator:
         self._threads.append(t)
 
     def _record_can(self, spec: str, recorder: Recorder) -> None:
-        """Record every frame on the CAN bus, as one more node on it (drained like Zenoh)."""
-        bus = open_can(spec)
+        """Record every frame on the CAN bus, as one more node on it (drained like Zenoh).
+
+        Across hosts the bus is the controller's: its socket is made there (a socket
+        stays in the namespace it was made in, whichever thread then reads it).
+        """
+        bus = self._on_host("controller", lambda: open_can(spec)) if self.net else open_can(spec)
         frames = CanInput(bus)
         name = spec.split(":", 1)[0] if spec.startswith("loopback") else spec
 
@@ -392,6 +444,46 @@ class Orchestrator:
         t = threading.Thread(target=read, name="can-recorder", daemon=True)
         t.start()
         self._threads.append(t)
+
+    def _on_host(self, host: str, fn: Callable[[], T]) -> T:
+        """``fn()`` called from a thread of its own on ``host`` (``rig.hosts``): the
+        sockets it makes are that host's."""
+        assert self.net is not None
+        net = self.net
+        box: list[T] = []
+        err: list[BaseException] = []
+
+        def call() -> None:
+            try:
+                net.enter(host)
+                box.append(fn())
+            except BaseException as exc:  # handed to the caller
+                err.append(exc)
+
+        t = threading.Thread(target=call, name=f"on-{host}")
+        t.start()
+        t.join()
+        if err:
+            raise err[0]
+        return box[0]
+
+    def _can_across_hosts(self) -> tuple[bool, str]:
+        """The CAN bus on the controller's host: (loopback hub?, the spec before the hub's
+        address). A vcan made there where this kernel has one and the choice allows it."""
+        assert self.net is not None
+        choice = self.can_choice
+        if choice == "loopback":
+            return True, "loopback"
+        name = choice.split(":", 1)[1] if choice.startswith("socketcan:") else "vcan0"
+        if choice in ("auto",) or choice.startswith("socketcan:"):
+            if self.net.make_vcan(name):
+                return False, f"socketcan:{name}"
+            if choice != "auto":
+                raise ConfigError(f"--can {choice}: this kernel has no vcan to make on the "
+                                  "controller's host; allowed here: auto, loopback")
+            return True, "loopback"
+        raise ConfigError(f"--can {choice}: across hosts the CAN bus is made on the "
+                          "controller's host; allowed: auto, loopback, socketcan:vcanN")
 
     def _check_prefix_free(self) -> None:
         """Refuse a shared router (``--router``) where another rig runs under this prefix.
@@ -456,7 +548,12 @@ class Orchestrator:
         token: zenoh.LivelinessToken | None = None
         cfg_path: Path | None = None
         try:
-            hub = spec == "loopback" or (spec == "auto" and not vcan_available())
+            if self.net is not None:
+                self.net.up()
+                self.say(self.net.describe())
+                hub, spec = self._can_across_hosts()
+            else:
+                hub = spec == "loopback" or (spec == "auto" and not vcan_available())
             self.can_hub = hub
             endpoint, hub_address = self._start_bus(hub)
             # the session's threads and the recorder's inherit this thread's priority
@@ -487,6 +584,8 @@ class Orchestrator:
                 "listen": json.dumps(list(self.listen)),
                 "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
             })
+            recorder.metadata("hosts", {"topology": json.dumps(
+                self.net.topology() if self.net else {"kind": "loopback"})})
             # what the network does to each link, resolved, and the seed that replays it
             recorder.metadata("impairments", {
                 "seed": str(self.scen.run.seed),
@@ -512,8 +611,13 @@ class Orchestrator:
                 if name not in self.external:
                     self._spawn(name, endpoint, cfg_path, spec)
             if self.external:
+                # on another host, through the address the router was exposed on
+                there = self.listen[0] if self.listen else endpoint
+                far = not is_loopback(there.split("/", 1)[1].rpartition(":")[0].strip("[]"))
                 self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
-                         f"with  forcerig node NAME --connect {endpoint} --can {spec}"
+                         f"with  forcerig node NAME --connect {there}"
+                         + (" --allow-remote" if far else "")
+                         + f" --scenario {self.scen.run.id} (and this run's --set) --can {spec}"
                          + (f" --prefix {prefix}" if prefix != schema.PREFIX else ""))
             self._wait_ready()
             peers = wait_peers(session, len(NODES), 3.0)
@@ -555,6 +659,11 @@ class Orchestrator:
             if session is not None:
                 session.close()
             self._stop_hub()
+            if self.net is not None:
+                try:
+                    self.net.down()
+                except HostsError as exc:
+                    failure = failure or str(exc)
             if failure:
                 recorder.metadata("failure", {"reason": failure})
             recorder.close()

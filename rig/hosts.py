@@ -1,0 +1,272 @@
+"""Network hosts for one run (``--hosts netns``): plant and controller apart.
+
+A rig like this one leaves one machine: the plant on a simulation host, the controller
+and its F/T sensor (with their CAN bus) on the controller's box, the router and the
+recorder on the rig's host. ``Hosts`` builds that network on this machine out of Linux
+network namespaces, for one run:
+
+- ``plant`` and ``controller`` are network namespaces of their own; the **rig host** (the
+  orchestrator, the recorder and by default the router) is this machine's own namespace;
+- the three are joined by one LAN: a bridge in a fourth namespace (the ``switch``) and a
+  veth link from each host to it, on a /24 of ``10.213.N.0`` chosen free here (the rig
+  host ``.1``, the plant ``.2``, the controller ``.3``). Nothing is routed: the hosts
+  reach each other on the LAN only, as two machines on one switch would;
+- the CAN bus stays on the controller's host (a vcan made in its namespace, or the
+  rig's loopback CAN hub run there): CAN does not cross hosts. The recorder's CAN logger
+  joins that namespace (one thread of it, ``enter``), as a logger plugged into the
+  controller's bus would.
+
+Nothing outlives the run, however it ends. The namespaces have no name in
+``/var/run/netns`` (no ``ip netns add``): each is held by one small process (its
+*keeper*, ``unshare --net``, which waits for its stdin to close), and the kernel
+removes a namespace, with every interface in it and the far ends of its veth links, once
+its last process is gone. The keepers' stdin is a pipe from the orchestrator, so a
+killed orchestrator closes it and they go; its nodes die with it
+(``bus.node.die_with_parent``). ``down`` waits until the links are gone from this host.
+
+Needs root (``CAP_NET_ADMIN``), ``ip`` (iproute2), ``unshare`` and ``nsenter``
+(util-linux), and a kernel with veth and bridge; ``check_possible`` says what is missing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ipaddress
+import json
+import os
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from forcerig.errors import ConfigError, RigError
+
+CLONE_NEWNET = 0x40000000  # setns(2)
+SUBNET_PREFIX = "10.213"
+"""The LAN is ``10.213.N.0/24`` for an ``N`` no interface or route of this host uses."""
+HOST_NAMES = ("rig", "plant", "controller")
+NODE_HOST = {"plant": "plant", "sensor": "controller", "controller": "controller"}
+"""Which host each node runs on: the sensor is wired to the controller's CAN bus."""
+ROUTER_HOSTS = HOST_NAMES
+GONE_WAIT = 10.0  # s: the kernel removes a namespace's links asynchronously
+KEEPER = ("ip link set lo up && echo 1 > /proc/sys/net/ipv6/conf/default/disable_ipv6 "
+          "&& echo READY && exec cat >/dev/null")
+"""The keeper's shell: loopback up, no IPv6 on new links (no router solicitations on the
+LAN), ready; then it waits for its stdin to close."""
+
+
+class HostsError(RigError):
+    """The hosts' network could not be built (what failed, and the command)."""
+
+
+@dataclass(frozen=True)
+class Host:
+    """One host of the run's network."""
+
+    name: str
+    address: str  # on the run's LAN
+    interface: str  # its link to the LAN
+    pid: int  # the keeper holding its namespace; 0 for the rig host (this machine's own)
+    netns_inode: int  # the namespace's identity (``/proc/PID/ns/net``)
+
+    @property
+    def netns(self) -> str:
+        """The namespace's path (``/proc/PID/ns/net``); '' for the rig host."""
+        return f"/proc/{self.pid}/ns/net" if self.pid else ""
+
+
+def check_possible() -> None:
+    """Raise ConfigError naming what ``--hosts netns`` lacks here (root, the commands)."""
+    if os.geteuid() != 0:
+        raise ConfigError("--hosts netns: needs root (it creates network namespaces and "
+                          "veth links); run as root, or leave --hosts out (loopback)")
+    missing = [c for c in ("ip", "unshare", "nsenter") if shutil.which(c) is None]
+    if missing:
+        raise ConfigError(f"--hosts netns: needs the commands {', '.join(missing)} "
+                          "(Debian: iproute2, util-linux)")
+
+
+def _ns_inode(pid: int) -> int:
+    return os.stat(f"/proc/{pid or os.getpid()}/ns/net").st_ino
+
+
+def _used_subnets() -> set[int]:
+    """The ``N`` of every ``10.213.N.x`` address or route this host has."""
+    out = subprocess.run(["ip", "-4", "-j", "route", "show", "table", "all"],
+                         capture_output=True, text=True, check=False).stdout
+    addrs = subprocess.run(["ip", "-4", "-j", "addr"], capture_output=True, text=True,
+                           check=False).stdout
+    used: set[int] = set()
+    lan = ipaddress.ip_network(f"{SUBNET_PREFIX}.0.0/16")
+    try:
+        nets = [r.get("dst", "") for r in json.loads(out or "[]")]
+        nets += [f"{a['local']}/{a['prefixlen']}" for i in json.loads(addrs or "[]")
+                 for a in i.get("addr_info", [])]
+    except (ValueError, KeyError, TypeError):
+        nets = []
+    for text in nets:
+        try:
+            net = ipaddress.ip_network(text, strict=False)
+        except ValueError:
+            continue  # "default", "local", ...
+        if net.overlaps(lan):
+            if net.prefixlen < 24:
+                return set(range(1, 255))  # the whole /16 is taken: no LAN from it
+            used.add(int(str(net.network_address).split(".")[2]))
+    return used
+
+
+class Hosts:
+    """The run's hosts and their LAN: ``up()`` builds it, ``down()`` removes it."""
+
+    def __init__(self, router_on: str = "rig") -> None:
+        if router_on not in ROUTER_HOSTS:
+            raise ConfigError(f"--router-host {router_on!r}: allowed: {', '.join(ROUTER_HOSTS)}")
+        self.router_on = router_on
+        self.hosts: dict[str, Host] = {}
+        self.subnet = ""
+        self.tag = f"fr{os.getpid() % 100000}"  # this host's end of the LAN: frPID
+        self._keepers: dict[str, subprocess.Popen[bytes]] = {}
+        self.vcan = False  # a vcan0 was made on the controller's host
+
+    # -- the commands ---------------------------------------------------------------
+    def command(self, host: str, argv: list[str]) -> list[str]:
+        """``argv`` run on ``host`` (``nsenter`` into its namespace; as is on the rig host)."""
+        h = self.hosts[host] if host in self.hosts else None
+        pid = self._keepers[host].pid if host in self._keepers else (h.pid if h else 0)
+        if not pid:
+            return list(argv)
+        return ["nsenter", f"--net=/proc/{pid}/ns/net", "--", *argv]
+
+    def _ip(self, host: str, *args: str) -> None:
+        argv = self.command(host, ["ip", *args])
+        r = subprocess.run(argv, capture_output=True, text=True, check=False)
+        if r.returncode != 0:
+            raise HostsError(f"--hosts netns: `{' '.join(argv)}` failed: "
+                             f"{(r.stderr or r.stdout).strip()}")
+
+    def _keeper(self, name: str) -> int:
+        p = subprocess.Popen(["unshare", "--net", "--", "sh", "-c", KEEPER],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, start_new_session=True)
+        self._keepers[name] = p
+        assert p.stdout is not None
+        line = p.stdout.readline().decode().strip()
+        if line != "READY":
+            err = p.stderr.read().decode().strip() if p.stderr and p.poll() is not None else ""
+            raise HostsError(f"--hosts netns: the {name} namespace could not be made "
+                             f"(unshare --net): {err or line or 'no answer'}")
+        return p.pid
+
+    # -- up and down ----------------------------------------------------------------
+    def up(self) -> Hosts:
+        """Build the namespaces and the LAN; on any failure remove what was made."""
+        check_possible()
+        try:
+            self._up()
+        except BaseException:
+            self.down()
+            raise
+        return self
+
+    def _up(self) -> None:
+        used = _used_subnets()
+        n = next((k for k in [os.getpid() % 250 + 1, *range(1, 255)] if k not in used), 0)
+        if not n:
+            raise HostsError(f"--hosts netns: every {SUBNET_PREFIX}.N.0/24 is in use here")
+        self.subnet = f"{SUBNET_PREFIX}.{n}.0/24"
+        for name in ("switch", "plant", "controller"):
+            self._keeper(name)
+        self._ip("switch", "link", "add", "br0", "type", "bridge")
+        self._ip("switch", "link", "set", "br0", "up")
+        for k, name in enumerate(HOST_NAMES, start=1):
+            address = f"{SUBNET_PREFIX}.{n}.{k}"
+            if name == "rig":
+                iface, pid = self.tag, 0
+                self._ip("switch", "link", "add", name, "type", "veth", "peer", "name", iface,
+                         "netns", str(os.getpid()))
+                with open(f"/proc/sys/net/ipv6/conf/{iface}/disable_ipv6", "w") as f:
+                    f.write("1")
+            else:
+                iface, pid = "eth0", self._keepers[name].pid
+                self._ip("switch", "link", "add", name, "type", "veth", "peer", "name", iface,
+                         "netns", str(pid))
+            self._ip("switch", "link", "set", name, "master", "br0", "up")
+            self._ip(name, "addr", "add", f"{address}/24", "dev", iface)
+            self._ip(name, "link", "set", iface, "up")
+            self.hosts[name] = Host(name, address, iface, pid, _ns_inode(pid))
+
+    def down(self) -> None:
+        """Remove the namespaces (their keepers go) and wait until the links are gone."""
+        for p in self._keepers.values():
+            if p.poll() is None and p.stdin is not None:
+                p.stdin.close()  # the keeper's cat ends: so does the namespace
+        deadline = time.monotonic() + GONE_WAIT
+        for p in self._keepers.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()  # by its PID: it is ours
+                p.wait()
+            for f in (p.stdout, p.stderr):
+                if f is not None:
+                    f.close()
+        self._keepers.clear()
+        link = Path("/sys/class/net") / self.tag
+        while link.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if link.exists():  # a process still in a namespace holds it: the run says so
+            raise HostsError(f"--hosts netns: the link {self.tag} is still here after "
+                             f"{GONE_WAIT:g} s (a process is left in a namespace)")
+
+    def __enter__(self) -> Hosts:
+        return self.up()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.down()
+
+    # -- the run's use of them ------------------------------------------------------
+    def address(self, host: str) -> str:
+        """``host``'s address on the LAN."""
+        return self.hosts[host].address
+
+    def enter(self, host: str) -> None:
+        """Move the calling *thread* into ``host``'s namespace (its sockets are then
+        that host's); the rest of the process stays where it is."""
+        h = self.hosts[host]
+        if not h.pid:
+            return
+        fd = os.open(h.netns, os.O_RDONLY)
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.setns(fd, CLONE_NEWNET) != 0:
+                raise HostsError(f"--hosts netns: cannot enter the {host} host's namespace: "
+                                 f"{os.strerror(ctypes.get_errno())}")
+        finally:
+            os.close(fd)
+
+    def make_vcan(self, name: str = "vcan0") -> bool:
+        """Make and raise a vcan on the controller's host (its CAN bus); False where this
+        kernel has no vcan (the rig's loopback CAN hub is then run there instead)."""
+        argv = self.command("controller", ["ip", "link", "add", name, "type", "vcan"])
+        if subprocess.run(argv, capture_output=True, check=False).returncode != 0:
+            return False
+        self._ip("controller", "link", "set", name, "up")
+        self.vcan = True
+        return True
+
+    def topology(self) -> dict[str, Any]:
+        """What the log's metadata says of the network (``hosts``)."""
+        return {"kind": "netns", "subnet": self.subnet, "router_host": self.router_on,
+                "nodes": dict(NODE_HOST), "recorder_host": "rig",
+                "can_host": "controller",
+                "hosts": {n: {"address": h.address, "interface": h.interface,
+                              "netns": f"net:[{h.netns_inode}]"} for n, h in self.hosts.items()}}
+
+    def describe(self) -> str:
+        """One line of the run's output."""
+        return f"hosts on the LAN {self.subnet}: " + ", ".join(
+            f"{n} {h.address} (net:[{h.netns_inode}])" for n, h in self.hosts.items()) \
+            + f"; router on {self.router_on}"

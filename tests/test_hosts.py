@@ -1,0 +1,267 @@
+"""Across hosts (``--hosts netns``, rig/hosts.py): the plant and the controller on network
+namespaces of their own, joined by veth links; the README's two-machine recipe as written.
+
+Root only (the namespaces and links are the tests' own, made for each run and gone after
+it); skipped where namespaces cannot be made.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from forcerig.errors import ConfigError
+from forcerig.rig import scenario
+from forcerig.rig.analysis import log_losses, read_log
+from forcerig.rig.hosts import Hosts, check_possible
+from forcerig.rig.orchestrator import Orchestrator
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _possible() -> str:
+    try:
+        check_possible()
+    except ConfigError as exc:
+        return str(exc)
+    if subprocess.run(["unshare", "--net", "true"], capture_output=True).returncode != 0:
+        return "unshare --net does not work here"
+    return ""
+
+
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(bool(_possible()), reason=_possible() or "possible")]
+
+PER_STEP = ("plant/state", "plant/truth", "controller/command", "sensor/sample")
+
+
+def _values(path: Path) -> dict[str, Any]:
+    """Every recorded value of a run but the wall-clock stamps (``*_ns``, ``channel``)."""
+    log = read_log(path)
+    out: dict[str, Any] = {t: [{k: v for k, v in m.items() if not k.endswith("_ns")}
+                               for m in log.get(t)] for t in PER_STEP}
+    can = next(t for t in log.topics if t.startswith("can/"))
+    out["can"] = [(f["arbitration_id"], f["dlc"], f["data"]) for f in log.topics[can]]
+    return out
+
+
+def _gaps(log: Any) -> dict[str, Any]:
+    """What the senders sent and the log lacks or holds twice (none: {})."""
+    return {t: g for t, g in log_losses(log).items() if g["lost"] or g["duplicates"]}
+
+
+def _links_of(tag: str) -> bool:
+    return (Path("/sys/class/net") / tag).exists()
+
+
+def _procs_in(inodes: set[int]) -> list[int]:
+    """PIDs of the processes in any of these network namespaces."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                if os.stat(f"/proc/{d}/ns/net").st_ino in inodes:
+                    pids.append(int(d))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.fixture(scope="module")
+def loopback_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The lockstep run on loopback that the runs across hosts are held against."""
+    path = tmp_path_factory.mktemp("loopback") / "lo.mcap"
+    res = Orchestrator(scenario.load("III-1"), path, progress=False).run()
+    assert res.ok, res.failure
+    return _values(path)
+
+
+@pytest.mark.parametrize("router_host", ["rig", "plant", "controller"])
+def test_lockstep_across_hosts_records_bit_identical_values(
+        tmp_path: Path, loopback_run: dict[str, Any], router_host: str,
+        no_leftovers: None) -> None:
+    orch = Orchestrator(scenario.load("III-1"), tmp_path / "h.mcap", progress=False,
+                        hosts="netns", router_host=router_host)
+    res = orch.run()
+    assert res.ok, res.failure
+    assert orch.net is not None and not _links_of(orch.net.tag)  # the LAN went with the run
+    got = _values(tmp_path / "h.mcap")
+    for key, values in loopback_run.items():
+        assert len(got[key]) == len(values) > 0, key
+        assert got[key] == values, f"{key} differs across hosts"
+    topo = json.loads(read_log(tmp_path / "h.mcap").metadata["hosts"]["topology"])
+    assert topo["kind"] == "netns" and topo["router_host"] == router_host
+    assert topo["nodes"] == {"plant": "plant", "sensor": "controller",
+                             "controller": "controller"}
+    hosts = topo["hosts"]
+    assert len({h["address"] for h in hosts.values()}) == 3
+    assert len({h["netns"] for h in hosts.values()}) == 3  # three network stacks
+    assert res.endpoint.startswith(f"tcp/{hosts[router_host]['address']}:")
+    assert res.can_spec.startswith(("loopback:127.0.0.1:", "socketcan:"))
+
+
+def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) -> None:
+    """The realtime rig across hosts runs and records everything (its timing is the
+    machine's: not asserted; on a saturated machine the plant's watchdog may stop it
+    early, which is a run that ended, not a failure)."""
+    s = scenario.load("III-1", {"run.clock": "realtime", "run.duration": 2.0})
+    res = Orchestrator(s, tmp_path / "rt.mcap", progress=False, hosts="netns").run()
+    assert res.ok, res.failure
+    log = read_log(tmp_path / "rt.mcap")
+    assert not _gaps(log), _gaps(log)  # every message each node says it sent, once
+    steps = [m["step"] for m in log.get("plant/state")]
+    assert steps == list(range(len(steps))) and steps  # the plant may stop at its limits
+    assert json.loads(log.metadata["hosts"]["topology"])["kind"] == "netns"
+
+
+def test_a_killed_run_leaves_no_namespace_link_or_process(
+        tmp_path: Path, no_leftovers: None) -> None:
+    p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                          "--hosts", "netns", "--clock", "realtime", "--set", "run.duration=30",
+                          "--out", str(tmp_path / "k.mcap"), "--no-progress"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stderr is not None
+        inodes: set[int] = set()
+        for line in p.stderr:
+            if "hosts on the LAN" in line:
+                inodes = {int(x) for x in re.findall(r"net:\[(\d+)\]", line)}
+                inodes.discard(os.stat("/proc/self/ns/net").st_ino)  # the rig host: ours
+            if "all nodes ready" in line:
+                break
+        else:
+            raise AssertionError(f"the run ended before it started (exit {p.wait()})")
+        tag = f"fr{p.pid % 100000}"
+        assert len(inodes) == 2 and _links_of(tag) and _procs_in(inodes)
+        time.sleep(1.0)  # running
+        p.kill()  # SIGKILL: nothing of the orchestrator runs after this
+        p.wait()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    deadline = time.monotonic() + 15
+    while (_links_of(tag) or _procs_in(inodes)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _links_of(tag), f"the link {tag} outlived the killed run"
+    assert not _procs_in(inodes), "processes outlived the killed run in its namespaces"
+
+
+def _recipe() -> list[str]:
+    """The README's two-machine recipe: its command lines, as written."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- two-machine recipe -->", 1)[1].split("```sh", 1)[1]
+    lines = [ln.split("#", 1)[0].strip() for ln in block.split("```", 1)[0].splitlines()]
+    return [ln for ln in lines if ln]
+
+
+def test_the_two_machine_recipe_works_as_written(tmp_path: Path, no_leftovers: None) -> None:
+    run_line, node_line = _recipe()
+    assert run_line.startswith("forcerig run ") and node_line.startswith("forcerig node plant")
+    forcerig = str(Path(sys.executable).with_name("forcerig"))
+    with Hosts() as net:
+        addr = net.address("controller")  # the controller's box; the plant on its own
+
+        def argv(line: str) -> list[str]:
+            return [forcerig, *line.replace("ADDR", addr).split()[1:]]
+
+        rig = subprocess.Popen(net.command("controller", [*argv(run_line), "--no-progress",
+                                                          "--out", str(tmp_path / "r.mcap")]),
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               cwd=tmp_path)
+        plant: subprocess.Popen[str] | None = None
+        try:
+            assert rig.stdout is not None
+            said = []
+            for line in rig.stdout:
+                said.append(line)
+                if "waiting for external node(s) plant" in line:
+                    assert f"--connect tcp/{addr}:7448 --allow-remote" in line, line
+                    plant = subprocess.Popen(net.command("plant", argv(node_line)),
+                                             stdout=subprocess.PIPE,
+                                             stderr=subprocess.STDOUT, text=True)
+                    break
+            assert plant is not None, "".join(said)
+            out = "".join(said) + rig.communicate(timeout=180)[0]
+            plant_out = plant.communicate(timeout=30)[0]
+        finally:
+            for proc in (rig, plant):
+                if proc is not None and proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        assert rig.returncode == 0, out
+        assert plant.returncode == 0, plant_out
+        assert "verdict: REPRODUCED" in out
+        assert "3 direct Zenoh links" in out  # the plant linked directly, not relayed
+        log = read_log(tmp_path / "r.mcap")
+        assert len(log.get("plant/state")) == 3001 and not _gaps(log)
+
+
+def test_hosts_refuses_what_does_not_apply(tmp_path: Path) -> None:
+    s = scenario.load("III-1")
+    for kw, flag in (({"router": "tcp/127.0.0.1:7447"}, "--router"),
+                     ({"listen": ("tcp/127.0.0.2:7448",)}, "--listen"),
+                     ({"external": ("plant",)}, "--external")):
+        with pytest.raises(ConfigError, match=flag):
+            Orchestrator(s, tmp_path / "x.mcap", hosts="netns", **kw)
+    with pytest.raises(ConfigError, match="allowed: netns"):
+        Orchestrator(s, tmp_path / "x.mcap", hosts="docker")
+    with pytest.raises(ConfigError, match="allowed: rig, plant, controller"):
+        Hosts("switch")
+    r = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                        "--router-host", "plant"], capture_output=True, text=True)
+    assert r.returncode != 0 and "only with --hosts netns" in r.stderr
+
+
+def test_a_crashed_node_across_hosts_stops_the_run_and_the_hosts_go(
+        tmp_path: Path, no_leftovers: None) -> None:
+    """The plant killed on its host: the run stops non-zero, says so, and its namespaces
+    and links go all the same."""
+    import threading
+
+    s = scenario.load("III-1", {"run.clock": "realtime", "run.duration": 30.0})
+    orch = Orchestrator(s, tmp_path / "f.mcap", progress=False, hosts="netns")
+    box: list[Any] = []
+    t = threading.Thread(target=lambda: box.append(orch.run()))
+    t.start()
+    deadline = time.monotonic() + 120
+    while "plant" not in orch.children or orch.net is None or not orch.net.hosts:
+        assert time.monotonic() < deadline and t.is_alive()
+        time.sleep(0.05)
+    time.sleep(3.0)
+    os.kill(orch.children["plant"].pid, signal.SIGKILL)  # by its PID: ours
+    t.join(120)
+    res = box[0]
+    assert not res.ok and "plant" in res.failure and "SIGKILL" in res.failure, res.failure
+    assert not _links_of(orch.net.tag)
+    assert read_log(tmp_path / "f.mcap").metadata["failure"]["reason"] == res.failure
+
+
+def test_a_second_signal_during_clean_up_does_not_strand_the_hosts(tmp_path: Path) -> None:
+    """SIGTERM to the run: it ends non-zero and leaves no link."""
+    p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                          "--hosts", "netns", "--clock", "realtime", "--set", "run.duration=30",
+                          "--out", str(tmp_path / "t.mcap"), "--no-progress"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stderr is not None
+        for line in p.stderr:
+            if "all nodes ready" in line:
+                break
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=60) != 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert not _links_of(f"fr{p.pid % 100000}")
+    assert "terminated" in read_log(tmp_path / "t.mcap").metadata["failure"]["reason"]
