@@ -240,6 +240,14 @@ def _parse_field(name: str, text: str, key: str) -> dict[str, object]:
     return out
 
 
+def parse_field(name: str, text: str, key: str) -> dict[str, object]:
+    """One ``FIELD=VALUE`` of the command line (``delay=2ms``, ``jitter=0.5ms:normal``,
+    ``loss=1%``) as the fields it sets, checked; ConfigError naming ``key`` otherwise.
+    What ``--link`` parses, for the other options that take the same values (the
+    kernel's netem across hosts, ``rig.hosts.parse_netem_arg``)."""
+    return _parse_field(name, text, key)
+
+
 def _check_link(link: object, key: str) -> str:
     """One of :data:`LINKS`."""
     if link not in LINKS:

@@ -140,14 +140,19 @@ def _zenoh_setup(args: argparse.Namespace) -> dict[str, Any]:
         if args.port or args.listen:
             raise RigError(f"--router {router}: the rig then spawns no router of its own, so "
                            f"{'--port' if args.port else '--listen'} (its router's) cannot apply")
+    netem: dict[str, Any] = {}
     if args.hosts:
-        from forcerig.rig.hosts import check_possible
+        from forcerig.rig.hosts import check_possible, parse_netem_arg
 
         check_possible()  # root, ip, nsenter: refused before anything starts
-    elif args.router_host != "rig":
-        raise RigError(f"--router-host {args.router_host}: only with --hosts netns")
+        for item in args.netem or []:
+            netem = parse_netem_arg(item, netem)
+    elif args.router_host != "rig" or args.netem:
+        flag = f"--router-host {args.router_host}" if args.router_host != "rig" else "--netem"
+        raise RigError(f"{flag}: only with --hosts netns")
     return {"router": router, "listen": tuple(args.listen or ()), "prefix": args.prefix,
-            "port": args.port, "hosts": args.hosts or "", "router_host": args.router_host}
+            "port": args.port, "hosts": args.hosts or "", "router_host": args.router_host,
+            "netem": netem}
 
 
 @contextlib.contextmanager
@@ -492,6 +497,10 @@ def _zenoh_args(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--router-host", choices=("rig", "plant", "controller"), default="rig",
                     help="with --hosts netns: the host the router runs on (default rig: this "
                     "machine, with the recorder)")
+    sp.add_argument("--netem", action="append", metavar="HOST.FIELD=VALUE",
+                    help="with --hosts netns: the kernel's netem on HOST's link, both ways "
+                    "(repeatable): plant.delay=20ms, plant.jitter=2ms:normal, plant.loss=1%% "
+                    "(HOST plant or controller; needs a kernel with sch_netem)")
     sp.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
                     help="serve the run live to Foxglove (WebSocket) on HOST:PORT (default "
                     "127.0.0.1:8765); not loopback only with --listen")

@@ -110,14 +110,15 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                  external: tuple[str, ...] = (), port: int = 0,
                  progress: bool = True, router: str = "", listen: tuple[str, ...] = (),
                  prefix: str = PREFIX, live: LiveSink | None = None, hosts: str = "",
-                 router_host: str = "rig") -> Report:
+                 router_host: str = "rig", netem: dict[str, Any] | None = None) -> Report:
     """Run every variant of a scenario, analyse each log, judge the row's claim.
 
     ``live``: a live viewer every run's records go to as well (``--foxglove``).
 
     ``router``, ``listen`` and ``prefix`` are the Zenoh set-up of every run, bisection
     probes included (``rig.orchestrator.Orchestrator``); ``hosts`` ("netns") and
-    ``router_host`` spread every run over network hosts of its own (``rig.hosts``).
+    ``router_host`` spread every run over network hosts of its own (``rig.hosts``), with
+    the kernel's ``netem`` on the links of the hosts it names.
     """
     from forcerig.rig.analysis import read_log
     from forcerig.rig.orchestrator import Orchestrator
@@ -129,7 +130,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
         tracker_check(scen if name == "base" else scen_mod.variant(scen, name))
     report = Report(scen)
     zenoh_setup: dict[str, Any] = {"router": router, "listen": listen, "prefix": prefix,
-                                   "live": live, "hosts": hosts, "router_host": router_host}
+                                   "live": live, "hosts": hosts, "router_host": router_host,
+                                   "netem": netem}
     for name in names:
         v = scen if name == "base" else scen_mod.variant(scen, name)
         path = out if name == "base" else out.with_name(f"{out.stem}.{name}{out.suffix}")

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from forcerig.bus.impair import parse_field
 from forcerig.errors import ConfigError, RigError
 
 CLONE_NEWNET = 0x40000000  # setns(2)
@@ -55,6 +56,54 @@ KEEPER = ("ip link set lo up && echo 1 > /proc/sys/net/ipv6/conf/default/disable
           "&& echo READY && exec cat >/dev/null")
 """The keeper's shell: loopback up, no IPv6 on new links (no router solicitations on the
 LAN), ready; then it waits for its stdin to close."""
+
+
+NETEM_FIELDS = ("delay", "jitter", "loss")
+NETEM_DISTS = ("uniform", "normal")
+"""The jitter distributions netem and the rig's model share (netem's pareto tables are
+not the rig's Lomax)."""
+
+
+@dataclass(frozen=True)
+class Netem:
+    """What the kernel's netem does to a host's link, both ways (``--netem plant.delay=..``)."""
+
+    delay: float = 0.0  # s
+    jitter: float = 0.0  # s: half-width (uniform) or std (normal), as the rig's --link
+    jitter_dist: str = "uniform"
+    loss: float = 0.0  # probability, each packet (TCP then sends it again: see the README)
+
+    def tc_args(self) -> list[str]:
+        """The ``netem`` part of ``tc qdisc add ... root netem ...``."""
+        args = ["netem", "delay", f"{self.delay * 1e3:g}ms"]
+        if self.jitter:
+            args.append(f"{self.jitter * 1e3:g}ms")
+            if self.jitter_dist != "uniform":
+                args += ["distribution", self.jitter_dist]
+        if self.loss:
+            args += ["loss", f"{self.loss * 100:g}%"]
+        return args
+
+
+def parse_netem_arg(arg: str, into: dict[str, Netem] | None = None) -> dict[str, Netem]:
+    """``--netem HOST.FIELD=VALUE`` (``plant.delay=20ms``, ``plant.jitter=2ms:normal``,
+    ``controller.loss=1%``) folded into ``into``; ConfigError naming the argument and what
+    is allowed."""
+    out = dict(into or {})
+    head, sep, value = arg.partition("=")
+    host, _, name = head.strip().partition(".")
+    if not sep or host not in ("plant", "controller") or name not in NETEM_FIELDS:
+        raise ConfigError(f"--netem {arg}: expected HOST.FIELD=VALUE with HOST plant or "
+                          f"controller and FIELD one of {', '.join(NETEM_FIELDS)} "
+                          "(e.g. plant.delay=20ms, plant.jitter=2ms:normal, plant.loss=1%)")
+    fields = parse_field(name, value, f"--netem {head.strip()}")
+    dist = fields.get("jitter_dist")
+    if dist is not None and dist not in NETEM_DISTS:
+        raise ConfigError(f"--netem {arg}: jitter distribution {dist!r}; allowed with netem: "
+                          f"{', '.join(NETEM_DISTS)}")
+    cur = out.get(host, Netem())
+    out[host] = Netem(**{**cur.__dict__, **fields})  # type: ignore[arg-type]
+    return out
 
 
 class HostsError(RigError):
@@ -130,6 +179,7 @@ class Hosts:
         self.tag = f"fr{os.getpid() % 100000}"  # this host's end of the LAN: frPID
         self._keepers: dict[str, subprocess.Popen[bytes]] = {}
         self.vcan = False  # a vcan0 was made on the controller's host
+        self.netems: dict[str, Netem] = {}  # the kernel's netem on each host's link
 
     # -- the commands ---------------------------------------------------------------
     def command(self, host: str, argv: list[str]) -> list[str]:
@@ -257,11 +307,28 @@ class Hosts:
         self.vcan = True
         return True
 
+    def netem(self, host: str, spec: Netem) -> None:
+        """Put the kernel's netem on ``host``'s link, both ways: on its own interface (what
+        it sends) and on its port of the switch (what it is sent)."""
+        for where, dev in ((host, self.hosts[host].interface), ("switch", host)):
+            argv = self.command(where, ["tc", "qdisc", "add", "dev", dev, "root",
+                                        *spec.tc_args()])
+            r = subprocess.run(argv, capture_output=True, text=True, check=False)
+            if r.returncode != 0:
+                why = (r.stderr or r.stdout).strip()
+                if "unknown" in why.lower():
+                    why += (" -- this kernel has no netem (sch_netem); the microVM tier's "
+                            "kernel has (README, \"Across hosts\")")
+                raise HostsError(f"--netem {host}: `{' '.join(argv)}` failed: {why}")
+        self.netems[host] = spec
+
     def topology(self) -> dict[str, Any]:
         """What the log's metadata says of the network (``hosts``)."""
         return {"kind": "netns", "subnet": self.subnet, "router_host": self.router_on,
                 "nodes": dict(NODE_HOST), "recorder_host": "rig",
                 "can_host": "controller",
+                "netem": {h: {**n.__dict__, "tc": " ".join(n.tc_args())}
+                          for h, n in self.netems.items()},
                 "hosts": {n: {"address": h.address, "interface": h.interface,
                               "netns": f"net:[{h.netns_inode}]"} for n, h in self.hosts.items()}}
 
@@ -269,4 +336,5 @@ class Hosts:
         """One line of the run's output."""
         return f"hosts on the LAN {self.subnet}: " + ", ".join(
             f"{n} {h.address} (net:[{h.netns_inode}])" for n, h in self.hosts.items()) \
-            + f"; router on {self.router_on}"
+            + f"; router on {self.router_on}" + "".join(
+                f"; netem on {h}'s link: {' '.join(n.tc_args())}" for h, n in self.netems.items())

@@ -53,7 +53,7 @@ from forcerig.errors import (
     RigTimeoutError,
 )
 from forcerig.plant.make_urdf import URDF_PATH
-from forcerig.rig.hosts import NODE_HOST, Hosts, HostsError
+from forcerig.rig.hosts import NODE_HOST, Hosts, HostsError, Netem
 from forcerig.rig.recorder import LiveSink, Recorder, add_view
 from forcerig.rig.scenario import Scenario
 from forcerig.rig.viz import Viz
@@ -151,6 +151,7 @@ class Orchestrator:
         live: LiveSink | None = None,
         hosts: str = "",
         router_host: str = "rig",
+        netem: dict[str, Netem] | None = None,
     ) -> None:
         """``router``: an existing Zenoh router's endpoint to use instead of spawning one
         (checked by the caller: loopback unless allowed); ``listen``: more endpoints the
@@ -158,7 +159,8 @@ class Orchestrator:
         rig, so that rigs sharing a router do not cross; ``live``: where every record goes
         as well as the log (``rig.liveview.LiveServer``, ``--foxglove``); ``hosts``:
         "" (every process on this machine's loopback) or "netns" (``rig.hosts``), with
-        the router on ``router_host`` (rig, plant or controller)."""
+        the router on ``router_host`` (rig, plant or controller) and the kernel's netem
+        on the links of the hosts ``netem`` names."""
         self.scen = scen
         self.out = out
         self.can_choice = can or scen.link.can_bus
@@ -177,7 +179,11 @@ class Orchestrator:
             raise ConfigError(f"--hosts netns makes the run's own network, so {flag} (which "
                               "joins hosts of your own) does not apply; see the README's "
                               "two-machine recipe for that")
+        if netem and not hosts:
+            raise ConfigError("--netem puts the kernel's netem on the links between hosts: "
+                              "only with --hosts netns (on one host: --link)")
         self.net: Hosts | None = Hosts(router_host) if hosts else None
+        self.netem = dict(netem or {})
         self.live_dir = LIVE_DIR  # where the run's state file goes (forcerig topics)
         self.progress = progress
         self.log = log
@@ -550,6 +556,8 @@ class Orchestrator:
         try:
             if self.net is not None:
                 self.net.up()
+                for host, spec in self.netem.items():
+                    self.net.netem(host, spec)
                 self.say(self.net.describe())
                 hub, spec = self._can_across_hosts()
             else:

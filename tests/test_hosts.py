@@ -22,7 +22,7 @@ import pytest
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario
 from forcerig.rig.analysis import log_losses, read_log
-from forcerig.rig.hosts import Hosts, check_possible
+from forcerig.rig.hosts import Hosts, Netem, check_possible, parse_netem_arg
 from forcerig.rig.orchestrator import Orchestrator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,8 +38,7 @@ def _possible() -> str:
     return ""
 
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(bool(_possible()), reason=_possible() or "possible")]
+needs_netns = pytest.mark.skipif(bool(_possible()), reason=_possible() or "possible")
 
 PER_STEP = ("plant/state", "plant/truth", "controller/command", "sensor/sample")
 
@@ -85,6 +84,8 @@ def loopback_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return _values(path)
 
 
+@pytest.mark.slow
+@needs_netns
 @pytest.mark.parametrize("router_host", ["rig", "plant", "controller"])
 def test_lockstep_across_hosts_records_bit_identical_values(
         tmp_path: Path, loopback_run: dict[str, Any], router_host: str,
@@ -109,6 +110,8 @@ def test_lockstep_across_hosts_records_bit_identical_values(
     assert res.can_spec.startswith(("loopback:127.0.0.1:", "socketcan:"))
 
 
+@pytest.mark.slow
+@needs_netns
 def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) -> None:
     """The realtime rig across hosts runs and records everything (its timing is the
     machine's: not asserted; on a saturated machine the plant's watchdog may stop it
@@ -123,6 +126,8 @@ def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) 
     assert json.loads(log.metadata["hosts"]["topology"])["kind"] == "netns"
 
 
+@pytest.mark.slow
+@needs_netns
 def test_a_killed_run_leaves_no_namespace_link_or_process(
         tmp_path: Path, no_leftovers: None) -> None:
     p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
@@ -164,6 +169,8 @@ def _recipe() -> list[str]:
     return [ln for ln in lines if ln]
 
 
+@pytest.mark.slow
+@needs_netns
 def test_the_two_machine_recipe_works_as_written(tmp_path: Path, no_leftovers: None) -> None:
     run_line, node_line = _recipe()
     assert run_line.startswith("forcerig run ") and node_line.startswith("forcerig node plant")
@@ -206,6 +213,27 @@ def test_the_two_machine_recipe_works_as_written(tmp_path: Path, no_leftovers: N
         assert len(log.get("plant/state")) == 3001 and not _gaps(log)
 
 
+def test_netem_options_are_parsed_into_tc_and_refused_with_reasons() -> None:
+    n = parse_netem_arg("plant.delay=20ms")
+    n = parse_netem_arg("plant.jitter=2ms:normal", n)
+    n = parse_netem_arg("controller.loss=1%", n)
+    assert n["plant"] == Netem(delay=0.02, jitter=0.002, jitter_dist="normal")
+    assert n["plant"].tc_args() == ["netem", "delay", "20ms", "2ms", "distribution", "normal"]
+    assert n["controller"].tc_args() == ["netem", "delay", "0ms", "loss", "1%"]
+    assert Netem(delay=0.005, jitter=0.001).tc_args() == ["netem", "delay", "5ms", "1ms"]
+    for bad, why in (("rig.delay=2ms", "HOST plant or controller"),
+                     ("plant.reorder=0.1", "FIELD one of delay, jitter, loss"),
+                     ("plant.delay", "HOST.FIELD=VALUE"),
+                     ("plant.delay=2 parsecs", "plant.delay"),
+                     ("plant.jitter=1ms:pareto", "allowed with netem: uniform, normal")):
+        with pytest.raises(ConfigError, match=re.escape(why)):
+            parse_netem_arg(bad)
+    r = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                        "--netem", "plant.delay=2ms"], capture_output=True, text=True)
+    assert r.returncode != 0 and "--netem: only with --hosts netns" in r.stderr
+
+
+@needs_netns
 def test_hosts_refuses_what_does_not_apply(tmp_path: Path) -> None:
     s = scenario.load("III-1")
     for kw, flag in (({"router": "tcp/127.0.0.1:7447"}, "--router"),
@@ -222,6 +250,8 @@ def test_hosts_refuses_what_does_not_apply(tmp_path: Path) -> None:
     assert r.returncode != 0 and "only with --hosts netns" in r.stderr
 
 
+@pytest.mark.slow
+@needs_netns
 def test_a_crashed_node_across_hosts_stops_the_run_and_the_hosts_go(
         tmp_path: Path, no_leftovers: None) -> None:
     """The plant killed on its host: the run stops non-zero, says so, and its namespaces
@@ -246,6 +276,8 @@ def test_a_crashed_node_across_hosts_stops_the_run_and_the_hosts_go(
     assert read_log(tmp_path / "f.mcap").metadata["failure"]["reason"] == res.failure
 
 
+@pytest.mark.slow
+@needs_netns
 def test_a_second_signal_during_clean_up_does_not_strand_the_hosts(tmp_path: Path) -> None:
     """SIGTERM to the run: it ends non-zero and leaves no link."""
     p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
@@ -265,3 +297,25 @@ def test_a_second_signal_during_clean_up_does_not_strand_the_hosts(tmp_path: Pat
             p.wait()
     assert not _links_of(f"fr{p.pid % 100000}")
     assert "terminated" in read_log(tmp_path / "t.mcap").metadata["failure"]["reason"]
+
+
+@pytest.mark.slow
+@needs_netns
+def test_netem_on_a_hosts_link_or_a_clear_refusal(tmp_path: Path, no_leftovers: None) -> None:
+    """Where the kernel has netem, a lockstep run with netem on the plant's link runs and
+    its log says what was put on the link (lockstep waits for every message, so the
+    values are still the loopback run's); where it has none (this host's kernel), the run
+    fails saying so, with its log and without a link left behind."""
+    s = scenario.load("III-1", {"run.duration": 0.3})
+    orch = Orchestrator(s, tmp_path / "n.mcap", progress=False, hosts="netns",
+                        netem={"plant": Netem(delay=0.002, jitter=0.0005, jitter_dist="normal")})
+    res = orch.run()
+    assert orch.net is not None and not _links_of(orch.net.tag)
+    log = read_log(tmp_path / "n.mcap")
+    if res.ok:
+        topo = json.loads(log.metadata["hosts"]["topology"])
+        assert topo["netem"]["plant"]["tc"] == "netem delay 2ms 0.5ms distribution normal"
+        assert len(log.get("plant/state")) == s.n_steps + 1
+    else:
+        assert "no netem (sch_netem)" in res.failure, res.failure
+        assert log.metadata["failure"]["reason"] == res.failure
