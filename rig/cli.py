@@ -225,6 +225,34 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if rows and all(r.ok and r.timing_ok for r in rows) and not failed else 1
 
 
+def _cluster_args(args: argparse.Namespace) -> str:
+    """``--cluster`` / ``--scheduler`` of sweep and paper, checked: the scheduler (or "")."""
+    if not args.scheduler:
+        if args.allow_remote_scheduler:
+            raise RigError("--allow-remote-scheduler: only with --scheduler tcp://HOST:PORT")
+        return ""
+    if args.cluster != "dask":
+        raise RigError(f"--scheduler {args.scheduler}: only with --cluster dask "
+                       f"(--cluster is {args.cluster})")
+    from forcerig.rig.cluster import check_scheduler
+
+    return check_scheduler(args.scheduler, allow_remote=args.allow_remote_scheduler)
+
+
+def _cluster_options(sp: argparse.ArgumentParser, what: str) -> None:
+    """The engine options of ``sweep`` and ``paper`` (README, "On a Dask cluster")."""
+    sp.add_argument("--cluster", choices=("local", "dask"), default="local",
+                    help=f"where the {what} run: local (default): child processes on this "
+                    f"machine, --workers at a time; dask: tasks on a Dask cluster, embedded on "
+                    f"this machine (--workers worker processes, loopback only) unless "
+                    f"--scheduler")
+    sp.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                    help="with --cluster dask: the Dask scheduler of a running cluster (its "
+                    "workers need forcerig, and --out on a path they reach)")
+    sp.add_argument("--allow-remote-scheduler", action="store_true",
+                    help="allow a --scheduler that is not on loopback")
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     """forcerig sweep: a grid of lockstep runs, a stability map, a CSV."""
     from forcerig.rig.sweep import (
@@ -253,8 +281,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not 1 <= len(args.vary or []) <= 2:
         raise RigError("give one or two --vary KEY=LO:HI:N (the map's axes)")
     axes = [parse_vary(v, scen) for v in args.vary]
+    scheduler = _cluster_args(args)
     out = Path(args.out or f"runs/sweep-{scen.run.id}")
-    sw = run_sweep(scen, axes, out, workers=args.workers, progress=not args.no_progress)
+    sw = run_sweep(scen, axes, out, workers=args.workers, progress=not args.no_progress,
+                   cluster=args.cluster, scheduler=scheduler,
+                   allow_remote=args.allow_remote_scheduler)
     csv_path = write_csv(sw, out / "sweep.csv")
     write_json(sw, out / "sweep.json")
     png = plot_map(sw, out / "map.png")
@@ -458,9 +489,12 @@ def cmd_paper(args: argparse.Namespace) -> int:
     unknown = [r for r in rows if r not in known]
     if unknown:
         raise RigError(f"--only {unknown[0]!r}: not a row; rows: {', '.join(known)}")
+    scheduler = _cluster_args(args)
     outdir = Path(args.out)
     t0 = time.monotonic()
-    results = run_paper(rows, outdir, workers=args.workers, progress=not args.no_progress)
+    results = run_paper(rows, outdir, workers=args.workers, progress=not args.no_progress,
+                        cluster=args.cluster, scheduler=scheduler,
+                        allow_remote=args.allow_remote_scheduler)
     print(table(results))
     report = outdir / "report.md"
     report.write_text(markdown(results, outdir))
@@ -603,6 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", help="folder for logs, map.png and sweep.csv "
                     "(default runs/sweep-<id>)")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _cluster_options(sw, "points")
     sw.set_defaults(fn=cmd_sweep)
 
     pr = sub.add_parser("predict", help="the theory's predictions for a scenario")
@@ -621,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--out", default="runs/paper", help="folder for logs, plots and report.md")
     pp.add_argument("--workers", type=int, default=2, help="rows run at the same time")
     pp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _cluster_options(pp, "rows")
     pp.set_defaults(fn=cmd_paper)
 
     a = sub.add_parser("analyse", help="analyse an MCAP log of a run")

@@ -16,6 +16,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from forcerig.errors import ConfigError
 from forcerig.rig.pool import run_many
 from forcerig.rig.rows import paper_rows
 
@@ -27,9 +28,19 @@ def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
     return row[-1] if row else (checks[0] if checks else None)
 
 
-def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = True
+def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = True,
+              cluster: str = "local", scheduler: str = "", allow_remote: bool = False
               ) -> list[dict[str, Any]]:
-    """Run the rows (``workers`` at a time); always stops every child on the way out."""
+    """Run the rows (``workers`` at a time); always stops every child on the way out.
+
+    ``cluster="local"``: a child process per row on this machine (:func:`rig.pool.run_many`);
+    ``"dask"``: a task per row on a Dask cluster (:func:`rig.cluster.run_many_dask`),
+    embedded here with ``workers`` workers unless ``scheduler`` names one.
+    """
+    if cluster not in ("local", "dask"):
+        raise ConfigError(f"{cluster!r}: allowed: local, dask", key="--cluster")
+    if scheduler:
+        outdir = outdir.absolute()  # a relative path means another folder on another host
     outdir.mkdir(parents=True, exist_ok=True)
     known = paper_rows()
     jobs = {r: [sys.executable, "-m", "forcerig.rig.cli", "run", str(known[r].path), "--json",
@@ -42,7 +53,13 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
         bar.update(1)
 
     try:
-        results = run_many(jobs, workers, done)
+        if cluster == "dask":
+            from forcerig.rig.cluster import run_many_dask
+
+            results = run_many_dask(jobs, done, scheduler=scheduler, workers=workers,
+                                    allow_remote=allow_remote)
+        else:
+            results = run_many(jobs, workers, done)
     finally:
         bar.close()
     return [results[r] for r in rows if r in results]

@@ -232,17 +232,27 @@ class Sweep:
 
 
 def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 2,
-              progress: bool = True) -> Sweep:
-    """Run every point of the grid (lockstep), ``workers`` at a time."""
+              progress: bool = True, cluster: str = "local", scheduler: str = "",
+              allow_remote: bool = False) -> Sweep:
+    """Run every point of the grid (lockstep), ``workers`` at a time.
+
+    ``cluster="local"``: a child process per point on this machine (:func:`rig.pool.run_many`);
+    ``"dask"``: a task per point on a Dask cluster (:func:`rig.cluster.run_many_dask`),
+    embedded here with ``workers`` workers unless ``scheduler`` names one; there the
+    points' configurations are written under ``outdir`` (which its workers must reach).
+    """
     from tqdm import tqdm
 
-    from forcerig.rig.pool import run_many
-
+    if cluster not in ("local", "dask"):
+        raise ConfigError(f"{cluster!r}: allowed: local, dask", key="--cluster")
     base = scen_mod.with_overrides(base, {"run.clock": "lockstep"}, "sweep")
+    if scheduler:
+        outdir = outdir.absolute()  # a relative path means another folder on another host
     outdir.mkdir(parents=True, exist_ok=True)
     sw = Sweep(base, axes)
     jobs: dict[str, list[str]] = {}
-    tmp = Path(tempfile.mkdtemp(prefix="forcerig-sweep-"))
+    tmp = Path(tempfile.mkdtemp(prefix=".forcerig-sweep-" if cluster == "dask" else
+                                "forcerig-sweep-", dir=outdir if cluster == "dask" else None))
     for index in itertools.product(*(range(len(a.values)) for a in axes)):
         values = {a.key: a.values[i] for a, i in zip(axes, index, strict=True)}
         s = point(base, values)
@@ -267,7 +277,15 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
 
     t0 = time.monotonic()
     try:
-        run_many(jobs, workers, done)
+        if cluster == "dask":
+            from forcerig.rig.cluster import run_many_dask
+
+            run_many_dask(jobs, done, scheduler=scheduler, workers=workers,
+                          allow_remote=allow_remote)
+        else:
+            from forcerig.rig.pool import run_many
+
+            run_many(jobs, workers, done)
     finally:
         bar.close()
         for f in tmp.iterdir():
