@@ -6,9 +6,11 @@ three verdicts, the runs whose timing was not met (``forcerig demo`` says which 
 why; those verdicts measure the machine, not the law), and the runs that disagreed.
 ``--load`` keeps one core busy with ``stress-ng --cpu 1`` meanwhile; ``--no-fifo`` runs
 the nodes at normal priority (``run.rt_priority=0``), as a user without the privilege
-for SCHED_FIFO would. Everything it starts is its own child and is stopped by PID.
+for SCHED_FIFO would. ``--hosts`` alternates loopback demos and demos across network
+hosts (``--hosts netns``, root), N of each, so that the two meet the same machine.
+Everything it starts is its own child and is stopped by PID.
 
-    .venv/bin/python bench/demo_repeat.py N [--load] [--no-fifo] [--out runs/repeat]
+    .venv/bin/python bench/demo_repeat.py N [--load] [--no-fifo] [--hosts] [--out runs/repeat]
 """
 
 from __future__ import annotations
@@ -25,13 +27,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from realtime import ROOT, busy_core
 
 
-def one(i: int, out: Path, no_fifo: bool) -> tuple[str, str]:
+def one(i: int, out: Path, no_fifo: bool, hosts: bool = False) -> tuple[str, str]:
     """One demo: (outcome, the lines worth keeping). Outcome: reproduced / timing / disagrees
     / failed."""
     cmd = [sys.executable, "-m", "forcerig.rig.cli", "demo", "--out", str(out / f"demo{i}"),
            "--no-progress", "--json"]
     if no_fifo:
         cmd += ["--set", "run.rt_priority=0"]
+    if hosts:
+        cmd += ["--hosts", "netns"]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     try:
         res = json.loads(p.stdout)
@@ -40,7 +44,8 @@ def one(i: int, out: Path, no_fifo: bool) -> tuple[str, str]:
     rows = res["rows"]
     if res["failed"] or len(rows) != 3:
         return "failed", "; ".join(res["failed"]) or f"{len(rows)} runs judged"
-    notes = "; ".join(f"{r['variant']}: {r['measured']}, loop delay p50 {r['delay_p50']:g} "
+    notes = "; ".join(f"{r['variant']}: {r['measured']}, RTT p50 {r['rtt_p50_us']:.0f} us, "
+                      f"loop delay p50 {r['delay_p50']:g} "
                       f"p99 {r['delay_p99']:g} max {r['delay_max']}"
                       + (f" [timing not met: {r['timing']}]" if r["timing"] else "")
                       for r in rows)
@@ -55,23 +60,29 @@ def main() -> int:
     p.add_argument("n", type=int, help="how many demos to run")
     p.add_argument("--load", action="store_true", help="keep one core busy (stress-ng)")
     p.add_argument("--no-fifo", action="store_true", help="normal priority, no SCHED_FIFO")
+    p.add_argument("--hosts", action="store_true",
+                   help="alternate loopback and --hosts netns demos (N of each; root)")
     p.add_argument("--out", default="runs/repeat", help="folder for the demos' logs")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tally: Counter[str] = Counter()
+    kinds = ("loopback", "hosts") if args.hosts else ("loopback",)
+    tally: dict[str, Counter[str]] = {k: Counter() for k in kinds}
     t0 = time.monotonic()
     with busy_core(args.load):
         for i in range(args.n):
-            outcome, notes = one(i, out, args.no_fifo)
-            tally[outcome] += 1
-            print(f"[{i + 1}/{args.n}] {outcome:10s} {notes}", flush=True)
+            for kind in kinds:
+                outcome, notes = one(i if kind == "loopback" else 1000 + i, out,
+                                     args.no_fifo, kind == "hosts")
+                tally[kind][outcome] += 1
+                print(f"[{i + 1}/{args.n} {kind}] {outcome:10s} {notes}", flush=True)
     cond = ", ".join(w for w, on in (("one core busy", args.load),
                                      ("no SCHED_FIFO", args.no_fifo)) if on) or "idle machine"
-    print(f"\n{tally['reproduced']} of {args.n} demos gave the three verdicts ({cond}; "
-          f"{time.monotonic() - t0:.0f} s); timing not met {tally['timing']}, disagreed "
-          f"{tally['disagrees']}, failed {tally['failed']}")
-    return 0 if tally["reproduced"] == args.n else 1
+    for kind, t in tally.items():
+        print(f"\n{kind}: {t['reproduced']} of {args.n} demos gave the three verdicts ({cond}; "
+              f"{time.monotonic() - t0:.0f} s in all); timing not met {t['timing']}, "
+              f"disagreed {t['disagrees']}, failed {t['failed']}")
+    return 0 if all(t["reproduced"] == args.n for t in tally.values()) else 1
 
 
 if __name__ == "__main__":
