@@ -623,10 +623,10 @@ class Orchestrator:
                 there = self.listen[0] if self.listen else endpoint
                 far = not is_loopback(there.split("/", 1)[1].rpartition(":")[0].strip("[]"))
                 self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
-                         f"with  forcerig node NAME --connect {there}"
+                         f"with  forcerig node NAME --connect {there} --can {spec}"
                          + (" --allow-remote" if far else "")
-                         + f" --scenario {self.scen.run.id} (and this run's --set) --can {spec}"
-                         + (f" --prefix {prefix}" if prefix != schema.PREFIX else ""))
+                         + (f" --prefix {prefix}" if prefix != schema.PREFIX else "")
+                         + f" --scenario {self.scen.run.id} (and this run's --set)")
             self._wait_ready()
             peers = wait_peers(session, len(NODES), 3.0)
             self.say(f"all nodes ready ({peers} direct Zenoh links to the recorder): start")

@@ -75,6 +75,15 @@ def _procs_in(inodes: set[int]) -> list[int]:
     return pids
 
 
+def _long_run(out: Path) -> subprocess.Popen[str]:
+    """``forcerig run`` across hosts, realtime for 30 s (to be stopped by the test, by PID);
+    its stderr is the run's output."""
+    return subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                             "--hosts", "netns", "--clock", "realtime", "--set",
+                             "run.duration=30", "--out", str(out), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
 @pytest.fixture(scope="module")
 def loopback_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The lockstep run on loopback that the runs across hosts are held against."""
@@ -130,10 +139,7 @@ def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) 
 @needs_netns
 def test_a_killed_run_leaves_no_namespace_link_or_process(
         tmp_path: Path, no_leftovers: None) -> None:
-    p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
-                          "--hosts", "netns", "--clock", "realtime", "--set", "run.duration=30",
-                          "--out", str(tmp_path / "k.mcap"), "--no-progress"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = _long_run(tmp_path / "k.mcap")
     try:
         assert p.stderr is not None
         inodes: set[int] = set()
@@ -192,7 +198,8 @@ def test_the_two_machine_recipe_works_as_written(tmp_path: Path, no_leftovers: N
             for line in rig.stdout:
                 said.append(line)
                 if "waiting for external node(s) plant" in line:
-                    assert f"--connect tcp/{addr}:7448 --allow-remote" in line, line
+                    assert f"--connect tcp/{addr}:7448 --can " in line, line
+                    assert "--allow-remote" in line and "--scenario III-1" in line, line
                     plant = subprocess.Popen(net.command("plant", argv(node_line)),
                                              stdout=subprocess.PIPE,
                                              stderr=subprocess.STDOUT, text=True)
@@ -278,12 +285,9 @@ def test_a_crashed_node_across_hosts_stops_the_run_and_the_hosts_go(
 
 @pytest.mark.slow
 @needs_netns
-def test_a_second_signal_during_clean_up_does_not_strand_the_hosts(tmp_path: Path) -> None:
+def test_sigterm_to_a_run_across_hosts_removes_them(tmp_path: Path) -> None:
     """SIGTERM to the run: it ends non-zero and leaves no link."""
-    p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
-                          "--hosts", "netns", "--clock", "realtime", "--set", "run.duration=30",
-                          "--out", str(tmp_path / "t.mcap"), "--no-progress"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = _long_run(tmp_path / "t.mcap")
     try:
         assert p.stderr is not None
         for line in p.stderr:
