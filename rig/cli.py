@@ -141,18 +141,39 @@ def _zenoh_setup(args: argparse.Namespace) -> dict[str, Any]:
             raise RigError(f"--router {router}: the rig then spawns no router of its own, so "
                            f"{'--port' if args.port else '--listen'} (its router's) cannot apply")
     netem: dict[str, Any] = {}
+    attach = ""
     if args.hosts:
-        from forcerig.rig.hosts import check_possible, parse_netem_arg
+        from forcerig.rig.hosts import ATTACH_ENV, check_possible, parse_netem_arg
 
         check_possible()  # root, ip, nsenter: refused before anything starts
         for item in args.netem or []:
             netem = parse_netem_arg(item, netem)
-    elif args.router_host != "rig" or args.netem:
-        flag = f"--router-host {args.router_host}" if args.router_host != "rig" else "--netem"
+        attach = os.environ.get(ATTACH_ENV, "")
+        if attach:
+            netem = {}  # on the links already, put there by the process that made them
+    elif args.router_host != "rig" or args.netem or args.recorder_host != "rig":
+        flag = (f"--router-host {args.router_host}" if args.router_host != "rig" else
+                f"--recorder-host {args.recorder_host}" if args.recorder_host != "rig"
+                else "--netem")
         raise RigError(f"{flag}: only with --hosts netns")
     return {"router": router, "listen": tuple(args.listen or ()), "prefix": args.prefix,
             "port": args.port, "hosts": args.hosts or "", "router_host": args.router_host,
-            "netem": netem}
+            "netem": netem, "hosts_attach": attach}
+
+
+def _elsewhere(args: argparse.Namespace, setup: dict[str, Any]) -> int | None:
+    """``--recorder-host plant|controller``: the whole command run again on that host
+    (``rig.hosts.run_on_host``), its exit code; None to run here."""
+    if not setup["hosts"] or args.recorder_host == "rig" or setup["hosts_attach"]:
+        return None
+    from forcerig.rig.hosts import run_on_host
+
+    if args.foxglove:
+        raise RigError(f"--foxglove with --recorder-host {args.recorder_host}: the live "
+                       "server would listen on that host's own loopback, out of reach; "
+                       "watch the log afterwards, or keep the recorder on the rig host")
+    return run_on_host(args.recorder_host, sys.argv[1:], router_host=args.router_host,
+                       netem=setup["netem"])
 
 
 @contextlib.contextmanager
@@ -181,6 +202,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     scen = _load(args)
     out = Path(args.out) if args.out else Path("runs") / f"{scen.run.id}.mcap"
     setup = _zenoh_setup(args)
+    if (code := _elsewhere(args, setup)) is not None:
+        return code
     with _live(args) as live:
         report = run_scenario(scen, out, can=args.can, external=tuple(args.external or ()),
                               progress=not args.no_progress, live=live, **setup)
@@ -198,6 +221,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scen = _load(args)
     t0 = time.monotonic()
     setup = _zenoh_setup(args)
+    if (code := _elsewhere(args, setup)) is not None:
+        return code
     with _live(args) as live:
         rows, fig, report = run_demo(scen, Path(args.out), can=args.can,
                                      progress=not args.no_progress, live=live, **setup)
@@ -531,6 +556,9 @@ def _zenoh_args(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--router-host", choices=("rig", "plant", "controller"), default="rig",
                     help="with --hosts netns: the host the router runs on (default rig: this "
                     "machine, with the recorder)")
+    sp.add_argument("--recorder-host", choices=("rig", "plant", "controller"), default="rig",
+                    help="with --hosts netns: the host the recorder (and so the orchestrator, "
+                    "which holds it) runs on (default rig: this machine)")
     sp.add_argument("--netem", action="append", metavar="HOST.FIELD=VALUE",
                     help="with --hosts netns: the kernel's netem on HOST's link, both ways "
                     "(repeatable): plant.delay=20ms, plant.jitter=2ms:normal, plant.loss=1%% "

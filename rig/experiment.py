@@ -110,7 +110,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                  external: tuple[str, ...] = (), port: int = 0,
                  progress: bool = True, router: str = "", listen: tuple[str, ...] = (),
                  prefix: str = PREFIX, live: LiveSink | None = None, hosts: str = "",
-                 router_host: str = "rig", netem: dict[str, Any] | None = None) -> Report:
+                 router_host: str = "rig", netem: dict[str, Any] | None = None,
+                 hosts_attach: str = "") -> Report:
     """Run every variant of a scenario, analyse each log, judge the row's claim.
 
     ``live``: a live viewer every run's records go to as well (``--foxglove``).
@@ -118,7 +119,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     ``router``, ``listen`` and ``prefix`` are the Zenoh set-up of every run, bisection
     probes included (``rig.orchestrator.Orchestrator``); ``hosts`` ("netns") and
     ``router_host`` spread every run over network hosts of its own (``rig.hosts``), with
-    the kernel's ``netem`` on the links of the hosts it names.
+    the kernel's ``netem`` on the links of the hosts it names (``hosts_attach``: hosts
+    made by the parent of this process, ``rig.hosts.run_on_host``).
     """
     from forcerig.rig.analysis import read_log
     from forcerig.rig.orchestrator import Orchestrator
@@ -131,7 +133,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     report = Report(scen)
     zenoh_setup: dict[str, Any] = {"router": router, "listen": listen, "prefix": prefix,
                                    "live": live, "hosts": hosts, "router_host": router_host,
-                                   "netem": netem}
+                                   "netem": netem, "hosts_attach": hosts_attach}
     for name in names:
         v = scen if name == "base" else scen_mod.variant(scen, name)
         path = out if name == "base" else out.with_name(f"{out.stem}.{name}{out.suffix}")

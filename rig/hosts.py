@@ -35,7 +35,10 @@ import ipaddress
 import json
 import os
 import shutil
+import signal
 import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +54,10 @@ HOST_NAMES = ("rig", "plant", "controller")
 NODE_HOST = {"plant": "plant", "sensor": "controller", "controller": "controller"}
 """Which host each node runs on: the sensor is wired to the controller's CAN bus."""
 ROUTER_HOSTS = HOST_NAMES
+ATTACH_ENV = "FORCERIG_HOSTS"
+"""Set for a command re-run on one of the hosts (``--recorder-host``): the file that
+describes the hosts it runs among (``Hosts.spec``), made and removed by its parent."""
+PR_SET_PDEATHSIG = 1
 GONE_WAIT = 10.0  # s: the kernel removes a namespace's links asynchronously
 KEEPER = ("ip link set lo up && echo 1 > /proc/sys/net/ipv6/conf/default/disable_ipv6 "
           "&& echo READY && exec cat >/dev/null")
@@ -180,6 +187,9 @@ class Hosts:
         self._keepers: dict[str, subprocess.Popen[bytes]] = {}
         self.vcan = False  # a vcan0 was made on the controller's host
         self.netems: dict[str, Netem] = {}  # the kernel's netem on each host's link
+        self.here = "rig"  # the host this process (the orchestrator, the recorder) is on
+        self.attached = False  # made by another process, which removes them (attach)
+        self._held: list[int] = []  # attached: the namespaces held open (their fds)
 
     # -- the commands ---------------------------------------------------------------
     def command(self, host: str, argv: list[str]) -> list[str]:
@@ -211,8 +221,49 @@ class Hosts:
         return p.pid
 
     # -- up and down ----------------------------------------------------------------
+    def spec(self, here: str) -> dict[str, Any]:
+        """What a process re-run on host ``here`` needs to use these hosts (``attach``):
+        every host's address, interface, namespace and the PID that holds it (this
+        process's for the rig host, whose namespace is this process's own)."""
+        hosts = {n: {"address": h.address, "interface": h.interface,
+                     "pid": h.pid or os.getpid(), "netns_inode": h.netns_inode}
+                 for n, h in self.hosts.items()}
+        return {"subnet": self.subnet, "tag": self.tag, "router_on": self.router_on,
+                "here": here, "vcan": self.vcan, "hosts": hosts,
+                "switch_pid": self._keepers["switch"].pid,
+                "netem": {h: n.__dict__ for h, n in self.netems.items()}}
+
+    @classmethod
+    def attach(cls, path: str) -> Hosts:
+        """The hosts another process made (its ``spec`` in the file at ``path``); this
+        one only uses them: ``up`` and ``down`` do nothing.
+
+        It holds each namespace open (the switch's too) for as long as it lives: killed,
+        the process that made them takes their keepers with it, and the LAN must stay up
+        while this one stops its nodes, which talk over it as they close.
+        """
+        try:
+            spec = json.loads(Path(path).read_text())
+            net = cls(spec["router_on"])
+            net.subnet, net.tag, net.here = spec["subnet"], spec["tag"], spec["here"]
+            net.vcan = bool(spec["vcan"])
+            net.hosts = {n: Host(n, h["address"], h["interface"], int(h["pid"]),
+                                 int(h["netns_inode"])) for n, h in spec["hosts"].items()}
+            net.netems = {h: Netem(**n) for h, n in spec["netem"].items()}
+            pids = [int(spec["switch_pid"])] + [h.pid for n, h in net.hosts.items()
+                                                 if n != "rig"]
+            # an open namespace file keeps the namespace; closed when this process ends
+            net._held = [os.open(f"/proc/{pid}/ns/net", os.O_RDONLY) for pid in pids]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise HostsError(f"{ATTACH_ENV}={path}: not the hosts of a running command "
+                             f"({type(exc).__name__}: {exc})") from exc
+        net.attached = True
+        return net
+
     def up(self) -> Hosts:
         """Build the namespaces and the LAN; on any failure remove what was made."""
+        if self.attached:
+            return self
         check_possible()
         try:
             self._up()
@@ -250,6 +301,8 @@ class Hosts:
 
     def down(self) -> None:
         """Remove the namespaces (their keepers go) and wait until the links are gone."""
+        if self.attached:
+            return  # the process that made them removes them
         for p in self._keepers.values():
             if p.poll() is None and p.stdin is not None:
                 p.stdin.close()  # the keeper's cat ends: so does the namespace
@@ -299,7 +352,12 @@ class Hosts:
 
     def make_vcan(self, name: str = "vcan0") -> bool:
         """Make and raise a vcan on the controller's host (its CAN bus); False where this
-        kernel has no vcan (the rig's loopback CAN hub is then run there instead)."""
+        kernel has no vcan (the rig's loopback CAN hub is then run there instead). One
+        made already (an earlier variant's run on the same hosts) is used again."""
+        shown = self.command("controller", ["ip", "link", "show", "dev", name])
+        if subprocess.run(shown, capture_output=True, check=False).returncode == 0:
+            self._ip("controller", "link", "set", name, "up")
+            return True
         argv = self.command("controller", ["ip", "link", "add", name, "type", "vcan"])
         if subprocess.run(argv, capture_output=True, check=False).returncode != 0:
             return False
@@ -325,7 +383,7 @@ class Hosts:
     def topology(self) -> dict[str, Any]:
         """What the log's metadata says of the network (``hosts``)."""
         return {"kind": "netns", "subnet": self.subnet, "router_host": self.router_on,
-                "nodes": dict(NODE_HOST), "recorder_host": "rig",
+                "nodes": dict(NODE_HOST), "recorder_host": self.here,
                 "can_host": "controller",
                 "netem": {h: {**n.__dict__, "tc": " ".join(n.tc_args())}
                           for h, n in self.netems.items()},
@@ -336,5 +394,63 @@ class Hosts:
         """One line of the run's output."""
         return f"hosts on the LAN {self.subnet}: " + ", ".join(
             f"{n} {h.address} (net:[{h.netns_inode}])" for n, h in self.hosts.items()) \
-            + f"; router on {self.router_on}" + "".join(
+            + f"; router on {self.router_on}; recorder on {self.here}" + "".join(
                 f"; netem on {h}'s link: {' '.join(n.tc_args())}" for h, n in self.netems.items())
+
+
+def _die_with_parent() -> None:
+    """In the child, before it runs: SIGTERM when the parent dies (prctl(2))."""
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
+def run_on_host(here: str, argv: list[str], *, router_host: str = "rig",
+                netem: dict[str, Netem] | None = None) -> int:
+    """Run the command ``forcerig ARGV`` on host ``here`` (``--recorder-host``): make the
+    hosts, run the command there (it attaches to them: ``ATTACH_ENV``), remove them.
+
+    The recorder is in the orchestrator's process, and Zenoh's threads keep the network
+    namespace of the process they started in, so the orchestrator itself moves: it is
+    run again, with the same arguments, inside ``here``'s namespace. This process only
+    holds the hosts. A Ctrl-C at the terminal reaches the command (one process group),
+    which stops in order; a SIGTERM here is passed on; if this process is killed the
+    command gets SIGTERM (parent-death signal) and the namespaces go once it has.
+    Returns the command's exit code.
+    """
+    if here not in HOST_NAMES:
+        raise ConfigError(f"--recorder-host {here!r}: allowed: {', '.join(HOST_NAMES)}")
+    net = Hosts(router_host).up()
+    proc: subprocess.Popen[bytes] | None = None
+    path = ""
+    signalled: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        signalled.append(signum)
+        if signum == signal.SIGTERM and proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for host, spec in (netem or {}).items():
+            net.netem(host, spec)
+        with tempfile.NamedTemporaryFile("w", suffix=".json", prefix="forcerig-hosts-",
+                                         delete=False) as f:
+            json.dump(net.spec(here), f)
+            path = f.name
+        proc = subprocess.Popen(
+            net.command(here, [sys.executable, "-m", "forcerig.rig.cli", *argv]),
+            env=dict(os.environ, **{ATTACH_ENV: path}), preexec_fn=_die_with_parent)
+        code = proc.wait()
+        return 128 - code if code < 0 else code
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.terminate()  # ours, by its PID
+            try:
+                proc.wait(GONE_WAIT)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if path:
+            Path(path).unlink(missing_ok=True)
+        net.down()

@@ -152,6 +152,7 @@ class Orchestrator:
         hosts: str = "",
         router_host: str = "rig",
         netem: dict[str, Netem] | None = None,
+        hosts_attach: str = "",
     ) -> None:
         """``router``: an existing Zenoh router's endpoint to use instead of spawning one
         (checked by the caller: loopback unless allowed); ``listen``: more endpoints the
@@ -160,7 +161,9 @@ class Orchestrator:
         as well as the log (``rig.liveview.LiveServer``, ``--foxglove``); ``hosts``:
         "" (every process on this machine's loopback) or "netns" (``rig.hosts``), with
         the router on ``router_host`` (rig, plant or controller) and the kernel's netem
-        on the links of the hosts ``netem`` names."""
+        on the links of the hosts ``netem`` names; ``hosts_attach``: the hosts were made
+        by the process that started this one on one of them (``--recorder-host``,
+        ``rig.hosts.run_on_host``), and this run uses them as they are."""
         self.scen = scen
         self.out = out
         self.can_choice = can or scen.link.can_bus
@@ -182,7 +185,8 @@ class Orchestrator:
         if netem and not hosts:
             raise ConfigError("--netem puts the kernel's netem on the links between hosts: "
                               "only with --hosts netns (on one host: --link)")
-        self.net: Hosts | None = Hosts(router_host) if hosts else None
+        self.net: Hosts | None = (Hosts.attach(hosts_attach) if hosts and hosts_attach
+                                  else Hosts(router_host) if hosts else None)
         self.netem = dict(netem or {})
         self.live_dir = LIVE_DIR  # where the run's state file goes (forcerig topics)
         self.progress = progress

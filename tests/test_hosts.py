@@ -75,12 +75,13 @@ def _procs_in(inodes: set[int]) -> list[int]:
     return pids
 
 
-def _long_run(out: Path) -> subprocess.Popen[str]:
+def _long_run(out: Path, recorder_host: str = "rig") -> subprocess.Popen[str]:
     """``forcerig run`` across hosts, realtime for 30 s (to be stopped by the test, by PID);
     its stderr is the run's output."""
     return subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
                              "--hosts", "netns", "--clock", "realtime", "--set",
-                             "run.duration=30", "--out", str(out), "--no-progress"],
+                             "run.duration=30", "--out", str(out), "--no-progress",
+                             "--recorder-host", recorder_host],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
@@ -121,6 +122,30 @@ def test_lockstep_across_hosts_records_bit_identical_values(
 
 @pytest.mark.slow
 @needs_netns
+@pytest.mark.parametrize("recorder_host", ["plant", "controller"])
+def test_the_recorder_on_another_host_records_what_loopback_does(
+        tmp_path: Path, loopback_run: dict[str, Any], recorder_host: str,
+        no_leftovers: None) -> None:
+    """``--recorder-host``: the orchestrator, and its recorder, run on that host."""
+    p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                          "--hosts", "netns", "--recorder-host", recorder_host,
+                          "--out", str(tmp_path / "r.mcap"), "--no-progress"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, out + err
+    assert f"recorder on {recorder_host}" in err and "verdict: REPRODUCED" in out
+    assert not _links_of(f"fr{p.pid % 100000}")
+    assert _values(tmp_path / "r.mcap") == loopback_run
+    topo = json.loads(read_log(tmp_path / "r.mcap").metadata["hosts"]["topology"])
+    assert topo["recorder_host"] == recorder_host
+    r = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--hosts",
+                        "netns", "--recorder-host", recorder_host, "--foxglove"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "out of reach" in r.stderr
+
+
+@pytest.mark.slow
+@needs_netns
 def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) -> None:
     """The realtime rig across hosts runs and records everything (its timing is the
     machine's: not asserted; on a saturated machine the plant's watchdog may stop it
@@ -137,9 +162,12 @@ def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) 
 
 @pytest.mark.slow
 @needs_netns
+@pytest.mark.parametrize("recorder_host", ["rig", "plant"])
 def test_a_killed_run_leaves_no_namespace_link_or_process(
-        tmp_path: Path, no_leftovers: None) -> None:
-    p = _long_run(tmp_path / "k.mcap")
+        tmp_path: Path, recorder_host: str, no_leftovers: None) -> None:
+    """SIGKILL to ``forcerig run --hosts netns``; with the recorder on the plant's host,
+    to the process that holds the hosts while the orchestrator runs on that host."""
+    p = _long_run(tmp_path / "k.mcap", recorder_host)
     try:
         assert p.stderr is not None
         inodes: set[int] = set()
@@ -255,6 +283,9 @@ def test_hosts_refuses_what_does_not_apply(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
                         "--router-host", "plant"], capture_output=True, text=True)
     assert r.returncode != 0 and "only with --hosts netns" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
+                        "--recorder-host", "plant"], capture_output=True, text=True)
+    assert r.returncode != 0 and "--recorder-host plant: only with --hosts netns" in r.stderr
 
 
 @pytest.mark.slow
