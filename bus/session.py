@@ -23,6 +23,11 @@ controller batch of the 10-min soak), with no error anywhere. Over TCP a stalled
 instead slows its senders down (reliable, BLOCK), and nothing is lost.
 ``tests/test_zenoh_stall.py`` holds it, and ``tests/zenoh_stall.py --shm`` shows the
 fault itself.
+
+A router that connects to nothing opens at once (``scouting/delay = 0``): Zenoh's default
+waits 500 ms in ``zenoh.open`` for scouted peers to come, and with multicast off none can,
+so every run (each point of a sweep, each probe of a bisection) paid half a second before
+its nodes could be started (measured: router open 0.50 s against 0.002 s).
 """
 
 from __future__ import annotations
@@ -91,6 +96,8 @@ def zenoh_config(
     cfg.insert_json5("transport/shared_memory/enabled", "false")
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if mode == "router" and not connect and not multicast_scouting:
+        cfg.insert_json5("scouting/delay", "0")  # nothing to scout for (module doc)
     return cfg
 
 
