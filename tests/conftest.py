@@ -30,6 +30,24 @@ def _become_subreaper() -> None:
 _become_subreaper()
 
 
+def _take_ctrl_c_as_a_terminal_does() -> None:
+    """Undo an ignored SIGINT, so that the children the tests start get Ctrl-C as a user's
+    terminal gives it to them.
+
+    A command started with ``&`` by a shell without job control (``bash -c '... &'``, a
+    CI script's background step) has SIGINT ignored, and its children inherit that: a
+    Python child then never gets KeyboardInterrupt. ``python -m can.logger``, which a test
+    stops with SIGINT as a user stops it with Ctrl-C, then ran on until the test's 15 s
+    were out. A handled signal is reset to its default in a child's ``exec``, so handling
+    it here gives every child the default.
+    """
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+_take_ctrl_c_as_a_terminal_does()
+
+
 def descendants(root: int | None = None) -> dict[int, str]:
     """Live (not zombie) descendants of ``root`` (this process): PID -> command line.
 
