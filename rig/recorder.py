@@ -355,8 +355,9 @@ def add_view(path: Path, viz: Viz) -> int:
     machine ~0.07 core of the recorder, taken from the nodes). The copy replaces the file
     only once it is whole; returns the records added.
 
-    Not ``analysis.recover`` with a hook: that reads the whole file into memory to get past
-    a damaged end; a finished log is streamed here, however long the run was."""
+    Not ``analysis.recover`` with a hook: that one rebuilds a damaged file from what can be
+    read of it (every CRC checked, schemas and channels registered anew); a finished log is
+    copied here as it is, streamed, however long the run was."""
     from mcap.reader import make_reader
 
     tmp = path.with_name(path.name + ".view-tmp")
