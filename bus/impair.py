@@ -208,8 +208,11 @@ def _parse_prob(text: str, key: str) -> float:
     return float(m.group(1)) / (100.0 if m.group(2) else 1.0)
 
 
-def _parse_field(name: str, text: str, key: str) -> dict[str, object]:
-    """The dataclass fields one ``FIELD=VALUE`` sets, checked against their ranges."""
+def parse_field(name: str, text: str, key: str) -> dict[str, object]:
+    """The dataclass fields one ``FIELD=VALUE`` sets (``delay=2ms``,
+    ``jitter=0.5ms:normal``, ``loss=1%``), checked against their ranges; ConfigError
+    naming ``key`` otherwise. What ``--link`` parses, and the other options that take
+    the same values (the kernel's netem across hosts, ``rig.hosts.parse_netem_arg``)."""
     text = text.strip()
     if name == "jitter":
         value, _, dist = text.partition(":")
@@ -240,14 +243,6 @@ def _parse_field(name: str, text: str, key: str) -> dict[str, object]:
     return out
 
 
-def parse_field(name: str, text: str, key: str) -> dict[str, object]:
-    """One ``FIELD=VALUE`` of the command line (``delay=2ms``, ``jitter=0.5ms:normal``,
-    ``loss=1%``) as the fields it sets, checked; ConfigError naming ``key`` otherwise.
-    What ``--link`` parses, for the other options that take the same values (the
-    kernel's netem across hosts, ``rig.hosts.parse_netem_arg``)."""
-    return _parse_field(name, text, key)
-
-
 def _check_link(link: object, key: str) -> str:
     """One of :data:`LINKS`."""
     if link not in LINKS:
@@ -270,16 +265,16 @@ def parse_link_arg(arg: str) -> tuple[str, dict[str, object]]:
         raise ConfigError(f"expected LINK.FIELD=VALUE, got {arg!r}", key=head or arg)
     link, _, name = head.partition(".")
     _check_link(link, head)
-    return link, _parse_field(name, value, head)
+    return link, parse_field(name, value, head)
 
 
 def _table_value(name: str, value: object, key: str) -> dict[str, object]:
     """One scenario-table entry: numbers are SI (s, probability), strings as on the command line."""
     if isinstance(value, str):
-        return _parse_field(name, value, key)
+        return parse_field(name, value, key)
     if name == "burst":
         if isinstance(value, list | tuple):
-            return _parse_field(name, ":".join(str(v) for v in value), key)
+            return parse_field(name, ":".join(str(v) for v in value), key)
         raise ConfigError(f"expected [ge_p, ge_r, ...] or 'ge_p:ge_r', got {value!r}", key=key)
     if name in _TIME_FIELDS:
         return {name: _check_time(value, key, optional=name == "reorder_gap")}
