@@ -44,7 +44,14 @@ from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_avail
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
 from forcerig.bus.schema import Event, RunControl
-from forcerig.bus.session import JSON, is_loopback, open_session, wait_peers, wait_router
+from forcerig.bus.session import (
+    JSON,
+    endpoint_host_port,
+    is_loopback,
+    open_session,
+    wait_peers,
+    wait_router,
+)
 from forcerig.errors import (
     BusError,
     ChildFailedError,
@@ -238,7 +245,7 @@ class Orchestrator:
     def _spawn(self, name: str, endpoint: str, cfg_path: Path, can_spec: str) -> None:
         cmd = [sys.executable, "-m", "forcerig.rig.cli", "node", name, "--connect", endpoint,
                "--config-json", str(cfg_path), "--can", can_spec, "--prefix", self.prefix]
-        if not is_loopback(endpoint.split("/", 1)[1].rpartition(":")[0]):
+        if not is_loopback(endpoint_host_port(endpoint)[0]):
             cmd.append("--allow-remote")  # --router elsewhere, allowed by the user
         self.logdir.mkdir(parents=True, exist_ok=True)
         out = (self.logdir / f"{name}.log").open("wb")
@@ -485,7 +492,7 @@ class Orchestrator:
         if choice == "loopback":
             return True, "loopback"
         name = choice.split(":", 1)[1] if choice.startswith("socketcan:") else "vcan0"
-        if choice in ("auto",) or choice.startswith("socketcan:"):
+        if choice == "auto" or choice.startswith("socketcan:"):
             if self.net.make_vcan(name):
                 return False, f"socketcan:{name}"
             if choice != "auto":
@@ -625,7 +632,7 @@ class Orchestrator:
             if self.external:
                 # on another host, through the address the router was exposed on
                 there = self.listen[0] if self.listen else endpoint
-                far = not is_loopback(there.split("/", 1)[1].rpartition(":")[0].strip("[]"))
+                far = not is_loopback(endpoint_host_port(there)[0])
                 self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
                          f"with  forcerig node NAME --connect {there} --can {spec}"
                          + (" --allow-remote" if far else "")
