@@ -38,7 +38,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from forcerig.errors import ConfigError, RigError
-from forcerig.rig.pool import GRACE_S, run_json, stop_all
+from forcerig.rig.pool import GRACE_S, run_json, run_many, stop_all
 
 ALLOWED_FAILURES = 1
 """Worker deaths a task may cause before it is reported failed: one retry, then failed
@@ -312,3 +312,31 @@ def run_many_dask(jobs: dict[str, Sequence[str]],
                 client.cancel([f for f in futures if not f.done()], force=True)
             raise
     return results
+
+
+ENGINES = ("local", "dask")
+"""Where ``forcerig sweep`` and ``forcerig paper`` run their jobs (``--cluster``)."""
+
+
+def check_engine(cluster: str) -> None:
+    """Refuse a ``--cluster`` that is not one of :data:`ENGINES`, before anything starts."""
+    if cluster not in ENGINES:
+        raise ConfigError(f"{cluster!r}: allowed: {', '.join(ENGINES)}", key="--cluster")
+
+
+def run_jobs(jobs: dict[str, Sequence[str]],
+             on_done: Callable[[str, dict[str, Any]], None] | None = None, *,
+             cluster: str = "local", workers: int = 2, scheduler: str = "",
+             allow_remote: bool = False) -> dict[str, dict[str, Any]]:
+    """Every job (key -> argv) on the engine ``cluster`` names; results by key.
+
+    ``"local"``: a child process per job on this machine, ``workers`` at a time
+    (:func:`rig.pool.run_many`); ``"dask"``: a task per job on a Dask cluster
+    (:func:`run_many_dask`), embedded here with ``workers`` workers unless ``scheduler``
+    names one.
+    """
+    check_engine(cluster)
+    if cluster == "dask":
+        return run_many_dask(jobs, on_done, scheduler=scheduler, workers=workers,
+                             allow_remote=allow_remote)
+    return run_many(jobs, workers, on_done)

@@ -16,8 +16,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from forcerig.errors import ConfigError
-from forcerig.rig.pool import run_many
+from forcerig.rig.cluster import check_engine, run_jobs
 from forcerig.rig.rows import paper_rows
 
 
@@ -33,12 +32,10 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
               ) -> list[dict[str, Any]]:
     """Run the rows (``workers`` at a time); always stops every child on the way out.
 
-    ``cluster="local"``: a child process per row on this machine (:func:`rig.pool.run_many`);
-    ``"dask"``: a task per row on a Dask cluster (:func:`rig.cluster.run_many_dask`),
-    embedded here with ``workers`` workers unless ``scheduler`` names one.
+    ``cluster``, ``scheduler``: the engine (:func:`rig.cluster.run_jobs`), a child
+    process per row on this machine or a task per row on a Dask cluster.
     """
-    if cluster not in ("local", "dask"):
-        raise ConfigError(f"{cluster!r}: allowed: local, dask", key="--cluster")
+    check_engine(cluster)
     if scheduler:
         outdir = outdir.absolute()  # a relative path means another folder on another host
     outdir.mkdir(parents=True, exist_ok=True)
@@ -53,13 +50,8 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
         bar.update(1)
 
     try:
-        if cluster == "dask":
-            from forcerig.rig.cluster import run_many_dask
-
-            results = run_many_dask(jobs, done, scheduler=scheduler, workers=workers,
-                                    allow_remote=allow_remote)
-        else:
-            results = run_many(jobs, workers, done)
+        results = run_jobs(jobs, done, cluster=cluster, workers=workers,
+                           scheduler=scheduler, allow_remote=allow_remote)
     finally:
         bar.close()
     return [results[r] for r in rows if r in results]

@@ -236,15 +236,15 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
               allow_remote: bool = False) -> Sweep:
     """Run every point of the grid (lockstep), ``workers`` at a time.
 
-    ``cluster="local"``: a child process per point on this machine (:func:`rig.pool.run_many`);
-    ``"dask"``: a task per point on a Dask cluster (:func:`rig.cluster.run_many_dask`),
-    embedded here with ``workers`` workers unless ``scheduler`` names one; there the
+    ``cluster``, ``scheduler``: the engine (:func:`rig.cluster.run_jobs`), a child
+    process per point on this machine or a task per point on a Dask cluster; on Dask the
     points' configurations are written under ``outdir`` (which its workers must reach).
     """
     from tqdm import tqdm
 
-    if cluster not in ("local", "dask"):
-        raise ConfigError(f"{cluster!r}: allowed: local, dask", key="--cluster")
+    from forcerig.rig.cluster import check_engine, run_jobs
+
+    check_engine(cluster)
     base = scen_mod.with_overrides(base, {"run.clock": "lockstep"}, "sweep")
     if scheduler:
         outdir = outdir.absolute()  # a relative path means another folder on another host
@@ -277,15 +277,8 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
 
     t0 = time.monotonic()
     try:
-        if cluster == "dask":
-            from forcerig.rig.cluster import run_many_dask
-
-            run_many_dask(jobs, done, scheduler=scheduler, workers=workers,
-                          allow_remote=allow_remote)
-        else:
-            from forcerig.rig.pool import run_many
-
-            run_many(jobs, workers, done)
+        run_jobs(jobs, done, cluster=cluster, workers=workers, scheduler=scheduler,
+                 allow_remote=allow_remote)
     finally:
         bar.close()
         for f in tmp.iterdir():
