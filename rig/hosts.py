@@ -194,7 +194,7 @@ class Hosts:
     # -- the commands ---------------------------------------------------------------
     def command(self, host: str, argv: list[str]) -> list[str]:
         """``argv`` run on ``host`` (``nsenter`` into its namespace; as is on the rig host)."""
-        h = self.hosts[host] if host in self.hosts else None
+        h = self.hosts.get(host)
         pid = self._keepers[host].pid if host in self._keepers else (h.pid if h else 0)
         if not pid:
             return list(argv)
