@@ -63,7 +63,8 @@ def build_law(scen: ControllerSetup, model: ArmModel) -> Law:
 
 
 def controller_model(scen: ControllerSetup) -> ArmModel:
-    """The controller's model of the arm, with the tool it is told it carries."""
+    """The controller's model of the arm (Pinocchio, from the plant's URDF), with the tool
+    it is told it carries; the theories use the same model."""
     return ArmModel(tool=Tool(mass=scen.plant.tool_mass))
 
 
@@ -156,6 +157,7 @@ class LawRunner:
             tau, err = self.stateless(q, dq)
             return Output(tau, err)
         m = self.model
+        m.update(q)  # one forward pass: pose, Jacobian and gravity below are its terms
         R, x = m.tip_pose(q)
         J = m.point_jacobian(q, "tip")
         k = m.gravity(q)
@@ -175,9 +177,9 @@ class LawRunner:
                                            self.kv_task)
             return Output(J.T @ (F + self._compensation()) + k, dx)
         # Section V: force along n, the task PD in the complement
-        F_pos, dx = laws_force.task_wrench(R, x, J, dq, self.R_d, self.x_d, self.kp_task,
-                                           self.kv_task)
         if not self.tared:  # hold still until the sensor is tared
+            F_pos, dx = laws_force.task_wrench(R, x, J, dq, self.R_d, self.x_d, self.kp_task,
+                                               self.kv_task)
             return Output(J.T @ F_pos + k, np.concatenate([dx, [0.0, 0.0]]), "taring")
         f_E = float(self.n @ self.f_meas[3:])
         if self.phase == "approach":
@@ -189,6 +191,8 @@ class LawRunner:
                                                    self.x_d + self.n * self.approach,
                                                    self.kp_task, self.kv_task)
                 return Output(J.T @ F_app + k, np.concatenate([dx, [f_E, 0.0]]), "approach")
+        F_pos, dx = laws_force.task_wrench(R, x, J, dq, self.R_d, self.x_d, self.kp_task,
+                                           self.kv_task)
         x_E = float(self.n @ x) - self.x0_n
         v_E = float(self.n @ (J @ dq)[3:])
         g = self.gains

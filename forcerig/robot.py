@@ -7,11 +7,12 @@ Why this module exists
 ----------------------
 The controller needs the arm's kinematics and dynamics (gravity load, mass matrix,
 Jacobians) at 1 kHz, and the simulator (``plant/``) needs the same robot as a URDF.
-Both are built from the one parameter table below, but they are *computed
-independently*: DART evaluates the URDF with its own algorithms, the controller's model
-(``controller/arm_model.py``) evaluates the table directly with link Jacobians.
-``tests/test_model.py`` checks that the two agree, which catches mistakes in frames and
-units on either side.
+Both are built from the one parameter table below: the URDF is generated from it
+(``plant/make_urdf.py``), DART evaluates the URDF with its own algorithms, and so does
+the controller's model (``controller/arm_model.py``, Pinocchio). ``tests/test_model.py``
+checks them against each other and against the table evaluated directly with link
+Jacobians (``tests/dh_model.py``), which catches mistakes in frames and units on any
+side.
 
 Parameter set
 -------------
@@ -55,8 +56,11 @@ ordered [angular; linear] like DART's.
 
 from __future__ import annotations
 
+import importlib.util
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -326,3 +330,52 @@ NAMED_POINTS: dict[str, tuple[int, tuple[float, float, float]]] = {
 #: The names of the named points, in the order a config error lists them.
 POINT_NAMES: tuple[str, ...] = ("tip", "elbow", "wrist", "flange")
 assert set(POINT_NAMES) == set(NAMED_POINTS)
+
+
+# ---- frames of the table ---------------------------------------------------------------
+
+#: The URDF the simulator loads, generated from this table by ``plant/make_urdf.py``
+#: into the ``forcerig.plant`` package; the controller's model is built from it too.
+URDF_NAME = "puma560.urdf"
+
+
+def urdf_path() -> Path:
+    """Where the URDF of the arm is (package data of ``forcerig.plant``; a file is
+    looked up, no module of that package is imported)."""
+    plant = importlib.util.find_spec("forcerig.plant")  # found, not imported
+    assert plant is not None and plant.origin is not None
+    return Path(plant.origin).with_name(URDF_NAME)
+
+
+def rot_x(angle: float) -> np.ndarray:
+    """Rotation matrix about x by ``angle`` rad."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_z(angle: float) -> np.ndarray:
+    """Rotation matrix about z by ``angle`` rad."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def transform(R: np.ndarray, p: Sequence[float]) -> np.ndarray:
+    """The 4x4 homogeneous transform of rotation ``R`` and translation ``p``."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = p
+    return T
+
+
+def dh_fixed_part(link: DHLink) -> np.ndarray:
+    """F_j = Tz(d) Tx(a) Rx(alpha): the DH frame {j} in link j's body frame B_j (the
+    frame at joint j, turned by q_j), which is how the URDF places its links."""
+    return transform(rot_x(link.alpha), (link.a, 0.0, link.d))
+
+
+def link_inertial_in_body(link: DHLink) -> tuple[np.ndarray, np.ndarray]:
+    """(COM, inertia about COM) of a DH link expressed in its body frame B_j."""
+    F = dh_fixed_part(link)
+    com = F[:3, :3] @ link.com + F[:3, 3]
+    inertia = F[:3, :3] @ link.inertia @ F[:3, :3].T
+    return com, inertia

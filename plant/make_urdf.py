@@ -51,13 +51,19 @@ from forcerig.robot import (
     EFFORT_LIMITS,
     JOINT_LIMITS,
     PUMA560,
+    URDF_NAME,
     VELOCITY_LIMITS,
     DHLink,
     Tool,
+    dh_fixed_part,
+    link_inertial_in_body,
+    rot_x,
+    rot_z,
+    transform,
 )
 
 #: Where ``python -m forcerig.plant.make_urdf`` writes the URDF.
-URDF_PATH = Path(__file__).resolve().with_name("puma560.urdf")
+URDF_PATH = Path(__file__).resolve().with_name(URDF_NAME)
 
 #: Mass [kg] given to link 1 (0 in the table) on the joint-1 axis; see module docstring.
 LINK1_MASS = 1e-3
@@ -70,31 +76,6 @@ JOINT_NAMES = tuple(f"joint{j}" for j in range(1, 7))
 BASE_LINK = "base"
 TOOL_LINK = "tool"
 WELD_JOINT = "ft_sensor_joint"
-
-
-# ---- small geometry helpers ----------------------------------------------------------
-
-
-def rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def transform(R: np.ndarray, p: Sequence[float]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = p
-    return T
-
-
-def dh_fixed_part(link: DHLink) -> np.ndarray:
-    """F_j = Tz(d) Tx(a) Rx(alpha): the DH frame {j} in link j's body frame B_j."""
-    return transform(rot_x(link.alpha), (link.a, 0.0, link.d))
 
 
 def rpy_from_matrix(R: np.ndarray) -> tuple[float, float, float]:
@@ -177,14 +158,6 @@ def _segment_visual(parent: ET.Element, p0, p1, radius: float) -> None:
     _origin(vis, transform(_rotation_z_to((p1 - p0) / length), (p0 + p1) / 2))
     geom = ET.SubElement(vis, "geometry")
     ET.SubElement(geom, "cylinder", radius=_fmt(radius), length=_fmt(length))
-
-
-def link_inertial_in_body(link: DHLink) -> tuple[np.ndarray, np.ndarray]:
-    """(COM, inertia about COM) of a DH link expressed in its body frame B_j."""
-    F = dh_fixed_part(link)
-    com = F[:3, :3] @ link.com + F[:3, 3]
-    inertia = F[:3, :3] @ link.inertia @ F[:3, :3].T
-    return com, inertia
 
 
 def build_urdf(links: Sequence[DHLink] = PUMA560, tool: Tool = DEFAULT_TOOL) -> str:

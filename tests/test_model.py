@@ -10,6 +10,7 @@ M from the kinetic energy of finite-difference link velocities.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -56,6 +57,69 @@ def pair(request):
 def _set_q(arm, q):
     arm.skeleton.setPositions(np.asarray(q, dtype=float))
     arm.skeleton.setVelocities(np.zeros(6))
+
+
+# ---- Pinocchio's model vs the DH table (the oracle) -----------------------------------
+
+
+def _dh_model():
+    """tests/dh_model.py, loaded by path (the tests are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("dh_model", Path(__file__).with_name(
+        "dh_model.py"))
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.DHModel
+
+
+@pytest.mark.parametrize("tool", [*TOOLS.values(), None], ids=[*TOOLS, "no-tool"])
+def test_pinocchio_model_matches_the_dh_table(tool):
+    """The controller's model (Pinocchio, from the URDF) against the DH table evaluated
+    directly (tests/dh_model.py): every quantity a law or a theory reads, to 1e-9."""
+    pin_model, dh = ArmModel(tool=tool), _dh_model()(tool=tool)
+    rng = np.random.default_rng(7)
+    for q in [*CONFIGS, *rng.uniform(-math.pi, math.pi, size=(20, 6))]:
+        assert np.abs(pin_model.gravity(q) - dh.gravity(q)).max() < 1e-9
+        assert np.abs(pin_model.mass_matrix(q) - dh.mass_matrix(q)).max() < 1e-9
+        for name in NAMED_POINTS:
+            assert np.abs(pin_model.point_position(q, name) - dh.point_position(q, name)
+                          ).max() < 1e-9
+            assert np.abs(pin_model.point_jacobian(q, name) - dh.point_jacobian(q, name)
+                          ).max() < 1e-9
+        for a, b in zip(pin_model.tip_pose(q), dh.tip_pose(q), strict=True):
+            assert np.abs(a - b).max() < 1e-9
+        for a, b in zip(pin_model.link_transforms(q), dh.link_transforms(q), strict=True):
+            assert np.abs(a - b).max() < 1e-9
+        for j in range(7):
+            assert np.abs(pin_model.link_rotation(q, j) - dh.link_rotation(q, j)).max() < 1e-9
+
+
+def test_pinocchio_model_refuses_a_stale_urdf(tmp_path, monkeypatch):
+    """A URDF whose link 6 is not the table's is refused, naming the file."""
+    import forcerig.controller.arm_model as arm_model
+
+    bad = tmp_path / "puma560.urdf"
+    odd = Tool(mass=1.0, com=(0.0, 0.0, 0.09))
+    bad.write_text(build_urdf(tool=odd))  # a file generated with another default tool
+    monkeypatch.setattr(arm_model, "urdf_path", lambda: bad)
+    with pytest.raises(ModelError, match="puma560.urdf"):
+        ArmModel()
+
+
+def test_one_pass_serves_a_step():
+    """The queries of a control step at one q cost one forward pass; a new q a new one."""
+    model = ArmModel()
+    model.update(QN)
+    R, x = model.tip_pose(QN)
+    key = model._key
+    model.point_jacobian(QN, "tip")
+    model.gravity(QN)
+    assert model._key is key
+    model.gravity(QR)
+    assert model._key != key
+    assert np.allclose(model.tip_pose(QN)[1], x)
 
 
 # ---- DART vs ArmModel ----------------------------------------------------------------
