@@ -28,7 +28,8 @@ import can
 from forcerig.errors import BusError, ConfigError
 
 __all__ = [
-    "ALLOWED_FORMS", "BACKENDS", "CanInput", "open_can", "resolve_can_spec", "vcan_available",
+    "ALLOWED_FORMS", "BACKENDS", "CanInput", "deepen_receive_buffer", "open_can",
+    "resolve_can_spec", "vcan_available",
 ]
 
 #: Spec kind -> (module, class) of the python-can bus, imported lazily by open_can.
@@ -132,13 +133,39 @@ def open_can(spec: str, **kwargs: Any) -> can.BusABC:
         raise BusError(f"cannot open CAN bus {spec!r}: {exc}") from exc
 
 
+#: Bytes of receive buffer a node that drains its bus once per step asks for (a
+#: SocketCAN frame takes ~1 KB of it: ~200 frames with Linux's default, 0.1 s of the
+#: sensor's 2 kHz of frames; this holds seconds of them)
+RECEIVE_BUFFER: Final = 4 << 20
+
+
+def deepen_receive_buffer(bus: can.BusABC, nbytes: int = RECEIVE_BUFFER) -> int:
+    """Give a bus's socket a receive buffer of ``nbytes`` where it has one (SocketCAN);
+    returns the size the kernel then reports (0: no socket of its own to deepen).
+
+    A loop that takes its frames once per step leaves them in the kernel meanwhile; a
+    stalled loop must not make the kernel drop what a reader thread would have taken.
+    As root SO_RCVBUFFORCE passes ``net.core.rmem_max``; otherwise the kernel caps it.
+    """
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket) or sock.family != getattr(socket, "AF_CAN", -1):
+        return 0
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+            break
+        except OSError:
+            continue
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
 class CanInput:
     """The frames of a bus as a loop takes them, on the loop's own thread.
 
     The sensor (commands) and the lockstep controller (samples) read their bus this way,
     at the point of their loop that needs the frames: no reader thread, no lock, no GIL
-    hand-over per frame; the realtime controller calls ``recv`` from a reader thread of
-    its own. Read errors are counted in ``errors`` and never end the loop.
+    hand-over per frame (the realtime controller drains it each time a state arrives).
+    Read errors are counted in ``errors`` and never end the loop.
     """
 
     def __init__(self, bus: can.BusABC) -> None:

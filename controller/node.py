@@ -23,7 +23,7 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.bus.canbus import CanInput, open_can
+from forcerig.bus.canbus import CanInput, deepen_receive_buffer, open_can
 from forcerig.bus.linkrx import (
     Freshness,
     ReceivingEnd,
@@ -105,24 +105,19 @@ def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
 
     bus = open_can(can_spec)
     rt.on_close(bus.shutdown)
+    deepen_receive_buffer(bus)
     can_in = CanInput(bus)
-    # realtime: a thread of its own takes every frame off the bus as it comes. Taken in
-    # the loop, once a state had arrived, frames waited in the socket's buffer, which a
-    # burst or a slow machine overran (the vcan tier under emulation lost samples)
-    can_done = threading.Event()
+    # realtime: the frames are taken on the loop's own thread, all at once each time a
+    # state arrives (the F/T sample a state is answered with was sent about a step
+    # earlier, so it is in the socket by then). A reader thread of its own cost a wake-up
+    # and a GIL hand-over per sample (0.095 core at 1 kHz, measured); the socket's buffer
+    # is made deep enough (deepen_receive_buffer) for a loop that stalls for a while
 
-    def read_can() -> None:
-        while not can_done.is_set():
-            got = can_in.recv(0.05)
-            if got is not None:
-                on_frame(*got)
-
-    can_thread = threading.Thread(target=read_can, name="can-reader", daemon=True)
+    def take_can() -> None:
+        for got in can_in.drain():
+            on_frame(*got)
 
     def close_can() -> None:
-        can_done.set()
-        if can_thread.is_alive():
-            can_thread.join(1.0)
         rt.counters["can_errors"] = can_in.errors
         for name, value in assembler.counters.items():
             rt.counters[f"can_{name}"] = value
@@ -132,8 +127,6 @@ def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
     rt.ready()
     if not rt.wait_start():
         return 0
-    if not lockstep:
-        can_thread.start()
     n = scen.n_steps
     timeout = scen.plant.lockstep_timeout
     k = 0
@@ -191,6 +184,7 @@ def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
             if not fresh:
                 continue
             rt.counters["states_skipped"] += len(fresh) - 1  # answer the newest only
+            take_can()
             current = fresh[-1]
             state, recv_ns = current
             tick = state.step
