@@ -96,8 +96,6 @@ class SensorParams:
     """Counts per N m on the wire (default from the DBC, 1000)."""
     # Derived (6,) vectors, computed once: measure() runs at the sample rate.
     _vectors: tuple[np.ndarray, ...] = field(init=False, repr=False, compare=False, hash=False)
-    _floats: tuple[tuple[float, ...], ...] = field(init=False, repr=False, compare=False,
-                                                   hash=False)
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -121,7 +119,6 @@ class SensorParams:
         for v in vectors:
             v.setflags(write=False)
         put(self, "_vectors", vectors)
-        put(self, "_floats", tuple(tuple(v.tolist()) for v in vectors))
 
     @property
     def period_s(self) -> float:
@@ -164,6 +161,17 @@ class SensorState:
         object.__setattr__(
             self, "tare_offset", _frozen6(self.tare_offset, "SensorState.tare_offset")
         )
+
+
+def _state(filtered: np.ndarray, tare_offset: np.ndarray, tared: bool) -> SensorState:
+    """A SensorState from arrays that measure() made itself (fresh, shape (6,)): frozen
+    in place instead of validated and copied again, once per sample."""
+    filtered.setflags(write=False)
+    st = object.__new__(SensorState)
+    for name, value in (("filtered", filtered), ("tare_offset", tare_offset),
+                        ("tared", tared), ("tare_pending", False)):
+        object.__setattr__(st, name, value)
+    return st
 
 
 def tare(state: SensorState) -> SensorState:
@@ -211,26 +219,24 @@ def measure(
         status = STATUS_FAULT | (STATUS_TARED if state.tared else 0)
         return state, np.zeros(6, dtype=np.int64), status, np.zeros(6)
 
-    # plain floats, component by component: numpy's call overhead on 6-vectors made this
-    # ~55 us a sample, a third of the sensor's CPU at 1 kHz (the arithmetic is the same)
-    bias, std, cpu, scale, lo, hi = params._floats
-    raw = [t + b + s * n for t, b, s, n in zip(true.tolist(), bias, std, z.tolist(), strict=True)]
-    sensed = [min(max(r, a), b) for r, a, b in zip(raw, lo, hi, strict=True)]  # 2. range
-    saturated = sensed != raw
+    # whole 6-vectors, one numpy call per operation of the docstring's list, in the same
+    # order as the arithmetic always was (IEEE-identical results); no Python per element
+    bias, std, _cpu, scale, lo, hi = params._vectors
+    raw = true + bias
+    raw += std * z  # 1. (true + bias) + std * noise
+    sensed = np.minimum(np.maximum(raw, lo), hi)  # 2. range
+    saturated = bool((sensed != raw).any())
     if state.filtered is None:  # 3. low-pass, starting settled
         filtered = sensed
     else:
-        g = params.filter_gain(step)
-        filtered = [f + g * (x - f) for f, x in zip(state.filtered.tolist(), sensed, strict=True)]
-
-    new = SensorState(np.array(filtered), state.tare_offset, state.tared)
+        filtered = state.filtered + params.filter_gain(step) * (sensed - state.filtered)
+    new = _state(filtered, state.tare_offset, state.tared)
     if state.tare_pending:
         new = tare(new)
-    off = new.tare_offset.tolist()
-    q = [round((f - o) * c) for f, o, c in zip(filtered, off, cpu, strict=True)]  # 4, 5
-    counts = [min(max(x, INT16_MIN), INT16_MAX) for x in q]
-    saturated = saturated or counts != q
+    q = np.rint((filtered - new.tare_offset) * _cpu)  # 4, 5 (ties to even, as round())
+    counts_f = np.minimum(np.maximum(q, INT16_MIN), INT16_MAX)
+    saturated = saturated or bool((counts_f != q).any())
 
     status = (STATUS_SATURATED if saturated else 0) | (STATUS_TARED if new.tared else 0)
-    counts_i = np.array(counts, dtype=np.int64)
+    counts_i = counts_f.astype(np.int64)
     return new, counts_i, status, counts_i * scale  # as the host decodes: counts times scale

@@ -27,6 +27,7 @@ this machine (2 cores), two fifths of the sensor's CPU at 1 kHz; the struct layo
 
 from __future__ import annotations
 
+import operator
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -203,6 +204,10 @@ _B_STRUCT, _B_FIELDS = _layout(_B)
 # wrench index (or "FT_Status"/"FT_Counter") of each struct field, for pack and unpack
 _A_IDX: Final = tuple(_IDX[n] for n in _A_FIELDS)
 _B_IDX: Final = tuple(_IDX.get(n, -1) for n in _B_FIELDS)
+# encode_sample's picks from [Tx, Ty, Tz, Fx, Fy, Fz, status, counter] (one C call each)
+_A_PICK: Final = operator.itemgetter(*_A_IDX)
+_B_PICK: Final = operator.itemgetter(*(
+    _IDX.get(n, 6 if n == "FT_Status" else 7) for n in _B_FIELDS))
 
 
 def _check_struct_layout() -> None:
@@ -268,17 +273,17 @@ def encode_sample(
     """
     if len(counts) != 6:
         raise ProtocolError(f"counts must have 6 components, got {len(counts)}")
-    c = [int(x) for x in counts]
-    if any(x < INT16_MIN or x > INT16_MAX for x in c):
+    c = counts.tolist() if isinstance(counts, np.ndarray) else [int(x) for x in counts]
+    if min(c) < INT16_MIN or max(c) > INT16_MAX:
         raise ProtocolError(f"counts must be int16, got {c}")
     if not 0 <= int(status) <= 0xFF:
         raise ProtocolError(f"status must be a byte, got {status}")
     if int(counter) < 0:
         raise ProtocolError(f"counter must be >= 0, got {counter}")
-    extra = {"FT_Status": int(status), "FT_Counter": int(counter) % COUNTER_MODULO}
-    data_a = _A_STRUCT.pack(*(c[i] for i in _A_IDX))
-    data_b = _B_STRUCT.pack(*(c[i] if i >= 0 else extra[n] for n, i in zip(_B_FIELDS, _B_IDX,
-                                                                              strict=True)))
+    c.append(int(status))
+    c.append(int(counter) % COUNTER_MODULO)
+    data_a = _A_STRUCT.pack(*_A_PICK(c))
+    data_b = _B_STRUCT.pack(*_B_PICK(c))
     return _frame(FT_DATA_A_ID, data_a), _frame(FT_DATA_B_ID, data_b)
 
 
