@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 import re
+import select
 import socket
 import time
 from pathlib import Path
@@ -171,6 +172,18 @@ class CanInput:
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
         self.errors = 0
+        # drain's probe: a poll of the bus's socket (one syscall, ~1 us) before python-can's
+        # recv machinery (~10 us even when nothing is there): the sensor drains its bus for
+        # commands every sample, and almost always finds none
+        self._poll: select.poll | None = None
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, AttributeError, OSError, ValueError):
+            fd = -1
+        if isinstance(fd, int) and fd >= 0:
+            self._poll = select.poll()
+            self._poll.register(fd, select.POLLIN)
+        self._buffered = getattr(bus, "buffered", None)  # the loopback bus's own buffer
 
     def recv(self, timeout: float) -> tuple[can.Message, int] | None:
         """The next frame and its arrival time (monotonic ns), waiting up to ``timeout`` s."""
@@ -184,6 +197,12 @@ class CanInput:
 
     def drain(self, limit: int = 256) -> list[tuple[can.Message, int]]:
         """Every frame already received (at most ``limit``), without waiting."""
+        if self._poll is not None and not (self._buffered and self._buffered()):
+            try:
+                if not self._poll.poll(0):
+                    return []
+            except (OSError, ValueError):  # a closed bus: recv below says so and counts it
+                pass
         out = []
         for _ in range(limit):
             got = self.recv(0.0)

@@ -526,6 +526,14 @@ class LoopbackBus(can.BusABC):
         self.fd_frames_skipped = 0
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
+    def fileno(self) -> int:
+        """The socket to the hub (readable when frames arrive), as SocketCAN's bus has."""
+        return self._sock.fileno()
+
+    def buffered(self) -> bool:
+        """Whether bytes of frames were read from the socket and not yet returned by recv."""
+        return bool(self._rbuf)
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame to the hub (all other clients get it), stamped now.
 
@@ -619,6 +627,51 @@ class LoopbackBus(can.BusABC):
             if not chunk:
                 raise LoopbackBusError(f"CAN hub {self._channel} closed the connection")
             rbuf += chunk
+
+    def recv_records(self, limit: int = 4096) -> list[tuple[int, int, int, int, bytes]]:
+        """Every frame already arrived (at most ``limit``), without waiting and without a
+        can.Message each: ``(timestamp_ns, arbitration_id, flags, length, data)`` as the
+        record carries them (``FLAG_*``; ``data`` the ``length`` bytes used).
+
+        For a reader that takes frames in bulk, as the recorder does: a can.Message and
+        python-can's recv per frame were most of its cost. FD frames on a bus opened
+        without ``fd=True`` are skipped and counted, as :meth:`recv` does.
+        """
+        with self._recv_lock:
+            if self._is_shutdown:
+                raise LoopbackBusError(f"loopback CAN bus {self._channel} is shut down")
+            rbuf = self._rbuf
+            while True:
+                try:
+                    chunk = self._sock.recv(1 << 16)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:
+                    raise LoopbackBusError(
+                        f"receive from CAN hub {self._channel} failed: {exc}") from exc
+                if not chunk:
+                    raise LoopbackBusError(f"CAN hub {self._channel} closed the connection")
+                rbuf += chunk
+                if len(rbuf) >= limit * _CLASSIC_SIZE:
+                    break
+            out: list[tuple[int, int, int, int, bytes]] = []
+            off, n = 0, len(rbuf)
+            while off + HEADER_SIZE <= n and len(out) < limit:
+                kind = _KINDS.get(bytes(rbuf[off + 12 : off + 16]))
+                if kind is None:
+                    raise LoopbackBusError(f"CAN hub {self._channel} sent a bad record: header "
+                                           f"{bytes(rbuf[off : off + HEADER_SIZE]).hex()}")
+                size = kind[0].size
+                if off + size > n:
+                    break
+                ts, aid, length, flags, _v, _r, data = kind[0].unpack_from(rbuf, off)
+                off += size
+                if flags & FLAG_FD and not self._fd:
+                    self.fd_frames_skipped += 1
+                    continue
+                out.append((ts, aid, flags, length, data[:length]))
+            del rbuf[:off]
+            return out
 
     def shutdown(self) -> None:
         """Close the connection to the hub (idempotent)."""
