@@ -63,9 +63,12 @@ class Environment:
         """After a step: (touching?, force of the environment on the tool, world, N)."""
         if self.body is None:
             return False, np.zeros(3)
+        contacts = world.getLastCollisionResult().getContacts()
+        if not contacts:
+            return False, np.zeros(3)
         total = np.zeros(3)
         touching = False
-        for c in world.getLastCollisionResult().getContacts():
+        for c in contacts:
             # Contact.force is the force on collisionObject1 (tests/test_plant_env.py); which is 1
             # is not fixed, so look at the body each shape hangs on
             if _body_of(c.collisionObject1) == tool:

@@ -54,9 +54,12 @@ class StepResult:
     p_dist_W: Vec
 
 
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
+
+
 def _world_point(body: dart.dynamics.BodyNode, offset: Vec) -> Vec:
-    T = body.getWorldTransform().matrix()
-    return np.asarray(T[:3, :3] @ offset + T[:3, 3], dtype=float)
+    return np.asarray(body.getWorldTransform().multiply(offset), dtype=float)
 
 
 class Plant:
@@ -75,7 +78,8 @@ class Plant:
         self.dist_body, self.dist_offset = self.arm.point(scen.disturbance.point)
         self.tip_body, self.tip_offset = self.arm.point("tip")
         self.tau_limit = np.abs(np.asarray(self.skel.getForceUpperLimits(), dtype=float))
-        self._tau_limit: list[float] = self.tau_limit.tolist()
+        self._inv_limit = 1.0 / self.tau_limit  # check_torque: |tau_i| / limit_i in one pass
+        self._no_disturbance = scen.disturbance.kind == "none"
         # the disturbance often acts at the tip: then one transform serves both
         self._dist_is_tip = (self.dist_body.getName() == self.tip_body.getName()
                              and np.array_equal(self.dist_offset, self.tip_offset))
@@ -108,7 +112,7 @@ class Plant:
         f = math.sqrt(fx * fx + fy * fy + fz * fz)
         if f > self.scen.plant.force_limit:
             return f"contact force {f:.0f} N over the limit {self.scen.plant.force_limit:g} N"
-        v = max(abs(x) for x in dq)
+        v = max(max(dq), -min(dq))
         if v > self.scen.plant.speed_limit:
             return f"joint speed {v:.1f} rad/s over the limit {self.scen.plant.speed_limit:g}"
         return ""
@@ -119,21 +123,25 @@ class Plant:
 
     def check_torque(self, tau: list[float]) -> tuple[Vec | None, str]:
         """Validate a commanded torque: (torque to apply or None if refused, status)."""
-        if len(tau) != 6 or not all(math.isfinite(x) for x in tau):
+        if len(tau) != 6:
             return None, "refused: not 6 finite numbers"
-        lim = self._tau_limit
-        absurd = self.scen.plant.absurd_factor
-        if any(abs(x) > absurd * m for x, m in zip(tau, lim, strict=True)):
-            return None, f"refused: absurd torque (> {absurd:g} x limit)"
         t = np.asarray(tau, dtype=float)
-        if any(abs(x) > m for x, m in zip(tau, lim, strict=True)):
+        over = float((np.abs(t) * self._inv_limit).max())  # NaN if any is NaN (inf: inf)
+        if not math.isfinite(over):
+            return None, "refused: not 6 finite numbers"
+        if over > self.scen.plant.absurd_factor:
+            return None, f"refused: absurd torque (> {self.scen.plant.absurd_factor:g} x limit)"
+        if over > 1.0:
             return np.clip(t, -self.tau_limit, self.tau_limit), "saturated"
         return t, "ok"
 
     def step(self, tau: Vec, t: float) -> StepResult:
         """Apply ``tau`` and the disturbance at time ``t`` for one dt; read the truth."""
-        f_dist = disturbance_force(self.scen.disturbance, t)
-        self.dist_body.setExtForce(f_dist, self.dist_offset, False, True)
+        if self._no_disturbance:  # DART clears external forces every step: nothing to set
+            f_dist = _ZERO3
+        else:
+            f_dist = disturbance_force(self.scen.disturbance, t)
+            self.dist_body.setExtForce(f_dist, self.dist_offset, False, True)
         self.env.apply_forces()
         self.skel.setForces(tau)
         self.world.step()
