@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from forcerig.bus import schema
 from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
+from forcerig.bus.canloop import FLAG_EXTENDED
 from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
 from forcerig.bus.schema import Event, RunControl
@@ -73,7 +74,8 @@ READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
 GRACE = 3.0  # s between SIGINT and SIGKILL
 #: What the recorder subscribes to (the per-step topics arrive in the log batches).
 RECORDED = (f"{schema.LOG}/*", "event/*", "stats", "control")
-DRAIN_PERIOD = 0.005  # s between the recorder's drains of what has queued
+BUS_EXIT_GRACE = 1.0  # s a bus process whose CAN hub hung up on the recorder may take to exit
+DRAIN_PERIOD = 0.02  # s between the recorder's drains of what has queued
 #: Zenoh samples each recorded key may hold for the recorder (a log batch is ~5 KB): a
 #: recorder that falls behind drops the oldest, and counts them from the senders' seq.
 RECORDER_QUEUE = 4096
@@ -137,6 +139,45 @@ def _tail(path: Path, n: int = 6) -> str:
     except OSError:
         return ""
     return "\n".join("    " + ln for ln in lines[-n:])
+
+
+class _CanRecording:
+    """The recorder's own connection to the CAN bus, read in bulk by the recording thread.
+
+    The loopback hub's records are taken as they are (``LoopbackBus.recv_records``: no
+    can.Message per frame, which with python-can's recv was most of the recorder's CAN
+    cost); another bus goes through python-can.
+    """
+
+    def __init__(self, bus: can.BusABC, spec: str) -> None:
+        self.bus = bus
+        self.spec = spec
+        self.name = spec.split(":", 1)[0] if spec.startswith("loopback") else spec
+        self._raw = getattr(bus, "recv_records", None)
+        self._frames = CanInput(bus)
+
+    def take(self, recorder: Recorder) -> int:
+        """Write what has arrived to ``recorder``; how many frames (0: none were there)."""
+        now = time.monotonic_ns()
+        if self._raw is not None:
+            got = self._raw()
+            if got:
+                recorder.on_can_frames(
+                    [(ts, aid, bool(flags & FLAG_EXTENDED), length, data)
+                     for ts, aid, flags, length, data in got], now, self.name)
+            return len(got)
+        msgs = self._frames.drain()
+        if self._frames.errors:
+            self._frames.errors = 0
+            raise BusError("reading the bus failed")
+        for msg, recv_ns in msgs:
+            recorder.on_can(msg, recv_ns, self.name)
+        return len(msgs)
+
+    def close(self) -> None:
+        """Leave the bus."""
+        with contextlib.suppress(Exception):
+            self.bus.shutdown()
 
 
 class Orchestrator:
@@ -216,6 +257,7 @@ class Orchestrator:
         self._stop_recording = threading.Event()
         self.recording_error = ""  # a recorder thread that lost its input during the run
         self._threads: list[threading.Thread] = []
+        self._can_recording: _CanRecording | None = None  # the recorder's CAN bus
         self._rt = False  # this thread holds the recorder's SCHED_FIFO priority
 
     def say(self, text: str) -> None:
@@ -259,6 +301,18 @@ class Orchestrator:
         )
         out.close()
 
+    def _dead_bus(self, grace: float) -> str | None:
+        """The bus process (or the CAN hub's) that ended, waiting up to ``grace`` s each."""
+        for proc, what in ((self.hub, "bus (Zenoh router, CAN hub)"),
+                           (self.can_proc, "bus (the CAN hub on the controller's host)")):
+            if proc is None:
+                continue
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(grace)
+            if (code := proc.poll()) is not None:
+                return f"{what} {exit_cause(code)}"
+        return None
+
     def _dead_child(self) -> str | None:
         """The first child that ended badly (or lost its token) while it should run.
 
@@ -266,12 +320,12 @@ class Orchestrator:
         ``stop``); a signal gives ``128 + signal`` (``bus.node.exit_code``), so a SIGTERM
         is a failure like any other. The bus process ending at any time is one too.
         """
-        if self.hub is not None and (code := self.hub.poll()) is not None:
-            return f"bus (Zenoh router, CAN hub) {exit_cause(code)}"
-        if self.can_proc is not None and (code := self.can_proc.poll()) is not None:
-            return f"bus (the CAN hub on the controller's host) {exit_cause(code)}"
+        if (bus := self._dead_bus(0.0)) is not None:
+            return bus
         if self.recording_error:
-            return self.recording_error
+            # the recorder sees a hub close its connection before the hub's process has
+            # quite exited: a bus process that is ending is the cause, and is named
+            return self._dead_bus(BUS_EXIT_GRACE) or self.recording_error
         for name, p in self.children.items():
             code = p.poll()
             if code is not None and code != 0:
@@ -405,62 +459,64 @@ class Orchestrator:
             proc.stdin.close()
 
     def _record(self, session: zenoh.Session, recorder: Recorder, keys: list[str]) -> None:
-        """Write every Zenoh message to the recorder from a thread of our own.
+        """Write every Zenoh message and CAN frame to the recorder from one thread of ours.
 
-        A FIFO handler, not a callback: a Python callback would make the session's own
+        FIFO handlers, not callbacks: a Python callback would make the session's own
         threads wait for the GIL, and every hop of the rig would pay for the recorder. The
-        thread takes what has queued every DRAIN_PERIOD, all at once: woken once per
-        message, the recorder cost more than any node (a record's time is its sender's,
-        so waiting a few ms changes nothing in the log).
+        thread wakes every DRAIN_PERIOD and takes all that has queued, the CAN bus first
+        and then Zenoh (so that, under lockstep, a frame is held until the state after
+        it): woken once per message, the recorder cost more than any node, and one thread
+        for both inputs wakes half as often as a thread each (a record's time is its
+        sender's, so waiting a few ms changes nothing in the log). The thread runs at
+        normal priority: the session's Zenoh threads keep the recorder's SCHED_FIFO (a
+        node's reliable publisher must never wait for us), but the Python work of writing
+        the file gives way to the loops it records.
         """
         subs = [session.declare_subscriber(k, zenoh.handlers.RingChannel(RECORDER_QUEUE))
                 for k in keys]
+        can_in = self._can_recording
 
         def drain() -> None:
-            while True:
-                stopping = self._stop_recording.wait(DRAIN_PERIOD)
+            nonlocal can_in
+            with contextlib.suppress(PermissionError, OSError):  # this thread only
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            try:
+                while True:
+                    stopping = self._stop_recording.wait(DRAIN_PERIOD)
+                    if can_in is not None:
+                        try:
+                            while can_in.take(recorder):
+                                pass
+                        except (BusError, can.CanError, OSError) as exc:  # say so, go on
+                            if not self._stop_recording.is_set():
+                                self.recording_error = ("the CAN recorder lost the bus "
+                                                        f"({can_in.spec}): {exc}")
+                            can_in.close()
+                            can_in = None
+                    for sub in subs:
+                        while (sample := sub.try_recv()) is not None:
+                            recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes())
+                    recorder.tick()
+                    if stopping:
+                        break  # stopped and drained
+            finally:
+                if can_in is not None:
+                    can_in.close()
                 for sub in subs:
-                    while (sample := sub.try_recv()) is not None:
-                        recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes())
-                recorder.tick()
-                if stopping:
-                    break  # stopped and drained
-            for sub in subs:
-                sub.undeclare()
+                    sub.undeclare()
 
-        t = threading.Thread(target=drain, name="zenoh-recorder", daemon=True)
+        t = threading.Thread(target=drain, name="recorder", daemon=True)
         t.start()
         self._threads.append(t)
 
-    def _record_can(self, spec: str, recorder: Recorder) -> None:
-        """Record every frame on the CAN bus, as one more node on it (drained like Zenoh).
+    def _record_can(self, spec: str) -> None:
+        """Join the CAN bus as one more node on it, for the recording thread to read.
 
         Across hosts the bus is the controller's: its socket is made there (a socket
         stays in the namespace it was made in, whichever thread then reads it).
         """
         bus = self._on_host("controller", lambda: open_can(spec)) if self.net else open_can(spec)
-        frames = CanInput(bus)
-        name = spec.split(":", 1)[0] if spec.startswith("loopback") else spec
-
-        def read() -> None:
-            try:
-                while True:
-                    stopping = self._stop_recording.wait(DRAIN_PERIOD)
-                    while got := frames.drain():
-                        for msg, recv_ns in got:
-                            recorder.on_can(msg, recv_ns, name)
-                    recorder.tick()
-                    if stopping:
-                        break  # stopped and drained
-            except (BusError, can.CanError, OSError) as exc:  # the bus went away: say so
-                if not self._stop_recording.is_set():
-                    self.recording_error = f"the CAN recorder lost the bus ({spec}): {exc}"
-            finally:
-                bus.shutdown()
-
-        t = threading.Thread(target=read, name="can-recorder", daemon=True)
-        t.start()
-        self._threads.append(t)
+        self._can_recording = _CanRecording(bus, spec)
 
     def _on_host(self, host: str, fn: Callable[[], T]) -> T:
         """``fn()`` called from a thread of its own on ``host`` (``rig.hosts``): the
@@ -589,7 +645,7 @@ class Orchestrator:
                 schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", prefix))
             spec = resolve_can_spec(f"loopback:{hub_address}" if hub else spec, None)
             self.can_spec = spec
-            self._record_can(spec, recorder)
+            self._record_can(spec)
             self.say(f"zenoh router {endpoint}" + (" (--router: not the rig's own)"
                      if self.router else " (multicast scouting off)")
                      + "".join(f", also listening on {e}" for e in self.listen)

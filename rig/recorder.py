@@ -179,32 +179,37 @@ class Recorder:
         ``msg.timestamp`` is the sender's (the loopback hub carries it) or the kernel's
         (SocketCAN); ``recv_ns`` is this process's monotonic time it was read.
         """
-        send_ns = (round(msg.timestamp * 1e9) - self._wall_minus_mono
-                   if msg.timestamp else recv_ns)
-        frame = CanFrame(
-            recv_ns=recv_ns,
-            send_ns=send_ns,
-            arbitration_id=int(msg.arbitration_id),
-            is_extended_id=bool(msg.is_extended_id),
-            dlc=int(msg.dlc),
-            data=list(bytes(msg.data)),
-            channel=channel,
-        )
+        self.on_can_frames([(round(msg.timestamp * 1e9) if msg.timestamp else 0,
+                             int(msg.arbitration_id), bool(msg.is_extended_id), int(msg.dlc),
+                             bytes(msg.data))], recv_ns, channel)
+
+    def on_can_frames(self, frames: list[tuple[int, int, bool, int, bytes]], recv_ns: int,
+                      channel: str) -> None:
+        """Write CAN frames taken from the bus together at ``recv_ns`` (monotonic), each
+        ``(bus timestamp as wall ns (0: unknown), arbitration id, extended, dlc, data)``.
+
+        The bulk form of :meth:`on_can`: one hold of the lock for all of them.
+        """
         topic = f"can/{channel.replace(':', '_')}"
         recv = recv_ns + self._wall_minus_mono
+        wmm = self._wall_minus_mono
         with self._lock:
             ch = self._channel(topic, CanFrame)
             if ch is None:
                 return
-            data = frame.to_json()
-            if not self._lockstep:
-                self._put(ch, data, send_ns + self._wall_minus_mono, recv)
-            elif send_ns < self._state_send:  # sent before the newest state: at its step
-                self._put(ch, data, self._t0 + self._step * self._dt_ns, recv)
-            else:  # its step is known once the next state is in
-                self._pending_can.append((ch, data, send_ns, recv))
-                if len(self._pending_can) > MAX_PENDING_CAN:
-                    self._flush_can(None)
+            for wall_ns, aid, extended, dlc, data in frames:
+                send_ns = wall_ns - wmm if wall_ns else recv_ns
+                payload = CanFrame(recv_ns=recv_ns, send_ns=send_ns, arbitration_id=aid,
+                                   is_extended_id=extended, dlc=dlc, data=list(data),
+                                   channel=channel).to_json()
+                if not self._lockstep:
+                    self._put(ch, payload, send_ns + wmm, recv)
+                elif send_ns < self._state_send:  # sent before the newest state: at its step
+                    self._put(ch, payload, self._t0 + self._step * self._dt_ns, recv)
+                else:  # its step is known once the next state is in
+                    self._pending_can.append((ch, payload, send_ns, recv))
+                    if len(self._pending_can) > MAX_PENDING_CAN:
+                        self._flush_can(None)
 
     def attach(self, name: str, media_type: str, data: bytes) -> None:
         """Put a file into the log (the URDF, the DBC), so the log alone can be read."""

@@ -26,7 +26,9 @@ from forcerig.rig.verdict import analyse_log
 pytestmark = pytest.mark.slow
 
 CLI = [sys.executable, "-m", "forcerig.rig.cli"]
-DURATION = 1.5  # s of III-1 in lockstep: long enough to settle, so the verdict is judged
+DURATION = 4.0  # s of III-1 in lockstep: long enough to settle, so the verdict is judged,
+# and for the third rig refused meanwhile to start and be refused (a lockstep rig runs at
+# ~1000-1500 steps/s now: 1.5 s of it ended before the refused rig had started)
 STEPS = round(DURATION / 1e-3)
 
 
