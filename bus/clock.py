@@ -3,10 +3,19 @@
 No control law reads the wall clock: loops ask their clock. ``LockstepClock`` never
 sleeps (simulation time advances by dt per step, as fast as the peers allow);
 ``WallClock`` paces steps to absolute deadlines computed from ``perf_counter_ns`` so
-the period does not drift, and says by how much each deadline was missed. A step
-SLIP_AFTER late (the process was stopped, not jitter) gives up the missed deadlines
-instead of running them back to back: after a 3 s SIGSTOP the plant ran 3000 steps in
-a burst its controller could not follow, and the arm went unstable.
+the period does not drift, and says by how much each deadline was missed. A step more
+than SLIP_AFTER_STEPS periods late gives up the missed deadlines instead of running
+them back to back, and counts a slip: simulated time then pauses for as long as the
+process was held up, and the loop it closes runs on at its own rate.
+
+Why so soon: steps run back to back are a burst the peers cannot follow. After a 3 s
+SIGSTOP the plant ran 3000 steps in a burst and the arm went unstable; on a 2-core
+virtual machine whose host takes its CPUs away for a few ms at a time (steal time,
+4-37% in a realtime run, /proc/stat), a 100 ms threshold let every such stall turn into
+a burst, the burst into a loaded machine and more stalls, and the loop delay the run
+measures into the machine's (p99 of 30-70 samples in the bursts against 3-5 outside).
+A slip is still an overrun (the step woke more than a period late), counted as such,
+and the time given up is in ``slipped_ns``: a run's report says how its clock fared.
 """
 
 from __future__ import annotations
@@ -17,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final
 
-SLIP_AFTER: Final = 0.1  # s late: the clock slips (above the ~50 ms RT-throttling stalls)
+SLIP_AFTER_STEPS: Final = 2  # periods late: the clock slips (a shorter delay is caught up)
 
 
 @dataclass
@@ -50,7 +59,7 @@ class WallClock:
     step: int = 0
     now_ns: Callable[[], int] = time.perf_counter_ns  # injected in tests
     sleep: Callable[[float], None] = time.sleep
-    slip_after: float = SLIP_AFTER
+    slip_after: float | None = None  # s late that slips the clock; None: SLIP_AFTER_STEPS dt
     realtime: bool = field(default=True, init=False)
     _t0_ns: int = field(default=0, init=False)
     overruns: int = field(default=0, init=False)
@@ -72,8 +81,8 @@ class WallClock:
         Sleeps to the absolute deadline (no spinning: on a 2-core machine a spin steals
         the peers' CPU); with a 1 us timer slack (``realtime_thread``) the wake-up comes
         ~50-100 us after the deadline. A step overruns when it wakes more than dt late;
-        one ``slip_after`` late slips the clock: the next step is due dt after this one
-        (counted in ``slips``, the time given up in ``slipped_ns``).
+        one more than ``slip_after`` late slips the clock: the next step is due dt after
+        this one (counted in ``slips``, the time given up in ``slipped_ns``).
         """
         self.step += 1
         deadline = self._t0_ns + round(self.step * self.dt * 1e9)
@@ -84,7 +93,8 @@ class WallClock:
         late = now - deadline
         if late > self.dt * 1e9:
             self.overruns += 1
-        if late > self.slip_after * 1e9:
+        slip_after = SLIP_AFTER_STEPS * self.dt if self.slip_after is None else self.slip_after
+        if late > slip_after * 1e9:
             self._t0_ns += late
             self.slips += 1
             self.slipped_ns += late

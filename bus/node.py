@@ -19,6 +19,7 @@ session sees; a wait with a timeout is woken the same way by the runtime's alarm
 from __future__ import annotations
 
 import cProfile
+import gc
 import json
 import os
 import signal
@@ -139,6 +140,7 @@ class NodeRuntime:
         self._closers: list[Callable[[], None]] = []
         self.step = -1  # for events: the node's idea of the current plant step
         self.signalled = 0  # the signal that stopped the node, 0 = none
+        self._gc_ready: dict[str, int] = {}  # gc_counts() when the node said it was ready
         self.orphaned = False  # the orchestrator's token went away: it is gone
         self._orchestrator_seen = False
         self._orchestrator_gone = False
@@ -292,6 +294,8 @@ class NodeRuntime:
         self._publisher(f"{schema.LOG}/{self.name}")  # declared before the run, not at step 0
         have = wait_peers(self.session, peers, timeout)
         self.values["zenoh_peers"] = float(have)
+        settle_heap()
+        self._gc_ready = gc_counts()
         self._token = self.session.liveliness().declare_token(
             schema.key(f"{schema.ALIVE}/{self.name}", self.prefix)
         )
@@ -308,6 +312,10 @@ class NodeRuntime:
                 fn()
             except Exception:
                 traceback.print_exc()
+        # the collector's runs since the node was ready, by generation
+        for k, v in gc_counts().items():
+            if (ran := v - self._gc_ready.get(k, v)) > 0:
+                self.counters[k] = ran
         # what this node sent per logged topic (its seq counters), held against the log
         for t in schema.LOGGED:
             if self._seq[t]:
@@ -373,6 +381,25 @@ class NodeRuntime:
         if not self._orchestrator_lost():
             print(f"[{self.name}] warning: the recorder did not confirm this node's log "
                   f"within {RECORD_WAIT:g} s", flush=True)
+
+
+def settle_heap() -> None:
+    """Collect once, then freeze what is left out of the collector's sight (``gc.freeze``).
+
+    A node has made its long-lived objects by the time it is ready (the imports, DART's
+    world, Zenoh's session: ~10^5-10^6 of them); a collection of the oldest generation
+    walks them all, and one that fell in the first steps of a realtime run stopped the
+    loop for tens of ms, which the plant then caught up step by step, late at each. Once
+    frozen they are never walked again; what the loop allocates is collected as before.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def gc_counts() -> dict[str, int]:
+    """Collections per generation since the process started (``gc_gen0``...): a node's
+    Stats say whether the collector ran during its run."""
+    return {f"gc_gen{i}": int(st["collections"]) for i, st in enumerate(gc.get_stats())}
 
 
 ORPHANED = 3  # exit code of a node whose orchestrator went away during the run
