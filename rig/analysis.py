@@ -475,6 +475,42 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+#: Overruns (plant wake-ups more than a period late) a realtime run may have, per step.
+MAX_OVERRUN_FRACTION = 0.001
+
+
+def realtime_timing(clock: str, plant: dict[str, int], steps: int) -> list[str]:
+    """Why a run's timing was not met, by the plant's counters: one reason a line, none
+    when it was (always none under lockstep, which has no wall clock to keep).
+
+    A realtime run measures the law only if the plant kept its period: at most
+    MAX_OVERRUN_FRACTION of its steps woke more than a period late (a slip of the clock
+    is one of them), and the watchdog never held the arm (a silent controller or stale
+    commands). A run outside that measured the machine's timing, not the law: every
+    command that judges a realtime run (run, paper, analyse, demo) says so instead of
+    a verdict.
+    """
+    if clock != "realtime":
+        return []
+    why = []
+    over = int(plant.get("overruns", 0))
+    if steps and over > MAX_OVERRUN_FRACTION * steps:
+        slips = int(plant.get("clock_slips", 0))
+        why.append(f"{over} overruns in {steps} steps (> {MAX_OVERRUN_FRACTION:.1%})"
+                   + (f", {slips} of them clock slips" if slips else ""))
+    held = int(plant.get("watchdog_trips", 0)) + int(plant.get("commands_stale", 0))
+    if held:
+        why.append(f"the watchdog held the arm {held} time(s)")
+    return why
+
+
+def log_timing(log: Log) -> str:
+    """:func:`realtime_timing` of a log, joined ("" = met, or lockstep)."""
+    plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
+    steps = len(log.get("plant/state"))
+    return "; ".join(realtime_timing(log.scenario.run.clock, plant, steps))
+
+
 def format_analysis(res: dict[str, Any]) -> str:
     """The analysis as text for a terminal."""
     lines = [f"{res['file']}: scenario {res['scenario']} ({res['clock']}, seed {res['seed']}, "
@@ -502,6 +538,10 @@ def format_analysis(res: dict[str, Any]) -> str:
         if v.get("n"):
             lines.append(f"    {hop:55s} {v['p50_us']:8.0f} {v['p99_us']:8.0f} "
                          f"{v['max_us']:8.0f}   (n={v['n']})")
+    if res.get("clock") == "realtime":
+        lines.append("  timing: " + (f"NOT MET ({res['timing']}): the run measured this "
+                                     "machine's timing, not the law" if res.get("timing")
+                                     else "met (overruns and watchdog within the envelope)"))
     ld = res["loop_delay"]
     if ld.get("n"):
         lines.append(f"  loop delay (steps: count): {ld['histogram']}; late (> {ld['nominal']}): "

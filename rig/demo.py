@@ -26,7 +26,13 @@ from typing import Any
 import numpy as np
 
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.analysis import force_metrics, loop_delays, merge_solver_gaps, read_log
+from forcerig.rig.analysis import (
+    force_metrics,
+    loop_delays,
+    merge_solver_gaps,
+    read_log,
+    realtime_timing,
+)
 from forcerig.rig.scenario import Scenario
 
 LAW_NAMES = {"force_direct": "direct (5.20)", "force_integral": "integral (5.22)"}
@@ -71,10 +77,6 @@ def paper_claim(law: str, k_f: float) -> str:
     return "converged"  # (5.22) on a rigid surface: robust to delay for a small gain
 
 
-#: Overruns (plant wake-ups more than a period late) a realtime run may have, per step.
-MAX_OVERRUN_FRACTION = 0.001
-
-
 def timing_envelope(v: Scenario, plant: dict[str, int], steps: int, delays: np.ndarray,
                     verdict_at: Any) -> str:
     """Why a realtime run's timing left the envelope of its prediction, or "" if it did not.
@@ -84,13 +86,7 @@ def timing_envelope(v: Scenario, plant: dict[str, int], steps: int, delays: np.n
     """
     if v.run.clock != "realtime":
         return ""
-    why = []
-    over = plant.get("overruns", 0)
-    if steps and over > MAX_OVERRUN_FRACTION * steps:
-        why.append(f"{over} overruns in {steps} steps (> {MAX_OVERRUN_FRACTION:.1%})")
-    held = plant.get("watchdog_trips", 0) + plant.get("commands_stale", 0)
-    if held:
-        why.append(f"the watchdog held the arm {held} time(s)")
+    why = realtime_timing(v.run.clock, plant, steps)  # the envelope every realtime run has
     if delays.size:
         p50 = max(1, round(float(np.median(delays))))
         p99 = max(1, math.ceil(float(np.percentile(delays, 99))))

@@ -44,10 +44,15 @@ class Report:
     bisections: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def timing(self) -> dict[str, str]:
+        """The realtime runs whose timing was not met, and why (``rig.analysis``)."""
+        return {n: a["timing"] for n, a in self.analyses.items() if a.get("timing")}
+
+    @property
     def ok(self) -> bool:
-        """Every run finished and every check agrees."""
+        """Every run finished, kept its timing, and every check agrees."""
         return all(r.ok for r in self.runs.values()) and not any(
-            b.failure for b in self.bisections.values()) and all(
+            b.failure for b in self.bisections.values()) and not self.timing and all(
             c["verdict"] == "agrees" for c in self.all_checks())
 
     def all_checks(self) -> list[Check]:
@@ -79,8 +84,13 @@ class Report:
         if self.plot is not None:
             lines.append(f"plot: {self.plot}")
         failed = [n for n, r in self.runs.items() if not r.ok]
+        for name, why in self.timing.items():
+            lines.append(f"-- {name}: timing not met: {why}")
         lines.append("verdict: " + ("REPRODUCED" if self.ok else
                                     f"NOT JUDGED (run {failed[0]} failed)" if failed else
+                                    f"TIMING NOT MET in {', '.join(self.timing)}: those runs "
+                                    "measured this machine's timing, not the law; the claim "
+                                    "was neither reproduced nor refuted" if self.timing else
                                     "NOT REPRODUCED"))
         return "\n".join(lines)
 
@@ -91,7 +101,7 @@ class Report:
                 "bisections": {k: b.to_dict() for k, b in self.bisections.items()},
                 "runs": {n: {"ok": r.ok, "failure": r.failure, "out": str(r.out)}
                          for n, r in self.runs.items()},
-                "checks": self.all_checks(), "row_checks": self.row}
+                "checks": self.all_checks(), "row_checks": self.row, "timing": self.timing}
 
 
 def _fmtcheck(c: Check) -> str:

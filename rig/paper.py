@@ -46,7 +46,8 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
 
     def done(row: str, res: dict[str, Any]) -> None:
         res.setdefault("id", row)
-        bar.set_postfix_str(f"{row}: {'agrees' if res.get('ok') else 'DISAGREES'}")
+        bar.set_postfix_str(f"{row}: " + ("TIMING NOT MET" if res.get("timing") else
+                                          "agrees" if res.get("ok") else "DISAGREES"))
         bar.update(1)
 
     try:
@@ -91,10 +92,17 @@ def table(results: list[dict[str, Any]]) -> str:
         c = _key_check(r)
         pred = "" if c is None else str(c["predicted"])
         meas = r.get("error", "") if c is None else str(c["measured"])
-        verdict = "agrees" if r.get("ok") else "DISAGREES"
+        verdict = ("TIMING NOT MET" if r.get("timing") else
+                   "agrees" if r.get("ok") else "DISAGREES")
         lines.append(f"{r['id']:6s} | {_claim(r['id'])[:48]:48s} | {pred[:26]:26s} | "
                      f"{meas[:26]:26s} | {verdict}")
     return "\n".join(lines)
+
+
+def _verdict_md(r: dict[str, Any]) -> str:
+    if r.get("timing"):
+        return "**TIMING NOT MET** (" + "; ".join(f"{k}: {v}" for k, v in r["timing"].items()) + ")"
+    return "agrees" if r.get("ok") else "**DISAGREES**"
 
 
 def markdown(results: list[dict[str, Any]], outdir: Path) -> str:
@@ -103,8 +111,7 @@ def markdown(results: list[dict[str, Any]], outdir: Path) -> str:
     md = ["# forcerig: Wen & Murphy (1991), row by row", "",
           f"{n_ok} of {len(results)} rows agree with the paper (lockstep runs of the rig).", "",
           "| row | claim | verdict |", "|---|---|---|"]
-    md += [f"| {r['id']} | {_claim(r['id'])} | {'agrees' if r.get('ok') else '**DISAGREES**'} |"
-           for r in results]
+    md += [f"| {r['id']} | {_claim(r['id'])} | {_verdict_md(r)} |" for r in results]
     for r in results:
         md += ["", f"## {r['id']}: {_claim(r['id'])}", ""]
         if r.get("error"):

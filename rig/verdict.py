@@ -106,6 +106,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
         latency,
         links,
         log_losses,
+        log_timing,
         loop_delay,
         steady_state,
     )
@@ -129,6 +130,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
         "loop_delay": loop_delay(log, nominal), "links": links(log),
         "can_check": can_check(log),
         "steady_state": steady_state(log, scen.run.settle), "stats": stats,
+        "timing": log_timing(log),  # "" = met (or lockstep): the run measured the law
         "warnings": [f"{e['node']}@{e['step']}: {e['kind']}: {e['detail']}" for e in events
                      if e["severity"] != "info"][:50],
     }

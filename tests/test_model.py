@@ -104,7 +104,7 @@ def test_pinocchio_model_refuses_a_stale_urdf(tmp_path, monkeypatch):
     odd = Tool(mass=1.0, com=(0.0, 0.0, 0.09))
     bad.write_text(build_urdf(tool=odd))  # a file generated with another default tool
     monkeypatch.setattr(arm_model, "urdf_path", lambda: bad)
-    with pytest.raises(ModelError, match="puma560.urdf"):
+    with pytest.raises(ModelError, match=r"puma560\.urdf"):
         ArmModel()
 
 
@@ -112,7 +112,7 @@ def test_one_pass_serves_a_step():
     """The queries of a control step at one q cost one forward pass; a new q a new one."""
     model = ArmModel()
     model.update(QN)
-    R, x = model.tip_pose(QN)
+    _R, x = model.tip_pose(QN)
     key = model._key
     model.point_jacobian(QN, "tip")
     model.gravity(QN)

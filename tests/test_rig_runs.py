@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
-from forcerig.rig.analysis import read_log
+from forcerig.rig.analysis import format_analysis, read_log
 from forcerig.rig.orchestrator import Orchestrator
 from forcerig.rig.verdict import analyse
 
@@ -338,6 +338,10 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     assert {m["mode"] for m in states if m["send_ns"] >= trip["send_ns"]} == {"hold"}
     q = np.asarray([m["q"] for m in states])
     assert np.max(np.abs(q[-1] - q[0])) < 0.01  # held, did not fall
+    # a realtime run the watchdog held is no measurement of a law: analyse says so
+    a = analyse(out)
+    assert "the watchdog held the arm" in a["timing"]
+    assert "timing: NOT MET (" in format_analysis(a)
 
 
 def test_plant_does_not_apply_commands_computed_from_old_states(

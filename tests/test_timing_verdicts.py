@@ -1,0 +1,75 @@
+"""Every realtime run is judged by the same timing envelope, not only the demo's: a run
+whose plant did not keep its period says TIMING NOT MET instead of a verdict, in
+``forcerig run`` (its report), ``paper`` (its table) and ``analyse`` (its text)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+from forcerig.rig import paper, scenario
+from forcerig.rig.analysis import MAX_OVERRUN_FRACTION, realtime_timing
+from forcerig.rig.experiment import Report
+
+RT = scenario.load("III-1", {"run.clock": "realtime"})
+
+
+def test_lockstep_has_no_timing_to_meet() -> None:
+    assert realtime_timing("lockstep", {"overruns": 500, "watchdog_trips": 3}, 1000) == []
+
+
+def test_a_realtime_run_within_the_envelope_meets_its_timing() -> None:
+    steps = 3000
+    assert realtime_timing("realtime", {"overruns": int(MAX_OVERRUN_FRACTION * steps)},
+                           steps) == []
+
+
+def test_overruns_slips_and_holds_are_each_named() -> None:
+    why = realtime_timing("realtime", {"overruns": 12, "clock_slips": 4, "watchdog_trips": 1,
+                                       "commands_stale": 1}, 3000)
+    assert why == ["12 overruns in 3000 steps (> 0.1%), 4 of them clock slips",
+                   "the watchdog held the arm 2 time(s)"]
+
+
+def _report(timing: str) -> Report:
+    """A finished realtime run whose one check agrees, with the given timing verdict."""
+    check = {"verdict": "agrees", "quantity": "theta_ss", "predicted": 1.0, "measured": 1.0,
+             "error": 0.0, "tol": 0.01, "unit": "rad"}
+    rep = Report(RT)
+    rep.runs["base"] = SimpleNamespace(ok=True, failure="", out=Path("x.mcap"), wall_s=1.0)
+    rep.analyses["base"] = {"theory": {"checks": [check]}, "latency": {},
+                            "loop_delay": {}, "timing": timing}
+    return rep
+
+
+def test_a_report_whose_run_kept_time_is_judged(monkeypatch) -> None:
+    import forcerig.rig.orchestrator as orch
+
+    monkeypatch.setattr(orch, "result_summary", lambda r: "ok")
+    rep = _report("")
+    assert rep.ok and rep.timing == {}
+    assert rep.text().splitlines()[-1] == "verdict: REPRODUCED"
+
+
+def test_a_report_whose_run_did_not_keep_time_is_not_a_verdict(monkeypatch) -> None:
+    import forcerig.rig.orchestrator as orch
+
+    monkeypatch.setattr(orch, "result_summary", lambda r: "ok")
+    rep = _report("40 overruns in 3000 steps (> 0.1%)")
+    assert not rep.ok  # not REPRODUCED, though its check agrees
+    text = rep.text()
+    assert "-- base: timing not met: 40 overruns in 3000 steps" in text
+    assert text.splitlines()[-1].startswith("verdict: TIMING NOT MET in base: ")
+    assert "REPRODUCED" not in text.splitlines()[-1]
+    d = rep.to_dict()
+    assert d["timing"] == {"base": "40 overruns in 3000 steps (> 0.1%)"} and not d["ok"]
+
+
+def test_the_paper_table_says_timing_not_met_rather_than_disagrees() -> None:
+    rows = [{"id": "III-1", "ok": False, "timing": {"base": "9 overruns in 3000 steps"},
+             "row_checks": [], "checks": []},
+            {"id": "III-2", "ok": False, "timing": {}, "row_checks": [], "checks": []}]
+    lines = paper.table(rows).splitlines()
+    assert lines[2].endswith("| TIMING NOT MET") and lines[3].endswith("| DISAGREES")
+    md = paper.markdown(rows, Path("."))
+    assert "**TIMING NOT MET** (base: 9 overruns in 3000 steps)" in md
