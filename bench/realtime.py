@@ -9,7 +9,8 @@ Each run measures, one after the other on this machine:
   command the plant applied, from the log.
 
 It prints, per run and as medians over the runs: cores per process and in all, us of CPU
-per step, the ratio to the floor; the share of commands applied one sample after their
+per step (per process, and of its Python threads and Zenoh's threads apart), the ratio
+to the floor; the share of commands applied one sample after their
 state (and the floor loop's share), p99 and max loop delay, overruns, the loop round trip
 against the ping-pong. ``--load`` keeps one core busy with ``stress-ng --cpu 1`` (installed
 with apt-get if missing and we are root) for the whole run; ``--dt 0.0005`` is the 2 kHz
@@ -72,15 +73,33 @@ def _role(cmd: str) -> str:
 
 
 def _cpu(root: int) -> dict[str, float]:
-    """CPU seconds so far of every process of the tree under ``root``, by role."""
+    """CPU seconds so far of every process of the tree under ``root``, by role; and by
+    role and kind of thread (``ROLE/python``, ``ROLE/zenoh``), from /proc/PID/task.
+
+    A thread keeps its process's name (``python...``) unless it named itself: Python's
+    threads (the loop, the recorder, the hub's relay) do not; Zenoh's (``rx-0``,
+    ``tx-0``, ``net-0``, ``acc-0``, ``app-0``...) do.
+    """
     out: dict[str, float] = {}
     for p in _children(root):
         try:
-            f = open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()
             cmd = open(f"/proc/{p}/cmdline").read().replace("\0", " ")
+            proc = open(f"/proc/{p}/comm").read().strip()
+            tasks = os.listdir(f"/proc/{p}/task")
         except OSError:
             continue
-        out[_role(cmd)] = out.get(_role(cmd), 0.0) + (int(f[11]) + int(f[12])) / TICK
+        role = _role(cmd)
+        for t in tasks:
+            try:
+                stat = open(f"/proc/{p}/task/{t}/stat").read()
+            except OSError:
+                continue
+            comm = stat[stat.index("(") + 1:stat.rindex(")")]
+            f = stat.rsplit(")", 1)[1].split()
+            sec = (int(f[11]) + int(f[12])) / TICK
+            kind = "python" if comm == proc else "zenoh"
+            out[role] = out.get(role, 0.0) + sec
+            out[f"{role}/{kind}"] = out.get(f"{role}/{kind}", 0.0) + sec
     return out
 
 
@@ -133,6 +152,8 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
     window = t1 - t0
     steps = window / dt
     per = {k: (c1.get(k, 0.0) - c0.get(k, 0.0)) / window for k in NODES}
+    threads = {f"{k}/{kind}": (c1.get(f"{k}/{kind}", 0.0) - c0.get(f"{k}/{kind}", 0.0)) / window
+               for k in NODES for kind in ("python", "zenoh")}
     log = read_log(out)
     d = loop_delays(log)[1]
     plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
@@ -140,6 +161,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
     return {
         "cores_total": sum(per.values()), "per_process": per,
         "us_per_step": {k: v * dt * 1e6 for k, v in per.items()},
+        "us_per_step_threads": {k: v * dt * 1e6 for k, v in threads.items()},
         "us_per_step_total": sum(per.values()) * dt * 1e6, "window_s": window,
         "steps": len(log.get("plant/state")), "window_steps": steps,
         "overruns": plant.get("overruns", 0), "watchdog_trips": plant.get("watchdog_trips", 0),
@@ -226,17 +248,22 @@ def summary(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
     print(f"\nmedian of {len(rows)} run(s), {args.seconds:g} s windows at "
           f"{1 / args.dt:g} Hz{', one core busy (stress-ng)' if args.load else ''}"
           f"{', no SCHED_FIFO' if args.no_fifo else ''}:")
-    print(f"  {'process':12s} {'rig cores':>10s} {'us/step':>8s} {'floor cores':>12s}")
+    print(f"  {'process':12s} {'rig cores':>10s} {'us/step':>8s} {'of Python':>10s} "
+          f"{'of Zenoh':>9s} {'floor cores':>12s}")
     froles = {"plant": "plant", "sensor": "sensor", "controller": "controller", "bus": "router",
               "recorder": "recorder"}
     for k in NODES:
         print(f"  {k:12s} {med(lambda r, k=k: r['rig']['per_process'][k]):10.3f} "
               f"{med(lambda r, k=k: r['rig']['us_per_step'][k]):8.0f} "
+              f"{med(lambda r, k=k: r['rig']['us_per_step_threads'][f'{k}/python']):10.0f} "
+              f"{med(lambda r, k=k: r['rig']['us_per_step_threads'][f'{k}/zenoh']):9.0f} "
               f"{med(lambda r, k=k: r['floor']['per_process'].get(froles[k], 0.0)):12.3f}")
+    print("  (us of CPU per plant step: all the process's threads, its Python threads -- the "
+          "loop, the recorder, the CAN hub's relay --, and Zenoh's own threads)")
     rig, fl = med(lambda r: r["rig"]["cores_total"]), med(lambda r: r["floor"]["cores_total"])
     ratio = med(lambda r: r["rig"]["cores_total"] / r["floor"]["cores_total"])
     print(f"  {'all':12s} {rig:10.3f} {med(lambda r: r['rig']['us_per_step_total']):8.0f} "
-          f"{fl:12.3f}   -> rig / floor {ratio:.2f}x (target <= 1.3x and <= 1 core)")
+          f"{'':21s}{fl:12.3f}   -> rig / floor {ratio:.2f}x (target <= 1.3x)")
     print(f"  commands at 1 sample: rig {100 * med(lambda r: r['rig']['at_one']):.1f}%, bare "
           f"loop {100 * med(lambda r: r['loop_floor']['at_one']):.1f}%, floor pattern "
           f"{100 * med(lambda r: r['floor']['at_one']):.1f}%; rig p99 "
