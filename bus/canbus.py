@@ -22,14 +22,14 @@ import select
 import socket
 import time
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import can
 
 from forcerig.errors import BusError, ConfigError
 
 __all__ = [
-    "ALLOWED_FORMS", "BACKENDS", "CanInput", "deepen_receive_buffer", "open_can",
+    "ALLOWED_FORMS", "BACKENDS", "CanInput", "Frame", "deepen_receive_buffer", "open_can",
     "resolve_can_spec", "vcan_available",
 ]
 
@@ -160,6 +160,25 @@ def deepen_receive_buffer(bus: can.BusABC, nbytes: int = RECEIVE_BUFFER) -> int:
     return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
+class Frame(NamedTuple):
+    """A received CAN frame: what a reader of the bus's data needs, lighter than a
+    can.Message (which it duck-types for reading: the same attribute names).
+
+    :meth:`CanInput.drain_frames` makes them straight from the loopback hub's records:
+    python-can's recv machinery and a can.Message per frame were most of the controller's
+    CAN cost (~45 us a sample at 1 kHz, cProfile).
+    """
+
+    arbitration_id: int
+    is_extended_id: bool
+    is_remote_frame: bool
+    is_error_frame: bool
+    dlc: int
+    data: bytes
+    timestamp: float = 0.0  # bus time, s since the epoch (0.0: unknown)
+    is_fd: bool = False
+
+
 class CanInput:
     """The frames of a bus as a loop takes them, on the loop's own thread.
 
@@ -184,6 +203,7 @@ class CanInput:
             self._poll = select.poll()
             self._poll.register(fd, select.POLLIN)
         self._buffered = getattr(bus, "buffered", None)  # the loopback bus's own buffer
+        self._records = getattr(bus, "recv_records", None)  # its frames in bulk, raw
 
     def recv(self, timeout: float) -> tuple[can.Message, int] | None:
         """The next frame and its arrival time (monotonic ns), waiting up to ``timeout`` s."""
@@ -194,6 +214,21 @@ class CanInput:
             time.sleep(min(timeout, 0.01))  # a closed bus raises at once: do not spin
             return None
         return None if msg is None else (msg, time.monotonic_ns())
+
+    def drain_frames(self, limit: int = 256) -> list[tuple[Frame, int]]:
+        """Like :meth:`drain`, as :class:`Frame` s: on the loopback hub straight from its
+        records (no python-can recv, no can.Message), on other buses from python-can's."""
+        raw = self._records
+        if raw is None:
+            return [(_frame_of(m), t) for m, t in self.drain(limit)]
+        try:
+            got = raw(limit)
+        except (can.CanError, OSError, ValueError):
+            self.errors += 1
+            return []
+        now = time.monotonic_ns()
+        return [(Frame(aid, bool(fl & _F_EXT), bool(fl & _F_RTR), bool(fl & _F_ERR), n, data,
+                       ts / 1e9, bool(fl & _F_FD)), now) for ts, aid, fl, n, data in got]
 
     def drain(self, limit: int = 256) -> list[tuple[can.Message, int]]:
         """Every frame already received (at most ``limit``), without waiting."""
@@ -210,3 +245,13 @@ class CanInput:
                 break
             out.append(got)
         return out
+
+
+# the loopback hub's record flags (bus.canloop's FLAG_*), read by drain_frames
+_F_EXT, _F_RTR, _F_ERR, _F_FD = 0x01, 0x02, 0x04, 0x08
+
+
+def _frame_of(msg: can.Message) -> Frame:
+    return Frame(int(msg.arbitration_id), bool(msg.is_extended_id), bool(msg.is_remote_frame),
+                 bool(msg.is_error_frame), int(msg.dlc), bytes(msg.data or b""),
+                 float(msg.timestamp or 0.0), bool(msg.is_fd))

@@ -631,7 +631,8 @@ class LoopbackBus(can.BusABC):
     def recv_records(self, limit: int = 4096) -> list[tuple[int, int, int, int, bytes]]:
         """Every frame already arrived (at most ``limit``), without waiting and without a
         can.Message each: ``(timestamp_ns, arbitration_id, flags, length, data)`` as the
-        record carries them (``FLAG_*``; ``data`` the ``length`` bytes used).
+        record carries them (``FLAG_*``; ``data`` the ``length`` bytes used, none for a
+        remote frame, whose ``length`` is the DLC it asks for).
 
         For a reader that takes frames in bulk, as the recorder does: a can.Message and
         python-can's recv per frame were most of its cost. FD frames on a bus opened
@@ -669,7 +670,8 @@ class LoopbackBus(can.BusABC):
                 if flags & FLAG_FD and not self._fd:
                     self.fd_frames_skipped += 1
                     continue
-                out.append((ts, aid, flags, length, data[:length]))
+                out.append((ts, aid, flags, length,
+                            b"" if flags & FLAG_REMOTE else data[:length]))
             del rbuf[:off]
             return out
 

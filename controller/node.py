@@ -23,7 +23,7 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.bus.canbus import CanInput, deepen_receive_buffer, open_can
+from forcerig.bus.canbus import CanInput, Frame, deepen_receive_buffer, open_can
 from forcerig.bus.linkrx import (
     Freshness,
     ReceivingEnd,
@@ -91,7 +91,7 @@ def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
         "can", None if lockstep else can_imp, feed, rt.counters)
     rt.on_close(can_wall.close)
 
-    def on_frame(msg: can.Message, recv_ns: int) -> None:
+    def on_frame(msg: can.Message | Frame, recv_ns: int) -> None:
         nonlocal data_frames
         if msg.arbitration_id not in (FT_DATA_A_ID, FT_DATA_B_ID):
             feed((msg, recv_ns))  # commands and strangers: not the sensor's link
@@ -114,7 +114,7 @@ def _loop(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
     # is made deep enough (deepen_receive_buffer) for a loop that stalls for a while
 
     def take_can() -> None:
-        for got in can_in.drain():
+        for got in can_in.drain_frames():
             on_frame(*got)
 
     def close_can() -> None:

@@ -15,6 +15,10 @@ import pytest
 import forcerig.bus.canbus as canbus
 from forcerig.bus.canbus import open_can, resolve_can_spec, vcan_available
 from forcerig.bus.canloop import (
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_FD,
+    FLAG_REMOTE,
     RECORD,
     RECORD_FD,
     WIRE_VERSION,
@@ -692,3 +696,49 @@ class TestBack2BackLoopback(Back2BackTest):
                 assert abs(got.timestamp * 1e9 - ts) < 300
         finally:
             raw.close()
+
+
+def test_drain_frames_reads_the_hubs_records_as_python_can_would() -> None:
+    """CanInput.drain_frames (the controller's bulk read) gives what drain's can.Messages
+    say, field for field, on the loopback hub (straight from its records) and on
+    python-can's virtual bus (through python-can)."""
+    assert (canbus._F_EXT, canbus._F_RTR, canbus._F_ERR, canbus._F_FD) == (
+        FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_FD)
+    frames = [can.Message(arbitration_id=0x1B5, data=bytes(range(8)), is_extended_id=False),
+              can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True),
+              can.Message(arbitration_id=0x7FF, is_remote_frame=True, dlc=3,
+                          is_extended_id=False)]
+    with CanHub() as hub:
+        tx, a, b = (LoopbackBus(hub.address) for _ in range(3))
+        try:
+            assert hub.wait_for_clients(3)
+            for m in frames:
+                tx.send(m)
+            got_a: list = []
+            got_b: list = []
+            deadline = time.monotonic() + 5
+            while (len(got_a) < 3 or len(got_b) < 3) and time.monotonic() < deadline:
+                got_a += canbus.CanInput(a).drain_frames() if len(got_a) < 3 else []
+                got_b += canbus.CanInput(b).drain() if len(got_b) < 3 else []
+                time.sleep(0.01)
+            assert len(got_a) == len(got_b) == 3
+            for (f, _), (m, _) in zip(got_a, got_b, strict=True):
+                assert (f.arbitration_id, f.is_extended_id, f.is_remote_frame, f.is_error_frame,
+                        f.dlc, f.data, f.is_fd) == (
+                    m.arbitration_id, m.is_extended_id, m.is_remote_frame, m.is_error_frame,
+                    m.dlc, bytes(m.data or b""), m.is_fd)
+                assert abs(f.timestamp - m.timestamp) < 1e-6
+        finally:
+            for bus in (tx, a, b):
+                bus.shutdown()
+    v1, v2 = (can.Bus(interface="virtual", channel="drain-frames") for _ in range(2))
+    try:
+        v1.send(frames[0])
+        deadline = time.monotonic() + 5
+        got: list = []
+        while not got and time.monotonic() < deadline:
+            got = canbus.CanInput(v2).drain_frames()
+        assert got and got[0][0].data == frames[0].data and got[0][0].arbitration_id == 0x1B5
+    finally:
+        v1.shutdown()
+        v2.shutdown()
