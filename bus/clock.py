@@ -101,6 +101,12 @@ class WallClock:
         return late
 
 
+def steps_per(rate_hz: float, dt: float) -> int:
+    """Plant steps per period of something at ``rate_hz`` (the sensor's samples, the view's
+    frames): the one rounding of 1 / (rate dt) every node and the recorder use."""
+    return max(1, round(1.0 / (rate_hz * dt)))
+
+
 def realtime_thread(priority: int) -> str:
     """Ask for SCHED_FIFO at ``priority`` and a 1 us timer slack; say what was granted.
 

@@ -240,11 +240,36 @@ class WallInput(Generic[M]):
 
 @dataclass
 class ReceivingEnd(Generic[M]):
-    """One message link's receiving end: its freshness filter and both clocks' ends."""
+    """One message link's receiving end: its freshness filter and both clocks' ends.
+
+    Under lockstep it is also the zero-order hold every node applies to its input: the
+    transport's messages are :meth:`offer` ed with the step each is due at, and
+    :meth:`hold` gives, at a step, the newest fresh one due by then -- the one held
+    before when none is (counted in ``counters[reused]``).
+    """
 
     fresh: Freshness
     steps: StepLink[tuple[M, int]]  # lockstep: (message, recv_ns) by the step it is due
     wall: WallInput[M] | None  # realtime: what the loop reads (None under lockstep)
+    counters: Counter[str] | None = None
+    reused: str = ""  # the counter of steps that reuse the held message
+    held: tuple[M, int] | None = None  # lockstep: the (message, recv_ns) in force
+
+    def offer(self, got: tuple[M, int], due_step: int) -> None:
+        """Lockstep: a message from the transport, usable from ``due_step`` (+ the link's
+        delay, by its fate)."""
+        self.steps.offer(got[0].seq, due_step, got)
+
+    def hold(self, step: int) -> bool:
+        """Lockstep: make the newest fresh message due by ``step`` the one held; whether
+        one was (False: the one held before is used again, and counted)."""
+        new = False
+        for got in self.steps.due(step):
+            if self.fresh.accept(got[0].seq):
+                self.held, new = got, True
+        if not new and self.held is not None and self.counters is not None and self.reused:
+            self.counters[self.reused] += 1
+        return new
 
     def close(self) -> None:
         """Stop the realtime end's threads, if any."""
@@ -253,14 +278,15 @@ class ReceivingEnd(Generic[M]):
 
 
 def receiving_end(link: str, imp: LinkImpairment, seed: int, dt: float, lockstep: bool,
-                  inbox: _Inbox[M], counters: Counter[str], stop: threading.Event
-                  ) -> ReceivingEnd[M]:
+                  inbox: _Inbox[M], counters: Counter[str], stop: threading.Event,
+                  reused: str = "") -> ReceivingEnd[M]:
     """Build a link's receiving end over ``inbox``.
 
-    Under lockstep the caller takes messages from the inbox, offers them to ``steps`` and
-    checks what is due with ``fresh`` itself; in realtime it reads ``wall``.
+    Under lockstep the caller takes messages from the inbox, :meth:`~ReceivingEnd.offer` s
+    them and takes what is due with :meth:`~ReceivingEnd.hold` (a step that reuses the
+    held message counts in ``counters[reused]``); in realtime it reads ``wall``.
     """
     impairer = make_impairer(imp, seed, link)
     fresh = Freshness(link, counters)
     wall = None if lockstep else WallInput(inbox, fresh, link, impairer, counters, stop)
-    return ReceivingEnd(fresh, StepLink(link, impairer, dt, counters), wall)
+    return ReceivingEnd(fresh, StepLink(link, impairer, dt, counters), wall, counters, reused)

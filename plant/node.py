@@ -152,54 +152,66 @@ class Plant:
         return self.last
 
 
-def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
-    plant = Plant(scen)
-    clock = make_clock(scen.run.clock, scen.run.dt)
-    lockstep = not clock.realtime
-    delay = scen.link.command_delay
-    cmds = rt.inbox("controller/command", Command)
-    by_tick: ByStep[Command] = ByStep()  # lockstep: commands by the tick that computed them
-    # lockstep: the command of tick j is usable from step j + delay + its network delay
-    end: ReceivingEnd[Command] = receiving_end(
-        "command", scen.link.impairments()["command"], scen.run.seed, scen.run.dt, lockstep,
-        cmds, rt.counters, rt.stop)
-    fresh, step_link, wall = end.fresh, end.steps, end.wall
-    rt.on_close(end.close)
-    latest: tuple[Command, int] | None = None  # realtime: the newest fresh command
-    gate: Gate[Command] = Gate(scen.run.dt, scen.plant.watchdog, scen.plant.stale_command)
+class PlantNode:
+    """The plant process's loop over a runtime: :meth:`step` is one plant step.
 
-    def fetch_until(deadline: float) -> bool:
-        got = cmds.wait(deadline - time.monotonic())
+    A step publishes the state and the truth, takes the command for this step (lockstep:
+    the one of tick ``k - delay``, held; realtime: the newest arrived), gates it
+    (``plant.gate``), checks it and steps the world. :meth:`run` paces the steps by the
+    scenario's clock; ``bench/steps.py`` times :meth:`step` alone, on a fake runtime.
+    """
+
+    def __init__(self, rt: NodeRuntime, scen: PlantSetup) -> None:
+        self.rt = rt
+        self.scen = scen
+        self.plant = Plant(scen)
+        self.clock = make_clock(scen.run.clock, scen.run.dt)
+        self.lockstep = not self.clock.realtime
+        self.delay = scen.link.command_delay
+        self.cmds = rt.inbox("controller/command", Command)
+        # lockstep: commands by the tick that computed them; the command of tick j is
+        # usable from step j + delay + its network delay
+        self.by_tick: ByStep[Command] = ByStep()
+        self.end: ReceivingEnd[Command] = receiving_end(
+            "command", scen.link.impairments()["command"], scen.run.seed, scen.run.dt,
+            self.lockstep, self.cmds, rt.counters, rt.stop, reused="command_reused")
+        rt.on_close(self.end.close)
+        self.latest: tuple[Command, int] | None = None  # realtime: the newest fresh command
+        self.gate: Gate[Command] = Gate(scen.run.dt, scen.plant.watchdog,
+                                        scen.plant.stale_command)
+        self.tau_applied = np.zeros(6)
+        self.cmd_info = (-1, -1, 0)
+        self.mode = "hold"
+        self.held_for = HOLD_NONE  # why the arm was held at the previous step (plant.gate)
+        self.delays: list[int] = []
+        self.n = scen.n_steps
+        self.diverged = False
+
+    def _fetch_until(self, deadline: float) -> bool:
+        got = self.cmds.wait(deadline - time.monotonic())
         if got is not None:
-            by_tick.put(got[0].tick, *got)
+            self.by_tick.put(got[0].tick, *got)
         return got is not None
 
-    rt.ready()
-    if not rt.wait_start():
-        return 0
-    n = scen.n_steps
-    tau_applied = np.zeros(6)
-    cmd_info = (-1, -1, 0)
-    mode = "hold"
-    held_for = HOLD_NONE  # why the arm was held at the previous step (plant.gate)
-    delays: list[int] = []
-    held: tuple[Command, int] | None = None  # lockstep: the command in force (zero-order hold)
-    clock.start()
-    k = 0
-    while True:
+    def step(self, k: int) -> bool:
+        """Plant step ``k``; False when the run ends here (its last step, a stop, a limit,
+        or a state gone non-finite: then ``diverged`` is set and the node exits 1)."""
+        rt, plant, scen = self.rt, self.plant, self.scen
         rt.step = k
         t = k * scen.run.dt
         q = plant.skel.getPositions().tolist()
         dq = plant.skel.getVelocities().tolist()
         if not math.isfinite(math.fsum(q) + math.fsum(dq)):  # NaN and inf propagate
             rt.event("diverged", f"non-finite joint state at step {k}", "error")
-            return 1
+            self.diverged = True
+            return False
         limit = plant.limit_hit(dq)
         now = time.monotonic_ns()
+        cmd_info = self.cmd_info
         rt.publish("plant/state", JointState(
             step=k, t=t, seq=rt.next_seq("plant/state"), send_ns=now, q=q,
-            dq=dq, tau=tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
-            cmd_recv_ns=cmd_info[2], mode=mode))
+            dq=dq, tau=self.tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
+            cmd_recv_ns=cmd_info[2], mode=self.mode))
         last = plant.last
         rt.publish("plant/truth", PlantTruth(
             step=k, t=t, seq=rt.next_seq("plant/truth"), send_ns=now,
@@ -211,47 +223,44 @@ def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
             # an unstable run ends here, with its log, before anything goes non-finite
             rt.counters["limit_stops"] += 1
             rt.event("limit_stop", f"{limit} at step {k}: run stopped as unstable", "warn")
-            break
-        if k >= n or rt.stop.is_set():
-            break
+            return False
+        if k >= self.n or rt.stop.is_set():
+            return False
         # -- the command for this step ---------------------------------------------
         cmd: Command | None = None
         recv_ns = 0
-        if lockstep:
+        end = self.end
+        if self.lockstep:
+            delay = self.delay
             if k - delay >= 0:
-                got = by_tick.wait_for(k - delay, fetch_until,
-                                       time.monotonic() + scen.plant.lockstep_timeout)
+                got = self.by_tick.wait_for(k - delay, self._fetch_until,
+                                            time.monotonic() + scen.plant.lockstep_timeout)
                 if got is None:
                     if rt.stop.is_set():
-                        break
+                        return False
                     rt.counters["watchdog_trips"] += 1
-                    if mode != "hold":
+                    if self.mode != "hold":
                         rt.event("watchdog_trip", f"no command for state {k - delay} within "
                                  f"{scen.plant.lockstep_timeout:g} s", "warn")
-                    held = None
+                    end.held = None
                 else:
-                    step_link.offer(got[0].seq, got[0].tick + delay, got)
-            fresh_now = False
-            for m, r in step_link.due(k):
-                if fresh.accept(m.seq):
-                    held, fresh_now = (m, r), True
-            if held is not None:
-                cmd, recv_ns = held
-                if not fresh_now:
-                    rt.counters["command_reused"] += 1
+                    end.offer(got, got[0].tick + delay)
+            end.hold(k)
+            if end.held is not None:
+                cmd, recv_ns = end.held
         else:
-            assert wall is not None
-            for got in wall.take():
-                latest = got
-            cmd, recv_ns = latest if latest is not None else (None, 0)
-        cmd, held_for, events = gate.admit(k, None if lockstep else time.monotonic_ns(), cmd,
-                                           recv_ns, held_for, rt.counters)
+            assert end.wall is not None
+            for got in end.wall.take():
+                self.latest = got
+            cmd, recv_ns = self.latest if self.latest is not None else (None, 0)
+        cmd, self.held_for, events = self.gate.admit(
+            k, None if self.lockstep else time.monotonic_ns(), cmd, recv_ns, self.held_for,
+            rt.counters)
         for kind, detail in events:
             rt.event(kind, detail, "warn")
-        if cmd is not None:
-            delays.append(k - cmd.step)
         tau: Vec | None = None
         if cmd is not None:
+            self.delays.append(k - cmd.step)
             tau, status = plant.check_torque(cmd.tau)
             if tau is None:
                 rt.counters["torque_refused"] += 1
@@ -259,44 +268,62 @@ def _loop(rt: NodeRuntime, scen: PlantSetup) -> int:
             elif status == "saturated":
                 rt.counters["torque_saturated"] += 1
         if tau is None:  # no command, a late one, or a refused one: hold the arm
-            held_for = held_for or HOLD_NONE
+            self.held_for = self.held_for or HOLD_NONE
             tau = plant.hold_torque()
             new_mode = "hold"
-            cmd_info = (-1, -1, 0)
+            self.cmd_info = (-1, -1, 0)
         else:
             new_mode = "run"
             assert cmd is not None
-            cmd_info = (cmd.step, cmd.seq, recv_ns)
-        if new_mode == "run" and mode == "hold" and k > delay:
+            self.cmd_info = (cmd.step, cmd.seq, recv_ns)
+        if new_mode == "run" and self.mode == "hold" and k > self.delay:
             rt.event("watchdog_clear", "commands arrive again")
-        mode = new_mode
-        tau_applied = tau
+        self.mode = new_mode
+        self.tau_applied = tau
         plant.step(tau, t)
+        return True
+
+    def run(self) -> int:
+        """Say ready, wait for the start, step until the run ends; the node's exit code."""
+        rt, clock = self.rt, self.clock
+        rt.ready()
+        if not rt.wait_start():
+            return 0
+        clock.start()
+        k = 0
+        while self.step(k):
+            if clock.realtime:
+                slips = clock.slips
+                late = clock.wait_step()
+                if clock.slips > slips:
+                    rt.event("clock_slip", f"{late / 1e6:.0f} ms late (the plant was held up): "
+                             "the missed steps are given up, not run in a burst", "warning")
+            else:
+                clock.step += 1
+            k += 1
+            if k % 1000 == 0:
+                rt.values["sim_time"] = k * self.scen.run.dt
+        if self.diverged:
+            return 1
+        self._report(k)
+        return 0
+
+    def _report(self, k: int) -> None:
+        """The run's figures into the node's Stats."""
+        rt, clock = self.rt, self.clock
+        rt.values["steps"] = float(k)
+        if self.delays:  # the age of the state each applied command answered, in steps
+            arr = np.asarray(self.delays)
+            rt.counters["late_commands"] = int(np.sum(arr > self.delay))
+            rt.counters["commands_seen"] = len(self.delays)
+            for d in range(0, 4):
+                rt.counters[f"loop_delay_{d}"] = int(np.sum(arr == d))
+            rt.counters["loop_delay_4plus"] = int(np.sum(arr >= 4))
+            rt.values["late_fraction"] = float(np.mean(arr > self.delay))
         if clock.realtime:
-            slips = clock.slips
-            late = clock.wait_step()
-            if clock.slips > slips:
-                rt.event("clock_slip", f"{late / 1e6:.0f} ms late (the plant was stopped?): "
-                         "the missed steps are given up, not run in a burst", "warning")
-        else:
-            clock.step += 1
-        k += 1
-        if k % 1000 == 0:
-            rt.values["sim_time"] = k * scen.run.dt
-    rt.values["steps"] = float(k)
-    if delays:  # the age of the state each applied command was computed from, in steps
-        arr = np.asarray(delays)
-        rt.counters["late_commands"] = int(np.sum(arr > delay))
-        rt.counters["commands_seen"] = len(delays)
-        for d in range(0, 4):
-            rt.counters[f"loop_delay_{d}"] = int(np.sum(arr == d))
-        rt.counters["loop_delay_4plus"] = int(np.sum(arr >= 4))
-        rt.values["late_fraction"] = float(np.mean(arr > delay))
-    if clock.realtime:
-        rt.counters["overruns"] = clock.overruns
-        rt.counters["clock_slips"] = clock.slips
-        rt.values["clock_slipped_s"] = clock.slipped_ns / 1e9
-    return 0
+            rt.counters["overruns"] = clock.overruns
+            rt.counters["clock_slips"] = clock.slips
+            rt.values["clock_slipped_s"] = clock.slipped_ns / 1e9
 
 
 def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:
@@ -305,4 +332,4 @@ def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:
     ``prefix`` heads the keys of the rig it belongs to (``forcerig node --prefix``).
     """
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 0)
-    return run_node("plant", connect, lambda rt: _loop(rt, scen), prio, prefix)
+    return run_node("plant", connect, lambda rt: PlantNode(rt, scen).run(), prio, prefix)

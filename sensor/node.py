@@ -20,6 +20,7 @@ import can
 import numpy as np
 
 from forcerig.bus.canbus import CanInput, open_can
+from forcerig.bus.clock import steps_per
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import PREFIX, PlantTruth, SensorSample
@@ -38,109 +39,125 @@ def params_from(scen: SensorSetup) -> SensorParams:
                         cutoff_hz=s.cutoff_hz or None)
 
 
-def _loop(rt: NodeRuntime, scen: SensorSetup, can_spec: str) -> int:
-    params = params_from(scen)
-    decim = round(1.0 / (scen.sensor.rate_hz * scen.run.dt))
-    rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
-    lockstep = scen.run.clock == "lockstep"
-    truths = rt.inbox("plant/truth", PlantTruth)
-    end: ReceivingEnd[PlantTruth] = receiving_end(
-        "truth", scen.link.impairments()["truth"], scen.run.seed, scen.run.dt, lockstep,
-        truths, rt.counters, rt.stop)  # an older truth is never measured
-    fresh, step_link, wall = end.fresh, end.steps, end.wall
-    rt.on_close(end.close)
-    bus = open_can(can_spec)
-    rt.on_close(bus.shutdown)
-    can_in = CanInput(bus)
-    send_many = getattr(bus, "send_many", None)
+class SensorNode:
+    """The sensor process's loop over a runtime: :meth:`sample` is one plant truth taken.
 
-    def commands() -> list[int]:
+    :meth:`run` takes the truths as the clock gives them (lockstep: one per step, from
+    the transport; realtime: what the network delivered) and hands each to
+    :meth:`sample`; ``bench/steps.py`` times :meth:`sample` alone, on a fake runtime.
+    """
+
+    def __init__(self, rt: NodeRuntime, scen: SensorSetup, can_spec: str) -> None:
+        self.rt = rt
+        self.scen = scen
+        self.params = params_from(scen)
+        self.decim = steps_per(scen.sensor.rate_hz, scen.run.dt)
+        self.rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
+        self.lockstep = scen.run.clock == "lockstep"
+        self.truths = rt.inbox("plant/truth", PlantTruth)
+        self.end: ReceivingEnd[PlantTruth] = receiving_end(  # an older truth is never measured
+            "truth", scen.link.impairments()["truth"], scen.run.seed, scen.run.dt,
+            self.lockstep, self.truths, rt.counters, rt.stop, reused="truth_reused")
+        rt.on_close(self.end.close)
+        self.bus = open_can(can_spec)
+        rt.on_close(self.bus.shutdown)
+        self.can_in = CanInput(self.bus)
+        self._send_many = getattr(self.bus, "send_many", None)
+        self.state = tare(SensorState()) if scen.sensor.tare_at_start else SensorState()
+        self.count = 0  # samples sent (the frames' counter, unwrapped)
+        self.n = scen.n_steps
+
+    def _commands(self) -> list[int]:
         """FT_CMD codes on the bus since the last sample (taken on the loop's thread)."""
         codes = []
-        for msg, _ in can_in.drain():
+        for msg, _ in self.can_in.drain():
             if msg.arbitration_id != protocol.FT_CMD_ID:
                 continue
             code = protocol.decode_command(msg)
             if code is None:
-                rt.counters["bad_commands"] += 1
+                self.rt.counters["bad_commands"] += 1
             else:
                 codes.append(code)
         return codes
 
-    rt.ready()
-    if not rt.wait_start():
-        return 0
-    state = tare(SensorState()) if scen.sensor.tare_at_start else SensorState()
-    sample = 0
-    n = scen.n_steps
-    current: tuple[PlantTruth, int] | None = None
-    pending: list[tuple[PlantTruth, int]] = []
-    while not rt.stop.is_set():
-        if not pending:
-            if lockstep:
-                one = truths.wait()
-                pending = [] if one is None else [one]
-            else:
-                assert wall is not None
-                pending = wall.next()
-            if not pending:
-                continue
-        got = pending.pop(0)
-        if lockstep:  # one truth per step from the transport; measure what the link delivered
+    def sample(self, got: tuple[PlantTruth, int]) -> bool:
+        """Take one truth from the transport (and, on a sample's step, measure and send);
+        False once the run's last step is done."""
+        rt = self.rt
+        if self.lockstep:  # one truth per step from the transport; measure what the link has
             tick = got[0].step
-            step_link.offer(got[0].seq, tick, got)
-            fresh_now = False
-            for m in step_link.due(tick):
-                if fresh.accept(m[0].seq):
-                    current, fresh_now = m, True
-            if not fresh_now:
-                rt.counters["truth_reused"] += 1
-            assert current is not None  # message 0 is never impaired
-            truth, recv_ns = current
+            self.end.offer(got, tick)
+            self.end.hold(tick)
+            assert self.end.held is not None  # message 0 is never impaired
+            truth, recv_ns = self.end.held
         else:
             truth, recv_ns = got
             tick = truth.step
         rt.step = tick
-        if tick % decim == 0:
-            for code in commands():
-                rt.counters[f"command_{code}"] += 1
-                if code == protocol.CMD_BIAS:
-                    state = tare(state)
-                elif code == protocol.CMD_CLEAR_BIAS:
-                    state = clear_tare(state)
-                elif code == protocol.CMD_RESET_COUNTER:
-                    sample = 0
-                rt.event("command", f"FT_CMD 0x{code:02x} applied at sample {sample}")
-            noise = rng.standard_normal(6)
-            state, counts, status, w = measure(state, truth.wrench_S, noise, params)
-            a, b = protocol.encode_sample(counts, status, sample)
-            sent_ns = time.monotonic_ns()
-            try:
-                if send_many is not None:  # the loopback hub: both frames in one write
-                    send_many([a, b])
+        if tick % self.decim == 0:
+            self._measure(tick, truth, recv_ns)
+        return tick < self.n
+
+    def _measure(self, tick: int, truth: PlantTruth, recv_ns: int) -> None:
+        rt, state = self.rt, self.state
+        for code in self._commands():
+            rt.counters[f"command_{code}"] += 1
+            if code == protocol.CMD_BIAS:
+                state = tare(state)
+            elif code == protocol.CMD_CLEAR_BIAS:
+                state = clear_tare(state)
+            elif code == protocol.CMD_RESET_COUNTER:
+                self.count = 0
+            rt.event("command", f"FT_CMD 0x{code:02x} applied at sample {self.count}")
+        noise = self.rng.standard_normal(6)
+        state, counts, status, w = measure(state, truth.wrench_S, noise, self.params)
+        self.state = state
+        a, b = protocol.encode_sample(counts, status, self.count)
+        sent_ns = time.monotonic_ns()
+        try:
+            if self._send_many is not None:  # the loopback hub: both frames in one write
+                self._send_many([a, b])
+            else:
+                self.bus.send(a)
+                self.bus.send(b)
+            rt.counters["can_frames_sent"] += 2  # analyse holds the log's CAN against it
+        except can.CanError as exc:
+            rt.counters["send_errors"] += 1
+            rt.event("can_send_failed", str(exc), "warn")
+        rt.publish("sensor/sample", SensorSample(
+            step=tick, seq=rt.next_seq("sensor/sample"), send_ns=sent_ns,
+            sample=self.count, truth_seq=truth.seq, truth_recv_ns=recv_ns,
+            counts=counts.tolist(), status=int(status), wrench_S=w.tolist()), wire=False)
+        if status & protocol.STATUS_SATURATED:
+            rt.counters["saturated_samples"] += 1
+        self.count += 1
+
+    def run(self) -> int:
+        """Say ready, wait for the start, take truths until the run ends; the exit code."""
+        rt = self.rt
+        rt.ready()
+        if not rt.wait_start():
+            return 0
+        pending: list[tuple[PlantTruth, int]] = []
+        while not rt.stop.is_set():
+            if not pending:
+                if self.lockstep:
+                    one = self.truths.wait()
+                    pending = [] if one is None else [one]
                 else:
-                    bus.send(a)
-                    bus.send(b)
-                rt.counters["can_frames_sent"] += 2  # analyse holds the log's CAN against it
-            except can.CanError as exc:
-                rt.counters["send_errors"] += 1
-                rt.event("can_send_failed", str(exc), "warn")
-            rt.publish("sensor/sample", SensorSample(
-                step=tick, seq=rt.next_seq("sensor/sample"), send_ns=sent_ns,
-                sample=sample, truth_seq=truth.seq, truth_recv_ns=recv_ns,
-                counts=[int(c) for c in counts], status=int(status), wrench_S=w.tolist()),
-                wire=False)
-            if status & protocol.STATUS_SATURATED:
-                rt.counters["saturated_samples"] += 1
-            sample += 1
-        if tick >= n:
-            break
-    rt.values["samples"] = float(sample)
-    rt.counters["can_errors"] += can_in.errors
-    return 0
+                    assert self.end.wall is not None
+                    pending = self.end.wall.next()
+                if not pending:
+                    continue
+            if not self.sample(pending.pop(0)):
+                break
+        rt.values["samples"] = float(self.count)
+        rt.counters["can_errors"] += self.can_in.errors
+        return 0
 
 
 def main(scen: SensorSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:
     """Run the sensor process (its keys under ``prefix``); returns its exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
-    return run_node("sensor", connect, lambda rt: _loop(rt, scen, can_spec), prio, prefix)
+    return run_node("sensor", connect, lambda rt: SensorNode(rt, scen, can_spec).run(), prio,
+                    prefix)
