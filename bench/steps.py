@@ -22,7 +22,10 @@ put and of a wake-up is the transport's, measured by bench/floor.py and bench/re
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -104,7 +107,6 @@ class FakeRuntime:
 def measure(steps: int, scenario: str, gap: float) -> dict[str, list[float]]:
     """One chain of ``steps`` steps; us per step of each node (a ``gap`` s sleep before
     each node's step when > 0)."""
-    from forcerig.bus.canloop import CanHub
     from forcerig.controller.node import ControllerNode
     from forcerig.plant.node import PlantNode
     from forcerig.rig import scenario as scen_mod
@@ -116,12 +118,22 @@ def measure(steps: int, scenario: str, gap: float) -> dict[str, list[float]]:
     routes: dict[str, list[FakeInbox]] = {}
     rts = {n: FakeRuntime(n, routes) for n in ("plant", "sensor", "controller")}
     out: dict[str, list[float]] = {"plant": [], "sensor": [], "controller": []}
-    with CanHub() as hub:
-        spec = f"loopback:{hub.address}"
+    # the CAN hub in a bus process of its own, as in the rig (in this one, its relay thread
+    # would share the GIL with the steps it relays for)
+    bus = subprocess.Popen([sys.executable, "-m", "forcerig.bus.busproc", "--no-zenoh",
+                            "--can-hub"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                           text=True, start_new_session=True)
+    try:
+        assert bus.stdout is not None
+        words = bus.stdout.readline().split()
+        if words[:1] != ["CANHUB"]:
+            raise SystemExit(f"the CAN hub did not start (said {words})")
+        spec = f"loopback:{words[1]}"
         plant = PlantNode(rts["plant"], scen)
         sensor = SensorNode(rts["sensor"], scen, spec)
         controller = ControllerNode(rts["controller"], scen, spec)
-        hub.wait_for_clients(2)
+        while bus.stdout.readline().split() != ["CLIENTS", "2"]:
+            pass
         truths, states = sensor.truths, controller.state_in
         wall = controller.state_end.wall
         assert wall is not None and sensor.end.wall is not None
@@ -141,7 +153,7 @@ def measure(steps: int, scenario: str, gap: float) -> dict[str, list[float]]:
                     t0 = clock()
                     sensor.sample(got)
                     out["sensor"].append((clock() - t0) / 1e3)
-                deadline = time.monotonic() + 1.0  # the hub relays in its own thread
+                deadline = time.monotonic() + 1.0  # the hub relays them in its process
                 while controller.can_in._poll is not None and \
                         not controller.can_in._poll.poll(0) and time.monotonic() < deadline:
                     time.sleep(0)
@@ -158,6 +170,13 @@ def measure(steps: int, scenario: str, gap: float) -> dict[str, list[float]]:
         finally:
             for rt in rts.values():
                 rt.close()
+    finally:
+        os.killpg(bus.pid, signal.SIGINT)  # ours, by PID
+        try:
+            bus.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(bus.pid, signal.SIGKILL)
+            bus.wait()
     return out
 
 

@@ -39,6 +39,7 @@ import msgspec
 import numpy as np
 
 from forcerig.bus import schema
+from forcerig.bus.clock import steps_per
 from forcerig.errors import ModelError
 from forcerig.robot import GRAVITY
 
@@ -303,7 +304,7 @@ class Viz:
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ModelError(f"viz rate {self.rate_hz!r} Hz: allowed > 0")
-        self._every = max(1, round(1.0 / (self.rate_hz * self.dt)))
+        self._every = steps_per(self.rate_hz, self.dt)
         self._scene_every = max(1, round(SCENE_PERIOD_S / self.dt))
         self._R_W_S = np.eye(3)
         self._p_tip_W = np.zeros(3)
