@@ -653,7 +653,9 @@ class LoopbackBus(can.BusABC):
                 if not chunk:
                     raise LoopbackBusError(f"CAN hub {self._channel} closed the connection")
                 rbuf += chunk
-                if len(rbuf) >= limit * _CLASSIC_SIZE:
+                # a read that did not fill the buffer took what there was: what comes after
+                # it is for the next call (one syscall a call, not a second one to hear EAGAIN)
+                if len(chunk) < 1 << 16 or len(rbuf) >= limit * _CLASSIC_SIZE:
                     break
             out: list[tuple[int, int, int, int, bytes]] = []
             off, n = 0, len(rbuf)

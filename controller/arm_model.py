@@ -86,6 +86,7 @@ class ArmModel:
         self._model = model
         self._data = model.createData()
         self._key: bytes | None = None
+        self._q_in: np.ndarray | None = None  # a read-only q last updated for (its object)
         self._M: np.ndarray | None = None
         self._g = np.zeros(6)
 
@@ -110,6 +111,9 @@ class ArmModel:
 
     def update(self, q: npt.ArrayLike) -> None:
         """One pass for configuration ``q``: kinematics, Jacobians, frames, gravity."""
+        if q is self._q_in:  # the step's own q again (every query of a step passes it)
+            return
+        q_in = q
         q = np.asarray(q, dtype=float)
         if q.shape != (6,):
             raise ValueError(f"q must have shape (6,), got {q.shape}")
@@ -123,6 +127,9 @@ class ArmModel:
         self._M = None
         self._q = q.copy()
         self._key = key
+        # the array object itself, when the caller may not change it behind our back
+        self._q_in = q_in if isinstance(q_in, np.ndarray) and not q_in.flags.writeable \
+            else None
 
     # ---- kinematics ------------------------------------------------------------------
 

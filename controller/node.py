@@ -164,6 +164,7 @@ class ControllerNode:
         if stale:
             rt.counters["ft_stale"] += 1
         q = np.asarray(state.q, dtype=float)
+        q.setflags(write=False)  # the model's one pass per step knows it by its object
         dq = np.asarray(state.dq, dtype=float)
         if ft is not None and ft.sample != self.last_ft_sample and not stale:
             runner.update_ft(q, np.asarray(ft.wrench_S, dtype=float))

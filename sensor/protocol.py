@@ -204,6 +204,11 @@ _B_STRUCT, _B_FIELDS = _layout(_B)
 # wrench index (or "FT_Status"/"FT_Counter") of each struct field, for pack and unpack
 _A_IDX: Final = tuple(_IDX[n] for n in _A_FIELDS)
 _B_IDX: Final = tuple(_IDX.get(n, -1) for n in _B_FIELDS)
+# FrameAssembler's picks from an A frame's values followed by a B frame's
+_AB: Final = (*_A_FIELDS, *_B_FIELDS)
+_AB_WRENCH: Final = operator.itemgetter(*(_AB.index(n) for n in WRENCH_SIGNALS))
+_B_COUNTER: Final = _B_FIELDS.index("FT_Counter")
+_B_STATUS: Final = _B_FIELDS.index("FT_Status")
 # encode_sample's picks from [Tx, Ty, Tz, Fx, Fy, Fz, status, counter] (one C call each)
 _A_PICK: Final = operator.itemgetter(*_A_IDX)
 _B_PICK: Final = operator.itemgetter(*(
@@ -308,12 +313,6 @@ def decode_command(msg: can.Message) -> int | None:
     return code if code in CMD_CODES else None
 
 
-def _decode_raw(message: Message, data: bytes | bytearray) -> dict[str, int]:
-    """Raw (unscaled) integer signal values of a data frame whose DLC was already checked."""
-    st, fields = (_A_STRUCT, _A_FIELDS) if message is _A else (_B_STRUCT, _B_FIELDS)
-    return dict(zip(fields, st.unpack(bytes(data)), strict=True))
-
-
 def _is_data_frame(msg: can.Message, arbitration_id: int) -> bool:
     """An 11-bit data frame with this id and 8 data bytes."""
     return (
@@ -390,7 +389,7 @@ class FrameAssembler:
 
     def __init__(self) -> None:
         self._counters = dict.fromkeys(_COUNTER_NAMES, 0)
-        self._pending_a: dict[str, int] | None = None
+        self._pending_a: tuple[int, ...] | None = None  # an A frame's raw values
         self._last_counter: int | None = None
         self._last_sample: int = -1
 
@@ -428,7 +427,7 @@ class FrameAssembler:
         if aid == FT_DATA_A_ID:
             if self._pending_a is not None:
                 c["unpaired"] += 1
-            self._pending_a = _decode_raw(_A, msg.data)
+            self._pending_a = _A_STRUCT.unpack(bytes(msg.data))  # raw values, A's order
             return None
         # FT_DATA_B
         a = self._pending_a
@@ -436,14 +435,13 @@ class FrameAssembler:
         if a is None:
             c["unpaired"] += 1
             return None
-        b = _decode_raw(_B, msg.data)
-        counter = b["FT_Counter"]
+        b = _B_STRUCT.unpack(bytes(msg.data))
+        counter = b[_B_COUNTER]
         sample = self._advance(counter)
         if sample is None:
             return None
-        a.update(b)
-        counts = np.array([a[n] for n in WRENCH_SIGNALS], dtype=float)
-        return self._reading(sample, counter, counts, b["FT_Status"], recv_ns)
+        counts = np.array(_AB_WRENCH(a + b), dtype=float)  # [Tx, Ty, Tz, Fx, Fy, Fz]
+        return self._reading(sample, counter, counts, b[_B_STATUS], recv_ns)
 
     def _advance(self, counter: int) -> int | None:
         """Unwrap the counter; None (after counting) if the sample must be dropped."""
