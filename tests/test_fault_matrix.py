@@ -100,10 +100,13 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
         assert code == -signal.SIGKILL
     elif how == "SIGSTOP":
         # it goes on to its end and is judged (a claim the stall spoiled is NOT REPRODUCED,
-        # said with exit 1); if it stops, a watchdog or a limit said why, by name
+        # said with exit 1; a realtime run whose plant was held up, or whose watchdog held
+        # the arm, says TIMING NOT MET instead of a verdict); if it stops, a watchdog or a
+        # limit said why, by name
         assert code in (0, 1), said[-2000:]  # nothing lost: see the log's checks below
         assert code == 0 or any(w in said for w in ("FAILED", "stopped early",
-                                                     "NOT REPRODUCED")), said[-2000:]
+                                                     "NOT REPRODUCED", "TIMING NOT MET")
+                                ), said[-2000:]
     else:
         assert code not in (0, None), said[-2000:]
         if who == "orchestrator":

@@ -42,7 +42,12 @@ def wheel_env(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     site = Path(subprocess.run(
         [str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()"
          "['purelib'])"], check=True, capture_output=True, text=True).stdout.strip())
-    (site / "_forcerig_test_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    deps = Path(sysconfig.get_paths()["purelib"])
+    # the dependencies' own .pth hooks too (Pinocchio's cmeel prefix is one), but not the
+    # editable install's: the project must come from the wheel alone
+    hooks = [ln for pth in sorted(deps.glob("*.pth")) if not pth.name.startswith("__editable__")
+             for ln in pth.read_text().splitlines() if ln.startswith("import ")]
+    (site / "_forcerig_test_deps.pth").write_text("\n".join([str(deps), *hooks]) + "\n")
     subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"),
                     "install", "--quiet", "--no-deps", "--no-index", str(whl)], check=True,
                    timeout=300)
