@@ -387,10 +387,10 @@ def settle_heap() -> None:
     """Collect once, then freeze what is left out of the collector's sight (``gc.freeze``).
 
     A node has made its long-lived objects by the time it is ready (the imports, DART's
-    world, Zenoh's session: ~10^5-10^6 of them); a collection of the oldest generation
-    walks them all, and one that fell in the first steps of a realtime run stopped the
-    loop for tens of ms, which the plant then caught up step by step, late at each. Once
-    frozen they are never walked again; what the loop allocates is collected as before.
+    world, Zenoh's session); a collection of the oldest generation would walk them all
+    in the middle of a realtime run. Once frozen they are never walked again; what the
+    loop allocates is collected as before. A precaution: the Stats' gc counters showed
+    no collection at all during the demos measured, frozen or not looked at before.
     """
     gc.collect()
     gc.freeze()

@@ -54,6 +54,8 @@ class StepResult:
     p_dist_W: Vec
 
 
+SLIP_EVENT_STEPS = 1000  # steps between two clock_slip events (the counter has every slip)
+
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
@@ -291,13 +293,20 @@ class PlantNode:
             return 0
         clock.start()
         k = 0
+        told, tell_at = 0, 0  # slips said in events so far; the next step one may be said at
         while self.step(k):
             if clock.realtime:
                 slips = clock.slips
                 late = clock.wait_step()
-                if clock.slips > slips:
-                    rt.event("clock_slip", f"{late / 1e6:.0f} ms late (the plant was held up): "
-                             "the missed steps are given up, not run in a burst", "warning")
+                # a slip is said at once, then at most once per SLIP_EVENT_STEPS (with the
+                # count since): a stalling host slips the clock hundreds of times a run, and
+                # an event (a put and a line of output) each time is load when it hurts most
+                if clock.slips > slips and k >= tell_at:
+                    more = clock.slips - told - 1
+                    rt.event("clock_slip", f"{late / 1e6:.0f} ms late (the plant was held up)"
+                             + (f", {more} more slips since the last said" if more else "")
+                             + ": the missed steps are given up, not run in a burst", "warning")
+                    told, tell_at = clock.slips, k + SLIP_EVENT_STEPS
             else:
                 clock.step += 1
             k += 1
