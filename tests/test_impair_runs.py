@@ -86,12 +86,23 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
                                        "link.command.delay": 4e-3})
     assert Orchestrator(s, tmp_path / "rt.mcap", progress=False).run().ok
     log = read_log(tmp_path / "rt.mcap")
-    d = np.asarray([m["step"] - 1 - m["cmd_step"] for m in log.get("plant/state")
-                    if m["cmd_step"] >= 0])
-    # a delay can only add: every applied command is at least 4 ms + 1 sample old. How
-    # many commands arrive in time to be applied is the machine's speed (one busy core
-    # here: 492 of 1000); a hundred are enough to see the delay
-    assert d.size > 100 and np.percentile(d, 5) >= 5
+    states = log.get("plant/state")
+    sent_at = {m["step"]: m["send_ns"] for m in states}
+    applied = [m for m in states if m["cmd_step"] >= 0 and m["cmd_step"] in sent_at]
+    # a delay can only add: every applied command arrived at least 4 ms after the state it
+    # answers was sent. How many commands arrive in time to be applied is the machine's
+    # speed (one busy core here: 492 of 1000); a hundred are enough to see the delay
+    assert len(applied) > 100
+    assert min(m["cmd_recv_ns"] - sent_at[m["cmd_step"]] for m in applied) >= 4_000_000
+    # in steps: 4 ms + 1 sample for most commands. A tick that runs late may find a command
+    # that came after its deadline; and a stall of over 2 periods slips the plant's clock
+    # (bus.clock) rather than catch up, so fewer steps than milliseconds pass for the
+    # commands in flight then. Without a slip, 95% of commands are the full 5 steps old
+    d = np.asarray([m["step"] - 1 - m["cmd_step"] for m in applied])
+    assert np.median(d) >= 5
+    plant = next(m["counters"] for m in log.get("stats") if m["node"] == "plant")
+    if plant["clock_slips"] == 0:
+        assert np.percentile(d, 5) >= 5
     lat = analyse_log(log)["latency"]["controller->plant (command)"]
     assert lat["p50_us"] > 4000
 
