@@ -6,7 +6,7 @@ and validates on load.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol
 
 import msgspec
 
@@ -24,8 +24,10 @@ from forcerig.bus.config import (
 )
 from forcerig.robot import POINT_NAMES
 
-Law = Literal["joint_pd", "task_pd", "hybrid", "impedance", "compensated",
-              "force_impedance", "force_direct", "force_integral"]
+#: the paper's laws, by the names the law book gives them (controller.paper_laws); a
+#: scenario may also name a law of its own package (controller.lawbook)
+PAPER_LAWS = ("joint_pd", "task_pd", "hybrid", "impedance", "compensated",
+              "force_impedance", "force_direct", "force_integral")
 Point = Literal[POINT_NAMES]  # type: ignore[valid-type]  # the arm's named points (robot.py)
 SampleWindow = Annotated[list[Annotated[int, NONNEGATIVE]],
                          msgspec.Meta(min_length=2, max_length=2)]
@@ -35,8 +37,13 @@ class ControllerCfg(Config, frozen=True):
     """The control law and its gains."""
 
     # joint_pd (3.3a) | task_pd (3.3b) | hybrid (3.10) | impedance (4.1) | compensated (4.2)
-    # | force_impedance (5.13) | force_direct (5.20) | force_integral (5.22)
-    law: Law = "joint_pd"
+    # | force_impedance (5.13) | force_direct (5.20) | force_integral (5.22); or a law of
+    # your own: "pkg.module:Class", or the name its package gives it (entry point group
+    # forcerig.laws). Checked on load, with params, by the law book (controller.lawbook)
+    law: str = "joint_pd"
+    # the parameters of a law of your own (its Config); the paper's laws take none (their
+    # gains are the keys of this section)
+    params: dict[str, Any] = msgspec.field(default_factory=dict)
     q_d: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # set point, rad
     kp: Gains6 = vec(400.0, 400.0, 200.0, 20.0, 20.0, 10.0)  # N m/rad
     kv: Gains6 = vec(40.0, 40.0, 15.0, 0.6, 0.5, 0.15)  # N m s/rad

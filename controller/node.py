@@ -38,6 +38,7 @@ from forcerig.bus.node import NodeRuntime, node_priority, run_node
 from forcerig.bus.schema import PREFIX, Command, JointState
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.runner import LawRunner
+from forcerig.errors import LAW_EXIT, LawError
 from forcerig.sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
 
 Vec = NDArray[np.float64]
@@ -169,11 +170,8 @@ class ControllerNode:
         if ft is not None and ft.sample != self.last_ft_sample and not stale:
             runner.update_ft(q, np.asarray(ft.wrench_S, dtype=float))
             self.last_ft_sample = ft.sample
-        out = runner.step(q, dq)
+        out = runner.step(q, dq, state.step)  # a LawError (say, a NaN torque) ends the run
         tau, err, status = out.tau, out.err, out.status
-        if not np.all(np.isfinite(tau)):
-            tau, status = runner.model.gravity(q), "fallback: law gave a non-finite torque"
-            rt.counters["law_fallbacks"] += 1
         rt.publish("controller/command", Command(
             step=state.step, seq=rt.next_seq("controller/command"), send_ns=time.monotonic_ns(),
             tau=tau.tolist(), state_seq=state.seq, state_recv_ns=recv_ns,
@@ -236,8 +234,18 @@ class ControllerNode:
         return 0
 
 
+def _body(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
+    """The node's run; a law that fails its contract stops it with :data:`LAW_EXIT`, and
+    says why in an error event the orchestrator reports (naming the law)."""
+    try:
+        return ControllerNode(rt, scen, can_spec).run()
+    except LawError as exc:
+        print(f"[controller] {exc}", flush=True)
+        rt.event("law_error", str(exc), "error")
+        return LAW_EXIT
+
+
 def main(scen: ControllerSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:
     """Run the controller process (its keys under ``prefix``); returns its exit code."""
     prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
-    return run_node("controller", connect,
-                    lambda rt: ControllerNode(rt, scen, can_spec).run(), prio, prefix)
+    return run_node("controller", connect, lambda rt: _body(rt, scen, can_spec), prio, prefix)

@@ -50,3 +50,21 @@ class RigTimeoutError(RigError, TimeoutError):
 
 class ChildFailedError(RigError):
     """A process of the rig exited or reported a failure during a run."""
+
+
+class LawError(ConfigError):
+    """A control law (``controller.law``) cannot be found, imported, built or run.
+
+    The message names the law as the scenario gave it; a law that failed during a run
+    stops it (the controller exits with :data:`LAW_EXIT`), and the CLI exits 2 as for
+    any bad scenario.
+    """
+
+    def __init__(self, message: str, *, law: str, file: str | None = None,
+                 key: str = "controller.law"):
+        self.law = law
+        super().__init__(f"law {law!r}: {message}", file=file, key=key)
+
+
+#: the exit code of a controller whose law failed during the run (a LawError)
+LAW_EXIT = 3

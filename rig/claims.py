@@ -321,3 +321,63 @@ def order_of_magnitude_across(scen: Scenario, bisections: dict[str, Any]) -> lis
     lo, hi = ORDER_OF_MAGNITUDE
     return [verdict("D_des ratio blackboard/cardboard: 'an order of magnitude'",
                     f"10 (theory, sampled: {pr:.3g})", f"{ratio:.3g}", lo <= ratio <= hi)]
+
+
+# -- a law of the user's own (controller.lawbook): its theory, when it gives one, and
+# -- what the run measured ------------------------------------------------------------
+SETTLED_TIP_SPREAD = 1e-3  # m: a free-space law has settled when its tip moves less
+
+
+def p_law_theory(scen: Scenario) -> dict[str, Any]:
+    """What the law's own theory (``ControlLaw.theory``) predicts; without one, only what
+    kind of law it is (the run is then judged by its measured behaviour alone)."""
+    from forcerig.controller import lawfind
+    from forcerig.errors import LawError
+
+    c = scen.controller
+    cls = lawfind.law_class(c.law)
+    out: dict[str, Any] = {"law class": f"{cls.__module__}:{cls.__qualname__}",
+                           "contact": cls.contact}
+    try:
+        th = cls.theory(lawfind.law_params(cls, c.params, c.law), scen)
+    except Exception as exc:
+        raise LawError(f"its theory raised {type(exc).__name__}: {exc}", law=c.law) from exc
+    if th is None:
+        out["theory"] = "none given: judged by what the run measured"
+        return out
+    if not isinstance(th, dict) or not isinstance(th.get("stable"), bool):
+        raise LawError("its theory must return None or a dict with 'stable': bool, got "
+                       f"{th!r}", law=c.law)
+    return {**out, **th, "stable (law's theory)": th["stable"]}
+
+
+def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+                   log: Any) -> list[Check]:
+    """A user's law by its measured behaviour: a contact law holds f_des (its force loop
+    converges, as :func:`m_force_loop` measures it), a free-space law settles (its tip
+    moves less than 1 mm over the settle window); and, when the law's theory says
+    whether the loop is stable, that the run agrees with it."""
+    from forcerig.rig.analysis import force_metrics
+
+    theory = pred.get("stable (law's theory)")
+    if pred.get("contact"):
+        fm = force_metrics(log, scen)
+        pred["measured"] = fm
+        stable = fm["class"] == "converged"
+        what = (f"{fm['class']} (f {fm.get('mean_force_window', math.nan):.3g} N, swing "
+                f"{fm.get('swing_window', math.nan):.3g} N)")
+        checks = [verdict("force loop holds f_des (measured)", "converged", what, stable)]
+        if stable:
+            checks.append(check("steady force f -> f_des, N", scen.controller.f_des,
+                                round(fm["mean_force_window"], 4),
+                                fm["error_window"] / scen.controller.f_des, TOL_REL,
+                                "relative"))
+    else:
+        spread = float(ss.get("tip_spread", math.nan))
+        stable = spread < SETTLED_TIP_SPREAD
+        checks = [check("tip settles: its spread over the settle window, m", 0.0,
+                        round(spread, 6), spread, SETTLED_TIP_SPREAD, "m")]
+    if theory is not None:
+        checks.append(verdict("stable, as the law's theory says", theory, stable,
+                              stable == theory))
+    return checks

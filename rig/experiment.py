@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from forcerig.bus.schema import PREFIX
+from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.checks import Check
 from forcerig.rig.rows import row_of
@@ -150,6 +151,10 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
         res = Orchestrator(v, path, can=can, external=external, port=port,
                            progress=progress, **zenoh_setup).run()
         report.runs[name] = res
+        if res.law_error:  # the user's law failed its contract: a bad scenario, exit 2
+            law = v.controller.law
+            raise LawError(res.law_error.split(f"law {law!r}: ", 1)[-1]
+                           + f" (the run stopped; its log: {path})", law=law)
         if not res.ok:
             break
         log = read_log(path)

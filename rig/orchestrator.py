@@ -54,6 +54,7 @@ from forcerig.bus.session import (
     wait_router,
 )
 from forcerig.errors import (
+    LAW_EXIT,
     BusError,
     ChildFailedError,
     ConfigError,
@@ -103,6 +104,7 @@ class RunResult:
     counts: dict[str, int] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
     missing: dict[str, int] = field(default_factory=dict)  # never reached the recorder
+    law_error: str = ""  # the controller's law failed (a LawError): what it said
 
 
 class _TerminatedError(Exception):
@@ -130,6 +132,8 @@ def exit_cause(code: int) -> str:
         return f"killed by {name(-code)}"
     if code > 128 and code - 128 in {s.value for s in signal.Signals}:
         return f"stopped by {name(code - 128)} (exit code {code})"
+    if code == LAW_EXIT:
+        return f"stopped: its control law failed (exit code {code})"
     return f"exited with code {code}"
 
 
@@ -755,7 +759,16 @@ class Orchestrator:
                 signal.signal(signal.SIGTERM, old_term)
                 signal.signal(signal.SIGINT, old_int)
         return RunResult(self.out, not failure, spec, endpoint, time.monotonic() - t0,
-                         failure, dict(recorder.counts), list(self.events), recorder.missing)
+                         failure, dict(recorder.counts), list(self.events), recorder.missing,
+                         self._law_error(failure))
+
+    def _law_error(self, failure: str) -> str:
+        """What the controller said when its law failed (its event, else its exit)."""
+        said = [e.detail for e in self.events if e.kind == "law_error"]
+        if said:
+            return said[0]
+        proc = self.children.get("controller")
+        return failure if proc is not None and proc.poll() == LAW_EXIT else ""
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + READY_TIMEOUT

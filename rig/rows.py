@@ -9,7 +9,9 @@ row is adding that one file (and, only for a new kind of claim, its function her
 
 A scenario with no ``[row]`` kinds (the demo, a sweep's, one of your own) is judged by
 its controller's law: the force loop for the Section V force laws, the steady state
-of Section III otherwise. A log recorded before rows named their kinds is judged by
+of Section III otherwise; a law of the user's own by its own theory (when it gives
+one) and by what the run measured (f -> f_des in contact, the arm settling in free
+space). A log recorded before rows named their kinds is judged by
 the row of the same ``run.id``.
 """
 
@@ -45,6 +47,7 @@ PREDICT: dict[str, Predict] = {
     "compensation": claims.p_compensation,  # IV-6 (4.2): K_p^-1 (F - F_appr)
     "contact_pd": claims.p_contact_pd,  # V-1: (5.4)-(5.5)
     "force_loop": claims.p_force,  # V-2 ... V-6: continuous and sampled-data stability
+    "law_theory": claims.p_law_theory,  # a user's law: its own theory, if it gives one
 }
 MEASURE: dict[str, Measure] = {
     "section_iii": section3.measure,
@@ -55,6 +58,7 @@ MEASURE: dict[str, Measure] = {
     "compensation": claims.m_compensation,
     "contact_pd": claims.m_contact_pd,
     "force_loop": claims.m_force_loop,
+    "law_measured": claims.m_law_measured,  # a user's law: f -> f_des, or the arm settles
 }
 ACROSS: dict[str, Across] = {
     "configuration": section3.configuration_across,  # III-2
@@ -72,6 +76,7 @@ PLOT: dict[str, Draw] = {
     "tip_displacement": series.tip_displacement,
     "contact_force": series.contact_force,
     "force": series.force,
+    "tip_error": series.tip_error,
 }
 
 
@@ -88,8 +93,17 @@ class Row:
 
 
 def _by_law(scen: Scenario) -> dict[str, Any]:
-    """The kinds of a scenario that names none: those of its controller's law."""
-    if scen.controller.law.startswith("force_"):
+    """The kinds of a scenario that names none: those of its controller's law (a user's
+    law: its own theory, and what the run measured)."""
+    from forcerig.controller import lawfind
+    from forcerig.controller.config import PAPER_LAWS
+
+    law = scen.controller.law
+    if law not in PAPER_LAWS:
+        contact = lawfind.law_class(law).contact
+        return {"predict": "law_theory", "measure": ["law_measured"], "across": [],
+                "bisection": [], "plot": "force" if contact else "tip_error"}
+    if law.startswith("force_"):
         return {"predict": "force_loop", "measure": ["force_loop"], "across": ["force_laws"],
                 "bisection": [], "plot": "force"}
     return {"predict": "section_iii", "measure": ["section_iii"], "across": [],

@@ -23,6 +23,7 @@ import msgspec
 
 from forcerig.bus.config import Config, LinkCfg, RunCfg, Vec3, Vec6, from_table
 from forcerig.bus.impair import LINKS
+from forcerig.controller import lawbook, lawfind
 from forcerig.controller.config import ControllerCfg
 from forcerig.errors import ConfigError
 from forcerig.plant.config import DisturbanceCfg, EnvironmentCfg, PlantCfg
@@ -128,10 +129,19 @@ def apply_overrides(
                                   key=f"link.{parts[1]}")
             table[parts[2]] = value
             continue
+        if len(parts) == 3 and parts[:2] == ["controller", "params"]:
+            # a parameter of the user's law: controller.params.gain = 2
+            table = out.setdefault("controller", {}).setdefault("params", {})
+            if not isinstance(table, dict):
+                raise ConfigError("expected a table of the law's parameters", file=file,
+                                  key="controller.params")
+            table[parts[2]] = value
+            continue
         if len(parts) != 2 or parts[0] not in SECTIONS:
             raise ConfigError(
                 f"bad {origin} key; use SECTION.KEY with SECTION one of {', '.join(SECTIONS)}"
-                f", or link.LINK.FIELD with LINK one of {', '.join(LINKS)}",
+                f", link.LINK.FIELD with LINK one of {', '.join(LINKS)}, or "
+                "controller.params.NAME (a parameter of the scenario's law)",
                 file=file,
                 key=dotted,
             )
@@ -183,7 +193,9 @@ def check_consistency(s: Scenario, file: str | None) -> None:
             file=file,
             key="sensor.rate_hz",
         )
-    if s.controller.law.startswith("force_") and s.environment.kind == "free":
+    law = lawfind.law_class_in(s.controller.law, file)
+    lawbook.law_params(law, s.controller.params, s.controller.law, file)
+    if law.contact and s.environment.kind == "free":
         raise ConfigError(f"{s.controller.law} controls a contact force: it needs a surface "
                           "(environment.kind = wall or msd)", file=file, key="environment.kind")
     n = math.fsum(x * x for x in s.environment.normal)

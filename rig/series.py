@@ -96,3 +96,14 @@ def section_iii(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
     return Series(t, np.linalg.norm(p - np.asarray(pred["point_d"]), axis=1),
                   f"|x_{scen.disturbance.point} - x_d| (m)", float(pred["point_error"]),
                   "steady state", "disturbance")
+
+
+def tip_error(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
+    """A free-space law of the user's own: the tip's distance from where q_d puts it."""
+    from forcerig.controller.runner import controller_model
+
+    truths, t = _truths(log)
+    _, x_d = controller_model(scen).tip_pose(np.asarray(scen.controller.q_d, dtype=float))
+    x = np.asarray([m["tip_W"] for m in truths]).reshape(-1, 3)
+    return Series(t, np.linalg.norm(x - x_d, axis=1), "|x_tip - x_d| (m)", 0.0, "x_d",
+                  "disturbance")

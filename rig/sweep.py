@@ -146,10 +146,17 @@ def _tracker_radius(s: Scenario) -> float:
 
 
 def predicted(s: Scenario) -> dict[str, Any]:
-    """The paper's continuous verdict and the sampled-data one at a point."""
+    """The paper's continuous verdict and the sampled-data one at a point (a user's law:
+    its own theory's, as both, or None for neither when it gives none)."""
     from forcerig.controller import theory_force as tf
+    from forcerig.controller.config import PAPER_LAWS
+    from forcerig.rig.claims import p_law_theory
     from forcerig.rig.force_theory import arm_radius, force_loop, gains
 
+    if s.controller.law not in PAPER_LAWS:
+        stable = p_law_theory(s).get("stable (law's theory)")
+        return {"continuous": stable, "sampled": stable, "radius_force": math.nan,
+                "radius_tracker": math.nan, "delay_samples": scen_mod.loop_delay_steps(s)}
     loop = force_loop(s)
     g = gains(s)
     d = scen_mod.loop_delay_steps(s)
@@ -222,6 +229,7 @@ class Sweep:
         away = [p for p in done if not self.near_boundary(p)]
 
         def share(ps: list[dict[str, Any]], which: str) -> dict[str, Any]:
+            ps = [p for p in ps if p["predicted"][which] is not None]  # a law with no theory
             right = sum(1 for p in ps if p["predicted"][which] == p["measured"]["stable"])
             return {"right": right, "of": len(ps),
                     "share": right / len(ps) if ps else math.nan}

@@ -56,10 +56,13 @@ def tracker_check(scen: Scenario) -> None:
 
     Its loop (:func:`tracker_radius`) must have every pole inside the unit circle. (A
     force loop that is unstable on purpose, as in V-4 and V-5, is not a tracker and is
-    not refused.)
+    not refused; nor is a law of the user's own, which need not ride on this tracker.)
     """
+    from forcerig.controller.config import PAPER_LAWS
     from forcerig.errors import ConfigError
 
+    if scen.controller.law not in PAPER_LAWS:
+        return  # a user's law need not ride on the paper's tracker: its theory and its run say
     radius, delay, law = tracker_radius(scen)
     if radius >= 1.0:
         raise ConfigError(
