@@ -139,7 +139,11 @@ def check_law_class(cls: object, spec: str) -> None:
     if not (inspect.isclass(cls.Config) and issubclass(cls.Config, msgspec.Struct)):
         raise LawError(f"{cls.__qualname__}.Config must be a msgspec.Struct class, got "
                        f"{cls.Config!r}", law=spec)
-    if cls.theory.__func__ is not ControlLaw.theory.__func__:  # type: ignore[attr-defined]
+    theory = inspect.getattr_static(cls, "theory")
+    if theory is not inspect.getattr_static(ControlLaw, "theory"):
+        if not isinstance(theory, classmethod | staticmethod):
+            raise LawError(f"{cls.__qualname__}.theory must be a classmethod "
+                           "theory(cls, params, scen)", law=spec)
         _arity(cls.theory, 2, f"{cls.__qualname__}.theory(cls, params, scen)", spec)
 
 

@@ -353,31 +353,37 @@ def p_law_theory(scen: Scenario) -> dict[str, Any]:
 
 def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
                    log: Any) -> list[Check]:
-    """A user's law by its measured behaviour: a contact law holds f_des (its force loop
-    converges, as :func:`m_force_loop` measures it), a free-space law settles (its tip
-    moves less than 1 mm over the settle window); and, when the law's theory says
-    whether the loop is stable, that the run agrees with it."""
+    """A user's law by its measured behaviour, held against its theory when it says
+    whether the loop is stable, else against the law's purpose: a contact law's force
+    loop converges to f_des (as :func:`m_force_loop` measures it), a free-space law's tip
+    settles (moves less than 1 mm over the settle window)."""
     from forcerig.rig.analysis import force_metrics
 
     theory = pred.get("stable (law's theory)")
+    expect = theory is not False
+    said = f"law's theory: {'stable' if theory else 'unstable'}" if theory is not None \
+        else "no theory: the law's purpose"
     if pred.get("contact"):
         fm = force_metrics(log, scen)
         pred["measured"] = fm
         stable = fm["class"] == "converged"
         what = (f"{fm['class']} (f {fm.get('mean_force_window', math.nan):.3g} N, swing "
                 f"{fm.get('swing_window', math.nan):.3g} N)")
-        checks = [verdict("force loop holds f_des (measured)", "converged", what, stable)]
+        checks = [verdict(f"force loop holds f_des ({said})", "converged" if expect
+                          else "not converged", what, stable == expect)]
         if stable:
             checks.append(check("steady force f -> f_des, N", scen.controller.f_des,
                                 round(fm["mean_force_window"], 4),
                                 fm["error_window"] / scen.controller.f_des, TOL_REL,
                                 "relative"))
-    else:
-        spread = float(ss.get("tip_spread", math.nan))
-        stable = spread < SETTLED_TIP_SPREAD
-        checks = [check("tip settles: its spread over the settle window, m", 0.0,
-                        round(spread, 6), spread, SETTLED_TIP_SPREAD, "m")]
-    if theory is not None:
-        checks.append(verdict("stable, as the law's theory says", theory, stable,
-                              stable == theory))
-    return checks
+        return checks
+    spread = float(ss.get("tip_spread", math.nan))
+    settled = spread < SETTLED_TIP_SPREAD
+    what = f"spread {spread:.3g} m"
+    stops = [e for k, v in log.topics.items() if "/event/" in k for e in v
+             if e["kind"] == "limit_stop"]
+    if stops:  # the plant stopped the run as unstable: whatever its last steps did
+        settled, what = False, f"stopped early by the plant's limits ({stops[0]['detail']})"
+    return [verdict(f"tip settles, spread over the settle window < {SETTLED_TIP_SPREAD:g} m "
+                    f"({said})", "settles" if expect else "does not settle", what,
+                    settled == expect)]

@@ -80,6 +80,12 @@ PLOT: dict[str, Draw] = {
 }
 
 
+#: the kinds that judge a law of the user's own (no row of the paper uses them): its own
+#: theory, what it measured, and its plot in contact / in free space
+USER_LAW: dict[str, Any] = {"predict": "law_theory", "measure": ["law_measured"],
+                            "plot": ["force", "tip_error"]}
+
+
 @dataclass(frozen=True)
 class Row:
     """How one scenario is judged: the kinds of its ``[row]`` table, resolved."""
@@ -101,8 +107,8 @@ def _by_law(scen: Scenario) -> dict[str, Any]:
     law = scen.controller.law
     if law not in PAPER_LAWS:
         contact = lawfind.law_class(law).contact
-        return {"predict": "law_theory", "measure": ["law_measured"], "across": [],
-                "bisection": [], "plot": "force" if contact else "tip_error"}
+        return {"predict": USER_LAW["predict"], "measure": list(USER_LAW["measure"]),
+                "across": [], "bisection": [], "plot": USER_LAW["plot"][0 if contact else 1]}
     if law.startswith("force_"):
         return {"predict": "force_loop", "measure": ["force_loop"], "across": ["force_laws"],
                 "bisection": [], "plot": "force"}
@@ -119,7 +125,13 @@ def _pick(table: dict[str, Any], name: str, scen: Scenario, key: str) -> Any:
 
 def kinds(scen: Scenario) -> dict[str, Any]:
     """The kind names that judge ``scen``: its ``[row]`` table, else the same row's, else
-    its law's (and its law's predict, measure and plot where the table leaves them out)."""
+    its law's (and its law's predict, measure and plot where the table leaves them out).
+    A law of the user's own is judged by its own kinds whatever the table says: the
+    catalogue's are claims of the paper's laws."""
+    from forcerig.controller.config import PAPER_LAWS
+
+    if scen.controller.law not in PAPER_LAWS:
+        return _by_law(scen)  # the catalogue's kinds are claims of the paper's laws
     r = scen.row
     named = {"predict": r.predict, "measure": list(r.measure), "across": list(r.across),
              "bisection": list(r.bisection), "plot": r.plot}

@@ -173,16 +173,28 @@ def from_dict(data: dict[str, Any], file: str | None = None) -> Scenario:
     return scen
 
 
+def is_number_key(s: Scenario, key: str) -> bool:
+    """Whether ``key`` names a number of the scenario (``controller.k_f``) or of its law's
+    parameters (``controller.params.k_p``): what a sweep or a bisection may vary."""
+    parts = key.split(".")
+    if len(parts) == 3 and parts[:2] == ["controller", "params"]:
+        cls = lawfind.law_class(s.controller.law).Config
+        hints = typing.get_type_hints(cls)
+        return hints.get(parts[2]) in (float, int)
+    sec, _, name = key.partition(".")
+    cls = SECTIONS.get(sec)
+    hints = typing.get_type_hints(cls) if cls else {}
+    return hints.get(name) in (float, int)
+
+
 def check_consistency(s: Scenario, file: str | None) -> None:
     """Cross-field rules that single fields cannot express."""
     b = s.bisect
+    if b.key and not is_number_key(s, b.key):
+        raise ConfigError("must name a number of the scenario, e.g. controller.d_des_n, or "
+                          "of its law's parameters, e.g. controller.params.k_p", file=file,
+                          key="bisect.key")
     if b.key:
-        sec, _, name = b.key.partition(".")
-        cls = SECTIONS.get(sec)
-        hints = typing.get_type_hints(cls) if cls else {}
-        if hints.get(name) is not float:
-            raise ConfigError("must name a number of the scenario, e.g. controller.d_des_n",
-                              file=file, key="bisect.key")
         if not 0 < b.lo < b.hi:
             raise ConfigError(f"need 0 < lo < hi, got lo={b.lo:g}, hi={b.hi:g}", file=file,
                               key="bisect.lo")

@@ -76,13 +76,10 @@ def parse_vary(arg: str, base: Scenario) -> Axis:
                           key=f"--vary {arg}")
     parts = key.split(".")
     is_link = len(parts) == 3 and parts[0] == "link"
-    if not is_link:
-        sec, _, name = key.partition(".")
-        cls = scen_mod.SECTIONS.get(sec)
-        hints = typing.get_type_hints(cls) if cls else {}
-        if hints.get(name) not in (float, int):
-            raise ConfigError("must name a number of the scenario (e.g. controller.k_f) or a "
-                              "link impairment (e.g. link.command.delay)", key=f"--vary {key}")
+    if not is_link and not scen_mod.is_number_key(base, key):
+        raise ConfigError("must name a number of the scenario (e.g. controller.k_f), of its "
+                          "law's parameters (e.g. controller.params.k_p) or a link "
+                          "impairment (e.g. link.command.delay)", key=f"--vary {key}")
     if "," in spec:
         vals = [_number(t, key) for t in spec.split(",")]
         values = [v for v, _ in vals]

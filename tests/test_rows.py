@@ -29,12 +29,14 @@ def test_the_paper_rows_are_the_scenarios_that_say_so_in_the_papers_order() -> N
         assert row.measure == tuple(rows.MEASURE[m] for m in r.kinds["measure"])
 
 
-def test_every_kind_of_the_catalogue_judges_some_row() -> None:
+def test_every_kind_of_the_catalogue_judges_some_row_or_a_users_law() -> None:
     used: dict[str, set[str]] = {"predict": set(), "measure": set(), "across": set(),
                                  "bisection": set(), "plot": set()}
     for r in rows.paper_rows().values():
         for k, v in r.kinds.items():
             used[k] |= {v} if isinstance(v, str) else set(v)
+    for k, v in rows.USER_LAW.items():  # or a law of the user's own
+        used[k] |= {v} if isinstance(v, str) else set(v)
     assert used["predict"] == set(rows.PREDICT)
     assert used["measure"] == set(rows.MEASURE)
     assert used["across"] == set(rows.ACROSS)
