@@ -484,21 +484,24 @@ def cmd_echo(args: argparse.Namespace) -> int:
 
     if args.count < 0:
         raise RigError(f"--count {args.count}: allowed: 0 (no end) or more")
+    if args.timeout < 0:
+        raise RigError(f"--timeout {args.timeout:g}: allowed: 0 (none) or more seconds")
     endpoint, prefix, rig = _live_rig(args)
     key = topic_key(prefix, args.topic)  # a bad key expression is refused before connecting
     session = connect_reader(endpoint)
     print(f"[echo] {key} of {rig.describe() if rig else f'the rig at {endpoint}'}",
           file=sys.stderr, flush=True)
-    why = ""
+    why, got = "", True
     try:
-        why = echo(session, prefix, args.topic, count=args.count, with_key=args.with_key)
+        why, got = echo(session, prefix, args.topic, count=args.count, with_key=args.with_key,
+                        timeout=args.timeout)
     except BrokenPipeError:  # | head: the reader has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         why = "the output was closed"
     finally:
         session.close()
     print(f"[echo] {key}: {why}", file=sys.stderr)
-    return 0
+    return 0 if got or not args.timeout else 1
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
@@ -766,6 +769,9 @@ def build_parser() -> argparse.ArgumentParser:
     _rig_args(ec)
     ec.add_argument("--count", "-n", type=int, default=0, metavar="N",
                     help="stop after N messages (default: until Ctrl-C or the run's end)")
+    ec.add_argument("--timeout", type=float, default=0.0, metavar="SECONDS",
+                    help="stop after SECONDS; exit 1 if fewer than --count messages (or none) "
+                    "came by then (default: no timeout)")
     ec.add_argument("--with-key", action="store_true",
                     help='print {"key": ..., "msg": ...} (and "via": the log batch a message '
                     "came in) instead of the bare message")

@@ -45,6 +45,7 @@ from forcerig.errors import BusError, ConfigError, ProtocolError, RigError
 LIVE_DIR = Path("runs") / ".live"  # relative to where the rig was started
 QUEUE = 1 << 14  # samples a reader holds before it drops the oldest (its side only)
 POLL = 0.005  # s between drains of what has arrived
+LOOK = 1.0  # s echo watches what the rig publishes, to say a key nobody publishes on
 _FILES = itertools.count()  # several orchestrators in one process: one file each
 
 
@@ -366,35 +367,64 @@ def _still_there(session: zenoh.Session, token: str) -> bool:
 
 
 def echo(session: zenoh.Session, prefix: str, topic: str, *, count: int = 0,
-         with_key: bool = False, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> str:
+         with_key: bool = False, timeout: float = 0.0, out: TextIO = sys.stdout,
+         err: TextIO = sys.stderr) -> tuple[str, bool]:
     """Print every message on ``topic`` of the rig under ``prefix`` as a JSON line, until
-    ``count`` are printed (0: no end), Ctrl-C, or the rig's orchestrator goes away; says
-    why it ended."""
+    ``count`` are printed (0: no end), ``timeout`` seconds have passed (0: none), Ctrl-C,
+    or the rig's orchestrator goes away. Returns why it ended, and whether it got what it
+    asked for (``count`` messages, or any at all without a count) when the timeout ended it.
+
+    A key on which nothing comes in the first :data:`LOOK` seconds while the rig publishes
+    on others is said at once, with the keys the rig has, as ``ros2 topic echo`` warns of
+    a topic not published yet; it keeps waiting (the key may come later).
+    """
     key = topic_key(prefix, topic)
     ech = _Echo(prefix, key, with_key, out, err, count)
     subs = [session.declare_subscriber(key, zenoh.handlers.RingChannel(QUEUE))]
     log_ke = f"{prefix}/{schema.LOG}/*"
     if ech.log_only:  # the batches, for the messages only they carry
         subs.append(session.declare_subscriber(log_ke, zenoh.handlers.RingChannel(QUEUE)))
+    # what the rig publishes, for a moment: to say at once that the key is none of it
+    look: zenoh.Subscriber | None = session.declare_subscriber(
+        f"{prefix}/**", zenoh.handlers.RingChannel(QUEUE))
+    seen: set[str] = set()
     orch = session.liveliness().declare_subscriber(
         f"{prefix}/{schema.ALIVE}/orchestrator", zenoh.handlers.RingChannel(16), history=True)
     had_rig = False
+    t0 = time.monotonic()
     try:
         while True:
             for i, sub in enumerate(subs):
                 for sample in _drain(sub):
                     ech.sample(sample, batches_here=i == len(subs) - 1)
                     if ech.done:
-                        return f"{ech.printed} messages"
+                        return f"{ech.printed} messages", True
             for tok in _drain(orch):
                 if tok.kind == zenoh.SampleKind.PUT:
                     had_rig = True
                 elif had_rig and not _still_there(session, str(tok.key_expr)):
-                    return f"the rig ended ({ech.printed} messages)"
+                    return f"the rig ended ({ech.printed} messages)", ech.printed > 0
+            now = time.monotonic() - t0
+            if look is not None:
+                seen.update(str(smp.key_expr) for smp in _drain(look))
+                if now >= LOOK:
+                    look.undeclare()
+                    look = None
+                    if not ech.printed and not ech.log_only and seen and not any(
+                            ech.matches(k) for k in seen):
+                        rel = sorted({k.removeprefix(f"{prefix}/") for k in seen})
+                        print(f"[echo] nothing is published on {key} (in {LOOK:g} s the rig "
+                              f"published on: {', '.join(rel)}); still waiting",
+                              file=err, flush=True)
+            if 0 < timeout <= now:
+                return (f"--timeout {timeout:g} s ({ech.printed} messages)",
+                        ech.printed >= max(count, 1))
             time.sleep(POLL)
     except KeyboardInterrupt:
-        return f"interrupted ({ech.printed} messages)"
+        return f"interrupted ({ech.printed} messages)", ech.printed > 0
     finally:
         for sub in subs:
             sub.undeclare()
+        if look is not None:
+            look.undeclare()
         orch.undeclare()

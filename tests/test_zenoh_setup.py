@@ -259,10 +259,11 @@ def _echo(endpoint: str, topic: str, count: int, with_key: bool = True) -> list[
     s = watch.connect_reader(endpoint)
     out, err = io.StringIO(), io.StringIO()
     try:
-        why = watch.echo(s, PREFIX, topic, count=count, with_key=with_key, out=out, err=err)
+        why, got = watch.echo(s, PREFIX, topic, count=count, with_key=with_key, out=out,
+                              err=err)
     finally:
         s.close()
-    assert why == f"{count} messages"
+    assert why == f"{count} messages" and got
     assert err.getvalue() == ""  # every message decoded as its type
     return [json.loads(line) for line in out.getvalue().splitlines()]
 
@@ -303,6 +304,36 @@ def test_echo_of_everything_prints_each_message_once(fake_rig: str) -> None:
     sequenced = [(ln["key"], ln["msg"]["seq"]) for ln in lines if "seq" in ln["msg"]]
     assert len(sequenced) == len(set(sequenced))  # no message twice (wire and batch)
     assert {ln.get("via") for ln in lines if ln["key"].endswith("plant/state")} == {None}
+
+
+def test_echo_says_at_once_that_nobody_publishes_on_a_key_and_a_timeout_ends_it(
+        fake_rig: str) -> None:
+    s = watch.connect_reader(fake_rig)
+    out, err = io.StringIO(), io.StringIO()
+    t0 = time.monotonic()
+    try:
+        why, got = watch.echo(s, PREFIX, "no/such_key", count=3, timeout=watch.LOOK + 0.5,
+                              out=out, err=err)
+    finally:
+        s.close()
+    assert not got and why == f"--timeout {watch.LOOK + 0.5:g} s (0 messages)"
+    assert time.monotonic() - t0 < watch.LOOK + 5  # the timeout, not a wait for Ctrl-C
+    said = err.getvalue()
+    assert f"nothing is published on {PREFIX}/no/such_key" in said
+    assert "plant/state" in said and "log/plant" in said  # the keys the rig has
+    assert out.getvalue() == ""
+
+
+def test_echo_of_a_published_key_with_a_timeout_says_nothing_of_it(fake_rig: str) -> None:
+    s = watch.connect_reader(fake_rig)
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        why, got = watch.echo(s, PREFIX, "plant/state", timeout=watch.LOOK + 0.2, out=out,
+                              err=err)
+    finally:
+        s.close()
+    assert got and why.startswith("--timeout") and err.getvalue() == ""
+    assert len(out.getvalue().splitlines()) > 10
 
 
 def test_topics_counts_keys_and_the_messages_inside_batches(fake_rig: str) -> None:
