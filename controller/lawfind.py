@@ -66,8 +66,8 @@ def law_class_in(spec: str, file: str | None) -> type[ControlLaw]:
     except LawError as exc:
         if file is None or exc.file:
             raise
-        raise LawError(exc.message.removeprefix(f"law {spec!r}: "), law=spec, file=file,
-                       key=exc.key or "controller.law") from exc.__cause__
+        raise LawError(exc.detail, law=spec, file=file, key=exc.key or "controller.law") \
+            from exc.__cause__
 
 
 def build(spec: str, table: dict[str, Any], ctx: LawContext) -> ControlLaw:

@@ -236,12 +236,12 @@ class ControllerNode:
 
 def _body(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
     """The node's run; a law that fails its contract stops it with :data:`LAW_EXIT`, and
-    says why in an error event the orchestrator reports (naming the law)."""
+    says why in an error event (``law_error``) the orchestrator reports."""
     try:
         return ControllerNode(rt, scen, can_spec).run()
     except LawError as exc:
         print(f"[controller] {exc}", flush=True)
-        rt.event("law_error", str(exc), "error")
+        rt.event("law_error", exc.detail, "error")
         return LAW_EXIT
 
 

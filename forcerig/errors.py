@@ -63,6 +63,7 @@ class LawError(ConfigError):
     def __init__(self, message: str, *, law: str, file: str | None = None,
                  key: str = "controller.law"):
         self.law = law
+        self.detail = message  # what is wrong, without the law's name
         super().__init__(f"law {law!r}: {message}", file=file, key=key)
 
 

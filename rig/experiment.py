@@ -152,9 +152,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                            progress=progress, **zenoh_setup).run()
         report.runs[name] = res
         if res.law_error:  # the user's law failed its contract: a bad scenario, exit 2
-            law = v.controller.law
-            raise LawError(res.law_error.split(f"law {law!r}: ", 1)[-1]
-                           + f" (the run stopped; its log: {path})", law=law)
+            raise LawError(f"{res.law_error} (the run stopped; its log: {path})",
+                           law=v.controller.law)
         if not res.ok:
             break
         log = read_log(path)

@@ -104,7 +104,7 @@ class RunResult:
     counts: dict[str, int] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
     missing: dict[str, int] = field(default_factory=dict)  # never reached the recorder
-    law_error: str = ""  # the controller's law failed (a LawError): what it said
+    law_error: str = ""  # the controller's law failed (a LawError): what is wrong
 
 
 class _TerminatedError(Exception):
