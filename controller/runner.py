@@ -16,13 +16,9 @@ from forcerig.controller import ftcomp, lawbook, lawfind
 from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.lawbook import LawContext, LawInput, LawOutput
-from forcerig.controller.paper_laws import build_law
 from forcerig.robot import Tool
 
 Vec = NDArray[np.float64]
-Output = LawOutput  # one step's result (tau, err, status)
-
-__all__ = ["LawRunner", "Output", "build_law", "controller_model", "law_context"]
 
 
 def controller_model(scen: ControllerSetup) -> ArmModel:
@@ -90,7 +86,7 @@ class LawRunner:
         self.f_meas = ftcomp.arm_force_at_tip_W(ext, R, self.r_S_tip)
 
     # -- the law -------------------------------------------------------------------
-    def step(self, q: Vec, dq: Vec, step: int = 0) -> Output:
+    def step(self, q: Vec, dq: Vec, step: int = 0) -> LawOutput:
         """The torque for state (q, dq) of plant step ``step``, with the latest F/T reading
         given to update_ft; a LawError names the law when it fails its contract."""
         x = LawInput(step, step * self.scen.run.dt, q, dq, self.f_meas, self.tared)

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from forcerig.controller import theory
-from forcerig.controller.runner import build_law, controller_model
+from forcerig.controller.paper_laws import build_law
+from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.checks import Check, check, measured_bound, steady_force, verdict
 from forcerig.rig.scenario import Scenario

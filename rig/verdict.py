@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from forcerig.controller import theory
-from forcerig.controller.runner import build_law, controller_model
+from forcerig.controller.paper_laws import build_law
+from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.checks import Check
 from forcerig.rig.claims import threshold_checks
@@ -117,7 +118,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
     path = log.path
     scen = log.scenario
     counts = {t: len(v) for t, v in sorted(log.topics.items())}
-    events = [m for t, v in log.topics.items() if "/event/" in t for m in v]
+    events = log.events()
     stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
              for m in log.get("stats")}
     lost = log_losses(log)

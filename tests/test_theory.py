@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from forcerig.controller import theory
-from forcerig.controller.runner import build_law, controller_model
+from forcerig.controller.paper_laws import build_law
+from forcerig.controller.runner import controller_model
 from forcerig.rig.scenario import from_dict
 
 Q_D = np.array([0.0, 0.6, 2.6, 0.0, 0.6, 0.0])
