@@ -99,17 +99,8 @@ class Row:
 
 
 def _by_law(scen: Scenario) -> dict[str, Any]:
-    """The kinds of a scenario that names none: those of its controller's law (a user's
-    law: its own theory, and what the run measured)."""
-    from forcerig.controller import lawfind
-    from forcerig.controller.config import PAPER_LAWS
-
-    law = scen.controller.law
-    if law not in PAPER_LAWS:
-        contact = lawfind.law_class(law).contact
-        return {"predict": USER_LAW["predict"], "measure": list(USER_LAW["measure"]),
-                "across": [], "bisection": [], "plot": USER_LAW["plot"][0 if contact else 1]}
-    if law.startswith("force_"):
+    """The kinds of a scenario that names none: those of its (paper's) law."""
+    if scen.controller.law.startswith("force_"):
         return {"predict": "force_loop", "measure": ["force_loop"], "across": ["force_laws"],
                 "bisection": [], "plot": "force"}
     return {"predict": "section_iii", "measure": ["section_iii"], "across": [],
@@ -128,10 +119,13 @@ def kinds(scen: Scenario) -> dict[str, Any]:
     its law's (and its law's predict, measure and plot where the table leaves them out).
     A law of the user's own is judged by its own kinds whatever the table says: the
     catalogue's are claims of the paper's laws."""
+    from forcerig.controller import lawfind
     from forcerig.controller.config import PAPER_LAWS
 
-    if scen.controller.law not in PAPER_LAWS:
-        return _by_law(scen)  # the catalogue's kinds are claims of the paper's laws
+    if scen.controller.law not in PAPER_LAWS:  # the catalogue's are claims of the paper's
+        contact = lawfind.law_class(scen.controller.law).contact
+        return {"predict": USER_LAW["predict"], "measure": list(USER_LAW["measure"]),
+                "across": [], "bisection": [], "plot": USER_LAW["plot"][0 if contact else 1]}
     r = scen.row
     named = {"predict": r.predict, "measure": list(r.measure), "across": list(r.across),
              "bisection": list(r.bisection), "plot": r.plot}
