@@ -56,6 +56,11 @@ class Log:
             raise RigError(f"{self.path}: no scenario in the MCAP metadata")
         return scen_mod.from_json(meta["scenario"])
 
+    def events(self, kind: str = "") -> list[dict[str, Any]]:
+        """Every node's events (``<prefix>/event/NODE``), or those of one ``kind``."""
+        return [m for t, v in self.topics.items() if "/event/" in t for m in v
+                if not kind or m["kind"] == kind]
+
     def array(self, topic: str, name: str) -> np.ndarray:
         """One field of every message of a topic as a numpy array."""
         return np.asarray([m[name] for m in self.get(topic)], dtype=float)
@@ -661,8 +666,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     first = int(np.argmax(contact)) if contact.any() else len(contact)
     after = contact[first:]
     losses = int(np.sum(after[:-1] & ~after[1:])) if after.size > 1 else 0
-    events = [m for k, v in log.topics.items() if "/event/" in k for m in v]
-    limit = [e for e in events if e["kind"] == "limit_stop"]
+    limit = log.events("limit_stop")
     n0 = int(len(f) * (1 - scen.run.settle))
     win = f[n0:]
     target = scen.controller.f_des if f_des is None else f_des

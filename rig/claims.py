@@ -380,8 +380,7 @@ def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
     spread = float(ss.get("tip_spread", math.nan))
     settled = spread < SETTLED_TIP_SPREAD
     what = f"spread {spread:.3g} m"
-    stops = [e for k, v in log.topics.items() if "/event/" in k for e in v
-             if e["kind"] == "limit_stop"]
+    stops = log.events("limit_stop")
     if stops:  # the plant stopped the run as unstable: whatever its last steps did
         settled, what = False, f"stopped early by the plant's limits ({stops[0]['detail']})"
     return [verdict(f"tip settles, spread over the settle window < {SETTLED_TIP_SPREAD:g} m "
