@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import sysconfig
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -96,6 +97,32 @@ def no_leftovers():
         except ProcessLookupError:
             pass
     assert not left, f"processes left running: {left}"
+
+
+def _venv_borrowing_deps(venv: Path, *, editable: bool) -> Path:
+    """A fresh venv at ``venv`` that borrows the test environment's dependencies (DART,
+    Zenoh, numpy...) through a ``.pth`` line, with their own ``.pth`` import hooks
+    (Pinocchio's cmeel prefix is one); the editable install's hook too only if
+    ``editable`` (else the project must come from what is installed into the venv).
+    Nothing is downloaded; returns the venv's python."""
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
+                   timeout=120)
+    python = venv / "bin" / "python"
+    site = Path(subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True, capture_output=True, text=True).stdout.strip())
+    deps = Path(sysconfig.get_paths()["purelib"])
+    hooks = [ln for pth in sorted(deps.glob("*.pth"))
+             if editable or not pth.name.startswith("__editable__")
+             for ln in pth.read_text().splitlines() if ln.startswith("import ")]
+    (site / "_forcerig_test_deps.pth").write_text("\n".join([str(deps), *hooks]) + "\n")
+    return python
+
+
+@pytest.fixture(scope="session")
+def venv_borrowing_deps() -> Callable[..., Path]:
+    """:func:`_venv_borrowing_deps`: ``make(venv_dir, editable=...) -> its python``."""
+    return _venv_borrowing_deps
 
 
 @pytest.fixture

@@ -15,8 +15,8 @@ import os
 import shutil
 import subprocess
 import sys
-import sysconfig
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -241,7 +241,8 @@ BAD_PACKAGE = {
 
 
 @pytest.fixture(scope="module")
-def user_venv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def user_venv(tmp_path_factory: pytest.TempPathFactory,
+              venv_borrowing_deps: Callable[..., Path]) -> tuple[Path, Path]:
     """(a venv outside the repository with the example and the bad laws installed, the
     example's copy)."""
     tmp = tmp_path_factory.mktemp("userlaw")
@@ -253,17 +254,9 @@ def user_venv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         (bad / rel).parent.mkdir(parents=True, exist_ok=True)
         (bad / rel).write_text(textwrap.dedent(text))
     venv = tmp / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
-                   timeout=120)
-    site = Path(subprocess.run(
-        [str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()"
-         "['purelib'])"], check=True, capture_output=True, text=True).stdout.strip())
-    # the rig and its dependencies from the test's own environment (import hooks too:
-    # the editable install's and Pinocchio's), the laws from their packages alone
-    deps = Path(sysconfig.get_paths()["purelib"])
-    hooks = [ln for pth in sorted(deps.glob("*.pth"))
-             for ln in pth.read_text().splitlines() if ln.startswith("import ")]
-    (site / "_forcerig_test_deps.pth").write_text("\n".join([str(deps), *hooks]) + "\n")
+    # the rig and its dependencies from the test's own environment, the laws from their
+    # packages alone
+    venv_borrowing_deps(venv, editable=True)
     subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"),
                     "install", "--quiet", "--no-deps", str(example), str(bad)], check=True,
                    timeout=600, cwd=tmp)

@@ -15,8 +15,8 @@ import os
 import shutil
 import subprocess
 import sys
-import sysconfig
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -26,7 +26,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def wheel_env(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def wheel_env(tmp_path_factory: pytest.TempPathFactory,
+              venv_borrowing_deps: Callable[..., Path]) -> tuple[Path, Path]:
     """(the wheel, a venv with only that wheel of the project installed)."""
     tmp = tmp_path_factory.mktemp("wheel")
     # built from a copy: a build in place would leave build/ and *.egg-info in the tree
@@ -37,17 +38,9 @@ def wheel_env(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
                     str(tmp / "dist"), str(src)], check=True, timeout=600)
     (whl,) = (tmp / "dist").glob("forcerig-*.whl")
     venv = tmp / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
-                   timeout=120)
-    site = Path(subprocess.run(
-        [str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()"
-         "['purelib'])"], check=True, capture_output=True, text=True).stdout.strip())
-    deps = Path(sysconfig.get_paths()["purelib"])
-    # the dependencies' own .pth hooks too (Pinocchio's cmeel prefix is one), but not the
-    # editable install's: the project must come from the wheel alone
-    hooks = [ln for pth in sorted(deps.glob("*.pth")) if not pth.name.startswith("__editable__")
-             for ln in pth.read_text().splitlines() if ln.startswith("import ")]
-    (site / "_forcerig_test_deps.pth").write_text("\n".join([str(deps), *hooks]) + "\n")
+    # the dependencies borrowed, but not the editable install: the project must come from
+    # the wheel alone
+    venv_borrowing_deps(venv, editable=False)
     subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"),
                     "install", "--quiet", "--no-deps", "--no-index", str(whl)], check=True,
                    timeout=300)
