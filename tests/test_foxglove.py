@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import re
 import statistics
 import struct
 import threading
@@ -325,6 +326,7 @@ class FoxgloveClient:
         import websockets
 
         by_sub: dict[int, str] = {}
+        retries = 0
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not self._stop.is_set():
             try:
@@ -358,6 +360,20 @@ class FoxgloveClient:
                         if subs:
                             await ws.send(json.dumps({"op": "subscribe",
                                                       "subscriptions": subs}))
+                    # the SDK's server may advertise a channel to a client a moment before
+                    # it takes subscriptions to it ("Unknown channel ID: N"): ask again
+                    unknown = re.search(r"Unknown channel ID: (\d+)", msg.get("message", ""))
+                    if msg.get("op") == "status" and unknown and retries < 20:
+                        retries += 1
+                        cid = int(unknown.group(1))
+                        topic = next((t for t, c in self.advertised.items() if c["id"] == cid),
+                                     None)
+                        if topic in self.topics:
+                            await asyncio.sleep(0.05)
+                            sid = len(by_sub) + 1
+                            by_sub[sid] = topic
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                                {"id": sid, "channelId": cid}]}))
                 elif raw[0] == 1:  # message data: opcode, subscription, log time, payload
                     sid, log_time = struct.unpack_from("<IQ", raw, 1)
                     self.got.setdefault(by_sub[sid], []).append((log_time, raw[13:]))
