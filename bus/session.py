@@ -36,6 +36,7 @@ import json
 import socket
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import zenoh
 
@@ -77,6 +78,33 @@ def check_endpoint(endpoint: str, *, allow_remote: bool = False, flag: str = "--
     return endpoint
 
 
+def zenoh_settings(
+    mode: str = "client",
+    *,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast_scouting: bool = False,
+) -> dict[str, Any]:
+    """The rig's Zenoh settings, config path -> value: explicit endpoints and (by default)
+    no multicast scouting. :func:`zenoh_config` builds a session's config from them, and
+    ``forcerig schema`` exports them for a node written without this package."""
+    if mode not in ("client", "peer", "router"):
+        raise ConfigError(f"bad Zenoh mode {mode!r}; allowed: client, peer, router")
+    out: dict[str, Any] = {
+        "mode": mode,
+        "scouting/multicast/enabled": bool(multicast_scouting),
+        # gossip is unicast over established sessions: it is how peers learn each other
+        "scouting/gossip/enabled": mode != "client",
+        # shared memory loses messages under a stalled receiver (the module's doc)
+        "transport/shared_memory/enabled": False,
+        "connect/endpoints": list(connect),
+        "listen/endpoints": list(listen),
+    }
+    if mode == "router" and not connect and not multicast_scouting:
+        out["scouting/delay"] = 0  # nothing to scout for (module doc)
+    return out
+
+
 def zenoh_config(
     mode: str = "client",
     *,
@@ -85,19 +113,10 @@ def zenoh_config(
     multicast_scouting: bool = False,
 ) -> zenoh.Config:
     """A Zenoh config with explicit endpoints and (by default) no multicast scouting."""
-    if mode not in ("client", "peer", "router"):
-        raise ConfigError(f"bad Zenoh mode {mode!r}; allowed: client, peer, router")
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    # gossip is unicast over established sessions: it is how peers learn each other
-    cfg.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
-    # shared memory loses messages under a stalled receiver (the module's doc)
-    cfg.insert_json5("transport/shared_memory/enabled", "false")
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if mode == "router" and not connect and not multicast_scouting:
-        cfg.insert_json5("scouting/delay", "0")  # nothing to scout for (module doc)
+    for path, value in zenoh_settings(mode, connect=connect, listen=listen,
+                                      multicast_scouting=multicast_scouting).items():
+        cfg.insert_json5(path, json.dumps(value))
     return cfg
 
 

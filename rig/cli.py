@@ -478,6 +478,24 @@ def cmd_topics(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_schema(args: argparse.Namespace) -> int:
+    """forcerig schema: the wire contract, to write a node without this package."""
+    from forcerig.rig import contract
+
+    prefix = args.prefix
+    if args.out is None:
+        doc = contract.contract(prefix)
+        print(json.dumps(doc, indent=2) if args.json else contract.readme(doc), end="")
+        return 0
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise RigError(f"--out {out}: not a folder")
+    written = contract.export(out, prefix)
+    print(f"wrote the wire contract ({len(written)} files) to {out}/: keys.json, README.md, "
+          f"{written[-2].name}, schema/*.json", file=sys.stderr)
+    return 0
+
+
 def cmd_echo(args: argparse.Namespace) -> int:
     """forcerig echo TOPIC: every message on a topic of a running rig, as JSON lines."""
     from forcerig.rig.watch import connect_reader, echo, topic_key
@@ -776,6 +794,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help='print {"key": ..., "msg": ...} (and "via": the log batch a message '
                     "came in) instead of the bare message")
     ec.set_defaults(fn=cmd_echo)
+
+    sc = sub.add_parser("schema", help="the wire contract: keys, message schemas, the DBC",
+                        description="Print, or write into --out DIR, everything a node of the "
+                        "rig written without forcerig needs (in any language): every key "
+                        "with its publisher, readers and payload, the JSON Schema of every "
+                        "message, the Zenoh settings, the log batches' packing, the CAN "
+                        "sensor's DBC and the loopback CAN hub's records, and the life of a "
+                        "node from its liveliness token to its Stats. Start such a node in "
+                        "place of the rig's own with forcerig run --external NODE.")
+    sc.add_argument("--out", metavar="DIR", help="write keys.json, README.md, ft_sensor.dbc "
+                    "and schema/<type>.json into DIR (default: print the README)")
+    sc.add_argument("--prefix", type=_prefix, default="forcerig",
+                    help="the rig's key prefix (forcerig; a run's --prefix)")
+    sc.add_argument("--json", action="store_true", help="print keys.json instead")
+    sc.set_defaults(fn=cmd_schema)
     return p
 
 

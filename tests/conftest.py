@@ -147,17 +147,20 @@ class RigCommand:
                                   text=True)
         self.node: subprocess.Popen[str] | None = None
 
-    def wait_ready(self, node_args: list[str] | None = None) -> None:
+    def wait_ready(self, node_args: list[str] | None = None,
+                   node_cmd: Callable[[str, str, str], list[str]] | None = None) -> None:
         """Read the run's stderr until its nodes are ready; if it asks for an external
-        node, start it (``forcerig node NAME --connect .. --can .. *node_args``)."""
+        node, start it: ``forcerig node NAME --connect .. --can .. *node_args``, or the
+        command ``node_cmd(NAME, ENDPOINT, CAN_SPEC)`` gives."""
         assert self.p.stderr is not None
         for line in self.p.stderr:
             m = re.search(r"external node\(s\) (\w+).*--connect (\S+) --can (\S+)", line)
-            if m and node_args is not None:
-                self.node = subprocess.Popen(
-                    [sys.executable, "-m", "forcerig.rig.cli", "node", m[1], "--connect", m[2],
-                     "--can", m[3], *node_args],
-                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            if m and (node_args is not None or node_cmd is not None):
+                cmd = (node_cmd(m[1], m[2], m[3]) if node_cmd is not None else
+                       [sys.executable, "-m", "forcerig.rig.cli", "node", m[1], "--connect",
+                        m[2], "--can", m[3], *(node_args or [])])
+                self.node = subprocess.Popen(cmd, stdout=subprocess.PIPE,
+                                             stderr=subprocess.STDOUT, text=True)
             if "all nodes ready" in line:
                 return
         raise AssertionError(f"the run ended before its nodes were ready (exit {self.p.wait()})")
