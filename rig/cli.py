@@ -36,6 +36,8 @@ examples:
   forcerig run III-1 --prefix rig-a --router tcp/127.0.0.1:7447  # share a router
   forcerig topics                          # a running rig's keys, rates, types
   forcerig echo plant/state --count 3      # its messages as JSON lines
+  forcerig schema --out /tmp/contract      # the wire contract, to write a node of your own
+  forcerig run III-1 --external controller # ... and run the rig with it in the controller's place
 """
 
 
