@@ -311,6 +311,11 @@ TOPICS: dict[str, type[Message]] = {
     "control": RunControl,
 }
 
+#: Every message type, by its name (``forcerig.JointState``: the MCAP schema's name too).
+BY_TYPE: dict[str, type[Message]] = {
+    m.TYPE: m for m in (JointState, PlantTruth, Command, SensorSample, Event, Stats, RunControl,
+                        CanFrame, WrenchViz, LoopViz)}
+
 ALIVE = "alive"  # liveliness tokens: <prefix>/alive/<node>
 LOG = "log"  # log batches: <prefix>/log/<node> (see pack_log)
 RECORDER_SEEN = "recorder/seen"  # query: what the recorder holds (rig.recorder.Recorder.seen)

@@ -7,21 +7,25 @@ repeated on any log, including one cut short by a failure.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
-from collections import deque
-from collections.abc import Iterator
+import struct
+import zlib
+from array import array
+from collections import Counter, deque
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-import can
-import msgspec
 import numpy as np
 
 from forcerig.bus import schema
+from forcerig.bus.canbus import Frame
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
+from forcerig.rig.logtable import Index, Table, TableBuilder, column
 from forcerig.sensor import protocol
 from forcerig.sensor.protocol import FrameAssembler
 
@@ -32,9 +36,10 @@ class Log:
 
     path: Path
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    topics: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
-    log_ns: dict[str, list[int]] = field(default_factory=dict)
-    pub_ns: dict[str, list[int]] = field(default_factory=dict)  # when the recorder got each
+    #: per topic, its messages: a Table (rig.logtable) or, for a small topic, dicts
+    topics: dict[str, Sequence[Mapping[str, Any]]] = field(default_factory=dict)
+    log_ns: dict[str, Sequence[int]] = field(default_factory=dict)
+    pub_ns: dict[str, Sequence[int]] = field(default_factory=dict)  # when the recorder got each
     damage: str = ""  # what stopped the reading of an unfinished or damaged file ("" = none)
     read: int = 0  # messages read, of every channel (Foxglove's not decoded)
 
@@ -44,7 +49,7 @@ class Log:
         written before the prefix was recorded)."""
         return self.metadata.get("forcerig", {}).get("prefix", schema.PREFIX)
 
-    def get(self, topic: str) -> list[dict[str, Any]]:
+    def get(self, topic: str) -> Sequence[Mapping[str, Any]]:
         """Messages of ``<prefix>/<topic>`` (or a CAN topic), in log order."""
         return self.topics.get(f"{self.prefix}/{topic}", self.topics.get(topic, []))
 
@@ -63,26 +68,10 @@ class Log:
 
     def array(self, topic: str, name: str) -> np.ndarray:
         """One field of every message of a topic as a numpy array."""
-        return np.asarray([m[name] for m in self.get(topic)], dtype=float)
+        return column(self.get(topic), name, float)
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-def _decode(data: bytes) -> Any:
-    """One JSON message of a log, as ``json.loads`` gives it, in a fifth of its time
-    (msgspec's decoder: 3.3 against 18 us a message; a 3 s run's log holds ~19,000).
-
-    JSON that msgspec refuses but ``json`` takes (a bare ``NaN``) is read by ``json``; a
-    ValueError means neither can read it.
-    """
-    try:
-        return _JSON_DECODE(data)
-    except msgspec.DecodeError:
-        return json.loads(data)
-
-
-_JSON_DECODE = msgspec.json.Decoder().decode
 
 
 class _Records:
@@ -97,8 +86,9 @@ class _Records:
     22 MB of their decoded messages: read_log's peak went from 34 to 22 MB.)
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, batched: bool = False) -> None:
         self.path = path
+        self.batched = batched  # a chunk's messages as one Messages (_chunk_records)
         self.damage = ""
         with path.open("rb") as f:  # refused before anything is read or written
             head = f.read(len(MCAP_MAGIC))
@@ -109,17 +99,20 @@ class _Records:
                            f"MCAP file with {MCAP_MAGIC!r})")
 
     def __iter__(self) -> Iterator[Any]:
-        from mcap.records import Footer
-        from mcap.stream_reader import StreamReader
+        from mcap.records import Chunk, Footer
 
         path = self.path
         size = path.stat().st_size
         last: deque[bool] = deque(maxlen=3)  # were the last records footers
         with path.open("rb") as f:
             try:
-                for rec in StreamReader(f, validate_crcs=True).records:
+                for rec in _reader_class()(f, validate_crcs=True,
+                                                   emit_chunks=True).records:
                     last.append(isinstance(rec, Footer))
-                    yield rec
+                    if isinstance(rec, Chunk):
+                        yield from _chunk_records(rec, self.batched)
+                    else:
+                        yield rec
             except Exception as exc:  # the damaged or unfinished end: keep what came before
                 where = f.tell()
                 self.damage = (
@@ -131,37 +124,171 @@ class _Records:
             self.damage = "unfinished: no footer (the recorder did not close it)"
 
 
+@functools.cache
+def _reader_class() -> type:
+    """mcap's StreamReader, but for the message indexes it reads past: they repeat what
+    the chunks hold, and their parse, an entry at a time, was a fifth of a log's reading
+    (3.2 s of a 60 s lockstep log's, under the profiler). The bytes are still read, so
+    the data section's CRC is checked as before. (``_read_record`` is the reader's own
+    dispatch of a record by its opcode.)"""
+    from mcap.opcode import Opcode
+    from mcap.stream_reader import StreamReader
+
+    class Reader(StreamReader):  # type: ignore[misc]
+        def _read_record(self, opcode: int, length: int) -> Any:
+            if opcode == Opcode.MESSAGE_INDEX:
+                self._stream.read(length)
+                return None
+            return super()._read_record(opcode, length)
+
+    return Reader
+
+
+#: an MCAP Message's head: channel id, sequence, log time, publish time
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+_RECORD_HEAD = struct.Struct("<BQ")  # an MCAP record: opcode, length
+
+
+def _chunk_records(chunk: Any, batched: bool) -> list[Any]:
+    """The records of one MCAP chunk, as mcap's own reader gives them, in a fifth of its
+    time: the Messages (all but a few of a log's records) are cut out of the chunk with
+    one ``struct`` call each; the rest are read by mcap's record classes. The chunk is
+    decompressed and its CRC checked as mcap's ``breakup_chunk`` does (its
+    ``CRCValidationError`` when the check fails); its field-by-field parse of every
+    Message was two thirds of the reading of a log (2.6 s of a 60 s lockstep log's).
+    ``batched``: the chunk's Messages as one :class:`Messages` after its other records,
+    for a reader that takes them a channel at a time (read_log).
+    """
+    from io import BytesIO
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import CRCValidationError
+
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    else:  # as mcap's reader: any other name is read as uncompressed
+        data = bytes(chunk.data)
+    if chunk.uncompressed_crc != 0 and (crc := zlib.crc32(data)) != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    pos, end = 0, len(data)
+    message, head, body = Opcode.MESSAGE, _RECORD_HEAD.size, _MESSAGE_HEAD.size
+    record_at, message_at = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    out: list[Any] = []
+    batch: dict[int, tuple[list[bytes], list[int], list[int]]] = {}
+    while pos < end:
+        opcode, length = record_at(data, pos)
+        start, pos = pos + head, pos + head + length
+        if pos > end:
+            raise ValueError(f"a record of {length} bytes overruns its chunk")
+        if opcode == message:
+            channel, seq, log_time, publish_time = message_at(data, start)
+            payload = data[start + body:pos]
+            if batched:
+                try:
+                    got = batch[channel]
+                except KeyError:
+                    got = batch[channel] = ([], [], [])
+                got[0].append(payload)
+                got[1].append(log_time)
+                got[2].append(publish_time)
+            else:
+                out.append(Message(channel_id=channel, log_time=log_time, data=payload,
+                                   publish_time=publish_time, sequence=seq))
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            kind = Channel if opcode == Opcode.CHANNEL else Schema
+            out.append(kind.read(ReadDataStream(BytesIO(data[start:pos]))))
+    if batch:
+        out.append(Messages(batch))
+    return out
+
+
+class Messages(NamedTuple):
+    """The messages of one chunk by channel id: (payloads, log times, publish times)."""
+
+    by_channel: dict[int, tuple[list[bytes], list[int], list[int]]]
+
+
+def _message_counts(path: Path) -> dict[int, int]:
+    """Messages per channel id, as a finished log's summary says ({} if it has none)."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # an unfinished or damaged file: read without the counts
+        return {}
+    stats = summary.statistics if summary is not None else None
+    return dict(stats.channel_message_counts) if stats is not None else {}
+
+
 def read_log(path: Path) -> Log:
     """Read every message and metadata record of an MCAP file.
 
     A log that is unfinished or damaged at its end is read up to there: ``log.damage``
     says what stopped the reading (and ``forcerig recover`` writes a finished copy).
     """
-    from mcap.records import Channel, Message, Metadata
+    from mcap.records import Channel, Message, Metadata, Schema
 
     if not path.is_file():
         raise RigError(f"no such log: {path}")
     log = Log(path)
-    records = _Records(path)
+    counts = _message_counts(path)
+    records = _Records(path, batched=True)
     channels: dict[int, str] = {}
+    schemas: dict[int, str] = {}
+    tables: dict[str, TableBuilder] = {}
+    stamps: dict[str, tuple[array[int], array[int]]] = {}  # 8 bytes a stamp, not 36
     other = 0  # messages of channels that are not JSON (Foxglove's protobuf view)
     for rec in records:
-        if isinstance(rec, Channel):
+        if isinstance(rec, Messages):
+            for channel, (payloads, log_times, pub_times) in rec.by_channel.items():
+                topic = channels.get(channel)
+                if topic is None:
+                    other += len(payloads)
+                    continue
+                tables[topic].extend(payloads)
+                log_ns, pub_ns = stamps[topic]
+                log_ns.extend(log_times)
+                pub_ns.extend(pub_times)
+        elif isinstance(rec, Message):  # one outside a chunk
+            topic = channels.get(rec.channel_id)
+            if topic is None:
+                other += 1
+                continue
+            tables[topic].extend([rec.data])
+            log_ns, pub_ns = stamps[topic]
+            log_ns.append(rec.log_time)
+            pub_ns.append(rec.publish_time)
+        elif isinstance(rec, Channel):
             if rec.message_encoding == "json":
                 channels[rec.id] = rec.topic
+                # the channel's schema names its type: a batch is decoded into it
+                kind = schema.BY_TYPE.get(schemas.get(rec.schema_id, ""))
+                tables.setdefault(rec.topic, TableBuilder(kind, counts.get(rec.id, 0)))
+                stamps.setdefault(rec.topic, (array("Q"), array("Q")))
+        elif isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
         elif isinstance(rec, Metadata):
             log.metadata[rec.name] = dict(rec.metadata)
-        elif isinstance(rec, Message) and rec.channel_id not in channels:
-            other += 1
-        elif isinstance(rec, Message):
-            try:
-                obj = _decode(rec.data)
-            except ValueError:
-                continue
-            topic = channels[rec.channel_id]
-            log.topics.setdefault(topic, []).append(obj)
-            log.log_ns.setdefault(topic, []).append(rec.log_time)
-            log.pub_ns.setdefault(topic, []).append(rec.publish_time)
+    for topic, builder in tables.items():
+        msgs = builder.build()
+        if not msgs:
+            continue
+        log.topics[topic] = msgs
+        log_ns, pub_ns = stamps[topic]
+        if len(log_ns) != len(msgs):  # an unreadable message was left out: so are its stamps
+            keep = builder.kept
+            log_ns = array("Q", (log_ns[i] for i in keep))
+            pub_ns = array("Q", (pub_ns[i] for i in keep))
+        log.log_ns[topic], log.pub_ns[topic] = log_ns, pub_ns
     log.damage = records.damage
     log.read = sum(len(v) for v in log.topics.values()) + other
     return log
@@ -224,14 +351,19 @@ def log_losses(log: Log) -> dict[str, dict[str, Any]]:
             and t.split("/")[1] not in ("event", "stats", "control", "viz")}
 
 
-def sequence_gaps(msgs: list[dict[str, Any]], sent: int | None = None) -> dict[str, Any]:
+def sequence_gaps(msgs: Sequence[Mapping[str, Any]], sent: int | None = None
+                  ) -> dict[str, Any]:
     """Messages received, lost and duplicated, of one topic.
 
     Without ``sent`` a loss is a gap in the seqs; with it (the sender's own count, from its
     final Stats) every message it sent and the log lacks is lost, the first and the last
     ones included. ``sent`` is None in the result where the sender's count is unknown.
     """
-    seqs = sorted(m["seq"] for m in msgs if "seq" in m)
+    if isinstance(msgs, Table):
+        seqs = msgs.column("seq", np.int64).tolist() if "seq" in msgs.cols else []
+        seqs.sort()
+    else:
+        seqs = sorted(m["seq"] for m in msgs if "seq" in m)
     uniq = len(set(seqs))
     if sent is not None:
         lost = max(sent - uniq, 0)
@@ -253,47 +385,59 @@ def latency_samples(log: Log) -> dict[str, list[float]]:
     injected impairment is included. Under lockstep they are real too (the transport's
     time), but the loop waits for them, so they say nothing about stability there.
     """
-    states = {m["seq"]: m for m in log.get("plant/state")}
-    truths = {m["seq"]: m for m in log.get("plant/truth")}
-    cmds = log.get("controller/command")
-    by_cmd_seq = {m["seq"]: m for m in cmds}
-    samples = {m["sample"]: m for m in log.get("sensor/sample")}
     hops: dict[str, list[float]] = {"plant->controller (state)": [],
                                     "controller->plant (command)": [],
                                     "plant->sensor (truth)": [],
                                     "sensor->controller (CAN)": [],
                                     "end to end (state sent -> its command at the plant)": []}
-    for c in cmds:
-        s = states.get(c["state_seq"])
-        if s is not None and c["state_recv_ns"]:
-            hops["plant->controller (state)"].append(c["state_recv_ns"] - s["send_ns"])
-        smp = samples.get(c["ft_sample"])
-        if smp is not None and c["ft_recv_ns"]:
-            hops["sensor->controller (CAN)"].append(c["ft_recv_ns"] - smp["send_ns"])
-    seen_cmd: set[int] = set()
-    for s in log.get("plant/state"):
-        c = by_cmd_seq.get(s["cmd_seq"])
-        if c is None or s["cmd_seq"] in seen_cmd:
-            continue
-        seen_cmd.add(s["cmd_seq"])
-        hops["controller->plant (command)"].append(s["cmd_recv_ns"] - c["send_ns"])
-        st = states.get(c["state_seq"])
-        if st is not None:
-            hops["end to end (state sent -> its command at the plant)"].append(
-                s["cmd_recv_ns"] - st["send_ns"])
-    for smp in samples.values():
-        t = truths.get(smp["truth_seq"])
-        if t is not None:
-            hops["plant->sensor (truth)"].append(smp["truth_recv_ns"] - t["send_ns"])
+    st, tr = log.get("plant/state"), log.get("plant/truth")
+    cm, sm = log.get("controller/command"), log.get("sensor/sample")
+    i64 = np.int64
+    if cm and st:
+        by_seq = Index(column(st, "seq", i64))
+        st_send = column(st, "send_ns", i64)
+        # each command: the state it answered, sent -> received by the controller
+        recv = column(cm, "state_recv_ns", i64)
+        found, at = by_seq.find(column(cm, "state_seq", i64))
+        ok = found & (recv != 0)
+        hops["plant->controller (state)"] = (recv[ok] - st_send[at[ok]]).tolist()
+    if cm and sm:
+        recv = column(cm, "ft_recv_ns", i64)
+        found, at = Index(column(sm, "sample", i64)).find(column(cm, "ft_sample", i64))
+        ok = found & (recv != 0)
+        hops["sensor->controller (CAN)"] = (recv[ok] - column(sm, "send_ns", i64)[at[ok]]
+                                            ).tolist()
+    if st and cm:
+        # each command once, at the first state that says it was applied
+        cmd_seq = column(st, "cmd_seq", i64)
+        found, at = Index(column(cm, "seq", i64)).find(cmd_seq)
+        first = np.zeros(len(cmd_seq), bool)
+        first[np.unique(cmd_seq, return_index=True)[1]] = True
+        use = np.flatnonzero(found & first)
+        arrived = column(st, "cmd_recv_ns", i64)[use]
+        hops["controller->plant (command)"] = (
+            arrived - column(cm, "send_ns", i64)[at[use]]).tolist()
+        found2, at2 = by_seq.find(column(cm, "state_seq", i64)[at[use]])
+        hops["end to end (state sent -> its command at the plant)"] = (
+            arrived[found2] - st_send[at2[found2]]).tolist()
+    if sm and tr:
+        own = Index(column(sm, "sample", i64)).in_dict_order()  # one per sample, last wins
+        found, at = Index(column(tr, "seq", i64)).find(column(sm, "truth_seq", i64)[own])
+        hops["plant->sensor (truth)"] = (column(sm, "truth_recv_ns", i64)[own][found]
+                                         - column(tr, "send_ns", i64)[at[found]]).tolist()
     return hops
 
 
 def loop_delays(log: Log) -> tuple[np.ndarray, np.ndarray]:
     """(t, delay): for each step that applied a command, how many steps old its state was."""
     # a state reports the command applied during the step that led to it (step - 1)
-    applied = [s for s in log.get("plant/state") if s["cmd_step"] >= 0]
-    return (np.asarray([s["t"] for s in applied], dtype=float),
-            np.asarray([s["step"] - 1 - s["cmd_step"] for s in applied], dtype=int))
+    states = log.get("plant/state")
+    if not states:
+        return np.zeros(0), np.zeros(0, dtype=int)
+    cmd_step = column(states, "cmd_step", np.int64)
+    applied = cmd_step >= 0
+    return (column(states, "t", float)[applied],
+            (column(states, "step", np.int64)[applied] - 1 - cmd_step[applied]).astype(int))
 
 
 def loop_delay(log: Log, nominal: int) -> dict[str, Any]:
@@ -360,8 +504,8 @@ def can_frame_bits(dlc: int, extended: bool = False) -> tuple[int, int]:
     return base, base + (stuffed_span - 1) // 4
 
 
-def bus_load(frames: list[dict[str, Any]], bitrate: float, sample_rate_hz: float | None = None,
-             lockstep: bool = False) -> dict[str, Any]:
+def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
+             sample_rate_hz: float | None = None, lockstep: bool = False) -> dict[str, Any]:
     """The share of the bus's time the recorded frames took, at ``bitrate`` bit/s.
 
     An estimate from the log (the frames are not spaced on the rig's buses): between no
@@ -380,29 +524,49 @@ def bus_load(frames: list[dict[str, Any]], bitrate: float, sample_rate_hz: float
     """
     if len(frames) < 2 or not bitrate > 0:
         return {}
+
+    def field(name: str) -> list[Any]:  # a field of every frame, None where it has none
+        if isinstance(frames, Table):
+            return (frames.column(name).tolist() if name in frames.cols
+                    else [None] * len(frames))
+        return [f.get(name) for f in frames]
+
     rate_span = 0.0
     if sample_rate_hz is not None and sample_rate_hz > 0:
-        n_samples = sum(1 for f in frames if f.get("arbitration_id") == protocol.FT_DATA_B_ID)
+        n_samples = field("arbitration_id").count(protocol.FT_DATA_B_ID)
         rate_span = n_samples / sample_rate_hz
+    sent = field("send_ns")
     if lockstep and rate_span > 0:
         span_s, base = rate_span, "sample_rate"
-    elif all(f.get("send_ns") for f in frames):
-        sent = [f["send_ns"] for f in frames]
+    elif all(sent):
         span_s, base = (max(sent) - min(sent)) / 1e9, "send_ns"
     elif rate_span > 0:
         span_s, base = rate_span, "sample_rate"
     else:
-        got = [f["recv_ns"] for f in frames]
+        got = field("recv_ns")
         span_s, base = (max(got) - min(got)) / 1e9, "recv_ns"
     if span_s <= 0:
         return {}
     lo = hi = 0
-    for f in frames:
-        a, b = can_frame_bits(min(int(f["dlc"]), 8), bool(f["is_extended_id"]))
-        lo, hi = lo + a, hi + b
+    for key, count in Counter(  # the frames by (dlc, extended): the bits of each kind once
+zip((min(int(d), 8) for d in field("dlc")),
+                                  (bool(e) for e in field("is_extended_id")),
+                                  strict=True)).items():
+        a, b = can_frame_bits(*key)
+        lo, hi = lo + a * count, hi + b * count
     return {"bitrate": bitrate, "span_s": span_s, "time_base": base,
             "frames_per_s": len(frames) / span_s,
             "load_min": lo / bitrate / span_s, "load_max": hi / bitrate / span_s}
+
+
+def _frame_data(frames: Sequence[Mapping[str, Any]]) -> Iterator[bytes]:
+    """The data bytes of each recorded CAN frame (a Table's column cut once, all at once)."""
+    col = frames.cols["data"] if isinstance(frames, Table) else None
+    if isinstance(col, np.ndarray) and col.size and 0 <= col.min() and col.max() <= 255:
+        width = col.shape[1]
+        blob = col.astype(np.uint8).tobytes()
+        return (blob[i:i + width] for i in range(0, len(blob), width))
+    return (bytes(f["data"]) for f in frames)
 
 
 def can_check(log: Log) -> dict[str, Any]:
@@ -410,31 +574,35 @@ def can_check(log: Log) -> dict[str, Any]:
     topic = next((t for t in log.topics if t.startswith("can/")), None)
     if topic is None:
         return {"frames": 0}
+    frames = log.topics[topic]
     asm = FrameAssembler()
     readings = []
-    for fr in log.topics[topic]:
-        msg = can.Message(arbitration_id=fr["arbitration_id"], is_extended_id=fr["is_extended_id"],
-                          dlc=fr["dlc"], data=bytes(fr["data"]))
-        r = asm.feed(msg, fr["recv_ns"])
+    ids_, ext, dlc, recv = (column(frames, k).tolist()
+                            for k in ("arbitration_id", "is_extended_id", "dlc", "recv_ns"))
+    feed = asm.feed
+    for i, data in enumerate(_frame_data(frames)):
+        # a Frame reads as the can.Message it duck-types (bus.canbus), at a fraction of its cost
+        r = feed(Frame(ids_[i], ext[i], False, False, dlc[i], data), recv[i])  # type: ignore[arg-type]
         if r is not None:
             readings.append(r)
-    sent = {m["sample"]: m for m in log.get("sensor/sample")}
-    truth = {m["step"]: m for m in log.get("plant/truth")}
+    sm, tr = log.get("sensor/sample"), log.get("plant/truth")
     mismatch = 0
-    err = []
-    for r in readings:
-        s = sent.get(r.sample)
-        if s is None:
-            continue
-        if not np.allclose(r.wrench_S, s["wrench_S"], atol=1e-12):
-            mismatch += 1
-        t = truth.get(s["step"])
-        if t is not None:
-            err.append(np.asarray(r.wrench_S) - np.asarray(t["wrench_S"]))
+    err: list[Any] = []
+    if readings and sm:
+        found, at = Index(column(sm, "sample", np.int64)).find(
+            np.asarray([r.sample for r in readings], dtype=np.int64))
+        got = np.asarray([r.wrench_S for r in readings], dtype=float)[found]
+        sent_w = column(sm, "wrench_S", float)[at[found]]
+        # np.allclose(reading, sent, atol=1e-12) of each sample, all at once
+        mismatch = int(np.sum(~np.isclose(got, sent_w, atol=1e-12).all(axis=1)))
+        if tr:
+            f2, at2 = Index(column(tr, "step", np.int64)).find(
+                column(sm, "step", np.int64)[at[found]])
+            err = list(got[f2] - column(tr, "wrench_S", float)[at2[f2]])
     # every frame the sensor says it put on the bus must be in the log: the CAN records
     # carry no sequence of the sender's, so the sensor's final count is the check
     ids = (protocol.FT_DATA_A_ID, protocol.FT_DATA_B_ID)
-    recorded = sum(1 for fr in log.topics[topic] if fr["arbitration_id"] in ids)
+    recorded = int(np.isin(column(frames, "arbitration_id", np.int64), ids).sum())
     stats = {m["node"]: m["counters"] for m in log.get("stats")}
     sent_frames = stats.get("sensor", {}).get("can_frames_sent")
     out: dict[str, Any] = {"topic": topic, "frames": len(log.topics[topic]),
@@ -461,9 +629,9 @@ def steady_state(log: Log, settle: float) -> dict[str, Any]:
     if len(states) < 10:
         return {}
     n0 = int(len(states) * (1 - settle))
-    q = np.asarray([s["q"] for s in states[n0:]])
-    tip = np.asarray([t["tip_W"] for t in truths[n0:]])
-    pd = np.asarray([t["p_dist_W"] for t in truths[n0:]])
+    q = column(states[n0:], "q")
+    tip = column(truths[n0:], "tip_W")
+    pd = column(truths[n0:], "p_dist_W")
     out = {"window_s": [states[n0]["t"], states[-1]["t"]], "q": q.mean(axis=0).tolist(),
            "q_spread": float(np.max(q.max(axis=0) - q.min(axis=0))),
            "tip": tip.mean(axis=0).tolist(),
@@ -659,9 +827,9 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
         return {"class": "no data"}
     n = -np.asarray(scen.environment.normal, dtype=float)
     n /= np.linalg.norm(n)
-    t = np.asarray([m["t"] for m in truths])
-    f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
-    contact = np.asarray([m["in_contact"] for m in truths], dtype=bool)
+    t = column(truths, "t")
+    f = -column(truths, "f_contact_W") @ n
+    contact = column(truths, "in_contact", bool)
     f, contact, gaps = merge_solver_gaps(f, contact)
     first = int(np.argmax(contact)) if contact.any() else len(contact)
     after = contact[first:]

@@ -141,9 +141,8 @@ def contract(prefix: str = schema.PREFIX, endpoint: str = EXAMPLE_ENDPOINT) -> d
 
 
 def messages() -> list[type[schema.Message]]:
-    """Every message type of ``bus.schema``, in the order it defines them."""
-    return [v for v in vars(schema).values() if isinstance(v, type)
-            and issubclass(v, schema.Message) and v is not schema.Message]
+    """Every message type of ``bus.schema``."""
+    return list(schema.BY_TYPE.values())
 
 
 def export(out: Path, prefix: str = schema.PREFIX) -> list[Path]:
