@@ -230,7 +230,10 @@ class Table(Sequence[Mapping[str, Any]]):
     __hash__ = None  # type: ignore[assignment]
 
     def column(self, name: str, dtype: Any = None) -> np.ndarray:
-        """Field ``name`` of every message as one numpy array (a vector field 2-D)."""
+        """Field ``name`` of every message as one numpy array (a vector field 2-D).
+
+        Integers come in the narrowest exact type (uint8 ... int64): give ``np.int64`` as
+        ``dtype`` before doing arithmetic on them, or it may overflow."""
         c = self.cols[name]
         return np.asarray(c, dtype=dtype)
 
