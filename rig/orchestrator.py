@@ -71,7 +71,9 @@ from forcerig.sensor.protocol import DBC_PATH, DBC_RESOURCE
 
 T = TypeVar("T")
 NODES = ("plant", "sensor", "controller")
-READY_TIMEOUT = 120.0  # s: importing dartpy under emulation is slow
+#: s: importing dartpy under the vcan tier's emulation is slow, and slower on a busy host
+#: (CI saw 120 s run out); a node that dies before it is ready is said at once
+READY_TIMEOUT = 300.0
 GRACE = 3.0  # s between SIGINT and SIGKILL
 #: What the recorder subscribes to (the per-step topics arrive in the log batches).
 RECORDED = (f"{schema.LOG}/*", "event/*", "stats", "control")
