@@ -587,7 +587,7 @@ def can_check(log: Log) -> dict[str, Any]:
             readings.append(r)
     sm, tr = log.get("sensor/sample"), log.get("plant/truth")
     mismatch = 0
-    err: list[Any] = []
+    err = np.zeros((0, 6))
     if readings and sm:
         found, at = Index(column(sm, "sample", np.int64)).find(
             np.asarray([r.sample for r in readings], dtype=np.int64))
@@ -598,27 +598,26 @@ def can_check(log: Log) -> dict[str, Any]:
         if tr:
             f2, at2 = Index(column(tr, "step", np.int64)).find(
                 column(sm, "step", np.int64)[at[found]])
-            err = list(got[f2] - column(tr, "wrench_S", float)[at2[f2]])
+            err = got[f2] - column(tr, "wrench_S", float)[at2[f2]]
     # every frame the sensor says it put on the bus must be in the log: the CAN records
     # carry no sequence of the sender's, so the sensor's final count is the check
     ids = (protocol.FT_DATA_A_ID, protocol.FT_DATA_B_ID)
     recorded = int(np.isin(column(frames, "arbitration_id", np.int64), ids).sum())
     stats = {m["node"]: m["counters"] for m in log.get("stats")}
     sent_frames = stats.get("sensor", {}).get("can_frames_sent")
-    out: dict[str, Any] = {"topic": topic, "frames": len(log.topics[topic]),
+    out: dict[str, Any] = {"topic": topic, "frames": len(frames),
                            "sensor_frames_sent": sent_frames, "sensor_frames_recorded": recorded,
                            "missing_from_log": (None if sent_frames is None
                                                 else max(sent_frames - recorded, 0)),
                            "samples_decoded": len(readings),
                            "decoded_differs_from_sent": mismatch, "decoder": asm.counters,
-                           "bus_load": bus_load(log.topics[topic],
+                           "bus_load": bus_load(frames,
                                                 log.scenario.link.can_bitrate,
                                                 log.scenario.sensor.rate_hz,
                                                 lockstep=log.scenario.run.clock == "lockstep")}
-    if err:
-        e = np.asarray(err)
-        out["measured_minus_true_mean"] = e.mean(axis=0).round(5).tolist()
-        out["measured_minus_true_std"] = e.std(axis=0).round(5).tolist()
+    if len(err):
+        out["measured_minus_true_mean"] = err.mean(axis=0).round(5).tolist()
+        out["measured_minus_true_std"] = err.std(axis=0).round(5).tolist()
     return out
 
 

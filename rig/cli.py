@@ -494,7 +494,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
         raise RigError(f"--out {out}: not a folder")
     written = contract.export(out, prefix)
     print(f"wrote the wire contract ({len(written)} files) to {out}/: keys.json, README.md, "
-          f"{written[-2].name}, schema/*.json", file=sys.stderr)
+          "ft_sensor.dbc, schema/*.json", file=sys.stderr)
     return 0
 
 

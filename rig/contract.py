@@ -130,7 +130,7 @@ def contract(prefix: str = schema.PREFIX, endpoint: str = EXAMPLE_ENDPOINT) -> d
         "forcerig": __version__,
         "prefix": prefix,
         "keys": [{**asdict(k), "key_expr": f"{prefix}/{k.key}"} for k in KEYS],
-        "messages": {m.TYPE: f"schema/{m.TYPE}.json" for m in messages()},
+        "messages": {name: f"schema/{name}.json" for name in schema.BY_TYPE},
         "encoding": "JSON, one object per Zenoh sample (application/json); a non-finite "
                     "float is null, which no receiver takes as a number",
         "zenoh": zenoh_settings("peer", connect=[endpoint], listen=[PEER_LISTEN]),
@@ -138,11 +138,6 @@ def contract(prefix: str = schema.PREFIX, endpoint: str = EXAMPLE_ENDPOINT) -> d
         "can": can_format(),
         "lifecycle": list(LIFECYCLE),
     }
-
-
-def messages() -> list[type[schema.Message]]:
-    """Every message type of ``bus.schema``."""
-    return list(schema.BY_TYPE.values())
 
 
 def export(out: Path, prefix: str = schema.PREFIX) -> list[Path]:
@@ -153,7 +148,7 @@ def export(out: Path, prefix: str = schema.PREFIX) -> list[Path]:
     doc = contract(prefix)
     written = [out / "keys.json"]
     written[0].write_text(json.dumps(doc, indent=2) + "\n")
-    for m in messages():
+    for m in schema.BY_TYPE.values():
         p = out / "schema" / f"{m.TYPE}.json"
         p.write_text(json.dumps(m.json_schema(), indent=2) + "\n")
         written.append(p)

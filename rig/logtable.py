@@ -36,6 +36,11 @@ SMALL = 256  # a topic with fewer messages stays a list of dicts
 _DECODE = msgspec.json.Decoder().decode
 
 
+def _as_array(payloads: list[bytes]) -> bytes:
+    """Messages' JSON as one JSON array, decoded in one call."""
+    return b"[" + b",".join(payloads) + b"]"
+
+
 def decode(data: bytes) -> Any:
     """One JSON message of a log, as ``json.loads`` gives it, in a fifth of its time
     (msgspec: 3.3 against 18 us a message). JSON that msgspec refuses but ``json`` takes
@@ -76,7 +81,7 @@ def _column(values: list[Any]) -> Column:
             except OverflowError:
                 return values
     if kind is str:
-        return list(map(sys.intern, values))
+        return _strings(values)
     return values
 
 
@@ -110,6 +115,7 @@ def _narrow(a: np.ndarray) -> np.ndarray:
 
 
 def _strings(values: list[Any]) -> Column:
+    """A column of strings, each kept once (``mode``, ``status``: a few values, many times)."""
     return list(map(sys.intern, values))
 
 
@@ -280,7 +286,7 @@ class TableBuilder:
     def _decoded(self) -> list[Any]:
         batch, self._pending = self._pending, []
         try:
-            return list(_DECODE(b"[" + b",".join(batch) + b"]"))
+            return list(_DECODE(_as_array(batch)))
         except msgspec.DecodeError:  # one of them is not msgspec's JSON: each on its own
             out = []
             first = self._added - len(batch)
@@ -294,7 +300,7 @@ class TableBuilder:
     def _flush(self) -> None:
         if self._decoder is not None and self._rows is None and self._pending:
             try:
-                structs = self._decoder.decode(b"[" + b",".join(self._pending) + b"]")
+                structs = self._decoder.decode(_as_array(self._pending))
             except (msgspec.DecodeError, msgspec.ValidationError):
                 pass  # as dicts, below
             else:
@@ -328,8 +334,8 @@ class TableBuilder:
         fits = self._expect and at + n <= self._expect and all(
             isinstance(c, np.ndarray) for c in batch.values())
         if fits and full is None and at == 0:
-            full = self._full = {k: np.empty((self._expect, *c.shape[1:]), c.dtype)
-                                 for k, c in batch.items() if isinstance(c, np.ndarray)}
+            full = self._full = {k: np.empty((self._expect, *c.shape[1:]), c.dtype)  # type: ignore[union-attr]
+                                 for k, c in batch.items()}
         if fits and full is not None and all(
                 k in full and _fits(c, full[k]) for k, c in batch.items()):  # type: ignore[arg-type]
             for k, c in batch.items():

@@ -34,7 +34,7 @@ def test_the_export_holds_the_rigs_own_schemas_dbc_and_settings(tmp_path: Path) 
     doc = json.loads((out / "keys.json").read_text())
     assert doc["prefix"] == "rig-a"
     assert all(k["key_expr"].startswith("rig-a/") for k in doc["keys"])
-    for m in contract.messages():
+    for m in schema.BY_TYPE.values():
         assert json.loads((out / doc["messages"][m.TYPE]).read_text()) == m.json_schema()
     assert (out / doc["can"]["dbc"]).read_bytes() == protocol.DBC_PATH.read_bytes()
     # the settings the rig's own sessions are built from
