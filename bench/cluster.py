@@ -25,9 +25,9 @@ import time
 from pathlib import Path
 
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.cluster import run_many_dask
-from forcerig.rig.pool import run_many
-from forcerig.rig.sweep import parse_vary, run_sweep
+from forcerig.rig.experiments.sweep import parse_vary, run_sweep
+from forcerig.rig.launch.cluster import run_many_dask
+from forcerig.rig.launch.pool import run_many
 
 
 def sweep_once(engine: str, workers: int) -> float:

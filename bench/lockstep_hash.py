@@ -75,7 +75,7 @@ def fingerprint(path: Path) -> dict[str, Any]:
 
 
 def run_rows(rows: list[str], out: Path) -> None:
-    from forcerig.rig.rows import paper_rows
+    from forcerig.rig.judging.rows import paper_rows
 
     known = paper_rows()
     rows = rows or list(known)

@@ -120,7 +120,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
             out: Path, extra: tuple[str, ...] = ()) -> dict[str, Any]:
     """One realtime run of the rig: CPU per process over the window, loop figures.
     ``extra``: more ``forcerig run`` arguments (bench/foxglove.py)."""
-    from forcerig.rig.analysis import latency, loop_delays, read_log
+    from forcerig.rig.metrics.analysis import latency, loop_delays, read_log
 
     cmd = [sys.executable, "-m", "forcerig.rig.cli", "run", str(scen), "--clock", "realtime",
            "--set", f"run.duration={warmup + seconds + 1.0}", "--set", f"run.dt={dt}",
@@ -275,7 +275,7 @@ def summary(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
 
 
 def lockstep(args: argparse.Namespace) -> list[dict[str, Any]]:
-    from forcerig.rig.analysis import read_log
+    from forcerig.rig.metrics.analysis import read_log
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

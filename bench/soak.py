@@ -109,7 +109,7 @@ def _run(args: argparse.Namespace, out: Path) -> tuple[int, str, list[Any]]:
 
 def _log_figures(out: Path) -> dict[str, Any]:
     """Loss per channel against the senders' counts, CAN included; the recorder's CAN lag."""
-    from forcerig.rig.analysis import can_check, log_losses, read_log
+    from forcerig.rig.metrics.analysis import can_check, log_losses, read_log
 
     print(f"[soak] reading {out} ...", flush=True)
     log = read_log(out)

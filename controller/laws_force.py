@@ -219,7 +219,7 @@ def normal_force(law: str, st: ForceState, f_E: float, x_E: float, v_E: float, g
     """The force commanded along n by the law named ``law``: (5.13), (5.20) or (5.22).
 
     The one place a force law is chosen: the controller runs it every sample, and both
-    theories (``controller/theory_force.py``, the 1-D loop; ``rig/force_theory.py``, the
+    theories (``controller/theory_force.py``, the 1-D loop; ``rig/judging/contact_theory.py``, the
     whole arm) build their sampled-data models by calling it, so that they predict the
     law the rig runs.
     """

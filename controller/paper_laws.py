@@ -4,7 +4,7 @@ Each is a :class:`~forcerig.controller.lawbook.ControlLaw` over the pure functio
 ``controller.laws`` (Section III) and ``controller.laws_force`` (Sections IV and V); its
 gains are the keys of the scenario's ``[controller]`` section itself (``ControllerCfg``),
 so it takes no ``[controller.params]``. What the theory predicts of them is the rig's
-catalogue of the paper's claims (``rig/rows.py``), which judges each row.
+catalogue of the paper's claims (``rig/judging/rows.py``), which judges each row.
 """
 
 from __future__ import annotations

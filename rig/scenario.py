@@ -52,7 +52,7 @@ class BisectCfg(Config, frozen=True):
 class RowCfg(Config, frozen=True):
     """How the rig judges the scenario: its row of the paper's claims table.
 
-    Each field names kinds from the catalogue in ``rig/rows.py`` (``forcerig paper
+    Each field names kinds from the catalogue in ``rig/judging/rows.py`` (``forcerig paper
     --list`` lists them). A table that names none leaves the judging to the controller's
     law (Section III laws: their steady state; the Section V force laws: the force loop
     and, across variants, the paper's claims of (5.20) and (5.22)); one that names some

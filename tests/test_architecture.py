@@ -55,8 +55,10 @@ def layout(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for package, folder in mapping.items():
         dst = tree.joinpath(*package.split("."))
         dst.mkdir(parents=True, exist_ok=True)
-        for f in (ROOT / folder).glob("*.py"):
-            shutil.copy(f, dst / f.name)
+        for f in (ROOT / folder).rglob("*.py"):  # with its own subpackages (rig/cli/, ...)
+            to = dst / f.relative_to(ROOT / folder)
+            to.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(f, to)
     return tree
 
 
@@ -70,7 +72,7 @@ def test_imports_keep_to_the_layers_of_pyproject(layout: Path) -> None:
     r = _in(layout, str(Path(sys.executable).parent / "lint-imports"), "--config",
             str(ROOT / "pyproject.toml"), "--no-cache")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "2 kept, 0 broken" in r.stdout
+    assert "8 kept, 0 broken" in r.stdout
 
 
 def test_no_import_cycles_between_files(layout: Path) -> None:

@@ -23,7 +23,7 @@ import pytest
 
 from forcerig.bus.canloop import CanHub, LoopbackBus
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.analysis import Log, bus_load, can_check
+from forcerig.rig.metrics.analysis import Log, bus_load, can_check
 from forcerig.sensor import protocol
 
 DBC = Path(str(resources.files("forcerig.sensor").joinpath(protocol.DBC_RESOURCE)))

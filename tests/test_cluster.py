@@ -1,4 +1,4 @@
-"""The Dask engine of sweep and paper (rig/cluster.py): the same results as the local
+"""The Dask engine of sweep and paper (rig/launch/cluster.py): the same results as the local
 pool, a worker's death retried once then reported, a cancelled task's rig stopped, a
 Ctrl-C leaving nothing behind, remote schedulers refused unless asked for."""
 
@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from forcerig.errors import ConfigError
-from forcerig.rig import cluster
+from forcerig.rig.launch import cluster
 
 # the tiny grid: 3 lockstep points, short runs, one axis (a map of two draws the theories'
 # boundaries from ~3400 predictions, which takes longer than the runs here)
@@ -237,7 +237,7 @@ def test_ctrl_c_of_a_dask_sweep_leaves_nothing_running(
             assert p.poll() is None and time.monotonic() < deadline, "no rig started"
             time.sleep(0.2)
         running = family(p.pid)
-        assert sum("forcerig.rig.sweep point" in c for c in running.values()) >= 1
+        assert sum("forcerig.rig.experiments.sweep point" in c for c in running.values()) >= 1
         os.killpg(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=120)
         assert p.returncode == 130, err

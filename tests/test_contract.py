@@ -13,8 +13,8 @@ import pytest
 from forcerig.bus import schema
 from forcerig.bus.session import zenoh_config, zenoh_settings
 from forcerig.rig import contract
-from forcerig.rig.analysis import read_log
 from forcerig.rig.cli import main as cli
+from forcerig.rig.metrics.analysis import read_log
 from forcerig.sensor import protocol
 
 SCRIPT = Path(__file__).with_name("external_controller.py")

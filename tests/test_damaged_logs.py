@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from forcerig.rig.analysis import read_log
+from forcerig.rig.metrics.analysis import read_log
 
 pytestmark = pytest.mark.slow
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from forcerig.rig import scenario
-from forcerig.rig.demo import timing_envelope
+from forcerig.rig.experiments.demo import timing_envelope
 
 RT = scenario.load("scenarios/demo.toml", {"run.clock": "realtime"})
 LS = scenario.load("scenarios/demo.toml", {"run.clock": "lockstep"})

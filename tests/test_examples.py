@@ -99,12 +99,12 @@ def _stop_here(*_a: Any, **_k: Any) -> Any:
 
 
 STARTERS = [  # (module, attribute): where a command would start processes or connect
-    ("forcerig.rig.experiment", "run_scenario"),
-    ("forcerig.rig.demo", "run_demo"),
-    ("forcerig.rig.sweep", "run_sweep"),
-    ("forcerig.rig.paper", "run_paper"),
-    ("forcerig.rig.replay", "replay"),
-    ("forcerig.rig.watch", "find_rig"),
+    ("forcerig.rig.experiments.experiment", "run_scenario"),
+    ("forcerig.rig.experiments.demo", "run_demo"),
+    ("forcerig.rig.experiments.sweep", "run_sweep"),
+    ("forcerig.rig.experiments.paper", "run_paper"),
+    ("forcerig.rig.experiments.replay", "replay"),
+    ("forcerig.rig.recording.watch", "find_rig"),
     ("forcerig.plant.node", "main"),
     ("forcerig.sensor.node", "main"),
     ("forcerig.controller.node", "main"),
@@ -166,7 +166,7 @@ def test_the_examples_are_found() -> None:
     """The collection itself: the help's and the docs' examples, none left out by a typo
     in the pattern (each subcommand the help lists has at least one example)."""
     subs = {argv_of(c, Path("/x"))[0] for _w, c in EXAMPLES}
-    assert {"forcerig.rig.viz", *ELSEWHERE} <= subs
+    assert {"forcerig.rig.recording.viz", *ELSEWHERE} <= subs
     assert len(EXAMPLES) >= 30
     assert {"run", "demo", "sweep", "predict", "analyse", "paper", "node", "topics",
             "echo", "schema"} <= subs

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import pytest
 
-from forcerig.rig.analysis import log_losses, read_log
-from forcerig.rig.orchestrator import GRACE
-from forcerig.rig.recorder import FLUSH_PERIOD
+from forcerig.rig.launch.orchestrator import GRACE
+from forcerig.rig.metrics.analysis import log_losses, read_log
+from forcerig.rig.recording.recorder import FLUSH_PERIOD
 
 WHO = ("bus", "plant", "sensor", "controller", "orchestrator")
 HOW = ("SIGKILL", "SIGTERM", "SIGSTOP")

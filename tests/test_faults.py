@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from forcerig.bus.node import ORPHANED, exit_code
-from forcerig.rig.orchestrator import exit_cause
+from forcerig.rig.launch.orchestrator import exit_cause
 
 
 def test_a_signal_or_a_lost_orchestrator_is_never_a_clean_exit() -> None:

@@ -8,7 +8,7 @@ import pytest
 from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario
-from forcerig.rig.force_theory import (
+from forcerig.rig.judging.contact_theory import (
     _arm_step_matrix,
     arm_radius,
     arm_threshold,
@@ -16,7 +16,7 @@ from forcerig.rig.force_theory import (
     force_loop,
     force_prediction,
 )
-from forcerig.rig.force_theory import gains as rig_gains
+from forcerig.rig.judging.contact_theory import gains as rig_gains
 
 
 def test_effective_mass_is_the_inverse_of_n_j_m_inv_j_t_n_less_the_tool() -> None:

@@ -34,10 +34,11 @@ from forcerig.bus.schema import JointState, pack_log
 from forcerig.controller.arm_model import ArmModel
 from forcerig.errors import ConfigError
 from forcerig.plant.make_urdf import URDF_PATH
-from forcerig.rig import scenario, viz
-from forcerig.rig.liveview import LiveServer, parse_address
-from forcerig.rig.orchestrator import Orchestrator
-from forcerig.rig.recorder import Recorder
+from forcerig.rig import scenario
+from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.recording import viz
+from forcerig.rig.recording.liveview import LiveServer, parse_address
+from forcerig.rig.recording.recorder import Recorder
 
 # -- what Foxglove's JSON Schema parser takes ------------------------------------------------
 #: The rules of Foxglove's JSON Schema parser (``parseJsonSchema`` of its mcap-support
@@ -448,7 +449,7 @@ def test_the_live_address_is_checked() -> None:
 
 def test_the_layout_in_docs_is_the_one_the_code_makes(tmp_path: Path) -> None:
     """docs/foxglove-layout.json opens the log's topics: regenerate it with
-    ``python -m forcerig.rig.viz`` when they change."""
+    ``python -m forcerig.rig.recording.viz`` when they change."""
     assert viz.main(["layout", "-o", str(tmp_path / "l.json")]) == 0
     repo = Path(__file__).resolve().parents[1]
     made = json.loads((tmp_path / "l.json").read_text())

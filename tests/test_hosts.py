@@ -1,4 +1,4 @@
-"""Across hosts (``--hosts netns``, rig/hosts.py): the plant and the controller on network
+"""Across hosts (``--hosts netns``, rig/launch/hosts.py): the plant and the controller on network
 namespaces of their own, joined by veth links; the README's two-machine recipe as written.
 
 Root only (the namespaces and links are the tests' own, made for each run and gone after
@@ -21,9 +21,9 @@ import pytest
 
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario
-from forcerig.rig.analysis import log_losses, read_log
-from forcerig.rig.hosts import Hosts, Netem, check_possible, parse_netem_arg
-from forcerig.rig.orchestrator import Orchestrator
+from forcerig.rig.launch.hosts import Hosts, Netem, check_possible, parse_netem_arg
+from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.metrics.analysis import log_losses, read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from forcerig.rig import scenario
-from forcerig.rig.analysis import loop_delay, read_log
-from forcerig.rig.orchestrator import Orchestrator
-from forcerig.rig.verdict import analyse_log
+from forcerig.rig.judging.verdict import analyse_log
+from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.metrics.analysis import loop_delay, read_log
 
 pytestmark = pytest.mark.slow
 

@@ -12,7 +12,7 @@ from forcerig.controller import ftcomp, laws_force
 from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario
-from forcerig.rig.analysis import Log, force_metrics
+from forcerig.rig.metrics.analysis import Log, force_metrics
 
 DT = 0.001
 Z6 = np.zeros(6)

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 
 from forcerig.bus.session import free_port
-from forcerig.rig import watch
-from forcerig.rig.analysis import read_log
-from forcerig.rig.verdict import analyse_log
+from forcerig.rig.judging.verdict import analyse_log
+from forcerig.rig.metrics.analysis import read_log
+from forcerig.rig.recording import watch
 
 pytestmark = pytest.mark.slow
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from forcerig.bus.schema import CanFrame, JointState
-from forcerig.rig import logtable
-from forcerig.rig.logtable import Index, Table, TableBuilder
+from forcerig.rig.metrics import logtable
+from forcerig.rig.metrics.logtable import Index, Table, TableBuilder
 
 
 def _state(k: int, **over: Any) -> dict[str, Any]:

@@ -10,8 +10,8 @@ import can
 
 from forcerig.bus import schema
 from forcerig.bus.schema import JointState, pack_log
-from forcerig.rig.analysis import read_log
-from forcerig.rig.recorder import Recorder
+from forcerig.rig.metrics.analysis import read_log
+from forcerig.rig.recording.recorder import Recorder
 
 
 def state(seq: int) -> bytes:

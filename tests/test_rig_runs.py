@@ -19,9 +19,9 @@ from mcap.reader import make_reader
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
-from forcerig.rig.analysis import format_analysis, read_log
-from forcerig.rig.orchestrator import Orchestrator
-from forcerig.rig.verdict import analyse
+from forcerig.rig.judging.verdict import analyse
+from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.metrics.analysis import format_analysis, read_log
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""The registry of the paper's rows (rig/rows.py): found from the scenario files, one
+"""The registry of the paper's rows (rig/judging/rows.py): found from the scenario files, one
 file per row, every kind resolved or refused by name."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from forcerig.errors import ConfigError
-from forcerig.rig import claims, rows, section3, series
 from forcerig.rig import scenario as sm
+from forcerig.rig.judging import claims, rows, section3, series
 
 PAPER = ["III-1", "III-2", "III-3", "III-4", "III-5", "IV-1", "IV-2", "IV-3", "IV-4", "IV-5",
          "IV-6", "V-1", "V-2", "V-3", "V-4", "V-5", "V-6"]

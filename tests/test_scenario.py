@@ -431,9 +431,9 @@ def test_link_overrides_win_and_keep_the_files_other_fields(tmp_path):
 
 
 def test_cli_link_arguments_become_link_overrides():
-    from forcerig.rig.cli import _link_overrides
+    from forcerig.rig.cli.options import link_overrides
 
-    over = _link_overrides(["command.delay=2ms", "command.jitter=0.5ms:normal",
+    over = link_overrides(["command.delay=2ms", "command.jitter=0.5ms:normal",
                             "can.burst=0.01:0.3", "state.loss=1%"])
     assert over == {"link.command.delay": pytest.approx(0.002),
                     "link.command.jitter": pytest.approx(0.0005),
@@ -460,7 +460,7 @@ def test_cli_bad_link_argument_exits_2_naming_what_is_allowed(tmp_path, arg, fra
 
 
 def test_sweep_axes_parse_with_units_and_refuse_bad_keys():
-    from forcerig.rig.sweep import parse_vary
+    from forcerig.rig.experiments.sweep import parse_vary
 
     base = sm.load("sweep-direct")
     a = parse_vary("link.command.delay=0:5ms:6", base)

@@ -15,8 +15,8 @@ import pytest
 from forcerig.controller import theory
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario
-from forcerig.rig.analysis import read_log
-from forcerig.rig.experiment import run_scenario
+from forcerig.rig.experiments.experiment import run_scenario
+from forcerig.rig.metrics.analysis import read_log
 
 pytestmark = pytest.mark.slow
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from forcerig.rig import scenario
-from forcerig.rig.analysis import force_metrics, read_log
-from forcerig.rig.experiment import run_scenario
+from forcerig.rig.experiments.experiment import run_scenario
+from forcerig.rig.metrics.analysis import force_metrics, read_log
 
 pytestmark = pytest.mark.slow
 

@@ -7,9 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 from types import SimpleNamespace
 
-from forcerig.rig import paper, scenario
-from forcerig.rig.analysis import MAX_OVERRUN_FRACTION, realtime_timing
-from forcerig.rig.experiment import Report
+from forcerig.rig import scenario
+from forcerig.rig.experiments import paper
+from forcerig.rig.experiments.experiment import Report
+from forcerig.rig.metrics.analysis import MAX_OVERRUN_FRACTION, realtime_timing
 
 RT = scenario.load("III-1", {"run.clock": "realtime"})
 
@@ -43,7 +44,7 @@ def _report(timing: str) -> Report:
 
 
 def test_a_report_whose_run_kept_time_is_judged(monkeypatch) -> None:
-    import forcerig.rig.orchestrator as orch
+    import forcerig.rig.launch.orchestrator as orch
 
     monkeypatch.setattr(orch, "result_summary", lambda r: "ok")
     rep = _report("")
@@ -52,7 +53,7 @@ def test_a_report_whose_run_kept_time_is_judged(monkeypatch) -> None:
 
 
 def test_a_report_whose_run_did_not_keep_time_is_not_a_verdict(monkeypatch) -> None:
-    import forcerig.rig.orchestrator as orch
+    import forcerig.rig.launch.orchestrator as orch
 
     monkeypatch.setattr(orch, "result_summary", lambda r: "ok")
     rep = _report("40 overruns in 3000 steps (> 0.1%)")

@@ -177,7 +177,7 @@ def test_the_contract_checks_what_step_returns() -> None:
 
 
 def test_a_theory_that_does_not_say_stable_is_named(user_module: str) -> None:
-    from forcerig.rig.claims import p_law_theory
+    from forcerig.rig.judging.claims import p_law_theory
 
     assert p_law_theory(_load(f"{user_module}:Damper"))["theory"].startswith("none given")
     with pytest.raises(LawError, match="'stable': bool"):
@@ -186,8 +186,8 @@ def test_a_theory_that_does_not_say_stable_is_named(user_module: str) -> None:
 
 def test_a_users_law_is_judged_by_its_measurement_and_its_sweep_keys_are_numbers(
         user_module: str) -> None:
-    from forcerig.rig.rows import kinds
-    from forcerig.rig.sweep import parse_vary
+    from forcerig.rig.experiments.sweep import parse_vary
+    from forcerig.rig.judging.rows import kinds
 
     s = _load(f"{user_module}:Damper")
     assert kinds(s)["predict"] == "law_theory" and kinds(s)["measure"] == ["law_measured"]

@@ -37,8 +37,8 @@ from forcerig.bus.schema import Event, JointState, PlantTruth, RunControl
 from forcerig.bus.session import free_port, open_session, wait_peers
 from forcerig.bus.vcan import HOW_TO, kernel_can, up
 from forcerig.rig import scenario
-from forcerig.rig.analysis import read_log
-from forcerig.rig.orchestrator import Orchestrator
+from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.metrics.analysis import read_log
 from forcerig.sensor import protocol
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]

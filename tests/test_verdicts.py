@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from forcerig.rig import scenario
-from forcerig.rig.analysis import HELD_MAX, Log, force_metrics
-from forcerig.rig.bisect import stability
+from forcerig.rig.experiments.bisect import stability
+from forcerig.rig.metrics.analysis import HELD_MAX, Log, force_metrics
 
 
 def _log(scen: scenario.Scenario, held_from: int | None) -> Log:

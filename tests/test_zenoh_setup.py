@@ -33,8 +33,8 @@ from forcerig.bus.session import (
     start_router,
 )
 from forcerig.errors import ConfigError, RigError
-from forcerig.rig import watch
 from forcerig.rig.cli import main as cli_main
+from forcerig.rig.recording import watch
 
 
 @pytest.mark.parametrize("name", ["forcerig", "rig-a", "rig_b.2", "R1", "a:b", "x=y", "é"])

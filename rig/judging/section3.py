@@ -1,4 +1,4 @@
-"""Section III of the paper, as kinds of the rows' catalogue (``rig/rows.py``).
+"""Section III of the paper, as kinds of the rows' catalogue (``rig/judging/rows.py``).
 
 Position control under an unmodeled external force: ``predict`` gives the steady state
 of the scenario's law ((3.5) for joint PD, (3.9b) for task PD, the solution of the
@@ -21,7 +21,7 @@ from forcerig.controller import theory
 from forcerig.controller.paper_laws import build_law
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.checks import Check, check, measured_bound, steady_force, verdict
+from forcerig.rig.judging.checks import Check, check, measured_bound, steady_force, verdict
 from forcerig.rig.scenario import Scenario
 
 TOL_THETA = 1e-3  # rad, III-1: |theta - theta_ss(3.5)|

@@ -508,7 +508,7 @@ def picture(log_path: Path, out: Path, at: float | None = None) -> tuple[Path, i
     import matplotlib.pyplot as plt
     from mcap.reader import make_reader
 
-    from forcerig.rig.analysis import read_log
+    from forcerig.rig.metrics.analysis import read_log
 
     with log_path.open("rb") as f:
         urdf = next((a.data.decode() for a in make_reader(f).iter_attachments()
@@ -576,7 +576,8 @@ def main(argv: list[str] | None = None) -> int:
     """Foxglove's layout for the rig's logs, and a picture of the arm from a log."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m forcerig.rig.viz", description=main.__doc__)
+    ap = argparse.ArgumentParser(prog="python -m forcerig.rig.recording.viz",
+                                 description=main.__doc__)
     sub = ap.add_subparsers(dest="what", required=True)
     lay = sub.add_parser("layout", help="write the Foxglove layout "
                          "(Foxglove: Layouts -> Import from file)")

@@ -130,7 +130,7 @@ _TRACKER: dict[str, float] = {}
 
 
 def _tracker_radius(s: Scenario) -> float:
-    from forcerig.rig.verdict import tracker_radius
+    from forcerig.rig.judging.verdict import tracker_radius
 
     c = msgspec.to_builtins(s.controller)
     for name in ("k_f", "f_des", "d_des_n", "switch_force", "approach_speed"):
@@ -147,8 +147,8 @@ def predicted(s: Scenario) -> dict[str, Any]:
     its own theory's, as both, or None for neither when it gives none)."""
     from forcerig.controller import theory_force as tf
     from forcerig.controller.config import PAPER_LAWS
-    from forcerig.rig.claims import p_law_theory
-    from forcerig.rig.force_theory import arm_radius, force_loop, gains
+    from forcerig.rig.judging.claims import p_law_theory
+    from forcerig.rig.judging.contact_theory import arm_radius, force_loop, gains
 
     if s.controller.law not in PAPER_LAWS:
         stable = p_law_theory(s).get("stable (law's theory)")
@@ -168,9 +168,9 @@ def predicted(s: Scenario) -> dict[str, Any]:
 # -- one point, in a child process ---------------------------------------------------
 def run_point(s: Scenario, out: Path) -> dict[str, Any]:
     """Run one point (lockstep) and classify it from its log."""
-    from forcerig.rig.analysis import force_metrics, read_log
-    from forcerig.rig.bisect import stability
-    from forcerig.rig.orchestrator import Orchestrator
+    from forcerig.rig.experiments.bisect import stability
+    from forcerig.rig.launch.orchestrator import Orchestrator
+    from forcerig.rig.metrics.analysis import force_metrics, read_log
 
     r = Orchestrator(s, out, progress=False).run()
     if not r.ok:
@@ -183,7 +183,8 @@ def run_point(s: Scenario, out: Path) -> dict[str, Any]:
 
 
 def _point_main(argv: list[str]) -> int:
-    """``python -m forcerig.rig.sweep point CONFIG.json OUT.mcap``: one point, JSON on stdout."""
+    """``python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap``: one point,
+    JSON on stdout."""
     cfg, out = Path(argv[0]), Path(argv[1])
     s = scen_mod.from_json(cfg.read_text())
     try:
@@ -247,7 +248,7 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
     """
     from tqdm import tqdm
 
-    from forcerig.rig.cluster import check_engine, run_jobs
+    from forcerig.rig.launch.cluster import check_engine, run_jobs
 
     check_engine(cluster)
     base = scen_mod.with_overrides(base, {"run.clock": "lockstep"}, "sweep")
@@ -266,7 +267,7 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
         cfg.write_text(s.to_json())
         sw.points.append({"index": list(index), "values": values, "name": name,
                           "predicted": predicted(s), "measured": {}})
-        jobs[name] = [sys.executable, "-m", "forcerig.rig.sweep", "point", str(cfg),
+        jobs[name] = [sys.executable, "-m", "forcerig.rig.experiments.sweep", "point", str(cfg),
                       str(outdir / f"{base.run.id}.{name}.mcap")]
     by_name = {p["name"]: p for p in sw.points}
     bar = tqdm(total=len(jobs), unit="run", desc=f"sweep {base.run.id}", disable=not progress)
@@ -432,13 +433,15 @@ def summary(sw: Sweep) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m forcerig.rig.sweep point ...`` (the per-point child)."""
+    """Entry point of ``python -m forcerig.rig.experiments.sweep point ...`` (the per-point
+    child)."""
     args = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C stops the point cleanly
     if len(args) == 3 and args[0] == "point":
         return _point_main(args[1:])
-    argparse.ArgumentParser(prog="python -m forcerig.rig.sweep").error(
-        "usage: python -m forcerig.rig.sweep point CONFIG.json OUT.mcap (use forcerig sweep)")
+    argparse.ArgumentParser(prog="python -m forcerig.rig.experiments.sweep").error(
+        "usage: python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap "
+        "(use forcerig sweep)")
     return 2
 
 

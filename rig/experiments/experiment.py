@@ -2,9 +2,9 @@
 
 ``predict_scenario`` says what the theory expects for each variant; ``run_scenario``
 runs the variants through the orchestrator, holds each log against its prediction
-(``rig/verdict.py``, by the kinds its row names in ``rig/rows.py``) and adds the row's
-own claim across variants (III-3's 1/Kp ratios, III-2's independence of configuration,
-...) and across its bisections, giving a verdict per check.
+(``rig/judging/verdict.py``, by the kinds its row names in ``rig/judging/rows.py``) and
+adds the row's own claim across variants (III-3's 1/Kp ratios, III-2's independence of
+configuration, ...) and across its bisections, giving a verdict per check.
 """
 
 from __future__ import annotations
@@ -17,13 +17,13 @@ from typing import TYPE_CHECKING, Any
 from forcerig.bus.schema import PREFIX
 from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.checks import Check
-from forcerig.rig.rows import row_of
+from forcerig.rig.judging.checks import Check
+from forcerig.rig.judging.rows import row_of
+from forcerig.rig.judging.verdict import bisection_checks, predict, row_checks, tracker_check
 from forcerig.rig.scenario import Scenario
-from forcerig.rig.verdict import bisection_checks, predict, row_checks, tracker_check
 
 if TYPE_CHECKING:
-    from forcerig.rig.recorder import LiveSink
+    from forcerig.rig.recording.recorder import LiveSink
 
 
 def predict_scenario(scen: Scenario) -> dict[str, dict[str, Any]]:
@@ -65,7 +65,7 @@ class Report:
         """The side-by-side table of predicted against measured."""
         s = self.scen
         lines = [f"{s.run.id}: {s.run.title}", f"  claim: {s.run.claim}"]
-        from forcerig.rig.orchestrator import result_summary
+        from forcerig.rig.launch.orchestrator import result_summary
 
         for name, r in self.runs.items():
             lines.append(f"-- {name}: " + result_summary(r).replace("\n", "\n   "))
@@ -133,9 +133,9 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     the kernel's ``netem`` on the links of the hosts it names (``hosts_attach``: hosts
     made by the parent of this process, ``rig.hosts.run_on_host``).
     """
-    from forcerig.rig.analysis import read_log
-    from forcerig.rig.orchestrator import Orchestrator
-    from forcerig.rig.verdict import analyse_log
+    from forcerig.rig.judging.verdict import analyse_log
+    from forcerig.rig.launch.orchestrator import Orchestrator
+    from forcerig.rig.metrics.analysis import read_log
 
     names = list(scen.variants) or ["base"]
     row_of(scen)  # a row naming a kind that does not exist is refused before anything starts
@@ -168,7 +168,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     if len(report.analyses) == len(names):
         report.row = row_checks(scen, report.analyses)
         if scen.bisect.key:
-            from forcerig.rig.bisect import bisect
+            from forcerig.rig.experiments.bisect import bisect
 
             targets = ([scen.bisect.variant] if scen.bisect.variant
                        else list(scen.variants) or [""])
@@ -179,7 +179,7 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
                                                         **zenoh_setup)
             report.row += bisection_checks(scen, report.bisections)
     if report.analyses:
-        from forcerig.rig.plot import plot_report
+        from forcerig.rig.judging.plot import plot_report
 
         runs = {n: (scen if n == "base" else scen_mod.variant(scen, n), a["_log"],
                     a["theory"]["prediction"]) for n, a in report.analyses.items()}

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from forcerig.errors import RigError
-from forcerig.rig.analysis import Log, read_log
+from forcerig.rig.metrics.analysis import Log, read_log
 
 COMPARED = (("plant/state", "q"), ("plant/state", "cmd_step"), ("controller/command", "tau"),
             ("sensor/sample", "counts"))
@@ -52,7 +52,7 @@ def first_difference(a: Log, b: Log) -> str:
 
 def replay(original: Path, out: Path, *, progress: bool = True) -> Replay:
     """Run the scenario recorded in ``original`` again into ``out`` and compare."""
-    from forcerig.rig.orchestrator import Orchestrator
+    from forcerig.rig.launch.orchestrator import Orchestrator
 
     if out.resolve() == original.resolve():
         raise RigError(f"--out {out}: would overwrite the log being replayed")

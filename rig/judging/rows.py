@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from forcerig.errors import ConfigError
-from forcerig.rig import claims, section3, series
-from forcerig.rig.checks import Check
+from forcerig.rig.judging import claims, section3, series
+from forcerig.rig.judging.checks import Check
+from forcerig.rig.judging.series import Series
 from forcerig.rig.scenario import SCENARIO_DIR, Scenario
-from forcerig.rig.series import Series
 
 Predict = Callable[[Scenario], dict[str, Any]]
 Measure = Callable[[Scenario, dict[str, Any], dict[str, Any], Any], list[Check]]

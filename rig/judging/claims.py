@@ -1,8 +1,8 @@
-"""Sections IV and V of the paper, as kinds of the rows' catalogue (``rig/rows.py``).
+"""Sections IV and V of the paper, as kinds of the rows' catalogue (``rig/judging/rows.py``).
 
 ``p_*`` say what the theory expects of one variant, ``m_*`` hold that variant's log
 against it, ``*_across`` judge a row's claim across its variants or across the
-bisections of V-2, V-3 and V-6 (Section III's kinds are in ``rig/section3.py``; which
+bisections of V-2, V-3 and V-6 (Section III's kinds are in ``rig/judging/section3.py``; which
 row uses which is said by the row's own scenario, in its ``[row]`` table). Tolerances
 are the project's targets for each row; a check that fails says so, it is never
 loosened here to pass.
@@ -16,14 +16,14 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.rig.checks import Check, check, verdict
+from forcerig.rig.judging.checks import Check, check, verdict
 from forcerig.rig.scenario import Scenario
 
 TOL_REL = 0.05  # relative agreement of a steady quantity with its prediction
 
 
 def _push(scen: Scenario) -> np.ndarray:
-    from forcerig.rig.checks import steady_force
+    from forcerig.rig.judging.checks import steady_force
 
     return steady_force(scen)
 
@@ -111,14 +111,14 @@ def p_compensation(scen: Scenario) -> dict[str, Any]:
 
 def p_force(scen: Scenario) -> dict[str, Any]:
     """V rows: the force loop's stability, continuous and sampled (controller.theory_force)."""
-    from forcerig.rig.force_theory import force_prediction
+    from forcerig.rig.judging.contact_theory import force_prediction
 
     return force_prediction(scen)
 
 
 def p_contact_pd(scen: Scenario) -> dict[str, Any]:
     """V-1: joint PD in contact with a spring surface reaches the steady state of (5.5)."""
-    from forcerig.rig.force_theory import contact_pd_steady_state
+    from forcerig.rig.judging.contact_theory import contact_pd_steady_state
 
     return contact_pd_steady_state(scen)
 
@@ -148,7 +148,7 @@ def m_no_drift(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
 def m_guarded(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
               log: Any) -> list[Check]:
     """IV-4: the approach speed in free space, then the contact force."""
-    from forcerig.rig.analysis import force_metrics
+    from forcerig.rig.metrics.analysis import force_metrics
 
     t, tip = _tips(log)
     fm = force_metrics(log, scen, pred["contact force, N"])
@@ -195,7 +195,7 @@ def m_compensation(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
 def m_contact_pd(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
                  log: Any) -> list[Check]:
     """V-1: the joint angles of (5.5) and the contact force (5.4)."""
-    from forcerig.rig.analysis import force_metrics
+    from forcerig.rig.metrics.analysis import force_metrics
 
     th = np.asarray(pred["theta_ss (5.5)"])
     q = np.asarray(ss["q"])
@@ -215,7 +215,7 @@ def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
     What it measured goes into the prediction under ``measured``: the row's checks
     across variants (:func:`force_laws_across`, :func:`bouncing_across`) read it.
     """
-    from forcerig.rig.analysis import force_metrics
+    from forcerig.rig.metrics.analysis import force_metrics
 
     fm = force_metrics(log, scen)
     expect = "converged" if pred.get("stable (sampled-data)") else "unstable"
@@ -357,7 +357,7 @@ def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
     whether the loop is stable, else against the law's purpose: a contact law's force
     loop converges to f_des (as :func:`m_force_loop` measures it), a free-space law's tip
     settles (moves less than 1 mm over the settle window)."""
-    from forcerig.rig.analysis import force_metrics
+    from forcerig.rig.metrics.analysis import force_metrics
 
     theory = pred.get("stable (law's theory)")
     expect = theory is not False

@@ -1,6 +1,6 @@
 """Theory against measurement: predict a run, hold its log against the prediction.
 
-Each by the kinds the scenario's row names (``rig/rows.py``): ``predict`` says what the
+Each by the kinds the scenario's row names (``rig/judging/rows.py``): ``predict`` says what the
 theory expects of one variant; ``compare`` holds one run's steady state against it;
 ``row_checks`` and ``bisection_checks`` judge a row's claim across its variants and its
 bisections; ``tracker_check`` refuses a position loop that cannot be stable;
@@ -19,13 +19,13 @@ from forcerig.controller import theory
 from forcerig.controller.paper_laws import build_law
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.checks import Check
-from forcerig.rig.claims import threshold_checks
-from forcerig.rig.rows import row_of
+from forcerig.rig.judging.checks import Check
+from forcerig.rig.judging.claims import threshold_checks
+from forcerig.rig.judging.rows import row_of
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
-    from forcerig.rig.analysis import Log
+    from forcerig.rig.metrics.analysis import Log
 
 def predict(scen: Scenario) -> dict[str, Any]:
     """The theory's predictions for one (variant of a) scenario: its row's prediction."""
@@ -96,7 +96,7 @@ def bisection_checks(scen: Scenario, bisections: dict[str, Any]) -> list[Check]:
 
 def analyse(path: Path) -> dict[str, Any]:
     """Everything ``forcerig analyse`` reports, as a JSON-able dict."""
-    from forcerig.rig.analysis import read_log
+    from forcerig.rig.metrics.analysis import read_log
 
     return analyse_log(read_log(path))
 
@@ -104,7 +104,7 @@ def analyse(path: Path) -> dict[str, Any]:
 def analyse_log(log: Log) -> dict[str, Any]:
     """The analysis of a log already read."""
     # here, not at the top: predicting (``forcerig predict``) needs no log reader, MCAP or CAN
-    from forcerig.rig.analysis import (
+    from forcerig.rig.metrics.analysis import (
         can_check,
         force_metrics,
         latency,

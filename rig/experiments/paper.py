@@ -1,6 +1,6 @@
 """``forcerig paper``: every row of the claims table, run, judged, reported.
 
-The rows are the scenarios whose ``[row]`` table says ``paper = true`` (``rig/rows.py``
+The rows are the scenarios whose ``[row]`` table says ``paper = true`` (``rig/judging/rows.py``
 finds them), in the paper's order. Each row is a ``forcerig run ROW --json`` child
 process (its own process group, so a Ctrl-C stops it and everything it spawned
 cleanly), two at a time on the machine's two cores. The table ``row | claim |
@@ -16,8 +16,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from forcerig.rig.cluster import check_engine, run_jobs
-from forcerig.rig.rows import paper_rows
+from forcerig.rig.judging.rows import paper_rows
+from forcerig.rig.launch.cluster import check_engine, run_jobs
 
 
 def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
@@ -66,7 +66,7 @@ def _claim(row: str) -> str:
 def listing() -> str:
     """The rows and the kinds that judge each (``forcerig paper --list``), then the
     catalogue of kinds a ``[row]`` table may name."""
-    from forcerig.rig import rows as reg
+    from forcerig.rig.judging import rows as reg
 
     lines = [f"{'row':6s} {'scenario':18s} {'predict':13s} {'measure':28s} {'across':14s} "
              f"{'bisection':19s} plot"]
@@ -76,7 +76,7 @@ def listing() -> str:
                      f"{','.join(k['measure']):28s} {','.join(k['across']) or '-':14s} "
                      f"{','.join(k['bisection']) or '-':19s} {k['plot']}")
     lines.append("")
-    lines.append("kinds a scenario's [row] table may name (rig/rows.py):")
+    lines.append("kinds a scenario's [row] table may name (rig/judging/rows.py):")
     for key, table_ in (("predict", reg.PREDICT), ("measure", reg.MEASURE),
                         ("across", reg.ACROSS), ("bisection", reg.BISECTION),
                         ("plot", reg.PLOT)):

@@ -2,8 +2,8 @@
 
 The lowest layer of the judging: ``check`` makes a verdict from a predicted and a
 measured value with its tolerance, ``verdict`` one without a number; ``steady_force``
-and ``measured_bound`` are what both Section III (``rig/section3.py``) and Sections IV-V
-(``rig/claims.py``) read.
+and ``measured_bound`` are what both Section III (``rig/judging/section3.py``) and Sections IV-V
+(``rig/judging/claims.py``) read.
 """
 
 from __future__ import annotations

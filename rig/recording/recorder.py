@@ -46,8 +46,8 @@ from mcap.writer import CompressionType, Writer
 
 from forcerig.bus import schema
 from forcerig.bus.schema import CanFrame, stamp_of
-from forcerig.rig.viz import Channel as VizChannel
-from forcerig.rig.viz import Viz
+from forcerig.rig.recording.viz import Channel as VizChannel
+from forcerig.rig.recording.viz import Viz
 
 FLUSH_PERIOD: Final = 0.25  # s: the most a SIGKILL of the recorder's process can lose
 #: Lockstep CAN frames held for the next plant state before they are put at the newest

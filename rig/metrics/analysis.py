@@ -25,7 +25,7 @@ from forcerig.bus import schema
 from forcerig.bus.canbus import Frame
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.logtable import Index, Table, TableBuilder, column
+from forcerig.rig.metrics.logtable import Index, Table, TableBuilder, column
 from forcerig.sensor import protocol
 from forcerig.sensor.protocol import FrameAssembler
 

@@ -4,7 +4,7 @@ Each kind takes a run's log, its scenario and its prediction and gives a
 :class:`Series`: the measured quantity the row's claim is about, the theory's steady
 value to draw across it, and which second axis helps to read it (the tip's position
 along the surface normal for a force, the applied disturbance otherwise).
-``rig/plot.py`` draws them; ``rig/rows.py`` says which row uses which.
+``rig/judging/plot.py`` draws them; ``rig/judging/rows.py`` says which row uses which.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:  # predicting (which resolves a row) needs no log reader, MCAP or CAN
-    from forcerig.rig.analysis import Log
+    from forcerig.rig.metrics.analysis import Log
 
 
 @dataclass(frozen=True)

@@ -62,8 +62,8 @@ class Bisection:
 def bisect(scen: Scenario, out: Path, variant: str = "", *,
            progress: Callable[[str], None] | None = None, **orch: Any) -> Bisection:
     """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs."""
-    from forcerig.rig.analysis import force_metrics, read_log
-    from forcerig.rig.orchestrator import Orchestrator
+    from forcerig.rig.launch.orchestrator import Orchestrator
+    from forcerig.rig.metrics.analysis import force_metrics, read_log
 
     b = scen.bisect
     base = scen_mod.variant(scen, variant) if variant else scen

@@ -10,10 +10,10 @@ code and last words, and a non-zero exit. The MCAP file is finished in every cas
 The router is the run's own (on loopback, and where ``--listen`` says) or an existing
 one (``--router``); every key is under the run's prefix (``--prefix``), so that rigs on
 one router do not cross. While it runs, a state file in ``runs/.live`` says where its
-router is, for ``forcerig topics`` and ``echo`` (``rig/watch.py``).
+router is, for ``forcerig topics`` and ``echo`` (``rig/recording/watch.py``).
 
 With ``hosts="netns"`` (``--hosts netns``) the run is spread over network hosts made
-for it (``rig/hosts.py``): the plant on one, the controller and the sensor with their
+for it (``rig/launch/hosts.py``): the plant on one, the controller and the sensor with their
 CAN bus on another, the router where ``router_host`` says, the recorder here; the
 hosts are removed after the run, however it ends.
 """
@@ -62,11 +62,11 @@ from forcerig.errors import (
     RigTimeoutError,
 )
 from forcerig.plant.make_urdf import URDF_PATH
-from forcerig.rig.hosts import NODE_HOST, Hosts, HostsError, Netem
-from forcerig.rig.recorder import LiveSink, Recorder, add_view
+from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError, Netem
+from forcerig.rig.recording.recorder import LiveSink, Recorder, add_view
+from forcerig.rig.recording.viz import Viz
+from forcerig.rig.recording.watch import LIVE_DIR, LiveFile, write_live
 from forcerig.rig.scenario import Scenario
-from forcerig.rig.viz import Viz
-from forcerig.rig.watch import LIVE_DIR, LiveFile, write_live
 from forcerig.sensor.protocol import DBC_PATH, DBC_RESOURCE
 
 T = TypeVar("T")

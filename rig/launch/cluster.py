@@ -38,7 +38,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from forcerig.errors import ConfigError, RigError
-from forcerig.rig.pool import GRACE_S, run_json, run_many, stop_all
+from forcerig.rig.launch.pool import GRACE_S, run_json, run_many, stop_all
 
 ALLOWED_FAILURES = 1
 """Worker deaths a task may cause before it is reported failed: one retry, then failed

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.analysis import (
+from forcerig.rig.metrics.analysis import (
     force_metrics,
     loop_delays,
     merge_solver_gaps,
@@ -100,8 +100,8 @@ def timing_envelope(v: Scenario, plant: dict[str, int], steps: int, delays: np.n
 
 def judge(v: Scenario, path: Path) -> DemoRow:
     """Measure one run's log and hold it against the paper and the sampled-data theory."""
-    from forcerig.rig.analysis import latency
-    from forcerig.rig.force_theory import force_prediction
+    from forcerig.rig.judging.contact_theory import force_prediction
+    from forcerig.rig.metrics.analysis import latency
 
     log = read_log(path)
     fm = force_metrics(log, v)
@@ -219,7 +219,7 @@ def run_demo(scen: Scenario, outdir: Path, *, can: str | None = None,
     ``zenoh_setup``: ``port``, ``router``, ``listen``, ``prefix`` of every run
     (``rig.experiment.run_scenario``).
     """
-    from forcerig.rig.experiment import run_scenario
+    from forcerig.rig.experiments.experiment import run_scenario
 
     outdir.mkdir(parents=True, exist_ok=True)
     report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", can=can, progress=progress,

@@ -1,7 +1,7 @@
 """The figures: one per experiment, and the latency figure of a log.
 
 An experiment's figure shows the quantity its claim is about (the row's ``plot`` kind,
-``rig/series.py``) against time, with the theory's value overlaid, one panel per
+``rig/judging/series.py``) against time, with the theory's value overlaid, one panel per
 variant.
 """
 
@@ -16,8 +16,8 @@ matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt
 import numpy as np
 
-from forcerig.rig.analysis import Log
-from forcerig.rig.rows import row_of
+from forcerig.rig.judging.rows import row_of
+from forcerig.rig.metrics.analysis import Log
 from forcerig.rig.scenario import Scenario
 
 
@@ -58,7 +58,7 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
 
 def plot_latency(log: Log, path: Path) -> Path:
     """Histogram of every hop's latency, and the loop delay over the run, as a PNG."""
-    from forcerig.rig.analysis import latency_samples, loop_delays
+    from forcerig.rig.metrics.analysis import latency_samples, loop_delays
 
     hops = latency_samples(log)
     fig, (ax, axd) = plt.subplots(2, 1, figsize=(8.5, 7), height_ratios=[3, 2])

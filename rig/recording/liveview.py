@@ -18,7 +18,7 @@ import foxglove
 
 from forcerig.bus.session import is_loopback
 from forcerig.errors import ConfigError, RigError
-from forcerig.rig.viz import Channel
+from forcerig.rig.recording.viz import Channel
 
 DEFAULT: Final = "127.0.0.1:8765"
 

@@ -1,0 +1,7 @@
+"""``python -m forcerig.rig.cli``: the ``forcerig`` command."""
+
+import sys
+
+from forcerig.rig.cli import main
+
+sys.exit(main())

@@ -1,0 +1,164 @@
+"""``forcerig sweep``, ``paper`` and ``predict``: many runs (a map, the paper) and the theory."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from forcerig.errors import RigError
+from forcerig.rig import scenario as scen_mod
+from forcerig.rig.cli import options as opt
+
+
+def _show(v: Any) -> str:
+    """A prediction's value, rounded for reading."""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_show(x) for x in v) + "]"
+    return str(v)
+
+
+def add_sweep(sub: Any) -> None:
+    """The ``sweep`` subcommand's options."""
+    sw = sub.add_parser("sweep", help="a grid of runs over one or two values: a stability map",
+                        description="Run the scenario at every point of a grid (lockstep, "
+                        "--workers at a time, progress bar), classify each run from its log "
+                        "(stable, oscillating, bouncing, diverging), and write a PNG map "
+                        "with the paper's continuous-time and the sampled-data boundaries "
+                        "overlaid, plus a CSV; reports the share of points the theory got "
+                        "right. Axis values: LO:HI:N (linear), LO:HI:N:log, or A,B,C; times "
+                        "take s, ms or us.")
+    opt.scenario_args(sw, default="")
+    sw.add_argument("--replot", metavar="DIR", help="redraw the map of a finished sweep "
+                    "from DIR/sweep.json (no runs)")
+    sw.add_argument("--vary", action="append", metavar="KEY=LO:HI:N",
+                    help="an axis (once or twice), e.g. controller.k_f=0.2:3:12 or "
+                    "link.command.delay=0:5ms:6")
+    sw.add_argument("--variant", help="the scenario's variant to sweep (if it has any)")
+    sw.add_argument("--workers", type=int, default=2, help="runs at the same time (2 cores)")
+    sw.add_argument("--out", help="folder for logs, map.png and sweep.csv "
+                    "(default runs/sweep-<id>)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    opt.cluster_options(sw, "points")
+    sw.set_defaults(fn=cmd_sweep)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """forcerig sweep: a grid of lockstep runs, a stability map, a CSV."""
+    from forcerig.rig.experiments.sweep import (
+        parse_vary,
+        plot_map,
+        read_json,
+        run_sweep,
+        summary,
+        write_csv,
+        write_json,
+    )
+
+    if args.replot:
+        sw = read_json(Path(args.replot) / "sweep.json")
+        print(summary(sw))
+        print(f"map: {plot_map(sw, Path(args.replot) / 'map.png')}")
+        return 0
+    if not args.scenario:
+        raise RigError("forcerig sweep: give a SCENARIO (or --replot DIR)")
+    scen = opt.load(args)
+    if args.variant:
+        scen = scen_mod.variant(scen, args.variant)
+    elif scen.variants:
+        raise RigError(f"{scen.run.id} has variants ({', '.join(scen.variants)}): "
+                       "choose one with --variant")
+    if not 1 <= len(args.vary or []) <= 2:
+        raise RigError("give one or two --vary KEY=LO:HI:N (the map's axes)")
+    axes = [parse_vary(v, scen) for v in args.vary]
+    scheduler = opt.cluster_args(args)
+    out = Path(args.out or f"runs/sweep-{scen.run.id}")
+    sw = run_sweep(scen, axes, out, workers=args.workers, progress=not args.no_progress,
+                   cluster=args.cluster, scheduler=scheduler,
+                   allow_remote=args.allow_remote_scheduler)
+    csv_path = write_csv(sw, out / "sweep.csv")
+    write_json(sw, out / "sweep.json")
+    png = plot_map(sw, out / "map.png")
+    if args.json:
+        print(json.dumps({"points": sw.points, "accuracy": sw.accuracy(), "csv": str(csv_path),
+                          "map": str(png), "wall_s": sw.wall_s}, indent=2, default=str))
+    else:
+        print(summary(sw))
+        print(f"map: {png}\ncsv: {csv_path}")
+    return 0 if sw.accuracy()["failed_runs"] == 0 else 1
+
+
+def add_paper(sub: Any) -> None:
+    """The ``paper`` subcommand's options."""
+    pp = sub.add_parser("paper", help="reproduce the whole paper, row by row",
+                        description="Run every row of the claims table (lockstep, two at a "
+                        "time), print row | claim | predicted | measured | verdict, write a "
+                        "Markdown report with a plot per row; non-zero exit if a row "
+                        "disagrees. The rows are the scenarios whose [row] table says "
+                        "paper = true.")
+    pp.add_argument("--list", action="store_true",
+                    help="list the rows, the kinds that judge each, and every kind there is")
+    pp.add_argument("--only", action="append", metavar="ROW", help="run this row (repeatable)")
+    pp.add_argument("--out", default="runs/paper", help="folder for logs, plots and report.md")
+    pp.add_argument("--workers", type=int, default=2, help="rows run at the same time")
+    pp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    opt.cluster_options(pp, "rows")
+    pp.set_defaults(fn=cmd_paper)
+
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    """forcerig paper: the whole claims table (or --only rows), table and report."""
+    from forcerig.rig.experiments.paper import listing, markdown, run_paper, table
+    from forcerig.rig.judging.rows import paper_rows
+
+    known = list(paper_rows())
+    if args.list:
+        print(listing())
+        return 0
+    rows = args.only or known
+    unknown = [r for r in rows if r not in known]
+    if unknown:
+        raise RigError(f"--only {unknown[0]!r}: not a row; rows: {', '.join(known)}")
+    scheduler = opt.cluster_args(args)
+    outdir = Path(args.out)
+    t0 = time.monotonic()
+    results = run_paper(rows, outdir, workers=args.workers, progress=not args.no_progress,
+                        cluster=args.cluster, scheduler=scheduler,
+                        allow_remote=args.allow_remote_scheduler)
+    print(table(results))
+    report = outdir / "report.md"
+    report.write_text(markdown(results, outdir))
+    bad = [r["id"] for r in results if not r.get("ok")]
+    print(f"{len(results) - len(bad)} of {len(results)} rows agree "
+          f"({time.monotonic() - t0:.0f} s); report: {report}")
+    if bad:
+        print(f"rows that disagree or failed: {', '.join(bad)}")
+    return 1 if bad else 0
+
+
+def add_predict(sub: Any) -> None:
+    """The ``predict`` subcommand's options."""
+    pr = sub.add_parser("predict", help="the theory's predictions for a scenario")
+    opt.scenario_args(pr)
+    pr.set_defaults(fn=cmd_predict)
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    """forcerig predict: the theory's predictions for each variant."""
+    from forcerig.rig.experiments.experiment import predict_scenario
+
+    scen = opt.load(args)
+    preds = predict_scenario(scen)
+    if args.json:
+        print(json.dumps(preds, indent=2))
+    else:
+        print(f"{scen.run.id}: {scen.run.title}\n  claim: {scen.run.claim}")
+        for name, p in preds.items():
+            print(f"-- {name}:")
+            for k, v in p.items():
+                print(f"   {k:34s} {_show(v)}")
+    return 0

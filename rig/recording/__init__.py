@@ -1,0 +1,1 @@
+"""Recording: the MCAP log of a run, its Foxglove view (file and live), and the live state file."""
