@@ -6,7 +6,7 @@ with the JSON Schema generated here (``message_encoding = "json"``,
 ``schema encoding = "jsonschema"``), which Foxglove and the standard MCAP readers
 decode and plot.
 
-Conventions (see README "Wire protocol"):
+Conventions (see docs/wire.md):
 - ``step`` is the plant's step index, ``t`` its simulation time in s.
 - ``seq`` counts the messages of one sender on one key from 0; a gap is a lost message.
 - ``send_ns`` / ``*_recv_ns`` are ``time.monotonic_ns()`` of the sending / receiving

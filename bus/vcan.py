@@ -4,7 +4,7 @@
 interface up needs root and a kernel with SocketCAN (``CONFIG_CAN``, the ``vcan``
 module); where either is missing the error says so and what to do instead: the rig runs
 on its loopback CAN hub without SocketCAN, and the test tier on vcan runs inside a
-microVM (README, "Tests on vcan").
+microVM (docs/tests.md, "Tests on vcan").
 """
 
 from __future__ import annotations

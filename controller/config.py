@@ -44,33 +44,35 @@ class ControllerCfg(Config, frozen=True):
     # the parameters of a law of your own (its Config); the paper's laws take none (their
     # gains are the keys of this section)
     params: dict[str, Any] = msgspec.field(default_factory=dict)
-    q_d: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # set point, rad
-    kp: Gains6 = vec(400.0, 400.0, 200.0, 20.0, 20.0, 10.0)  # N m/rad
-    kv: Gains6 = vec(40.0, 40.0, 15.0, 0.6, 0.5, 0.15)  # N m s/rad
-    # task-space gains [rotation x3; translation x3]: [N m/rad; N/m] and [N m s/rad; N s/m]
+    q_d: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # set point, rad: theta_d of (3.3a)
+    kp: Gains6 = vec(400.0, 400.0, 200.0, 20.0, 20.0, 10.0)  # N m/rad, K_p of (3.3a)
+    kv: Gains6 = vec(40.0, 40.0, 15.0, 0.6, 0.5, 0.15)  # N m s/rad, K_v of (3.3a)
+    # task-space gains of (3.3b) [rotation x3; translation x3]: [N m/rad; N/m] and
+    # [N m s/rad; N s/m]
     kp_task: Gains6 = vec(80.0, 80.0, 80.0, 3000.0, 3000.0, 3000.0)
     kv_task: Gains6 = vec(0.4, 0.4, 0.4, 200.0, 200.0, 200.0)
     kp_scale: Annotated[float, POSITIVE] = 1.0  # multiplies kp / kp_task (III-3 uses x1, x2, x4)
     point: Point = "elbow"  # hybrid: the point of disturbance
-    kp1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid: N/m at the point
-    kv1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid: N s/m at the point
+    kp1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid (3.10): N/m at the point
+    kv1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid (3.10): N s/m at the point
     # F/T reading older than this many samples is stale
     stale_samples: Annotated[int, NONNEGATIVE] = 5
     ft_tare: bool = True  # tare the F/T reading at start (at rest) and remove the tool weight
     # samples averaged: [first, last)
     ft_tare_window: SampleWindow = msgspec.field(default_factory=lambda: [20, 120])
     # Section IV: impedance (4.1) at frame b, diagonal [rot x3; lin x3]
-    m_des: Gains6 = zeros(6)  # [kg m^2; kg]
-    d_des: Gains6 = vec(5.0, 5.0, 5.0, 200.0, 200.0, 200.0)  # N s/m
-    k_des: Gains6 = vec(50.0, 50.0, 50.0, 1000.0, 1000.0, 1000.0)
-    f_des_b: Vec6 = zeros(6)  # desired wrench at b [N m; N]
+    m_des: Gains6 = zeros(6)  # M_des, [kg m^2; kg]
+    d_des: Gains6 = vec(5.0, 5.0, 5.0, 200.0, 200.0, 200.0)  # D_des of (4.1), N s/m
+    k_des: Gains6 = vec(50.0, 50.0, 50.0, 1000.0, 1000.0, 1000.0)  # K_des of (4.1)
+    f_des_b: Vec6 = zeros(6)  # desired wrench at b of (4.1) [N m; N]
     r_tb: Vec3 = vec(0.0, 0.0, 0.0)  # tip -> b, tool frame, m
     # (4.2) force compensation: none | exact | approx (f_appr = comp_scale f + comp_bias)
     compensation: Literal["none", "exact", "approx"] = "none"
     comp_scale: Annotated[float, NONNEGATIVE] = 1.0  # approx: scale of the measured force
     comp_bias: Vec6 = zeros(6)  # approx: added wrench [N m; N]
     # Section V: force along n = -environment.normal, position in the complement
-    f_des: Annotated[float, NONNEGATIVE] = 10.0  # N the arm should exert on the surface
+    # N the arm should exert on the surface: f_E_des of (5.13), (5.20), (5.22)
+    f_des: Annotated[float, NONNEGATIVE] = 10.0
     d_des_n: Annotated[float, NONNEGATIVE] = 1000.0  # (5.13) N s/m
     kp_n: Annotated[float, NONNEGATIVE] = 3000.0  # (5.13) N/m along n
     kv_n: Annotated[float, NONNEGATIVE] = 100.0  # (5.13) N s/m along n

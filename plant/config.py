@@ -55,9 +55,9 @@ class EnvironmentCfg(Config, frozen=True):
     kind: Literal["free", "wall", "msd"] = "free"
     point: Vec3 = vec(0.6, 0.0, 0.0)  # a point of the surface, world, m
     normal: Vec3 = vec(-1.0, 0.0, 0.0)  # outward normal, to the arm
-    m_e: Annotated[float, POSITIVE] = 1.0  # msd: surface mass M_E, kg
-    d_e: Annotated[float, NONNEGATIVE] = 50.0  # msd: surface damping D_E, N s/m
-    k_e: Annotated[float, NONNEGATIVE] = 5000.0  # msd: surface stiffness K_E, N/m
+    m_e: Annotated[float, POSITIVE] = 1.0  # msd: surface mass M_E, kg (5.9)
+    d_e: Annotated[float, NONNEGATIVE] = 50.0  # msd: surface damping D_E, N s/m (5.9)
+    k_e: Annotated[float, NONNEGATIVE] = 5000.0  # msd: surface stiffness K_E, N/m (5.9)
     # Coulomb friction coefficient of the surface (0: normal force only)
     friction: Annotated[float, NONNEGATIVE] = 0.0
 

@@ -1,6 +1,6 @@
 """The field's own CAN tools on the loopback hub, and the bus load from bus time.
 
-The README's recipe, run as a user would: python-can's logger records the hub
+The recipe of docs/can.md, run as a user would: python-can's logger records the hub
 (``python -m can.logger -i forcerig_loopback -c 127.0.0.1:PORT -f out.log``), is stopped
 with SIGINT by its PID, and ``cantools decode sensor/ft_sensor.dbc < out.log`` decodes the
 candump-format file it wrote to the values the sensor encoded.

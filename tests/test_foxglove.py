@@ -294,7 +294,7 @@ def test_a_lockstep_log_opens_as_foxglove_reads_it(tmp_path: Path, no_leftovers:
     cmds = {m["step"]: lt_ for lt_, _, m in log["topics"]["forcerig/controller/command"]}
     states = {m["step"]: lt_ for lt_, _, m in log["topics"]["forcerig/plant/state"]}
     assert all(cmds[k] == states[k] for k in cmds)  # a command sits at its state's step
-    # the README's picture comes from such a log: the arm pressing, drawn
+    # the docs' picture comes from such a log: the arm pressing, drawn
     png, step = viz.picture(tmp_path / "lock.mcap", tmp_path / "arm.png")
     assert png.stat().st_size > 10_000
     truth = {m["step"]: m for _, _, m in log["topics"]["forcerig/plant/truth"]}

@@ -1,5 +1,5 @@
 """Across hosts (``--hosts netns``, rig/launch/hosts.py): the plant and the controller on network
-namespaces of their own, joined by veth links; the README's two-machine recipe as written.
+namespaces of their own, joined by veth links; docs/hosts.md's two-machine recipe as written.
 
 Root only (the namespaces and links are the tests' own, made for each run and gone after
 it); skipped where namespaces cannot be made.
@@ -196,8 +196,8 @@ def test_a_killed_run_leaves_no_namespace_link_or_process(
 
 
 def _recipe() -> list[str]:
-    """The README's two-machine recipe: its command lines, as written."""
-    text = (ROOT / "README.md").read_text()
+    """The two-machine recipe of docs/hosts.md: its command lines, as written."""
+    text = (ROOT / "docs" / "hosts.md").read_text()
     block = text.split("<!-- two-machine recipe -->", 1)[1].split("```sh", 1)[1]
     lines = [ln.split("#", 1)[0].strip() for ln in block.split("```", 1)[0].splitlines()]
     return [ln for ln in lines if ln]

@@ -315,7 +315,8 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
         started[:1] = started[:1] or [time.monotonic()]
         if time.monotonic() - started[0] > 0.3:
             return
-        # light damping: the wrist has no motor inertia (README), 5 N m s/rad would ring
+        # light damping: the wrist has no motor inertia (docs/run-and-impair.md): 5 N m s/rad
+        # would ring
         tau = model.gravity(np.asarray(st.q)) - damping * np.asarray(st.dq)
         pub.put(command_for(st, tau.tolist(), st.step))
 

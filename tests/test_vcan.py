@@ -1,7 +1,7 @@
 """The vcan tier: the rig's CAN traffic on a real SocketCAN interface, seen with can-utils.
 
 Runs where ``vcan0`` is up (natively, or in the microVM that ``./dev test`` boots where
-the kernel has no CAN; README, "Tests on vcan"); skips elsewhere, saying how to enable it.
+the kernel has no CAN; docs/tests.md, "Tests on vcan"); skips elsewhere, saying how to enable it.
 Everything here except the last test keeps dartpy out: the plant is played by the test
 (:class:`FakePlant`, over Zenoh), so that the tier fits under software emulation.
 

@@ -187,7 +187,7 @@ def cluster_args(args: argparse.Namespace) -> str:
 
 
 def cluster_options(sp: argparse.ArgumentParser, what: str) -> None:
-    """The engine options of ``sweep`` and ``paper`` (README, "On a Dask cluster")."""
+    """The engine options of ``sweep`` and ``paper`` (docs/hosts.md, "on a Dask cluster")."""
     sp.add_argument("--cluster", choices=("local", "dask"), default="local",
                     help=f"where the {what} run: local (default): child processes on this "
                     f"machine, --workers at a time; dask: tasks on a Dask cluster, embedded on "
@@ -201,8 +201,8 @@ def cluster_options(sp: argparse.ArgumentParser, what: str) -> None:
 
 
 def zenoh_args(sp: argparse.ArgumentParser) -> None:
-    """The Zenoh options of ``run`` and ``demo`` (README, "Routers, prefixes and live
-    topics")."""
+    """The Zenoh options of ``run`` and ``demo`` (docs/live.md, "Routers,
+    prefixes and live topics")."""
     sp.add_argument("--port", type=port, default=0,
                     help="the spawned router's port on 127.0.0.1 (default: a free one)")
     sp.add_argument("--router", metavar="tcp/HOST:PORT",
@@ -221,7 +221,7 @@ def zenoh_args(sp: argparse.ArgumentParser) -> None:
                     help="spread the rig over network hosts made for the run (root): the "
                     "plant on one, the controller and the sensor with their CAN bus on "
                     "another, joined by veth links on a LAN of their own; removed after the "
-                    "run, however it ends (README, \"Across hosts\")")
+                    "run, however it ends (docs/hosts.md)")
     sp.add_argument("--router-host", choices=("rig", "plant", "controller"), default="rig",
                     help="with --hosts netns: the host the router runs on (default rig: this "
                     "machine, with the recorder)")

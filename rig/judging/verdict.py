@@ -69,7 +69,7 @@ def tracker_check(scen: Scenario) -> None:
         raise ConfigError(
             f"the position tracker ({law}) cannot be stable: its sampled "
             f"loop at q_d has |pole| = {radius:.4f} >= 1 with {delay} "
-            "sample(s) of delay; lower the gains (the wrist is light: README)",
+            "sample(s) of delay; lower the gains (the wrist is light: docs/run-and-impair.md)",
             file=scen.source, key="controller")
 
 

@@ -78,7 +78,7 @@ class Netem:
     delay: float = 0.0  # s
     jitter: float = 0.0  # s: half-width (uniform) or std (normal), as the rig's --link
     jitter_dist: str = "uniform"
-    loss: float = 0.0  # probability, each packet (TCP then sends it again: see the README)
+    loss: float = 0.0  # probability, each packet (TCP then sends it again: docs/hosts.md)
 
     def tc_args(self) -> list[str]:
         """The ``netem`` part of ``tc qdisc add ... root netem ...``."""
@@ -376,7 +376,7 @@ class Hosts:
                 why = (r.stderr or r.stdout).strip()
                 if "unknown" in why.lower():
                     why += (" -- this kernel has no netem (sch_netem); the microVM tier's "
-                            "kernel has (README, \"Across hosts\")")
+                            "kernel has (docs/hosts.md)")
                 raise HostsError(f"--netem {host}: `{' '.join(argv)}` failed: {why}")
         self.netems[host] = spec
 

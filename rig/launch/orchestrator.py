@@ -234,7 +234,7 @@ class Orchestrator:
         if hosts and (router or listen or external):
             flag = "--router" if router else "--listen" if listen else "--external"
             raise ConfigError(f"--hosts netns makes the run's own network, so {flag} (which "
-                              "joins hosts of your own) does not apply; see the README's "
+                              "joins hosts of your own) does not apply; see docs/hosts.md's "
                               "two-machine recipe for that")
         if netem and not hosts:
             raise ConfigError("--netem puts the kernel's netem on the links between hosts: "
