@@ -33,7 +33,7 @@ PREFIX = "forcerig"  # the default; a rig's own is ``--prefix`` (rigs that share
 _PREFIX_BAD = re.compile(r"[/*$?#\s]")
 
 
-def check_prefix(name: str, flag: str = "--prefix") -> str:
+def check_prefix(name: str, flag: str = "option.prefix") -> str:
     """``name`` if it is one Zenoh key chunk that can head a rig's keys, else ConfigError.
 
     Two rigs on one router cross unless their prefixes differ; a prefix with a ``/`` or a

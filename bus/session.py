@@ -51,7 +51,7 @@ def is_loopback(host: str) -> bool:
     return host in LOOPBACK_HOSTS or host.startswith("127.")
 
 
-def endpoint_host_port(endpoint: str, flag: str = "--connect") -> tuple[str, int]:
+def endpoint_host_port(endpoint: str, flag: str = "option.connect") -> tuple[str, int]:
     """The host and port of ``tcp/HOST:PORT`` (or ``udp/``); ConfigError naming ``flag``."""
     if not endpoint.startswith(("tcp/", "udp/")) or ":" not in endpoint:
         raise ConfigError(f"{flag} {endpoint!r}: not a Zenoh endpoint; allowed: "
@@ -63,7 +63,7 @@ def endpoint_host_port(endpoint: str, flag: str = "--connect") -> tuple[str, int
     return host, int(port)
 
 
-def check_endpoint(endpoint: str, *, allow_remote: bool = False, flag: str = "--connect"
+def check_endpoint(endpoint: str, *, allow_remote: bool = False, flag: str = "option.connect"
                    ) -> str:
     """Validate a Zenoh endpoint ``tcp/HOST:PORT``; remote hosts need ``allow_remote``.
 
@@ -73,8 +73,8 @@ def check_endpoint(endpoint: str, *, allow_remote: bool = False, flag: str = "--
     """
     host, _ = endpoint_host_port(endpoint, flag)
     if not allow_remote and not is_loopback(host):
-        raise ConfigError(f"{flag} {endpoint}: not on loopback; pass --allow-remote to use a "
-                          "router or rig on another host")
+        raise ConfigError(f"{flag} {endpoint}: not on loopback; pass option.allow_remote to "
+                          "use a router or rig on another host")
     return endpoint
 
 

@@ -65,11 +65,11 @@ def kernel_can() -> KernelCan:
 def interface_names(first: str, count: int) -> list[str]:
     """``vcan0``, 2 -> [vcan0, vcan1]: names counting up from the first one's number."""
     if count < 1:
-        raise ConfigError(f"must be >= 1, got {count}", key="--count")
+        raise ConfigError(f"must be >= 1, got {count}", key="option.count")
     m = _NAME_RE.match(first)
     if not m or len(first) > 15:
         raise ConfigError(f"expected an interface name ending in a number, at most 15 "
-                          f"characters (e.g. vcan0), got {first!r}", key="--name")
+                          f"characters (e.g. vcan0), got {first!r}", key="option.name")
     stem, n = m.group(1), int(m.group(2))
     return [f"{stem}{n + i}" for i in range(count)]
 

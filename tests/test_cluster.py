@@ -257,8 +257,9 @@ def test_ctrl_c_of_a_dask_sweep_leaves_nothing_running(
 def test_a_remote_scheduler_is_refused_unless_asked_for(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as e:
         cluster.check_scheduler("tcp://192.0.2.7:8786")
-    assert "--scheduler tcp://192.0.2.7:8786" in str(e.value)
-    assert "--allow-remote-scheduler" in str(e.value) and "tcp://127.0.0.1:PORT" in str(e.value)
+    assert "option.scheduler tcp://192.0.2.7:8786" in str(e.value)  # the CLI: --scheduler
+    assert "option.allow_remote_scheduler" in str(e.value)
+    assert "tcp://127.0.0.1:PORT" in str(e.value)
     assert cluster.check_scheduler("tcp://192.0.2.7:8786", allow_remote=True)
     assert cluster.check_scheduler("tcp://127.0.0.1:8786")
     assert cluster.check_scheduler("tcp://localhost:8786")
@@ -267,7 +268,7 @@ def test_a_remote_scheduler_is_refused_unless_asked_for(tmp_path: Path) -> None:
         with pytest.raises(ConfigError, match="allowed: tcp://HOST:PORT"):
             cluster.check_scheduler(bad)
     # refused before anything is connected to or started
-    with pytest.raises(ConfigError, match="--scheduler"):
+    with pytest.raises(ConfigError, match=r"option\.scheduler"):
         cluster.run_many_dask({"x": ["true"]}, scheduler="tcp://192.0.2.7:8786")
     # on the command line, before any run
     for extra, words in (

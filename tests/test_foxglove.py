@@ -440,7 +440,7 @@ def test_the_live_address_is_checked() -> None:
     assert parse_address("127.0.0.1:8765") == ("127.0.0.1", 8765)
     assert parse_address("[::1]:0") == ("::1", 0)
     for bad in ("localhost:8765", "127.0.0.1", "127.0.0.1:70000"):
-        with pytest.raises(ConfigError, match="--foxglove"):
+        with pytest.raises(ConfigError, match=r"option\.foxglove"):  # the CLI: --foxglove
             parse_address(bad)
     with pytest.raises(ConfigError, match="not a loopback address"):
         parse_address("192.0.2.1:8765")

@@ -23,6 +23,7 @@ from forcerig.errors import ConfigError
 from forcerig.rig import scenario
 from forcerig.rig.launch.hosts import Hosts, Netem, check_possible, parse_netem_arg
 from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import log_losses, read_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -100,8 +101,8 @@ def loopback_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_lockstep_across_hosts_records_bit_identical_values(
         tmp_path: Path, loopback_run: dict[str, Any], router_host: str,
         no_leftovers: None) -> None:
-    orch = Orchestrator(scenario.load("III-1"), tmp_path / "h.mcap", progress=False,
-                        hosts="netns", router_host=router_host)
+    orch = Orchestrator(scenario.load("III-1"), tmp_path / "h.mcap",
+                        Setup(hosts="netns", router_host=router_host), progress=False)
     res = orch.run()
     assert res.ok, res.failure
     assert orch.net is not None and not _links_of(orch.net.tag)  # the LAN went with the run
@@ -151,7 +152,7 @@ def test_realtime_run_across_hosts_is_whole(tmp_path: Path, no_leftovers: None) 
     machine's: not asserted; on a saturated machine the plant's watchdog may stop it
     early, which is a run that ended, not a failure)."""
     s = scenario.load("III-1", {"run.clock": "realtime", "run.duration": 2.0})
-    res = Orchestrator(s, tmp_path / "rt.mcap", progress=False, hosts="netns").run()
+    res = Orchestrator(s, tmp_path / "rt.mcap", Setup(hosts="netns"), progress=False).run()
     assert res.ok, res.failure
     log = read_log(tmp_path / "rt.mcap")
     assert not _gaps(log), _gaps(log)  # every message each node says it sent, once
@@ -271,13 +272,14 @@ def test_netem_options_are_parsed_into_tc_and_refused_with_reasons() -> None:
 @needs_netns
 def test_hosts_refuses_what_does_not_apply(tmp_path: Path) -> None:
     s = scenario.load("III-1")
-    for kw, flag in (({"router": "tcp/127.0.0.1:7447"}, "--router"),
-                     ({"listen": ("tcp/127.0.0.2:7448",)}, "--listen"),
-                     ({"external": ("plant",)}, "--external")):
-        with pytest.raises(ConfigError, match=flag):
-            Orchestrator(s, tmp_path / "x.mcap", hosts="netns", **kw)
+    # below the CLI an error names the setting (option.NAME); the CLI says its flag
+    for kw, name in (({"router": "tcp/127.0.0.1:7447"}, "option.router"),
+                     ({"listen": ("tcp/127.0.0.2:7448",)}, "option.listen"),
+                     ({"external": ("plant",)}, "option.external")):
+        with pytest.raises(ConfigError, match=re.escape(name)):
+            Orchestrator(s, tmp_path / "x.mcap", Setup(hosts="netns", **kw))
     with pytest.raises(ConfigError, match="allowed: netns"):
-        Orchestrator(s, tmp_path / "x.mcap", hosts="docker")
+        Orchestrator(s, tmp_path / "x.mcap", Setup(hosts="docker"))
     with pytest.raises(ConfigError, match="allowed: rig, plant, controller"):
         Hosts("switch")
     r = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1",
@@ -297,7 +299,7 @@ def test_a_crashed_node_across_hosts_stops_the_run_and_the_hosts_go(
     import threading
 
     s = scenario.load("III-1", {"run.clock": "realtime", "run.duration": 30.0})
-    orch = Orchestrator(s, tmp_path / "f.mcap", progress=False, hosts="netns")
+    orch = Orchestrator(s, tmp_path / "f.mcap", Setup(hosts="netns"), progress=False)
     box: list[Any] = []
     t = threading.Thread(target=lambda: box.append(orch.run()))
     t.start()
@@ -342,8 +344,8 @@ def test_netem_on_a_hosts_link_or_a_clear_refusal(tmp_path: Path, no_leftovers: 
     values are still the loopback run's); where it has none (this host's kernel), the run
     fails saying so, with its log and without a link left behind."""
     s = scenario.load("III-1", {"run.duration": 0.3})
-    orch = Orchestrator(s, tmp_path / "n.mcap", progress=False, hosts="netns",
-                        netem={"plant": Netem(delay=0.002, jitter=0.0005, jitter_dist="normal")})
+    orch = Orchestrator(s, tmp_path / "n.mcap", Setup(hosts="netns", netem={
+        "plant": Netem(delay=0.002, jitter=0.0005, jitter_dist="normal")}), progress=False)
     res = orch.run()
     assert orch.net is not None and not _links_of(orch.net.tag)
     log = read_log(tmp_path / "n.mcap")

@@ -89,7 +89,8 @@ def test_two_rigs_on_one_router_keep_to_their_prefixes(
     for name, (stdout, stderr) in out.items():
         assert runs[name].returncode == 0, stderr
         assert json.loads(stdout)["ok"], stderr  # the claim judged, and reproduced
-        assert f"zenoh router {router} (--router: not the rig's own); key prefix {name}" in stderr
+        assert f"zenoh router {router} (an outside router, not the rig's own); key prefix {name}" \
+            in stderr
     assert list((tmp_path / "runs" / ".live").glob("*.json")) == []  # gone with the runs
     for name, other in (("rig-a", "rig-b"), ("rig-b", "rig-a")):
         log = read_log(tmp_path / f"{name}.mcap")

@@ -21,6 +21,7 @@ from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
 from forcerig.rig.judging.verdict import analyse
 from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import format_analysis, read_log
 
 pytestmark = pytest.mark.slow
@@ -172,8 +173,8 @@ def test_plant_refuses_nan_and_absurd_torques_and_counts_bad_payloads(
     refuses the first, counts and drops the others, and holds the arm."""
     port = free_port()
     s = short(**{"run.duration": 0.3, "disturbance.kind": "none"})  # nothing pushes the arm
-    orch = Orchestrator(s, out, can="virtual:nan-test", external=("controller",), port=port,
-                        progress=False)
+    orch = Orchestrator(s, out, Setup(can="virtual:nan-test", external=("controller",),
+                                      port=port), progress=False)
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)
@@ -296,8 +297,8 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     # must not trip the (separate, tested below) stale-command check first
     s = short(**{"run.duration": 1.5, "run.clock": "realtime", "disturbance.kind": "none",
                  "plant.stale_command": 10.0})
-    orch = Orchestrator(s, out, can="virtual:watchdog-test", external=("controller",),
-                        port=port, progress=False)
+    orch = Orchestrator(s, out, Setup(can="virtual:watchdog-test", external=("controller",),
+                                      port=port), progress=False)
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)
@@ -350,8 +351,8 @@ def test_plant_does_not_apply_commands_computed_from_old_states(
     """Realtime: commands keep arriving, but each answers a state 150 steps old: stale."""
     port = free_port()
     s = short(**{"run.duration": 0.6, "run.clock": "realtime", "disturbance.kind": "none"})
-    orch = Orchestrator(s, out, can="virtual:stale-test", external=("controller",), port=port,
-                        progress=False)
+    orch = Orchestrator(s, out, Setup(can="virtual:stale-test", external=("controller",),
+                                      port=port), progress=False)
     t, result = in_background(orch)
     _wait_for(lambda: orch.hub is not None, 60)
     time.sleep(0.5)

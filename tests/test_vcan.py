@@ -38,6 +38,7 @@ from forcerig.bus.session import free_port, open_session, wait_peers
 from forcerig.bus.vcan import HOW_TO, kernel_can, up
 from forcerig.rig import scenario
 from forcerig.rig.launch.orchestrator import Orchestrator
+from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import read_log
 from forcerig.sensor import protocol
 
@@ -149,8 +150,8 @@ class FakePlant:
 def _orchestrate(scen: scenario.Scenario, out: Path, external: tuple[str, ...],
                  hook: Callable[[int], None] | None, steps: int | None = None) -> Any:
     port = free_port()
-    orch = Orchestrator(scen, out, can=f"socketcan:{IFACE}", external=external, port=port,
-                        progress=False)
+    orch = Orchestrator(scen, out, Setup(can=f"socketcan:{IFACE}", external=external,
+                                         port=port), progress=False)
     result: dict[str, Any] = {}
     t = threading.Thread(target=lambda: result.setdefault("r", orch.run()))
     t.start()
@@ -386,7 +387,7 @@ def test_a_closed_loop_lockstep_run_over_vcan0_records_what_the_loopback_run_doe
     values = {}
     for can_spec in (f"socketcan:{vcan0}", "loopback"):
         out = tmp_path / f"{can_spec.split(':')[0]}.mcap"
-        res = Orchestrator(scen, out, can=can_spec, progress=False).run()
+        res = Orchestrator(scen, out, Setup(can=can_spec), progress=False).run()
         assert res.ok, res.failure
         log = read_log(out)
         assert log.metadata["forcerig"]["can"].startswith(can_spec)

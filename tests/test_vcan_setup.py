@@ -18,10 +18,10 @@ def test_interface_names_count_up_from_the_first() -> None:
     for bad in ("vcan", "7", "vcan0/x", "averyveryverylongname0"):
         with pytest.raises(ConfigError) as info:
             vcan.interface_names(bad, 1)
-        assert info.value.key == "--name"
+        assert info.value.key == "option.name"  # the CLI says --name (below)
     with pytest.raises(ConfigError) as info:
         vcan.interface_names("vcan0", 0)
-    assert info.value.key == "--count"
+    assert info.value.key == "option.count"
 
 
 def test_status_reports_the_kernel_and_each_interface() -> None:

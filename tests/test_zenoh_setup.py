@@ -50,7 +50,8 @@ def test_a_prefix_that_is_no_key_chunk_is_refused_naming_flag_and_value(
         name: str, why: str) -> None:
     with pytest.raises(ConfigError) as exc:
         check_prefix(name)
-    assert str(exc.value).startswith(f"--prefix {name!r}: not a Zenoh key chunk")
+    # below the CLI the setting is named option.prefix; the CLI says --prefix
+    assert str(exc.value).startswith(f"option.prefix {name!r}: not a Zenoh key chunk")
     assert why in str(exc.value)
 
 
@@ -70,8 +71,9 @@ def test_a_loopback_router_needs_no_permission(endpoint: str) -> None:
 
 def test_a_remote_router_is_refused_unless_allowed_naming_flag_and_value(
         capsys: pytest.CaptureFixture) -> None:
+    # below the CLI the option is named (option.allow_remote); the CLI says its flag
     with pytest.raises(ConfigError, match=r"^--router tcp/10\.1\.2\.3:7447: not on loopback; "
-                       "pass --allow-remote"):
+                       r"pass option\.allow_remote"):
         check_endpoint("tcp/10.1.2.3:7447", flag="--router")
     assert check_endpoint("tcp/10.1.2.3:7447", allow_remote=True) == "tcp/10.1.2.3:7447"
     assert cli_main(["run", "III-1", "--router", "tcp/192.168.7.9:7447"]) == 2
@@ -84,7 +86,9 @@ def test_a_remote_router_is_refused_unless_allowed_naming_flag_and_value(
 def test_a_router_of_ones_own_takes_no_port_or_listen(capsys: pytest.CaptureFixture) -> None:
     assert cli_main(["run", "III-1", "--router", "tcp/127.0.0.1:7447", "--listen",
                      "tcp/127.0.0.2:7448"]) == 2
-    assert "--listen (its router's) cannot apply" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--router tcp/127.0.0.1:7447: the rig spawns no router of its own" in err
+    assert "--listen (which are its router's) do not apply" in err and "option." not in err
     with pytest.raises(SystemExit):
         cli_main(["demo", "--listen", "tcp/127.0.0.2:0"])  # a port nobody could be told
     assert "--listen tcp/127.0.0.2:0: give the port" in capsys.readouterr().err
@@ -158,7 +162,7 @@ def test_a_rig_is_found_by_its_state_file_its_prefix_or_its_port(tmp_path: Path)
         watch.find_rig(port=7447, directory=tmp_path)
     assert watch.find_rig(prefix="rig-b", directory=tmp_path)[1] == "rig-b"
     assert watch.find_rig(port=7447, prefix="rig-b", directory=tmp_path)[2].prefix == "rig-b"
-    with pytest.raises(RigError, match="matching --prefix rig-c"):
+    with pytest.raises(RigError, match=r"matching option\.prefix rig-c"):
         watch.find_rig(prefix="rig-c", directory=tmp_path)
     with pytest.raises(ConfigError, match="not on loopback"):
         watch.find_rig(connect="tcp/10.0.0.1:7447", directory=tmp_path)

@@ -15,6 +15,7 @@ import sys
 from forcerig import __version__
 from forcerig.errors import RigError
 from forcerig.rig.cli import live, logs, runs, studies, wire
+from forcerig.rig.cli.options import flags_named, parser_flags
 
 EXAMPLES = """
 examples:
@@ -62,11 +63,13 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C / SIGINT stops a run cleanly even when started from a shell that made its
     # background jobs ignore SIGINT (the children inherit the handler's absence, too)
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.flags = parser_flags(parser)  # the handlers say a run's failure with them too
     try:
         return int(args.fn(args))
-    except RigError as exc:
-        print(f"forcerig: error: {exc}", file=sys.stderr)
+    except RigError as exc:  # what is said below the CLI names options: said as our flags
+        print(f"forcerig: error: {flags_named(str(exc), args.flags)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("forcerig: interrupted", file=sys.stderr)

@@ -7,13 +7,42 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import sys
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
+
+if TYPE_CHECKING:
+    from forcerig.rig.launch.setup import Setup
+
+#: how the code below the command line names a setting in what it says: ``option.NAME``
+#: (``option.allow_remote``), which the command line says as its flag (``--allow-remote``)
+OPTION = re.compile(r"\boption\.([a-z][a-z_]*)")
+
+
+def flags_named(text: str, flags: Collection[str] | None = None) -> str:
+    """``text`` with each ``option.NAME`` that is one of ``flags`` (``--name-like-this``;
+    None: any) said as that flag; other names are left as they are."""
+    def flag(m: re.Match[str]) -> str:
+        f = "--" + m.group(1).replace("_", "-")
+        return f if flags is None or f in flags else m.group(0)
+
+    return OPTION.sub(flag, text)
+
+
+def parser_flags(parser: argparse.ArgumentParser) -> set[str]:
+    """Every ``--flag`` of ``parser`` and its subcommands."""
+    out: set[str] = set()
+    for action in parser._actions:
+        out.update(o for o in action.option_strings if o.startswith("--"))
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out |= parser_flags(sub)
+    return out
 
 
 def overrides(pairs: list[str] | None) -> dict[str, Any]:
@@ -67,7 +96,7 @@ def can_spec(text: str) -> str:
     try:
         resolve_can_spec(text, None)
     except RigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+        raise argparse.ArgumentTypeError(flags_named(str(exc))) from None
     return text
 
 
@@ -89,7 +118,7 @@ def prefix(text: str) -> str:
     try:
         return check_prefix(text)
     except RigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+        raise argparse.ArgumentTypeError(flags_named(str(exc))) from None
 
 
 def listen(text: str) -> str:
@@ -99,24 +128,23 @@ def listen(text: str) -> str:
     try:
         _, port = endpoint_host_port(text, "--listen")
     except RigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+        raise argparse.ArgumentTypeError(flags_named(str(exc))) from None
     if port == 0:
         raise argparse.ArgumentTypeError(f"--listen {text}: give the port (0 would be a "
                                          "random one nobody could be told)")
     return text
 
 
-def zenoh_setup(args: argparse.Namespace) -> dict[str, Any]:
-    """The Zenoh set-up of ``run`` and ``demo``: ``--router`` (loopback unless
-    ``--allow-remote``), ``--listen``, ``--prefix``, ``--port``."""
+def run_setup(args: argparse.Namespace) -> Setup:
+    """The set-up of ``run`` and ``demo`` (``rig.launch.setup.Setup``): ``--router``
+    (loopback unless ``--allow-remote``), ``--listen``, ``--prefix``, ``--port``, ``--can``,
+    ``--external``, ``--hosts`` and what goes with it."""
     from forcerig.bus.session import check_endpoint
+    from forcerig.rig.launch.setup import Setup
 
     router = ""
     if args.router:
         router = check_endpoint(args.router, allow_remote=args.allow_remote, flag="--router")
-        if args.port or args.listen:
-            raise RigError(f"--router {router}: the rig then spawns no router of its own, so "
-                           f"{'--port' if args.port else '--listen'} (its router's) cannot apply")
     netem: dict[str, Any] = {}
     attach = ""
     if args.hosts:
@@ -133,15 +161,17 @@ def zenoh_setup(args: argparse.Namespace) -> dict[str, Any]:
                 f"--recorder-host {args.recorder_host}" if args.recorder_host != "rig"
                 else "--netem")
         raise RigError(f"{flag}: only with --hosts netns")
-    return {"router": router, "listen": tuple(args.listen or ()), "prefix": args.prefix,
-            "port": args.port, "hosts": args.hosts or "", "router_host": args.router_host,
-            "netem": netem, "hosts_attach": attach}
+    return Setup(router=router, listen=tuple(args.listen or ()), prefix=args.prefix,
+                 port=args.port, can=args.can, external=tuple(getattr(args, "external", None)
+                                                              or ()),
+                 hosts=args.hosts or "", router_host=args.router_host, netem=netem,
+                 hosts_attach=attach)
 
 
-def elsewhere(args: argparse.Namespace, setup: dict[str, Any]) -> int | None:
+def elsewhere(args: argparse.Namespace, setup: Setup) -> int | None:
     """``--recorder-host plant|controller``: the whole command run again on that host
     (``rig.hosts.run_on_host``), its exit code; None to run here."""
-    if not setup["hosts"] or args.recorder_host == "rig" or setup["hosts_attach"]:
+    if not setup.hosts or args.recorder_host == "rig" or setup.hosts_attach:
         return None
     from forcerig.rig.launch.hosts import run_on_host
 
@@ -150,7 +180,7 @@ def elsewhere(args: argparse.Namespace, setup: dict[str, Any]) -> int | None:
                        "server would listen on that host's own loopback, out of reach; "
                        "watch the log afterwards, or keep the recorder on the rig host")
     return run_on_host(args.recorder_host, sys.argv[1:], router_host=args.router_host,
-                       netem=setup["netem"])
+                       netem=dict(setup.netem))
 
 
 @contextlib.contextmanager

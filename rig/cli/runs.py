@@ -39,16 +39,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scen = opt.load(args)
     out = Path(args.out) if args.out else Path("runs") / f"{scen.run.id}.mcap"
-    setup = opt.zenoh_setup(args)
+    setup = opt.run_setup(args)
     if (code := opt.elsewhere(args, setup)) is not None:
         return code
     with opt.live(args) as live:
-        report = run_scenario(scen, out, can=args.can, external=tuple(args.external or ()),
-                              progress=not args.no_progress, live=live, **setup)
+        report = run_scenario(scen, out, setup, progress=not args.no_progress, live=live)
     if args.json:
-        print(json.dumps(report.to_dict(), indent=2))
+        print(opt.flags_named(json.dumps(report.to_dict(), indent=2), args.flags))
     else:
-        print(report.text())
+        print(opt.flags_named(report.text(), args.flags))
     return 0 if report.ok else 1
 
 
@@ -77,22 +76,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     scen = opt.load(args)
     t0 = time.monotonic()
-    setup = opt.zenoh_setup(args)
+    setup = opt.run_setup(args)
     if (code := opt.elsewhere(args, setup)) is not None:
         return code
     with opt.live(args) as live:
-        rows, fig, report = run_demo(scen, Path(args.out), can=args.can,
-                                     progress=not args.no_progress, live=live, **setup)
+        rows, fig, report = run_demo(scen, Path(args.out), setup,
+                                     progress=not args.no_progress, live=live)
     failed = [f"{n}: {r.failure}" for n, r in report.runs.items() if not r.ok]
     if args.json:
-        print(json.dumps({"rows": [r.to_dict() for r in rows], "plot": str(fig),
-                          "failed": failed}, indent=2))
+        print(opt.flags_named(json.dumps({"rows": [r.to_dict() for r in rows],
+                                          "plot": str(fig), "failed": failed}, indent=2),
+                              args.flags))
     else:
         print(f"\n{scen.run.title} ({scen.run.clock}, {time.monotonic() - t0:.0f} s)")
         print(f"  claim: {scen.run.claim}\n")
         print(table(rows))
         for f in failed:
-            print(f"RUN FAILED: {f}")
+            print(opt.flags_named(f"RUN FAILED: {f}", args.flags))
         print(f"\nplot: {fig}\nlogs: {args.out}/")
         late = [r for r in rows if not r.timing_ok]
         ok = rows and all(r.ok for r in rows) and not failed and not late

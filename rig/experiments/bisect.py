@@ -13,10 +13,14 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.scenario import Scenario
+
+if TYPE_CHECKING:
+    from forcerig.rig.launch.setup import Setup
+    from forcerig.rig.recording.recorder import LiveSink
 
 #: keys whose stable side is above the threshold (a minimum stable value)
 STABLE_ABOVE = {"controller.d_des_n"}
@@ -59,9 +63,11 @@ class Bisection:
                 "bracket": [self.lo, self.hi], "probes": self.probes, "failure": self.failure}
 
 
-def bisect(scen: Scenario, out: Path, variant: str = "", *,
-           progress: Callable[[str], None] | None = None, **orch: Any) -> Bisection:
-    """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs."""
+def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = None, *,
+           progress: Callable[[str], None] | None = None,
+           live: LiveSink | None = None) -> Bisection:
+    """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs (each set up
+    by ``setup``, its records also to ``live``)."""
     from forcerig.rig.launch.orchestrator import Orchestrator
     from forcerig.rig.metrics.analysis import force_metrics, read_log
 
@@ -74,7 +80,7 @@ def bisect(scen: Scenario, out: Path, variant: str = "", *,
         s = scen_mod.with_overrides(base, {b.key: value}, "bisect")
         path = out.with_name(f"{out.stem}.bisect{'.' + variant if variant else ''}"
                              f".{len(res.probes)}{out.suffix}")
-        r = Orchestrator(s, path, progress=False, **orch).run()
+        r = Orchestrator(s, path, setup, progress=False, live=live).run()
         if not r.ok:
             res.failure = r.failure
             return None

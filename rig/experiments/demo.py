@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,6 +34,10 @@ from forcerig.rig.metrics.analysis import (
     realtime_timing,
 )
 from forcerig.rig.scenario import Scenario
+
+if TYPE_CHECKING:
+    from forcerig.rig.launch.setup import Setup
+    from forcerig.rig.recording.recorder import LiveSink
 
 LAW_NAMES = {"force_direct": "direct (5.20)", "force_integral": "integral (5.22)"}
 
@@ -212,18 +216,18 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
     return path
 
 
-def run_demo(scen: Scenario, outdir: Path, *, can: str | None = None,
-             progress: bool = True, **zenoh_setup: Any) -> tuple[list[DemoRow], Path, Any]:
+def run_demo(scen: Scenario, outdir: Path, setup: Setup | None = None, *,
+             progress: bool = True, live: LiveSink | None = None
+             ) -> tuple[list[DemoRow], Path, Any]:
     """Run every variant, judge each, write the figure: (rows, figure, run report).
 
-    ``zenoh_setup``: ``port``, ``router``, ``listen``, ``prefix`` of every run
-    (``rig.experiment.run_scenario``).
+    ``setup`` and ``live``: as for every run of ``rig.experiments.experiment.run_scenario``.
     """
     from forcerig.rig.experiments.experiment import run_scenario
 
     outdir.mkdir(parents=True, exist_ok=True)
-    report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", can=can, progress=progress,
-                          **zenoh_setup)
+    report = run_scenario(scen, outdir / f"{scen.run.id}.mcap", setup, progress=progress,
+                          live=live)
     rows = []
     for name, res in report.runs.items():
         if not res.ok:

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from forcerig.bus.schema import PREFIX
 from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.checks import Check
@@ -23,6 +22,7 @@ from forcerig.rig.judging.verdict import bisection_checks, predict, row_checks, 
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
+    from forcerig.rig.launch.setup import Setup
     from forcerig.rig.recording.recorder import LiveSink
 
 
@@ -117,21 +117,13 @@ def incomplete(analysis: dict[str, Any]) -> str:
                      "missing" for t, v in sorted(lost.items()))
 
 
-def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
-                 external: tuple[str, ...] = (), port: int = 0,
-                 progress: bool = True, router: str = "", listen: tuple[str, ...] = (),
-                 prefix: str = PREFIX, live: LiveSink | None = None, hosts: str = "",
-                 router_host: str = "rig", netem: dict[str, Any] | None = None,
-                 hosts_attach: str = "") -> Report:
+def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
+                 progress: bool = True, live: LiveSink | None = None) -> Report:
     """Run every variant of a scenario, analyse each log, judge the row's claim.
 
-    ``live``: a live viewer every run's records go to as well (``--foxglove``).
-
-    ``router``, ``listen`` and ``prefix`` are the Zenoh set-up of every run, bisection
-    probes included (``rig.orchestrator.Orchestrator``); ``hosts`` ("netns") and
-    ``router_host`` spread every run over network hosts of its own (``rig.hosts``), with
-    the kernel's ``netem`` on the links of the hosts it names (``hosts_attach``: hosts
-    made by the parent of this process, ``rig.hosts.run_on_host``).
+    ``setup``: how the processes of every run meet, bisection probes included
+    (``rig.launch.setup.Setup``: router, prefix, CAN bus, external nodes, hosts);
+    ``live``: a live viewer every run's records go to as well.
     """
     from forcerig.rig.judging.verdict import analyse_log
     from forcerig.rig.launch.orchestrator import Orchestrator
@@ -142,14 +134,10 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
     for name in names:  # refuse what cannot work before anything starts
         tracker_check(scen if name == "base" else scen_mod.variant(scen, name))
     report = Report(scen)
-    zenoh_setup: dict[str, Any] = {"router": router, "listen": listen, "prefix": prefix,
-                                   "live": live, "hosts": hosts, "router_host": router_host,
-                                   "netem": netem, "hosts_attach": hosts_attach}
     for name in names:
         v = scen if name == "base" else scen_mod.variant(scen, name)
         path = out if name == "base" else out.with_name(f"{out.stem}.{name}{out.suffix}")
-        res = Orchestrator(v, path, can=can, external=external, port=port,
-                           progress=progress, **zenoh_setup).run()
+        res = Orchestrator(v, path, setup, progress=progress, live=live).run()
         report.runs[name] = res
         if res.law_error:  # the user's law failed its contract: a bad scenario, exit 2
             raise LawError(f"{res.law_error} (the run stopped; its log: {path})",
@@ -175,8 +163,8 @@ def run_scenario(scen: Scenario, out: Path, *, can: str | None = None,
             for v in targets:
                 say = (lambda msg, v=v: print(f"[bisect {v or 'base'}] {msg}", flush=True)) \
                     if progress else None
-                report.bisections[v or "base"] = bisect(scen, out, v, progress=say, can=can,
-                                                        **zenoh_setup)
+                report.bisections[v or "base"] = bisect(scen, out, v, setup, progress=say,
+                                                        live=live)
             report.row += bisection_checks(scen, report.bisections)
     if report.analyses:
         from forcerig.rig.judging.plot import plot_report

@@ -55,7 +55,7 @@ def replay(original: Path, out: Path, *, progress: bool = True) -> Replay:
     from forcerig.rig.launch.orchestrator import Orchestrator
 
     if out.resolve() == original.resolve():
-        raise RigError(f"--out {out}: would overwrite the log being replayed")
+        raise RigError(f"option.out {out}: would overwrite the log being replayed")
     log = read_log(original)
     scen = log.scenario
     res = Orchestrator(scen, out, progress=progress).run()

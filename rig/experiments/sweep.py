@@ -62,7 +62,7 @@ def _number(text: str, key: str) -> tuple[float, str]:
     m = _VALUE.match(text)
     if not m:
         raise ConfigError(f"expected a number (times may take s, ms, us), got {text!r}",
-                          key=f"--vary {key}")
+                          key=f"option.vary {key}")
     unit = m.group(2) or ""
     return float(m.group(1)) * _TIME_UNITS[unit], unit
 
@@ -73,13 +73,13 @@ def parse_vary(arg: str, base: Scenario) -> Axis:
     key = key.strip()
     if not sep or not spec.strip():
         raise ConfigError("expected KEY=LO:HI:N or KEY=A,B,C, e.g. controller.k_f=0.2:3:12",
-                          key=f"--vary {arg}")
+                          key=f"option.vary {arg}")
     parts = key.split(".")
     is_link = len(parts) == 3 and parts[0] == "link"
     if not is_link and not scen_mod.is_number_key(base, key):
         raise ConfigError("must name a number of the scenario (e.g. controller.k_f), of its "
                           "law's parameters (e.g. controller.params.k_p) or a link "
-                          "impairment (e.g. link.command.delay)", key=f"--vary {key}")
+                          "impairment (e.g. link.command.delay)", key=f"option.vary {key}")
     if "," in spec:
         vals = [_number(t, key) for t in spec.split(",")]
         values = [v for v, _ in vals]
@@ -90,19 +90,19 @@ def parse_vary(arg: str, base: Scenario) -> Axis:
         if len(bits) == 4 and bits[3].strip() in ("lin", "log"):
             scale = bits.pop().strip()
         if len(bits) != 3:
-            raise ConfigError("expected LO:HI:N[:log] or A,B,C", key=f"--vary {key}")
+            raise ConfigError("expected LO:HI:N[:log] or A,B,C", key=f"option.vary {key}")
         (lo, u_lo), (hi, u_hi) = _number(bits[0], key), _number(bits[1], key)
         unit = u_lo or u_hi
         try:
             n = int(bits[2])
         except ValueError:
             raise ConfigError(f"N must be an integer >= 1, got {bits[2]!r}",
-                              key=f"--vary {key}") from None
+                              key=f"option.vary {key}") from None
         if n < 1 or not hi >= lo:
-            raise ConfigError(f"need N >= 1 and HI >= LO, got {spec!r}", key=f"--vary {key}")
+            raise ConfigError(f"need N >= 1 and HI >= LO, got {spec!r}", key=f"option.vary {key}")
         if scale == "log":
             if lo <= 0:
-                raise ConfigError("a :log axis needs LO > 0", key=f"--vary {key}")
+                raise ConfigError("a :log axis needs LO > 0", key=f"option.vary {key}")
             values = list(np.geomspace(lo, hi, n)) if n > 1 else [lo]
         else:
             values = list(np.linspace(lo, hi, n)) if n > 1 else [lo]
@@ -121,7 +121,7 @@ def point(base: Scenario, values: dict[str, float]) -> Scenario:
         cls = scen_mod.SECTIONS.get(sec) if sec != "link" or k.count(".") == 1 else None
         hints = typing.get_type_hints(cls) if cls else {}
         over[k] = round(v) if hints.get(name) is int else v
-    return scen_mod.with_overrides(base, over, "--vary")
+    return scen_mod.with_overrides(base, over, "option.vary")
 
 
 # -- the theory at one point -------------------------------------------------------

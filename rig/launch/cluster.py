@@ -67,7 +67,7 @@ _DIE_WITH_WORKER = (
 )
 
 
-def check_scheduler(address: str, *, allow_remote: bool = False, flag: str = "--scheduler"
+def check_scheduler(address: str, *, allow_remote: bool = False, flag: str = "option.scheduler"
                     ) -> str:
     """Validate a Dask scheduler address ``tcp://HOST:PORT``; remote hosts need ``allow_remote``.
 
@@ -85,7 +85,7 @@ def check_scheduler(address: str, *, allow_remote: bool = False, flag: str = "--
     host = m[1].strip("[]")
     if not allow_remote and not is_loopback(host):
         raise ConfigError(f"{flag} {address}: not on loopback (allowed: tcp://127.0.0.1:PORT "
-                          "or tcp://localhost:PORT); pass --allow-remote-scheduler to use a "
+                          "or tcp://localhost:PORT); pass option.allow_remote_scheduler to use a "
                           "scheduler on another host")
     return address.strip()
 
@@ -288,7 +288,7 @@ def run_many_dask(jobs: dict[str, Sequence[str]],
             try:
                 client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError) as exc:
-                raise RigError(f"--scheduler {scheduler}: no Dask scheduler answered "
+                raise RigError(f"option.scheduler {scheduler}: no Dask scheduler answered "
                                f"({type(exc).__name__}: {exc})") from None
         else:
             client = Client(stack.enter_context(_embedded(workers)))
@@ -321,7 +321,7 @@ ENGINES = ("local", "dask")
 def check_engine(cluster: str) -> None:
     """Refuse a ``--cluster`` that is not one of :data:`ENGINES`, before anything starts."""
     if cluster not in ENGINES:
-        raise ConfigError(f"{cluster!r}: allowed: {', '.join(ENGINES)}", key="--cluster")
+        raise ConfigError(f"{cluster!r}: allowed: {', '.join(ENGINES)}", key="option.cluster")
 
 
 def run_jobs(jobs: dict[str, Sequence[str]],

@@ -100,13 +100,13 @@ def parse_netem_arg(arg: str, into: dict[str, Netem] | None = None) -> dict[str,
     head, sep, value = arg.partition("=")
     host, _, name = head.strip().partition(".")
     if not sep or host not in ("plant", "controller") or name not in NETEM_FIELDS:
-        raise ConfigError(f"--netem {arg}: expected HOST.FIELD=VALUE with HOST plant or "
+        raise ConfigError(f"option.netem {arg}: expected HOST.FIELD=VALUE with HOST plant or "
                           f"controller and FIELD one of {', '.join(NETEM_FIELDS)} "
                           "(e.g. plant.delay=20ms, plant.jitter=2ms:normal, plant.loss=1%)")
-    fields = parse_field(name, value, f"--netem {head.strip()}")
+    fields = parse_field(name, value, f"option.netem {head.strip()}")
     dist = fields.get("jitter_dist")
     if dist is not None and dist not in NETEM_DISTS:
-        raise ConfigError(f"--netem {arg}: jitter distribution {dist!r}; allowed with netem: "
+        raise ConfigError(f"option.netem {arg}: jitter distribution {dist!r}; allowed with netem: "
                           f"{', '.join(NETEM_DISTS)}")
     cur = out.get(host, Netem())
     out[host] = Netem(**{**cur.__dict__, **fields})  # type: ignore[arg-type]
@@ -136,11 +136,11 @@ class Host:
 def check_possible() -> None:
     """Raise ConfigError naming what ``--hosts netns`` lacks here (root, the commands)."""
     if os.geteuid() != 0:
-        raise ConfigError("--hosts netns: needs root (it creates network namespaces and "
-                          "veth links); run as root, or leave --hosts out (loopback)")
+        raise ConfigError("option.hosts netns: needs root (it creates network namespaces and "
+                          "veth links); run as root, or leave option.hosts out (loopback)")
     missing = [c for c in ("ip", "unshare", "nsenter") if shutil.which(c) is None]
     if missing:
-        raise ConfigError(f"--hosts netns: needs the commands {', '.join(missing)} "
+        raise ConfigError(f"option.hosts netns: needs the commands {', '.join(missing)} "
                           "(Debian: iproute2, util-linux)")
 
 
@@ -179,7 +179,8 @@ class Hosts:
 
     def __init__(self, router_on: str = "rig") -> None:
         if router_on not in ROUTER_HOSTS:
-            raise ConfigError(f"--router-host {router_on!r}: allowed: {', '.join(ROUTER_HOSTS)}")
+            raise ConfigError(f"option.router_host {router_on!r}: allowed: "
+                              f"{', '.join(ROUTER_HOSTS)}")
         self.router_on = router_on
         self.hosts: dict[str, Host] = {}
         self.subnet = ""
@@ -204,7 +205,7 @@ class Hosts:
         argv = self.command(host, ["ip", *args])
         r = subprocess.run(argv, capture_output=True, text=True, check=False)
         if r.returncode != 0:
-            raise HostsError(f"--hosts netns: `{' '.join(argv)}` failed: "
+            raise HostsError(f"option.hosts netns: `{' '.join(argv)}` failed: "
                              f"{(r.stderr or r.stdout).strip()}")
 
     def _keeper(self, name: str) -> int:
@@ -216,7 +217,7 @@ class Hosts:
         line = p.stdout.readline().decode().strip()
         if line != "READY":
             err = p.stderr.read().decode().strip() if p.stderr and p.poll() is not None else ""
-            raise HostsError(f"--hosts netns: the {name} namespace could not be made "
+            raise HostsError(f"option.hosts netns: the {name} namespace could not be made "
                              f"(unshare --net): {err or line or 'no answer'}")
         return p.pid
 
@@ -276,7 +277,7 @@ class Hosts:
         used = _used_subnets()
         n = next((k for k in [os.getpid() % 250 + 1, *range(1, 255)] if k not in used), 0)
         if not n:
-            raise HostsError(f"--hosts netns: every {SUBNET_PREFIX}.N.0/24 is in use here")
+            raise HostsError(f"option.hosts netns: every {SUBNET_PREFIX}.N.0/24 is in use here")
         self.subnet = f"{SUBNET_PREFIX}.{n}.0/24"
         for name in ("switch", "plant", "controller"):
             self._keeper(name)
@@ -321,7 +322,7 @@ class Hosts:
         while link.exists() and time.monotonic() < deadline:
             time.sleep(0.02)
         if link.exists():  # a process still in a namespace holds it: the run says so
-            raise HostsError(f"--hosts netns: the link {self.tag} is still here after "
+            raise HostsError(f"option.hosts netns: the link {self.tag} is still here after "
                              f"{GONE_WAIT:g} s (a process is left in a namespace)")
 
     def __enter__(self) -> Hosts:
@@ -345,7 +346,7 @@ class Hosts:
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.setns(fd, CLONE_NEWNET) != 0:
-                raise HostsError(f"--hosts netns: cannot enter the {host} host's namespace: "
+                raise HostsError(f"option.hosts netns: cannot enter the {host} host's namespace: "
                                  f"{os.strerror(ctypes.get_errno())}")
         finally:
             os.close(fd)
@@ -377,7 +378,7 @@ class Hosts:
                 if "unknown" in why.lower():
                     why += (" -- this kernel has no netem (sch_netem); the microVM tier's "
                             "kernel has (docs/hosts.md)")
-                raise HostsError(f"--netem {host}: `{' '.join(argv)}` failed: {why}")
+                raise HostsError(f"option.netem {host}: `{' '.join(argv)}` failed: {why}")
         self.netems[host] = spec
 
     def topology(self) -> dict[str, Any]:
@@ -417,7 +418,7 @@ def run_on_host(here: str, argv: list[str], *, router_host: str = "rig",
     Returns the command's exit code.
     """
     if here not in HOST_NAMES:
-        raise ConfigError(f"--recorder-host {here!r}: allowed: {', '.join(HOST_NAMES)}")
+        raise ConfigError(f"option.recorder_host {here!r}: allowed: {', '.join(HOST_NAMES)}")
     net = Hosts(router_host).up()
     proc: subprocess.Popen[bytes] | None = None
     path = ""

@@ -12,7 +12,7 @@ one (``--router``); every key is under the run's prefix (``--prefix``), so that 
 one router do not cross. While it runs, a state file in ``runs/.live`` says where its
 router is, for ``forcerig topics`` and ``echo`` (``rig/recording/watch.py``).
 
-With ``hosts="netns"`` (``--hosts netns``) the run is spread over network hosts made
+With ``Setup(hosts="netns")`` (``--hosts netns``) the run is spread over network hosts made
 for it (``rig/launch/hosts.py``): the plant on one, the controller and the sensor with their
 CAN bus on another, the router where ``router_host`` says, the recorder here; the
 hosts are removed after the run, however it ends.
@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -30,7 +31,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO, TypeVar
@@ -62,7 +63,8 @@ from forcerig.errors import (
     RigTimeoutError,
 )
 from forcerig.plant.make_urdf import URDF_PATH
-from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError, Netem
+from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError
+from forcerig.rig.launch.setup import Setup
 from forcerig.rig.recording.recorder import LiveSink, Recorder, add_view
 from forcerig.rig.recording.viz import Viz
 from forcerig.rig.recording.watch import LIVE_DIR, LiveFile, write_live
@@ -120,6 +122,53 @@ def _raise_terminated(_signum: int, _frame: object) -> None:
 def _note_signal(signum: int, _frame: object) -> None:
     print(f"[rig] signal {signum} during clean-up: finishing the clean-up first",
           file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def _run_signals() -> Iterator[Callable[[], None]]:
+    """SIGTERM raises (as Ctrl-C does) while a run is set up and runs; the block gets a
+    ``shield`` to call when its clean-up begins, from which on both signals are only noted.
+    The handlers before are back after the block. Off the main thread: nothing to do."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    old_int = signal.getsignal(signal.SIGINT)
+
+    def shield() -> None:
+        signal.signal(signal.SIGINT, _note_signal)
+        signal.signal(signal.SIGTERM, _note_signal)
+
+    try:
+        yield shield
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+class _StopAll:
+    """The stop of a run's nodes, begun once: the ``stop`` broadcast, SIGINT to each node's
+    process group, and from then ``GRACE`` s for all of them together to end; each child's
+    own clean-up waits against that one deadline (``Orchestrator._child``)."""
+
+    def __init__(self, orch: Orchestrator, session: zenoh.Session, prefix: str) -> None:
+        self.orch, self.session, self.prefix = orch, session, prefix
+        self.deadline = math.inf
+        self.begun = False
+
+    def __call__(self) -> None:
+        """Begin the stop (again: nothing)."""
+        if self.begun:
+            return
+        self.begun = True
+        with contextlib.suppress(Exception):
+            self.session.put(f"{self.prefix}/control",
+                             RunControl("stop", time.monotonic_ns()).to_json(), encoding=JSON)
+        for p in self.orch.children.values():
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGINT)
+        self.deadline = time.monotonic() + GRACE
 
 
 def exit_cause(code: int) -> str:
@@ -193,52 +242,28 @@ class Orchestrator:
         self,
         scen: Scenario,
         out: Path,
+        setup: Setup | None = None,
         *,
-        can: str | None = None,
-        external: tuple[str, ...] = (),
-        port: int = 0,
         progress: bool = True,
         log: TextIO = sys.stderr,
-        router: str = "",
-        listen: tuple[str, ...] = (),
-        prefix: str = schema.PREFIX,
         live: LiveSink | None = None,
-        hosts: str = "",
-        router_host: str = "rig",
-        netem: dict[str, Netem] | None = None,
-        hosts_attach: str = "",
     ) -> None:
-        """``router``: an existing Zenoh router's endpoint to use instead of spawning one
-        (checked by the caller: loopback unless allowed); ``listen``: more endpoints the
-        spawned router listens on, on purpose; ``prefix``: the head of every key of this
-        rig, so that rigs sharing a router do not cross; ``live``: where every record goes
-        as well as the log (``rig.liveview.LiveServer``, ``--foxglove``); ``hosts``:
-        "" (every process on this machine's loopback) or "netns" (``rig.hosts``), with
-        the router on ``router_host`` (rig, plant or controller) and the kernel's netem
-        on the links of the hosts ``netem`` names; ``hosts_attach``: the hosts were made
-        by the process that started this one on one of them (``--recorder-host``,
-        ``rig.hosts.run_on_host``), and this run uses them as they are."""
+        """``setup``: how the run's processes meet (``rig.launch.setup.Setup``: the router,
+        the key prefix, the CAN bus, the nodes started elsewhere, the hosts; default: all
+        on this machine's loopback); ``live``: where every record goes as well as the log
+        (``rig.recording.liveview.LiveServer``)."""
+        setup = setup or Setup()
+        self.setup = setup
         self.scen = scen
         self.out = out
-        self.can_choice = can or scen.link.can_bus
-        self.external = external
-        self.port = port
-        self.router = router
-        self.listen = listen
-        self.prefix = schema.check_prefix(prefix)
-        if router and (port or listen):
-            raise ConfigError(f"--router {router}: the rig spawns no router of its own, so "
-                              "--port and --listen (which are its router's) do not apply")
-        if hosts not in ("", "netns"):
-            raise ConfigError(f"--hosts {hosts!r}: allowed: netns (or leave it out: loopback)")
-        if hosts and (router or listen or external):
-            flag = "--router" if router else "--listen" if listen else "--external"
-            raise ConfigError(f"--hosts netns makes the run's own network, so {flag} (which "
-                              "joins hosts of your own) does not apply; see docs/hosts.md's "
-                              "two-machine recipe for that")
-        if netem and not hosts:
-            raise ConfigError("--netem puts the kernel's netem on the links between hosts: "
-                              "only with --hosts netns (on one host: --link)")
+        self.can_choice = setup.can or scen.link.can_bus
+        self.external = setup.external
+        self.port = setup.port
+        self.router = setup.router
+        self.listen = setup.listen
+        self.prefix = setup.prefix
+        hosts, hosts_attach, router_host = setup.hosts, setup.hosts_attach, setup.router_host
+        netem = setup.netem
         self.net: Hosts | None = (Hosts.attach(hosts_attach) if hosts and hosts_attach
                                   else Hosts(router_host) if hosts else None)
         self.netem = dict(netem or {})
@@ -265,6 +290,8 @@ class Orchestrator:
         self._threads: list[threading.Thread] = []
         self._can_recording: _CanRecording | None = None  # the recorder's CAN bus
         self._rt = False  # this thread holds the recorder's SCHED_FIFO priority
+        self.endpoint = ""  # the run's Zenoh router, once the bus is up
+        self.failure = ""  # why the run failed, the first reason given ("": it did not)
 
     def say(self, text: str) -> None:
         """Print a line of the run's output."""
@@ -349,28 +376,6 @@ class Orchestrator:
             e = errors[0]
             return f"{e.node} reported {e.kind}: {e.detail}"
         return None
-
-    def _stop_children(self) -> None:
-        for p in self.children.values():
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + GRACE
-        for p in self.children.values():
-            try:
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        for name, p in self.children.items():
-            if p.poll() is None:
-                self.say(f"{name} did not stop within {GRACE:g} s: killing it")
-            try:
-                os.killpg(p.pid, signal.SIGKILL)  # the group: nothing of it may survive
-            except (ProcessLookupError, PermissionError):
-                pass
-            p.wait()
 
     # -- the run --------------------------------------------------------------------
     def _recorder_priority(self, on: bool) -> str:
@@ -558,10 +563,10 @@ class Orchestrator:
             if self.net.make_vcan(name):
                 return False, f"socketcan:{name}"
             if choice != "auto":
-                raise ConfigError(f"--can {choice}: this kernel has no vcan to make on the "
+                raise ConfigError(f"option.can {choice}: this kernel has no vcan to make on the "
                                   "controller's host; allowed here: auto, loopback")
             return True, "loopback"
-        raise ConfigError(f"--can {choice}: across hosts the CAN bus is made on the "
+        raise ConfigError(f"option.can {choice}: across hosts the CAN bus is made on the "
                           "controller's host; allowed: auto, loopback, socketcan:vcanN")
 
     def _check_prefix_free(self) -> None:
@@ -580,8 +585,8 @@ class Orchestrator:
         finally:
             ask.close()
         if taken:
-            raise BusError(f"--prefix {self.prefix}: another rig runs under this prefix on "
-                           f"the router {self.router}; give this one another --prefix")
+            raise BusError(f"option.prefix {self.prefix}: another rig runs under this prefix on "
+                           f"the router {self.router}; give this one another option.prefix")
 
     def _write_live(self, endpoint: str) -> LiveFile | None:
         """The run's state file (``forcerig topics`` and ``echo`` find the rig by it); a
@@ -612,157 +617,219 @@ class Orchestrator:
         return rec
 
     def run(self) -> RunResult:
-        """Run the scenario; always cleans up; never raises for a child's failure."""
+        """Run the scenario; always cleans up; never raises for a child's failure.
+
+        Each resource the run takes (the hosts, the bus process, the session, its token,
+        the recorder's CAN bus and threads, the state file, the subscriptions, each child)
+        is registered on one ``ExitStack`` the moment it is taken, so the clean-up is the
+        reverse of the set-up by construction, and a set-up cut short anywhere releases
+        exactly what it had taken. A second Ctrl-C or SIGTERM during the clean-up is noted,
+        not raised: cut short, it left the bus process and Zenoh's threads behind.
+        """
         t0 = time.monotonic()
-        in_main = threading.current_thread() is threading.main_thread()
-        old_term = signal.signal(signal.SIGTERM, _raise_terminated) if in_main else None
-        failure = ""
-        spec = self.can_choice
-        endpoint = ""
+        self.failure = ""
+        recorder = self._new_recorder(self.prefix)
+        with _run_signals() as shield:
+            stack = contextlib.ExitStack()
+            try:
+                self._set_up_and_run(stack, recorder)
+            except KeyboardInterrupt:
+                self._fail("interrupted (Ctrl-C)")
+            except _TerminatedError:
+                self._fail("terminated (SIGTERM)")
+            except (RigError, OSError) as exc:
+                self._fail(f"{type(exc).__name__}: {exc}")
+            finally:
+                shield()
+                stack.close()
+        return RunResult(self.out, not self.failure, self.can_spec or self.can_choice,
+                         self.endpoint, time.monotonic() - t0, self.failure,
+                         dict(recorder.counts), list(self.events), recorder.missing,
+                         self._law_error(self.failure))
+
+    def _fail(self, why: str) -> None:
+        """The run failed: the first reason given is the one it says."""
+        self.failure = self.failure or why
+
+    def _set_up_and_run(self, stack: contextlib.ExitStack, recorder: Recorder) -> None:
+        """Take the run's resources in order, each registered on ``stack``; run it."""
         prefix = self.prefix
-        recorder = self._new_recorder(prefix)
-        live: LiveFile | None = None
-        subs: list[zenoh.Subscriber | zenoh.Queryable] = []
-        session: zenoh.Session | None = None
-        token: zenoh.LivelinessToken | None = None
-        cfg_path: Path | None = None
-        try:
-            if self.net is not None:
-                self.net.up()
-                for host, spec in self.netem.items():
-                    self.net.netem(host, spec)
-                self.say(self.net.describe())
-                hub, spec = self._can_across_hosts()
-            else:
-                hub = spec == "loopback" or (spec == "auto" and not vcan_available())
-            self.can_hub = hub
-            endpoint, hub_address = self._start_bus(hub)
+        stack.callback(self._close_log, recorder)  # last: it says the run's failure
+        spec = self.can_choice
+        if self.net is not None:
+            stack.enter_context(self._hosts_up())
+            hub, spec = self._can_across_hosts()
+        else:
+            hub = spec == "loopback" or (spec == "auto" and not vcan_available())
+        self.can_hub = hub
+        stack.callback(self._stop_hub)  # what of the bus process started, if it fails
+        endpoint, hub_address = self._start_bus(hub)
+        self.endpoint = endpoint
+        with self._recorder_priority_window() as rt_granted:
             # the session's threads and the recorder's inherit this thread's priority
-            rt_granted = self._recorder_priority(True)
             session = open_session(endpoint)
+            stack.callback(session.close)
             self._session = session
             if self.router and not wait_router(session, ROUTER_WAIT):
-                raise BusError(f"--router {endpoint}: no Zenoh router answered there within "
-                               f"{ROUTER_WAIT:g} s (is it running, and is it a router?)")
+                raise BusError(f"option.router {endpoint}: no Zenoh router answered there "
+                               f"within {ROUTER_WAIT:g} s (is it running, and is it a "
+                               "router?)")
             if self.router:
                 self._check_prefix_free()
             # nodes elsewhere stop when this token goes, however this process ends
             token = session.liveliness().declare_token(
                 schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", prefix))
+            stack.callback(token.undeclare)
             spec = resolve_can_spec(f"loopback:{hub_address}" if hub else spec, None)
             self.can_spec = spec
             self._record_can(spec)
-            self.say(f"zenoh router {endpoint}" + (" (--router: not the rig's own)"
+            stack.callback(self._close_can_recording)
+            self.say(f"zenoh router {endpoint}" + (" (an outside router, not the rig's own)"
                      if self.router else " (multicast scouting off)")
                      + "".join(f", also listening on {e}" for e in self.listen)
                      + (f"; key prefix {prefix}" if prefix != schema.PREFIX else "")
                      + f"; CAN bus: {spec}")
             live = self._write_live(endpoint)
-            recorder.metadata("forcerig", {
-                "scenario": self.scen.to_dict(), "seed": str(self.scen.run.seed),
-                "clock": self.scen.run.clock, "can": spec, "zenoh": endpoint,
-                "prefix": prefix, "router": "external" if self.router else "spawned",
-                "listen": json.dumps(list(self.listen)),
-                "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
-            })
-            recorder.metadata("hosts", {"topology": json.dumps(
-                self.net.topology() if self.net else {"kind": "loopback"})})
-            # what the network does to each link, resolved, and the seed that replays it
-            recorder.metadata("impairments", {
-                "seed": str(self.scen.run.seed),
-                **{link: json.dumps(dataclasses.asdict(imp))
-                   for link, imp in self.scen.link.impairments().items()},
-            })
+            if live is not None:  # the run is ending: forcerig topics no longer finds it
+                stack.callback(live.remove)
+            self._write_metadata(recorder, spec, endpoint)
             # the per-step messages come in the nodes' log batches; the rest as sent
             self._record(session, recorder, [schema.key(k, prefix) for k in RECORDED])
-            self._recorder_priority(False)  # the nodes start at normal priority
-            if rt_granted:
-                self.say(f"recorder: {rt_granted}")
-            subs.append(session.declare_subscriber(f"{prefix}/event/*", self._on_event))
-            # a closing node asks what is recorded of it, and waits for it (bus.node)
-            subs.append(session.declare_queryable(
-                schema.key(schema.RECORDER_SEEN, prefix),
-                lambda q: q.reply(q.key_expr, json.dumps(recorder.seen()), encoding=JSON)))
-            subs.append(session.liveliness().declare_subscriber(
-                f"{prefix}/{schema.ALIVE}/*", self._on_alive, history=True))
-            with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
-                f.write(self.scen.to_json())
-                cfg_path = Path(f.name)
-            for name in NODES:
-                if name not in self.external:
-                    self._spawn(name, endpoint, cfg_path, spec)
-            if self.external:
-                # on another host, through the address the router was exposed on
-                there = self.listen[0] if self.listen else endpoint
-                far = not is_loopback(endpoint_host_port(there)[0])
-                self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
-                         f"with  forcerig node NAME --connect {there} --can {spec}"
-                         + (" --allow-remote" if far else "")
-                         + (f" --prefix {prefix}" if prefix != schema.PREFIX else "")
-                         + f" --scenario {self.scen.run.id} (and this run's --set)")
-            self._wait_ready()
-            peers = wait_peers(session, len(NODES), 3.0)
-            self.say(f"all nodes ready ({peers} direct Zenoh links to the recorder): start")
-            session.put(f"{prefix}/control", RunControl("start", time.monotonic_ns()).to_json(),
-                        encoding=JSON)
-            failure = self._supervise(recorder)
-        except KeyboardInterrupt:
-            failure = "interrupted (Ctrl-C)"
-        except _TerminatedError:
-            failure = "terminated (SIGTERM)"
-        except (RigError, OSError) as exc:
-            failure = f"{type(exc).__name__}: {exc}"
+            stack.callback(self._stop_recording_threads)
+        if rt_granted:  # taken back: the nodes start at normal priority
+            self.say(f"recorder: {rt_granted}")
+        stack.callback(session.declare_subscriber(f"{prefix}/event/*",
+                                                  self._on_event).undeclare)
+        # a closing node asks what is recorded of it, and waits for it (bus.node)
+        stack.callback(session.declare_queryable(
+            schema.key(schema.RECORDER_SEEN, prefix),
+            lambda q: q.reply(q.key_expr, json.dumps(recorder.seen()),
+                              encoding=JSON)).undeclare)
+        stack.callback(session.liveliness().declare_subscriber(
+            f"{prefix}/{schema.ALIVE}/*", self._on_alive, history=True).undeclare)
+        with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+            f.write(self.scen.to_json())
+        cfg_path = Path(f.name)
+        stack.callback(cfg_path.unlink, missing_ok=True)
+        # only once it holds the prefix (its token): a run refused because another rig
+        # runs under it (setup.router) must not stop that rig's nodes. Pushed before the
+        # children, so it runs after their clean-up would begin: it is what begins it.
+        stopping = _StopAll(self, session, prefix)
+        for name in NODES:
+            if name not in self.external:
+                stack.enter_context(self._child(name, endpoint, cfg_path, spec, stopping))
+        stack.callback(stopping)
+        if self.external:
+            self._say_external(endpoint, spec)
+        self._wait_ready()
+        peers = wait_peers(session, len(NODES), 3.0)
+        self.say(f"all nodes ready ({peers} direct Zenoh links to the recorder): start")
+        session.put(f"{prefix}/control", RunControl("start", time.monotonic_ns()).to_json(),
+                    encoding=JSON)
+        self._fail(self._supervise(recorder))
+
+    # -- the resources of a run, each released by what took it ---------------------------
+    @contextlib.contextmanager
+    def _hosts_up(self) -> Iterator[None]:
+        """The run's hosts and the kernel's netem on their links; removed at the end (a
+        failure to remove them fails the run, naming what is left)."""
+        assert self.net is not None
+        try:
+            self.net.up()
+            for host, netem in self.netem.items():
+                self.net.netem(host, netem)
+            self.say(self.net.describe())
+            yield
         finally:
-            # a second Ctrl-C (or SIGTERM) must not cut the clean-up short: that left the
-            # bus process and Zenoh's callback threads behind, and the command hanging
-            old_int = signal.signal(signal.SIGINT, _note_signal) if in_main else None
-            if in_main:
-                signal.signal(signal.SIGTERM, _note_signal)
-            if live is not None:
-                live.remove()  # the run is ending: forcerig topics no longer finds it
-            # only once it holds the prefix (its token): a run refused because another
-            # rig runs under it (--router) must not stop that rig's nodes
-            if session is not None and token is not None:
-                with contextlib.suppress(Exception):
-                    session.put(f"{prefix}/control",
-                                RunControl("stop", time.monotonic_ns()).to_json(),
-                                encoding=JSON)
+            try:
+                self.net.down()
+            except HostsError as exc:
+                self._fail(str(exc))
+
+    @contextlib.contextmanager
+    def _recorder_priority_window(self) -> Iterator[str]:
+        """This thread at the recorder's SCHED_FIFO priority while the session and the
+        recording threads are made (they inherit it), taken back however the block ends."""
+        granted = self._recorder_priority(True)
+        try:
+            yield granted
+        finally:
             self._recorder_priority(False)
-            self._stop_children()
-            time.sleep(0.1)  # let the last messages (stats) reach the recorder
-            self._stop_recording.set()
-            for t in self._threads:
-                t.join(RECORDER_DRAIN_WAIT)
-            for sub in subs:
-                sub.undeclare()
-            if token is not None:
-                token.undeclare()
-            if session is not None:
-                session.close()
-            self._stop_hub()
-            if self.net is not None:
-                try:
-                    self.net.down()
-                except HostsError as exc:
-                    failure = failure or str(exc)
-            if failure:
-                recorder.metadata("failure", {"reason": failure})
-            recorder.close()
-            if self._view_after is not None and recorder.finished:
-                try:
-                    n = add_view(self.out, self._view_after)
-                    self.say(f"Foxglove's view added to the log ({n} records)")
-                except Exception as exc:  # the log is whole without it: say, do not fail
-                    self.say(f"Foxglove's view could not be added ({type(exc).__name__}: "
-                             f"{exc}); the log is as recorded")
-            if cfg_path is not None:
-                cfg_path.unlink(missing_ok=True)
-            if in_main:
-                signal.signal(signal.SIGTERM, old_term)
-                signal.signal(signal.SIGINT, old_int)
-        return RunResult(self.out, not failure, spec, endpoint, time.monotonic() - t0,
-                         failure, dict(recorder.counts), list(self.events), recorder.missing,
-                         self._law_error(failure))
+
+    @contextlib.contextmanager
+    def _child(self, name: str, endpoint: str, cfg_path: Path, can_spec: str,
+               stopping: _StopAll) -> Iterator[subprocess.Popen[bytes]]:
+        """One node's process, spawned; at the end waited for until ``stopping``'s
+        deadline (it was asked to stop), then its process group killed: nothing of it may
+        survive the run."""
+        self._spawn(name, endpoint, cfg_path, can_spec)
+        p = self.children[name]
+        try:
+            yield p
+        finally:
+            stopping()  # a no-op when the run's stop has begun already
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, stopping.deadline - time.monotonic()))
+            if p.poll() is None:
+                self.say(f"{name} did not stop within {GRACE:g} s: killing it")
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, signal.SIGKILL)  # the group: nothing of it may survive
+            p.wait()
+
+    def _stop_recording_threads(self) -> None:
+        """Let the last messages (Stats) reach the recorder, then stop its threads."""
+        time.sleep(0.1)
+        self._stop_recording.set()
+        for t in self._threads:
+            t.join(RECORDER_DRAIN_WAIT)
+
+    def _close_can_recording(self) -> None:
+        """The recorder's CAN bus, if its thread did not close it (it does, draining)."""
+        if self._can_recording is not None:
+            self._can_recording.close()
+
+    def _close_log(self, recorder: Recorder) -> None:
+        """The log's end: the failure, if any, then the file closed; in realtime, Foxglove's
+        view added to the finished file."""
+        if self.failure:
+            recorder.metadata("failure", {"reason": self.failure})
+        recorder.close()
+        if self._view_after is not None and recorder.finished:
+            try:
+                n = add_view(self.out, self._view_after)
+                self.say(f"Foxglove's view added to the log ({n} records)")
+            except Exception as exc:  # the log is whole without it: say, do not fail
+                self.say(f"Foxglove's view could not be added ({type(exc).__name__}: "
+                         f"{exc}); the log is as recorded")
+
+    def _write_metadata(self, recorder: Recorder, spec: str, endpoint: str) -> None:
+        """The run's records: its scenario and set-up, its hosts, its links' impairments."""
+        recorder.metadata("forcerig", {
+            "scenario": self.scen.to_dict(), "seed": str(self.scen.run.seed),
+            "clock": self.scen.run.clock, "can": spec, "zenoh": endpoint,
+            "prefix": self.prefix, "router": "external" if self.router else "spawned",
+            "listen": json.dumps(list(self.listen)),
+            "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
+        })
+        recorder.metadata("hosts", {"topology": json.dumps(
+            self.net.topology() if self.net else {"kind": "loopback"})})
+        # what the network does to each link, resolved, and the seed that replays it
+        recorder.metadata("impairments", {
+            "seed": str(self.scen.run.seed),
+            **{link: json.dumps(dataclasses.asdict(imp))
+               for link, imp in self.scen.link.impairments().items()},
+        })
+
+    def _say_external(self, endpoint: str, spec: str) -> None:
+        """How to start the nodes the run waits for (on another host: through the address
+        the router was exposed on)."""
+        there = self.listen[0] if self.listen else endpoint
+        far = not is_loopback(endpoint_host_port(there)[0])
+        self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
+                 f"with  forcerig node NAME --connect {there} --can {spec}"
+                 + (" --allow-remote" if far else "")
+                 + (f" --prefix {self.prefix}" if self.prefix != schema.PREFIX else "")
+                 + f" --scenario {self.scen.run.id} (and this run's --set)")
 
     def _law_error(self, failure: str) -> str:
         """What the controller said when its law failed (its event, else its exit)."""

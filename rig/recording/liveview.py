@@ -34,11 +34,11 @@ def parse_address(text: str, allow_remote: bool = False) -> tuple[str, int]:
             raise ValueError
         ipaddress.ip_address(host)  # an address: the server binds it as given
     except ValueError:
-        raise ConfigError(f"--foxglove {text!r}: allowed HOST:PORT with an IP address and a "
+        raise ConfigError(f"option.foxglove {text!r}: allowed HOST:PORT with an IP address and a "
                           f"port 0..65535, e.g. {DEFAULT}") from None
     if not is_loopback(host) and not allow_remote:
-        raise ConfigError(f"--foxglove {text!r}: {host} is not a loopback address; the live "
-                          "server listens on loopback unless --listen exposes the rig")
+        raise ConfigError(f"option.foxglove {text!r}: {host} is not a loopback address; the live "
+                          "server listens on loopback unless option.listen exposes the rig")
     return host, port
 
 

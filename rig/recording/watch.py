@@ -149,7 +149,7 @@ def find_rig(*, port: int | None = None, connect: str | None = None,
                 and (prefix is None or r.prefix == prefix)]
         if prefix is None and len({r.prefix for r in here}) > 1:
             raise RigError(f"several rigs share the router {endpoint}: choose one with "
-                           "--prefix\n" + "\n".join("  " + r.describe() for r in here))
+                           "option.prefix\n" + "\n".join("  " + r.describe() for r in here))
         chosen = here[0] if len(here) == 1 else None
         return endpoint, prefix or (here[0].prefix if here else schema.PREFIX), chosen
     cands = [r for r in rigs if (prefix is None or r.prefix == prefix)
@@ -157,13 +157,14 @@ def find_rig(*, port: int | None = None, connect: str | None = None,
     if not cands:
         known = "".join("\n  " + r.describe() for r in rigs)
         raise RigError(f"no running rig found in {directory}/"
-                       + (f" matching {'--prefix ' + prefix if prefix else ''}"
-                          f"{' --pid ' + str(pid) if pid else ''}; running:{known}" if rigs
+                       + (f" matching {'option.prefix ' + prefix if prefix else ''}"
+                          f"{' option.pid ' + str(pid) if pid else ''}; running:{known}" if rigs
                           else "") + " (start one with forcerig run or demo from this folder, "
-                       "or give its router with --port PORT or --connect tcp/HOST:PORT)")
+                       "or give its router with option.port PORT or option.connect tcp/HOST:PORT)")
     if len(cands) > 1:
-        raise RigError("several rigs are running: choose one with --prefix NAME, --pid PID "
-                       "or --port PORT\n" + "\n".join("  " + r.describe() for r in cands))
+        raise RigError("several rigs are running: choose one with option.prefix NAME, "
+                       "option.pid PID or option.port PORT\n"
+                       + "\n".join("  " + r.describe() for r in cands))
     return cands[0].endpoint, cands[0].prefix, cands[0]
 
 
