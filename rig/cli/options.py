@@ -231,8 +231,10 @@ def cluster_options(sp: argparse.ArgumentParser, what: str) -> None:
 
 
 def zenoh_args(sp: argparse.ArgumentParser) -> None:
-    """The Zenoh options of ``run`` and ``demo`` (docs/live.md, "Routers,
-    prefixes and live topics")."""
+    """The set-up options of ``run`` and ``demo``, what ``run_setup`` reads: the CAN bus and
+    the Zenoh options (docs/live.md, "Routers, prefixes and live topics")."""
+    sp.add_argument("--can", type=can_spec,
+                    help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
     sp.add_argument("--port", type=port, default=0,
                     help="the spawned router's port on 127.0.0.1 (default: a free one)")
     sp.add_argument("--router", metavar="tcp/HOST:PORT",

@@ -24,8 +24,6 @@ def add_run(sub: Any) -> None:
     opt.scenario_args(r)
     r.add_argument("--out", type=opt.log_file,
                    help="MCAP file (default runs/<id>.mcap; variants add .<name>)")
-    r.add_argument("--can", type=opt.can_spec,
-                   help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
     r.add_argument("--external", action="append", choices=("plant", "sensor", "controller"),
                    help="do not spawn this node: wait for one started elsewhere")
     opt.zenoh_args(r)
@@ -63,8 +61,6 @@ def add_demo(sub: Any) -> None:
                         "Non-zero exit if a run disagrees with the paper.")
     opt.scenario_args(dm, default="demo")
     dm.add_argument("--out", default="runs/demo", help="folder for the logs and the plot")
-    dm.add_argument("--can", type=opt.can_spec,
-                    help="CAN bus: auto | loopback | socketcan:IFACE | virtual:NAME")
     opt.zenoh_args(dm)
     dm.add_argument("--no-progress", action="store_true", help="no progress bar")
     dm.set_defaults(fn=cmd_demo)

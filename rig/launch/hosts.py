@@ -174,14 +174,18 @@ def _used_subnets() -> set[int]:
     return used
 
 
+def check_router_host(name: str) -> str:
+    """One of :data:`ROUTER_HOSTS`, else a ConfigError naming the option."""
+    if name not in ROUTER_HOSTS:
+        raise ConfigError(f"option.router_host {name!r}: allowed: {', '.join(ROUTER_HOSTS)}")
+    return name
+
+
 class Hosts:
     """The run's hosts and their LAN: ``up()`` builds it, ``down()`` removes it."""
 
     def __init__(self, router_on: str = "rig") -> None:
-        if router_on not in ROUTER_HOSTS:
-            raise ConfigError(f"option.router_host {router_on!r}: allowed: "
-                              f"{', '.join(ROUTER_HOSTS)}")
-        self.router_on = router_on
+        self.router_on = check_router_host(router_on)
         self.hosts: dict[str, Host] = {}
         self.subnet = ""
         self.tag = f"fr{os.getpid() % 100000}"  # this host's end of the LAN: frPID

@@ -64,7 +64,7 @@ from forcerig.errors import (
 )
 from forcerig.plant.make_urdf import URDF_PATH
 from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError
-from forcerig.rig.launch.setup import Setup
+from forcerig.rig.launch.setup import NODES, Setup
 from forcerig.rig.recording.recorder import LiveSink, Recorder, add_view
 from forcerig.rig.recording.viz import Viz
 from forcerig.rig.recording.watch import LIVE_DIR, LiveFile, write_live
@@ -72,7 +72,6 @@ from forcerig.rig.scenario import Scenario
 from forcerig.sensor.protocol import DBC_PATH, DBC_RESOURCE
 
 T = TypeVar("T")
-NODES = ("plant", "sensor", "controller")
 #: s: importing dartpy under the vcan tier's emulation is slow, and slower on a busy host
 #: (CI saw 120 s run out); a node that dies before it is ready is said at once
 READY_TIMEOUT = 300.0
@@ -257,16 +256,10 @@ class Orchestrator:
         self.scen = scen
         self.out = out
         self.can_choice = setup.can or scen.link.can_bus
-        self.external = setup.external
-        self.port = setup.port
-        self.router = setup.router
-        self.listen = setup.listen
-        self.prefix = setup.prefix
-        hosts, hosts_attach, router_host = setup.hosts, setup.hosts_attach, setup.router_host
-        netem = setup.netem
-        self.net: Hosts | None = (Hosts.attach(hosts_attach) if hosts and hosts_attach
-                                  else Hosts(router_host) if hosts else None)
-        self.netem = dict(netem or {})
+        self.prefix = setup.prefix  # the head of every key of the run: said often
+        self.net: Hosts | None = (
+            Hosts.attach(setup.hosts_attach) if setup.hosts and setup.hosts_attach
+            else Hosts(setup.router_host) if setup.hosts else None)
         self.live_dir = LIVE_DIR  # where the run's state file goes (forcerig topics)
         self.progress = progress
         self.log = log
@@ -367,7 +360,7 @@ class Orchestrator:
             done = {e.node for e in self.events if e.kind == "done"}
             # an external node says done, then closes: the two can arrive in either
             # order, so a token gone without done counts only after a grace second
-            lost = [n for n in self.gone if n in self.external and n not in done
+            lost = [n for n in self.gone if n in self.setup.external and n not in done
                     and time.monotonic() - self.gone_at.get(n, 0.0) > EXTERNAL_GRACE]
             errors = [e for e in self.events if e.severity == "error"]
         if lost:
@@ -406,26 +399,26 @@ class Orchestrator:
         router runs on its host, listening on that host's address, and the CAN hub on
         the controller's host (one process where the two are the same host).
         """
-        if self.router and not can_hub:
-            return self.router, None
+        if self.setup.router and not can_hub:
+            return self.setup.router, None
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, 2)
         base = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio)]
         if self.net is not None:
             on = self.net.router_on
             both = can_hub and on == "controller"
             self.hub, said = self._launch_bus(self.net.command(on, [
-                *base, "--host", self.net.address(on), "--port", str(self.port),
+                *base, "--host", self.net.address(on), "--port", str(self.setup.port),
                 *(["--can-hub"] if both else [])]), zenoh_=True, can_hub=both)
             if can_hub and not both:
                 self.can_proc, hub_said = self._launch_bus(self.net.command("controller", [
                     *base, "--no-zenoh", "--can-hub"]), zenoh_=False, can_hub=True)
                 said.update(hub_said)
             return said["ZENOH"], said.get("CANHUB")
-        cmd = [*base, "--port", str(self.port)] + (["--can-hub"] if can_hub else [])
-        cmd += ["--no-zenoh"] if self.router else [f"--listen={e}" for e in self.listen]
-        self.hub, said = self._launch_bus(cmd, zenoh_=not self.router, can_hub=can_hub)
-        if self.router:
-            said["ZENOH"] = self.router
+        cmd = [*base, "--port", str(self.setup.port)] + (["--can-hub"] if can_hub else [])
+        cmd += ["--no-zenoh"] if self.setup.router else [f"--listen={e}" for e in self.setup.listen]
+        self.hub, said = self._launch_bus(cmd, zenoh_=not self.setup.router, can_hub=can_hub)
+        if self.setup.router:
+            said["ZENOH"] = self.setup.router
         return said["ZENOH"], said.get("CANHUB")
 
     def _launch_bus(self, cmd: list[str], *, zenoh_: bool, can_hub: bool
@@ -579,14 +572,14 @@ class Orchestrator:
         opened, answered an empty list before the router's declarations reached it.
         """
         key = schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", self.prefix)
-        ask = open_session(self.router, mode="client")
+        ask = open_session(self.setup.router, mode="client")
         try:
             taken = any(r.ok is not None for r in ask.liveliness().get(key, timeout=2.0))
         finally:
             ask.close()
         if taken:
             raise BusError(f"option.prefix {self.prefix}: another rig runs under this prefix on "
-                           f"the router {self.router}; give this one another option.prefix")
+                           f"the router {self.setup.router}; give this one another option.prefix")
 
     def _write_live(self, endpoint: str) -> LiveFile | None:
         """The run's state file (``forcerig topics`` and ``echo`` find the rig by it); a
@@ -594,8 +587,8 @@ class Orchestrator:
         try:
             return write_live(directory=self.live_dir, endpoint=endpoint, prefix=self.prefix,
                               scenario=self.scen.run.id, clock=self.scen.run.clock,
-                              log=str(self.out), listen=self.listen,
-                              router="external" if self.router else "spawned",
+                              log=str(self.out), listen=self.setup.listen,
+                              router="external" if self.setup.router else "spawned",
                               started_unix_ns=time.time_ns())
         except OSError as exc:
             self.say(f"no state file in {self.live_dir} ({exc}): forcerig topics needs --port")
@@ -670,11 +663,11 @@ class Orchestrator:
             session = open_session(endpoint)
             stack.callback(session.close)
             self._session = session
-            if self.router and not wait_router(session, ROUTER_WAIT):
+            if self.setup.router and not wait_router(session, ROUTER_WAIT):
                 raise BusError(f"option.router {endpoint}: no Zenoh router answered there "
                                f"within {ROUTER_WAIT:g} s (is it running, and is it a "
                                "router?)")
-            if self.router:
+            if self.setup.router:
                 self._check_prefix_free()
             # nodes elsewhere stop when this token goes, however this process ends
             token = session.liveliness().declare_token(
@@ -685,8 +678,8 @@ class Orchestrator:
             self._record_can(spec)
             stack.callback(self._close_can_recording)
             self.say(f"zenoh router {endpoint}" + (" (an outside router, not the rig's own)"
-                     if self.router else " (multicast scouting off)")
-                     + "".join(f", also listening on {e}" for e in self.listen)
+                     if self.setup.router else " (multicast scouting off)")
+                     + "".join(f", also listening on {e}" for e in self.setup.listen)
                      + (f"; key prefix {prefix}" if prefix != schema.PREFIX else "")
                      + f"; CAN bus: {spec}")
             live = self._write_live(endpoint)
@@ -716,10 +709,10 @@ class Orchestrator:
         # children, so it runs after their clean-up would begin: it is what begins it.
         stopping = _StopAll(self, session, prefix)
         for name in NODES:
-            if name not in self.external:
+            if name not in self.setup.external:
                 stack.enter_context(self._child(name, endpoint, cfg_path, spec, stopping))
         stack.callback(stopping)
-        if self.external:
+        if self.setup.external:
             self._say_external(endpoint, spec)
         self._wait_ready()
         peers = wait_peers(session, len(NODES), 3.0)
@@ -736,7 +729,7 @@ class Orchestrator:
         assert self.net is not None
         try:
             self.net.up()
-            for host, netem in self.netem.items():
+            for host, netem in self.setup.netem.items():
                 self.net.netem(host, netem)
             self.say(self.net.describe())
             yield
@@ -807,8 +800,8 @@ class Orchestrator:
         recorder.metadata("forcerig", {
             "scenario": self.scen.to_dict(), "seed": str(self.scen.run.seed),
             "clock": self.scen.run.clock, "can": spec, "zenoh": endpoint,
-            "prefix": self.prefix, "router": "external" if self.router else "spawned",
-            "listen": json.dumps(list(self.listen)),
+            "prefix": self.prefix, "router": "external" if self.setup.router else "spawned",
+            "listen": json.dumps(list(self.setup.listen)),
             "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
         })
         recorder.metadata("hosts", {"topology": json.dumps(
@@ -823,9 +816,9 @@ class Orchestrator:
     def _say_external(self, endpoint: str, spec: str) -> None:
         """How to start the nodes the run waits for (on another host: through the address
         the router was exposed on)."""
-        there = self.listen[0] if self.listen else endpoint
+        there = self.setup.listen[0] if self.setup.listen else endpoint
         far = not is_loopback(endpoint_host_port(there)[0])
-        self.say(f"waiting for external node(s) {', '.join(self.external)}: start them "
+        self.say(f"waiting for external node(s) {', '.join(self.setup.external)}: start them "
                  f"with  forcerig node NAME --connect {there} --can {spec}"
                  + (" --allow-remote" if far else "")
                  + (f" --prefix {self.prefix}" if self.prefix != schema.PREFIX else "")
@@ -876,7 +869,7 @@ class Orchestrator:
                     done = seen
                 running = [k for k, p in self.children.items() if p.poll() is None]
                 with self._lock:
-                    ext_alive = [e for e in self.external if e in self.alive]
+                    ext_alive = [e for e in self.setup.external if e in self.alive]
                 if not running and not ext_alive:
                     return ""
                 if "plant" not in running and "plant" not in ext_alive:

@@ -17,7 +17,7 @@ from typing import Any
 
 from forcerig.bus import schema
 from forcerig.errors import ConfigError
-from forcerig.rig.launch.hosts import ROUTER_HOSTS, Netem
+from forcerig.rig.launch.hosts import Netem, check_router_host
 
 #: the nodes a run may leave to be started elsewhere (``Setup.external``)
 NODES = ("plant", "sensor", "controller")
@@ -73,9 +73,7 @@ class Setup:
             raise ConfigError(f"option.hosts netns makes the run's own network, so {other} "
                               "(which joins hosts of your own) does not apply; see "
                               "docs/hosts.md's two-machine recipe for that")
-        if self.router_host not in ROUTER_HOSTS:
-            raise ConfigError(f"option.router_host {self.router_host!r}: allowed: "
-                              f"{', '.join(ROUTER_HOSTS)}")
+        check_router_host(self.router_host)
         if self.netem and not self.hosts:
             raise ConfigError("option.netem: the kernel's netem goes on the links between "
                               "hosts: only with option.hosts netns (on one host: the "
