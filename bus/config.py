@@ -12,9 +12,12 @@ composes the sections and keeps the variants, overrides and cross-field checks.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import typing
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Annotated, Any, Literal, Protocol, TypeVar
 
 import msgspec
@@ -197,12 +200,16 @@ class RunCfg(Config, frozen=True):
     viz_rate: Annotated[float, msgspec.Meta(ge=0, le=1000)] = 100.0
 
 
-class LinkCfg(Config, frozen=True):
+class LinkCfg(Config, frozen=True, dict=True):
     """The links between processes: the lockstep structure, the CAN bus, the impairments.
 
     ``state``, ``truth``, ``can`` and ``command`` are the network impairments of the four
-    links (:mod:`bus.impair`): tables such as ``[link.command] delay = "2ms"``, validated
-    by :func:`bus.impair.impairments_from_table`; empty = a perfect link.
+    links (:mod:`bus.impair`) in the scenario's own words: tables such as
+    ``[link.command] delay = "2ms"``; empty = a perfect link. They stay tables because a
+    scenario is written, overridden and logged as the user wrote it; what the nodes read is
+    :attr:`impairments`, the same tables parsed once into typed
+    :class:`~bus.impair.LinkImpairment` (``dict=True`` gives the frozen struct the slot
+    that keeps them, outside its fields).
     """
 
     # lockstep: the command of state k is applied at step k + delay
@@ -219,15 +226,17 @@ class LinkCfg(Config, frozen=True):
 
     def check(self) -> None:
         """Each link's impairment, field by field, with its units (:mod:`bus.impair`)."""
-        for link in LINKS:
-            try:
-                impairments_from_table({link: getattr(self, link)})
-            except ConfigError as e:
-                raise ConfigError(e.message, key=e.key or link) from None
+        try:
+            self.impairments  # noqa: B018 -- parsed (once) here, so refused here
+        except ConfigError as e:
+            raise ConfigError(e.message, key=e.key) from None
 
-    def impairments(self) -> dict[str, LinkImpairment]:
-        """The validated impairment of every link, by name (:data:`bus.impair.LINKS`)."""
-        return impairments_from_table({n: getattr(self, n) for n in LINKS})
+    @functools.cached_property
+    def impairments(self) -> Mapping[str, LinkImpairment]:
+        """The typed impairment of every link, by name (:data:`bus.impair.LINKS`), parsed
+        from the tables on first use and kept (the struct is frozen: they cannot change)."""
+        return MappingProxyType(
+            impairments_from_table({n: getattr(self, n) for n in LINKS}))
 
 
 class NodeSetup(Protocol):

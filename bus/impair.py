@@ -25,8 +25,8 @@ import re
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, fields, replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields
 
 from forcerig.errors import ConfigError
 
@@ -315,19 +315,6 @@ def impairments_from_table(
             out[link] = LinkImpairment(**values)  # every value was checked above
     except ConfigError as e:
         raise _in_file(e, file) from None
-    return out
-
-
-def impairments_from_args(
-    args: Iterable[str], base: Mapping[str, LinkImpairment] | None = None
-) -> dict[str, LinkImpairment]:
-    """Apply command-line ``LINK.FIELD=VALUE`` overrides, in order, on ``base``."""
-    out = {link: LinkImpairment() for link in LINKS}
-    if base:
-        out.update(base)
-    for arg in args:
-        link, values = parse_link_arg(arg)  # checked: replace cannot fail
-        out[link] = replace(out[link], **values)
     return out
 
 

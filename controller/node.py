@@ -77,7 +77,7 @@ class ControllerNode:
         dt = scen.run.dt
         self.decim = steps_per(scen.sensor.rate_hz, dt)
         self.ft_offset = scen.link.ft_delay * self.decim  # lockstep: steps, sample to use
-        imps = scen.link.impairments()
+        imps = scen.link.impairments
         can_imp = make_impairer(imps["can"], scen.run.seed, "can")
         self.ft_fresh = Freshness("ft", rt.counters)
         self.state_in = rt.inbox("plant/state", JointState)

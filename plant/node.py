@@ -175,7 +175,7 @@ class PlantNode:
         # usable from step j + delay + its network delay
         self.by_tick: ByStep[Command] = ByStep()
         self.end: ReceivingEnd[Command] = receiving_end(
-            "command", scen.link.impairments()["command"], scen.run.seed, scen.run.dt,
+            "command", scen.link.impairments["command"], scen.run.seed, scen.run.dt,
             self.lockstep, self.cmds, rt.counters, rt.stop, reused="command_reused")
         rt.on_close(self.end.close)
         self.latest: tuple[Command, int] | None = None  # realtime: the newest fresh command

@@ -218,7 +218,7 @@ def check_consistency(s: Scenario, file: str | None) -> None:
 def link_steps(s: Scenario) -> dict[str, int]:
     """The mean network delay of each link in whole plant steps (rounded up; jitter ignored)."""
     return {name: max(0, math.ceil(imp.delay / s.run.dt - 1e-9))
-            for name, imp in s.link.impairments().items()}
+            for name, imp in s.link.impairments.items()}
 
 
 def loop_delay_steps(s: Scenario) -> int:

@@ -56,7 +56,7 @@ class SensorNode:
         self.lockstep = scen.run.clock == "lockstep"
         self.truths = rt.inbox("plant/truth", PlantTruth)
         self.end: ReceivingEnd[PlantTruth] = receiving_end(  # an older truth is never measured
-            "truth", scen.link.impairments()["truth"], scen.run.seed, scen.run.dt,
+            "truth", scen.link.impairments["truth"], scen.run.seed, scen.run.dt,
             self.lockstep, self.truths, rt.counters, rt.stop, reused="truth_reused")
         rt.on_close(self.end.close)
         self.bus = open_can(can_spec)

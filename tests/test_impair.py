@@ -25,7 +25,6 @@ from forcerig.bus.impair import (
     Impairer,
     LinkImpairment,
     _GilbertElliott,
-    impairments_from_args,
     impairments_from_table,
     parse_link_arg,
 )
@@ -369,7 +368,7 @@ def test_parse_link_arg_examples(arg, expected):
         assert values[k] == (pytest.approx(v) if isinstance(v, float) else v)
 
 
-def test_impairments_from_table_and_args():
+def test_impairments_from_table_and_link_args():
     table = {
         "command": {"delay": 0.002, "jitter": 0.0005, "jitter_dist": "normal"},
         "can": {"burst": [0.01, 0.3], "delay": "1ms"},
@@ -379,9 +378,9 @@ def test_impairments_from_table_and_args():
     assert imps["command"] == LinkImpairment(delay=0.002, jitter=0.0005, jitter_dist="normal")
     assert imps["can"] == LinkImpairment(ge_p=0.01, ge_r=0.3, delay=1e-3)
     assert imps["state"].is_identity and imps["truth"].is_identity
-    over = impairments_from_args(["command.delay=5ms", "state.loss=2%"], base=imps)
-    assert over["command"].delay == 5e-3 and over["command"].jitter_dist == "normal"
-    assert over["state"].loss == pytest.approx(0.02)
+    assert parse_link_arg("command.delay=5ms") == ("command", {"delay": 5e-3})
+    link, values = parse_link_arg("state.loss=2%")
+    assert link == "state" and values["loss"] == pytest.approx(0.02)
 
 
 @pytest.mark.parametrize(

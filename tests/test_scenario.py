@@ -395,7 +395,7 @@ def test_link_tables_in_a_scenario_file(tmp_path):
     text = ('[link.command]\ndelay = "2ms"\njitter = "0.5ms:normal"\n'
             '[link.can]\nburst = [0.01, 0.3]\nloss = 0.001\n')
     scen = sm.load(str(_write(tmp_path, text)))
-    imps = scen.link.impairments()
+    imps = scen.link.impairments
     assert imps["command"].delay == pytest.approx(2e-3)
     assert imps["command"].jitter == pytest.approx(5e-4)
     assert imps["command"].jitter_dist == "normal"
@@ -405,7 +405,7 @@ def test_link_tables_in_a_scenario_file(tmp_path):
     assert sm.loop_delay_steps(scen) == 1 + 2
     assert sm.tracker_delay_steps(scen) == 1 + 2
     again = sm.from_json(scen.to_json())  # what the nodes and the MCAP metadata get
-    assert again.link.impairments() == imps
+    assert again.link.impairments == imps
 
 
 @pytest.mark.parametrize("text, key, fragments", [
@@ -426,7 +426,7 @@ def test_bad_link_tables_are_refused_with_the_allowed_values(tmp_path, text, key
 def test_link_overrides_win_and_keep_the_files_other_fields(tmp_path):
     path = _write(tmp_path, '[link.command]\ndelay = "2ms"\nloss = 0.1\n')
     scen = sm.load(str(path), {"link.command.delay": 0.004})
-    imp = scen.link.impairments()["command"]
+    imp = scen.link.impairments["command"]
     assert imp.delay == pytest.approx(4e-3) and imp.loss == 0.1
 
 
@@ -440,7 +440,7 @@ def test_cli_link_arguments_become_link_overrides():
                     "link.command.jitter_dist": "normal", "link.can.ge_p": 0.01,
                     "link.can.ge_r": 0.3, "link.state.loss": pytest.approx(0.01)}
     scen = sm.load("V-5", over)
-    assert scen.link.impairments()["command"].jitter_dist == "normal"
+    assert scen.link.impairments["command"].jitter_dist == "normal"
 
 
 @pytest.mark.parametrize("arg, fragments", [

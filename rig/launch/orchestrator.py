@@ -810,7 +810,7 @@ class Orchestrator:
         recorder.metadata("impairments", {
             "seed": str(self.scen.run.seed),
             **{link: json.dumps(dataclasses.asdict(imp))
-               for link, imp in self.scen.link.impairments().items()},
+               for link, imp in self.scen.link.impairments.items()},
         })
 
     def _say_external(self, endpoint: str, spec: str) -> None:
