@@ -204,13 +204,14 @@ class LinkCfg(Config, frozen=True, dict=True):
     """The links between processes: the lockstep structure, the CAN bus, the impairments.
 
     ``state``, ``truth``, ``can`` and ``command`` are the network impairments of the four
-    links (:mod:`bus.impair`) in the scenario's own words: tables such as
-    ``[link.command] delay = "2ms"``; empty = a perfect link. They stay tables because a
-    scenario is written, overridden and logged as the user wrote it; what the nodes read is
-    :attr:`impairments`, the same tables parsed once into typed
-    :class:`~bus.impair.LinkImpairment` (``dict=True`` gives the frozen struct the slot
-    that keeps them, outside its fields).
+    links (:mod:`bus.impair`): tables such as ``[link.command] delay = "2ms"``, validated
+    by :func:`bus.impair.impairments_from_table`; empty = a perfect link.
     """
+
+    # The tables stay in the scenario's words (a scenario is written, overridden and logged
+    # as the user wrote it); the nodes read ``impairments``, the same tables parsed once
+    # into typed LinkImpairments (``dict=True`` gives the frozen struct the slot that keeps
+    # them, outside its fields).
 
     # lockstep: the command of state k is applied at step k + delay
     command_delay: Annotated[int, NONNEGATIVE] = 1

@@ -35,7 +35,7 @@ import zenoh
 
 from forcerig.bus import schema
 from forcerig.bus.clock import realtime_thread
-from forcerig.bus.schema import Event, Message, RunControl, Stats
+from forcerig.bus.schema import Event, Message, Stats
 from forcerig.bus.session import encoding_for, open_session, wait_peers
 from forcerig.errors import ProtocolError
 
@@ -55,16 +55,16 @@ LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.p
 
 
 class Inbox(Generic[M]):
-    """One input of a loop: messages of ``kind`` on ``<prefix>/<topic>``, taken by the loop.
+    """One input of a loop: messages of ``topic.type`` on ``<prefix>/<topic>``, taken by the loop.
 
     Malformed payloads (not the type's JSON, or a field of the wrong type) are counted in
     ``counters[f"malformed_{topic}"]`` and dropped. ``recv_ns`` of a message is the
     monotonic time the loop took it.
     """
 
-    def __init__(self, rt: NodeRuntime, topic: str, kind: type[M]) -> None:
+    def __init__(self, rt: NodeRuntime, topic: schema.Topic[M]) -> None:
         self.topic = topic
-        self.kind = kind
+        self.kind = topic.type
         self.key = schema.key(topic, rt.prefix)
         self._rt = rt
         self._sub = rt.session.declare_subscriber(self.key,
@@ -152,7 +152,7 @@ class NodeRuntime:
         self._orchestrator = self.session.liveliness().declare_subscriber(
             schema.key(f"{schema.ALIVE}/{ORCHESTRATOR}", prefix), self._on_orchestrator,
             history=True)
-        self._control = self.inbox("control", RunControl)
+        self._control = self.inbox(schema.CONTROL)
         self._threads = [threading.Thread(target=fn, name=f"{name}-{fn.__name__}", daemon=True)
                          for fn in (self._watch_control, self._alarm)]
         for t in self._threads:
@@ -238,7 +238,7 @@ class NodeRuntime:
             self._pubs[topic] = pub
         return pub
 
-    def publish(self, topic: str, msg: Message, *, wire: bool = True) -> None:
+    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> None:
         """Publish a message on ``<prefix>/<topic>`` (express, reliable).
 
         The per-step topics (``schema.LOGGED``) also go into this node's log batch, which
@@ -261,9 +261,9 @@ class NodeRuntime:
             batch, self._log = schema.pack_log(self._log), []
             self._publisher(f"{schema.LOG}/{self.name}").put(batch)
 
-    def inbox(self, topic: str, kind: type[M]) -> Inbox[M]:
-        """An input on ``topic``, read by the loop (see :class:`Inbox`)."""
-        box: Inbox[M] = Inbox(self, topic, kind)
+    def inbox(self, topic: schema.Topic[M]) -> Inbox[M]:
+        """An input on ``topic``, of its messages' type, read by the loop (see :class:`Inbox`)."""
+        box: Inbox[M] = Inbox(self, topic)
         self._inboxes.append(box)  # type: ignore[arg-type]
         return box
 
@@ -273,7 +273,7 @@ class NodeRuntime:
         if severity != "info":
             print(f"[{self.name}] {severity}: {kind}: {detail}", flush=True)
         self.publish(
-            f"event/{self.name}",
+            schema.EVENT.of(self.name),
             Event(
                 node=self.name,
                 kind=kind,
@@ -323,7 +323,7 @@ class NodeRuntime:
         try:
             self.flush_log()
             self.publish(
-                "stats",
+                schema.STATS,
                 Stats(
                     node=self.name,
                     send_ns=time.monotonic_ns(),

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import re
 import struct
-from typing import Annotated, Any, ClassVar, Self
+from typing import Annotated, Any, ClassVar, Generic, Self, TypeVar
 
 import msgspec
 
@@ -49,7 +49,7 @@ def check_prefix(name: str, flag: str = "option.prefix") -> str:
 
 
 def key(name: str, prefix: str = PREFIX) -> str:
-    """The Zenoh key expression of a topic, e.g. ``key("plant/state")``."""
+    """The Zenoh key expression of a topic, e.g. ``key(STATE)`` is ``forcerig/plant/state``."""
     return f"{prefix}/{name}"
 
 
@@ -300,16 +300,53 @@ class LoopViz(Message, frozen=True):
     hold: Annotated[bool, doc("the watchdog holds the arm")]
 
 
-#: Topic name (under PREFIX) -> message type. Events are "event/<node>".
+M = TypeVar("M", bound=Message)
+
+
+class Topic(str, Generic[M]):
+    """A topic's name (under the prefix) with the type of the messages it carries.
+
+    A ``str``, so it is the name wherever a name is used (a log's channel, a dict's key, a
+    counter): ``STATE == "plant/state"`` (but for msgspec, which encodes :attr:`name`). What it adds is ``.type``, so that a node's inbox
+    and a log's reader take the message type from the topic, said once here, rather than
+    pairing a name and a type again at each use.
+    """
+
+    type: type[M]
+
+    def __new__(cls, name: str, kind: type[M]) -> Topic[M]:
+        """The topic ``name`` of messages of ``kind``."""
+        out = super().__new__(cls, name)
+        out.type = kind
+        return out
+
+    @property
+    def name(self) -> str:
+        """The name as a plain ``str`` (what msgspec encodes: it refuses a str's subclass)."""
+        return str(self)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled as its name and its type (a str pickles as its text alone)."""
+        return (Topic, (str(self), self.type))
+
+    def of(self, node: str) -> Topic[M]:
+        """The topic of one node under this one: ``EVENT.of("plant")`` is ``event/plant``."""
+        return Topic(f"{self}/{node}", self.type)
+
+
+STATE: Topic[JointState] = Topic("plant/state", JointState)  # plant -> controller, every step
+TRUTH: Topic[PlantTruth] = Topic("plant/truth", PlantTruth)  # plant -> sensor, every step
+COMMAND: Topic[Command] = Topic("controller/command", Command)  # controller -> plant
+SAMPLE: Topic[SensorSample] = Topic("sensor/sample", SensorSample)  # sensor -> log only
+EVENT: Topic[Event] = Topic("event", Event)  # "event/<node>": EVENT.of(node)
+STATS: Topic[Stats] = Topic("stats", Stats)  # each node's counters and figures, at its end
+CONTROL: Topic[RunControl] = Topic("control", RunControl)  # the orchestrator's go and stop
+WRENCH_VIZ: Topic[WrenchViz] = Topic("viz/wrench", WrenchViz)  # Foxglove's force arrow
+LOOP_VIZ: Topic[LoopViz] = Topic("viz/loop", LoopViz)  # Foxglove's loop-delay plot
+
+#: Topic name (under PREFIX) -> message type, of the nodes' topics. Events are "event/<node>".
 TOPICS: dict[str, type[Message]] = {
-    "plant/state": JointState,
-    "plant/truth": PlantTruth,
-    "controller/command": Command,
-    "sensor/sample": SensorSample,
-    "event": Event,
-    "stats": Stats,
-    "control": RunControl,
-}
+    t: t.type for t in (STATE, TRUTH, COMMAND, SAMPLE, EVENT, STATS, CONTROL)}
 
 #: Every message type, by its name (``forcerig.JointState``: the MCAP schema's name too).
 BY_TYPE: dict[str, type[Message]] = {
@@ -321,11 +358,10 @@ LOG = "log"  # log batches: <prefix>/log/<node> (see pack_log)
 RECORDER_SEEN = "recorder/seen"  # query: what the recorder holds (rig.recorder.Recorder.seen)
 
 #: Per-step topics that reach the recorder in log batches, not one sample each.
-LOGGED: frozenset[str] = frozenset(
-    {"plant/state", "plant/truth", "controller/command", "sensor/sample"})
+LOGGED: frozenset[str] = frozenset({STATE, TRUTH, COMMAND, SAMPLE})
 #: Logged topics that travel only in log batches (no node reads them): a reader of the
 #: live rig (``forcerig echo``) takes them out of the batches.
-LOG_ONLY: frozenset[str] = frozenset({"sensor/sample"})
+LOG_ONLY: frozenset[str] = frozenset({SAMPLE})
 
 _LOG_HEAD = struct.Struct("<HI")
 

@@ -35,7 +35,7 @@ from forcerig.bus.linkrx import (
 )
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
-from forcerig.bus.schema import PREFIX, Command, JointState
+from forcerig.bus.schema import COMMAND, PREFIX, STATE, Command, JointState
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.runner import LawRunner
 from forcerig.errors import LAW_EXIT, LawError
@@ -80,7 +80,7 @@ class ControllerNode:
         imps = scen.link.impairments
         can_imp = make_impairer(imps["can"], scen.run.seed, "can")
         self.ft_fresh = Freshness("ft", rt.counters)
-        self.state_in = rt.inbox("plant/state", JointState)
+        self.state_in = rt.inbox(STATE)
         self.states: ByStep[JointState] = ByStep()  # lockstep: every state, as it came
         self.state_end: ReceivingEnd[JointState] = receiving_end(
             "state", imps["state"], scen.run.seed, dt, lockstep, self.state_in, rt.counters,
@@ -172,8 +172,8 @@ class ControllerNode:
             self.last_ft_sample = ft.sample
         out = runner.step(q, dq, state.step)  # a LawError (say, a NaN torque) ends the run
         tau, err, status = out.tau, out.err, out.status
-        rt.publish("controller/command", Command(
-            step=state.step, seq=rt.next_seq("controller/command"), send_ns=time.monotonic_ns(),
+        rt.publish(COMMAND, Command(
+            step=state.step, seq=rt.next_seq(COMMAND), send_ns=time.monotonic_ns(),
             tau=tau.tolist(), state_seq=state.seq, state_recv_ns=recv_ns,
             ft_sample=-1 if ft is None else ft.sample, ft_recv_ns=0 if ft is None else ft.recv_ns,
             ft_stale=bool(stale), err=err.tolist(), status=status, tick=tick))

@@ -31,7 +31,7 @@ from forcerig.bus.clock import make_clock
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
-from forcerig.bus.schema import PREFIX, Command, JointState, PlantTruth
+from forcerig.bus.schema import COMMAND, PREFIX, STATE, TRUTH, Command, JointState, PlantTruth
 from forcerig.plant.config import PlantSetup
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import Environment, build_environment
@@ -170,7 +170,7 @@ class PlantNode:
         self.clock = make_clock(scen.run.clock, scen.run.dt)
         self.lockstep = not self.clock.realtime
         self.delay = scen.link.command_delay
-        self.cmds = rt.inbox("controller/command", Command)
+        self.cmds = rt.inbox(COMMAND)
         # lockstep: commands by the tick that computed them; the command of tick j is
         # usable from step j + delay + its network delay
         self.by_tick: ByStep[Command] = ByStep()
@@ -210,13 +210,13 @@ class PlantNode:
         limit = plant.limit_hit(dq)
         now = time.monotonic_ns()
         cmd_info = self.cmd_info
-        rt.publish("plant/state", JointState(
-            step=k, t=t, seq=rt.next_seq("plant/state"), send_ns=now, q=q,
+        rt.publish(STATE, JointState(
+            step=k, t=t, seq=rt.next_seq(STATE), send_ns=now, q=q,
             dq=dq, tau=self.tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
             cmd_recv_ns=cmd_info[2], mode=self.mode))
         last = plant.last
-        rt.publish("plant/truth", PlantTruth(
-            step=k, t=t, seq=rt.next_seq("plant/truth"), send_ns=now,
+        rt.publish(TRUTH, PlantTruth(
+            step=k, t=t, seq=rt.next_seq(TRUTH), send_ns=now,
             wrench_S=last.wrench_S.tolist(), tip_W=last.tip_W.tolist(),
             f_contact_W=last.f_contact_W.tolist(), f_dist_W=last.f_dist_W.tolist(),
             p_dist_W=last.p_dist_W.tolist(),

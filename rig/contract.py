@@ -39,23 +39,23 @@ class Key:
 
 #: Every key a run uses. ``tests/test_contract.py`` holds it against bus.schema.TOPICS.
 KEYS: tuple[Key, ...] = (
-    Key("plant/state", schema.JointState.TYPE, "plant", "controller",
+    Key(schema.STATE.name, schema.STATE.type.TYPE, "plant", "controller",
         "every plant step k (k = 0, 1, ... n_steps), after the step; in lockstep the plant "
         "waits for the command answering state k - link.command.delay before stepping on"),
-    Key("plant/truth", schema.PlantTruth.TYPE, "plant", "sensor", "every plant step"),
-    Key("controller/command", schema.Command.TYPE, "controller", "plant",
+    Key(schema.TRUTH.name, schema.TRUTH.type.TYPE, "plant", "sensor", "every plant step"),
+    Key(schema.COMMAND.name, schema.COMMAND.type.TYPE, "controller", "plant",
         "one per state answered: step = the state's step, tick = the newest step received "
         "(= step unless the state link delays), state_seq = the state's seq"),
-    Key("sensor/sample", schema.SensorSample.TYPE, "sensor", "recorder",
+    Key(schema.SAMPLE.name, schema.SAMPLE.type.TYPE, "sensor", "recorder",
         "every sensor sample, in the sensor's log batches only (the wrench itself goes on "
         "the CAN bus)"),
     Key("event/<node>", schema.Event.TYPE, "every node", "orchestrator, recorder",
         "when something happens: kind 'done' when the node's run ended normally, 'error' "
         "when it failed"),
-    Key("stats", schema.Stats.TYPE, "every node", "recorder",
+    Key(schema.STATS.name, schema.STATS.type.TYPE, "every node", "recorder",
         "once, at the node's end: counters sent_<topic> (e.g. sent_controller_command) = "
         "how many messages the node put in its log batches on that topic"),
-    Key("control", schema.RunControl.TYPE, "orchestrator", "every node",
+    Key(schema.CONTROL.name, schema.CONTROL.type.TYPE, "orchestrator", "every node",
         "'start' once every node's token is up; 'stop' after the plant's last step"),
     Key(f"{schema.LOG}/<node>", "log batch", "every node that sends per-step messages",
         "recorder", "every ~10 ms: each per-step message the node published, byte for byte; "

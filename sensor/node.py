@@ -23,7 +23,7 @@ from forcerig.bus.canbus import CanInput, open_can
 from forcerig.bus.clock import steps_per
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.node import NodeRuntime, node_priority, run_node
-from forcerig.bus.schema import PREFIX, PlantTruth, SensorSample
+from forcerig.bus.schema import PREFIX, SAMPLE, TRUTH, PlantTruth, SensorSample
 from forcerig.sensor import protocol
 from forcerig.sensor.config import SensorSetup
 from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare
@@ -54,7 +54,7 @@ class SensorNode:
         self.decim = steps_per(scen.sensor.rate_hz, scen.run.dt)
         self.rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
         self.lockstep = scen.run.clock == "lockstep"
-        self.truths = rt.inbox("plant/truth", PlantTruth)
+        self.truths = rt.inbox(TRUTH)
         self.end: ReceivingEnd[PlantTruth] = receiving_end(  # an older truth is never measured
             "truth", scen.link.impairments["truth"], scen.run.seed, scen.run.dt,
             self.lockstep, self.truths, rt.counters, rt.stop, reused="truth_reused")
@@ -124,8 +124,8 @@ class SensorNode:
         except can.CanError as exc:
             rt.counters["send_errors"] += 1
             rt.event("can_send_failed", str(exc), "warn")
-        rt.publish("sensor/sample", SensorSample(
-            step=tick, seq=rt.next_seq("sensor/sample"), send_ns=sent_ns,
+        rt.publish(SAMPLE, SensorSample(
+            step=tick, seq=rt.next_seq(SAMPLE), send_ns=sent_ns,
             sample=self.count, truth_seq=truth.seq, truth_recv_ns=recv_ns,
             counts=counts.tolist(), status=int(status), wrench_S=w.tolist()), wire=False)
         if status & protocol.STATUS_SATURATED:

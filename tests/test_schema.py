@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from forcerig.bus import schema
 from forcerig.bus.schema import Command, JointState, pack_log, send_ns_of, unpack_log
 from forcerig.errors import ProtocolError
 
@@ -62,3 +63,21 @@ def test_json_schema_is_flat_with_an_object_at_the_top() -> None:
     assert sc["title"] == "forcerig.JointState"
     assert set(sc["required"]) == set(sc["properties"]) >= {"q", "dq", "tau", "send_ns"}
     assert sc["properties"]["q"]["description"]
+
+
+def test_a_topic_is_its_name_and_carries_its_type():
+    """A topic constant is the name wherever a name is used, and says its message type once."""
+    import pickle
+
+    assert schema.STATE == "plant/state" and {"plant/state": 1}[schema.STATE] == 1
+    assert schema.STATE.type is schema.JointState and schema.COMMAND.type is schema.Command
+    assert schema.key(schema.STATE) == "forcerig/plant/state"
+    ev = schema.EVENT.of("plant")
+    assert ev == "event/plant" and ev.type is schema.Event
+    back = pickle.loads(pickle.dumps(schema.TRUTH))
+    assert back == schema.TRUTH and back.type is schema.PlantTruth
+    assert type(schema.SAMPLE.name) is str  # what msgspec encodes
+    # the topics table is the constants' own pairing, and every logged topic is one of them
+    for name, kind in schema.TOPICS.items():
+        assert name.type is kind  # type: ignore[attr-defined]
+    assert schema.LOGGED <= set(schema.TOPICS)

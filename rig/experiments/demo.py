@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.metrics.analysis import (
     force_metrics,
@@ -128,8 +129,8 @@ def judge(v: Scenario, path: Path) -> DemoRow:
     if v.run.clock == "realtime" and math.isfinite(p50):
         at = at_delay(max(1, round(p50)))
     pred = force_prediction(at)
-    plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
-    steps = len(log.get("plant/state"))
+    plant = next((m["counters"] for m in log.get(schema.STATS) if m["node"] == "plant"), {})
+    steps = len(log.get(schema.STATE))
     measured = fm["class"]
     paper = paper_claim(v.controller.law, v.controller.k_f)
     return DemoRow(
@@ -176,7 +177,7 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
     n /= np.linalg.norm(n)
     for i, r in enumerate(rows):
         log = read_log(r.log)
-        truths = log.get("plant/truth")
+        truths = log.get(schema.TRUTH)
         t = np.asarray([m["t"] for m in truths])
         f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
         contact = np.asarray([m["in_contact"] for m in truths], dtype=bool)

@@ -13,11 +13,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from forcerig.bus import schema
 from forcerig.errors import RigError
 from forcerig.rig.metrics.analysis import Log, read_log
 
-COMPARED = (("plant/state", "q"), ("plant/state", "cmd_step"), ("controller/command", "tau"),
-            ("sensor/sample", "counts"))
+COMPARED = ((schema.STATE, "q"), (schema.STATE, "cmd_step"), (schema.COMMAND, "tau"),
+            (schema.SAMPLE, "counts"))
 """The recorded values compared: joint positions, the command each step used, the
 torques, the sensor's counts."""
 

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.rig.scenario import Scenario
 
 Check = dict[str, Any]
@@ -51,7 +52,7 @@ def verdict(quantity: str, predicted: Any, measured: Any, ok: bool) -> Check:
 
 def measured_bound(log: Any, settle: float) -> float:
     """Largest distance of the disturbance point from its mean over the settle window."""
-    truths = log.get("plant/truth")
+    truths = log.get(schema.TRUTH)
     n0 = int(len(truths) * (1 - settle))
     p = np.asarray([t["p_dist_W"] for t in truths[n0:]])
     return float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1)))

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.rig.judging.checks import Check, check, verdict
 from forcerig.rig.scenario import Scenario
 
@@ -38,7 +39,7 @@ def _r(v: Any, nd: int = 5) -> Any:
 
 
 def _tips(log: Any) -> tuple[np.ndarray, np.ndarray]:
-    truths = log.get("plant/truth")
+    truths = log.get(schema.TRUTH)
     return (np.asarray([m["t"] for m in truths]), np.asarray([m["tip_W"] for m in truths]))
 
 

@@ -16,6 +16,7 @@ matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.rig.judging.rows import row_of
 from forcerig.rig.metrics.analysis import Log
 from forcerig.rig.scenario import Scenario
@@ -33,7 +34,7 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
         ax.axhline(s.steady, color="C3", ls="--", lw=1, label=f"theory: {s.steady_label}")
         ax.set_ylabel(s.label)
         ax.set_title(f"{name}", fontsize=9, loc="left")
-        truths = log.get("plant/truth")  # the second axis on the truths' own times
+        truths = log.get(schema.TRUTH)  # the second axis on the truths' own times
         tt = np.asarray([m["t"] for m in truths])
         f = np.asarray([np.linalg.norm(m["f_dist_W"]) for m in truths])
         if s.twin == "position" and truths:  # a force: where the tip is along the normal

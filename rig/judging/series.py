@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:  # predicting (which resolves a row) needs no log reader, MCAP or CAN
@@ -33,7 +34,7 @@ class Series:
 
 
 def _truths(log: Log) -> tuple[list[dict[str, Any]], np.ndarray]:
-    truths = log.get("plant/truth")
+    truths = log.get(schema.TRUTH)
     return truths, np.asarray([m["t"] for m in truths])
 
 
@@ -80,7 +81,7 @@ def section_iii(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
                       "|x_point - x_ss| (m)", float(pred["bound (3.11), linearised"]), "bound",
                       "disturbance")
     if law == "joint_pd":  # the states' own times: a log short of some truths still plots
-        states = log.get("plant/state")
+        states = log.get(schema.STATE)
         q = np.asarray([m["q"] for m in states]).reshape(-1, 6)
         e = np.linalg.norm(q - np.asarray(scen.controller.q_d), axis=1)
         th = np.asarray(pred["theta_ss (3.5)"])

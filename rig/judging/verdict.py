@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from forcerig.bus import schema
 from forcerig.controller import theory
 from forcerig.controller.paper_laws import build_law
 from forcerig.controller.runner import controller_model
@@ -120,7 +121,7 @@ def analyse_log(log: Log) -> dict[str, Any]:
     counts = {t: len(v) for t, v in sorted(log.topics.items())}
     events = log.events()
     stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
-             for m in log.get("stats")}
+             for m in log.get(schema.STATS)}
     lost = log_losses(log)
     nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
                else scen.link.command_delay)

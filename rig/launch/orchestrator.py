@@ -77,7 +77,7 @@ T = TypeVar("T")
 READY_TIMEOUT = 300.0
 GRACE = 3.0  # s between SIGINT and SIGKILL
 #: What the recorder subscribes to (the per-step topics arrive in the log batches).
-RECORDED = (f"{schema.LOG}/*", "event/*", "stats", "control")
+RECORDED = (f"{schema.LOG}/*", f"{schema.EVENT}/*", schema.STATS, schema.CONTROL)
 BUS_EXIT_GRACE = 1.0  # s a bus process whose CAN hub hung up on the recorder may take to exit
 DRAIN_PERIOD = 0.02  # s between the recorder's drains of what has queued
 #: Zenoh samples each recorded key may hold for the recorder (a log batch is ~5 KB): a

@@ -345,10 +345,10 @@ def sent_count(stats: dict[str, Any], topic: str) -> int | None:
 
 def log_losses(log: Log) -> dict[str, dict[str, Any]]:
     """:func:`sequence_gaps` of every sequenced topic of a log, against its senders' counts."""
-    stats = {m["node"]: m for m in log.get("stats")}
+    stats = {m["node"]: m for m in log.get(schema.STATS)}
     return {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
             if not t.startswith("can/")
-            and t.split("/")[1] not in ("event", "stats", "control", "viz")}
+            and t.split("/")[1] not in (schema.EVENT, schema.STATS, schema.CONTROL, "viz")}
 
 
 def sequence_gaps(msgs: Sequence[Mapping[str, Any]], sent: int | None = None
@@ -390,8 +390,8 @@ def latency_samples(log: Log) -> dict[str, list[float]]:
                                     "plant->sensor (truth)": [],
                                     "sensor->controller (CAN)": [],
                                     "end to end (state sent -> its command at the plant)": []}
-    st, tr = log.get("plant/state"), log.get("plant/truth")
-    cm, sm = log.get("controller/command"), log.get("sensor/sample")
+    st, tr = log.get(schema.STATE), log.get(schema.TRUTH)
+    cm, sm = log.get(schema.COMMAND), log.get(schema.SAMPLE)
     i64 = np.int64
     if cm and st:
         by_seq = Index(column(st, "seq", i64))
@@ -431,7 +431,7 @@ def latency_samples(log: Log) -> dict[str, list[float]]:
 def loop_delays(log: Log) -> tuple[np.ndarray, np.ndarray]:
     """(t, delay): for each step that applied a command, how many steps old its state was."""
     # a state reports the command applied during the step that led to it (step - 1)
-    states = log.get("plant/state")
+    states = log.get(schema.STATE)
     if not states:
         return np.zeros(0), np.zeros(0, dtype=int)
     cmd_step = column(states, "cmd_step", np.int64)
@@ -465,7 +465,7 @@ def links(log: Log) -> dict[str, Any]:
     reuse an old message (no fresh one had arrived), late commands, stale F/T readings.
     The impairment settings and seed come from the log's metadata.
     """
-    stats = {m["node"]: m["counters"] for m in log.get("stats")}
+    stats = {m["node"]: m["counters"] for m in log.get(schema.STATS)}
     out: dict[str, Any] = {"impairments": {}, "links": {}, "receivers": {}}
     for link, text in log.metadata.get("impairments", {}).items():
         if link == "seed":
@@ -585,7 +585,7 @@ def can_check(log: Log) -> dict[str, Any]:
         r = feed(Frame(ids_[i], ext[i], False, False, dlc[i], data), recv[i])  # type: ignore[arg-type]
         if r is not None:
             readings.append(r)
-    sm, tr = log.get("sensor/sample"), log.get("plant/truth")
+    sm, tr = log.get(schema.SAMPLE), log.get(schema.TRUTH)
     mismatch = 0
     err = np.zeros((0, 6))
     if readings and sm:
@@ -603,7 +603,7 @@ def can_check(log: Log) -> dict[str, Any]:
     # carry no sequence of the sender's, so the sensor's final count is the check
     ids = (protocol.FT_DATA_A_ID, protocol.FT_DATA_B_ID)
     recorded = int(np.isin(column(frames, "arbitration_id", np.int64), ids).sum())
-    stats = {m["node"]: m["counters"] for m in log.get("stats")}
+    stats = {m["node"]: m["counters"] for m in log.get(schema.STATS)}
     sent_frames = stats.get("sensor", {}).get("can_frames_sent")
     out: dict[str, Any] = {"topic": topic, "frames": len(frames),
                            "sensor_frames_sent": sent_frames, "sensor_frames_recorded": recorded,
@@ -623,8 +623,8 @@ def can_check(log: Log) -> dict[str, Any]:
 
 def steady_state(log: Log, settle: float) -> dict[str, Any]:
     """Means and spreads over the last ``settle`` fraction of the run."""
-    states = log.get("plant/state")
-    truths = log.get("plant/truth")
+    states = log.get(schema.STATE)
+    truths = log.get(schema.TRUTH)
     if len(states) < 10:
         return {}
     n0 = int(len(states) * (1 - settle))
@@ -678,8 +678,8 @@ def realtime_timing(clock: str, plant: dict[str, int], steps: int) -> list[str]:
 
 def log_timing(log: Log) -> str:
     """:func:`realtime_timing` of a log, joined ("" = met, or lockstep)."""
-    plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
-    steps = len(log.get("plant/state"))
+    plant = next((m["counters"] for m in log.get(schema.STATS) if m["node"] == "plant"), {})
+    steps = len(log.get(schema.STATE))
     return "; ".join(realtime_timing(log.scenario.run.clock, plant, steps))
 
 
@@ -821,7 +821,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     three times after the first contact), ``oscillating`` (the force still swings by
     more than 10% of f_des over the settle window, 5-95 percentile range), else ``converged``.
     """
-    truths = log.get("plant/truth")
+    truths = log.get(schema.TRUTH)
     if not truths:
         return {"class": "no data"}
     n = -np.asarray(scen.environment.normal, dtype=float)
@@ -856,7 +856,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     }
     # the arm held (commands refused, stale or missing) over the window: whatever the force
     # did, it is not the law's doing -- "converged" needs the commands to have been applied
-    states = log.get("plant/state")
+    states = log.get(schema.STATE)
     modes = [m["mode"] for m in states[int(len(states) * (1 - scen.run.settle)):]]
     held = sum(1 for m in modes if m != "run") / len(modes) if modes else None
     out["held_window"] = held  # None: a log without the plant's states

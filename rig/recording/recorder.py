@@ -106,7 +106,7 @@ class Recorder:
         self._flush_period = flush_period
         self._flushed_at = time.monotonic()
         self._state_channel: _Channel | None = None
-        self._stats_key = schema.key("stats", prefix)
+        self._stats_key = schema.key(schema.STATS, prefix)
         self._stats_from: set[str] = set()  # nodes whose final Stats are recorded
         self._lockstep = clock == "lockstep"
         self._dt_ns = round(dt * 1e9)

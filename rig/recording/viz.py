@@ -266,7 +266,7 @@ class _Step(msgspec.Struct):
 
 
 _STEP = msgspec.json.Decoder(_Step)  # the step alone: most per-step records are not drawn
-_PER_STEP: Final = frozenset({"plant/state", "plant/truth", "sensor/sample"})
+_PER_STEP: Final = frozenset({schema.STATE, schema.TRUTH, schema.SAMPLE})
 _STATE = msgspec.json.Decoder(schema.JointState)
 _TRUTH = msgspec.json.Decoder(schema.PlantTruth)
 _SAMPLE = msgspec.json.Decoder(schema.SensorSample)
@@ -323,8 +323,8 @@ class Viz:
             "viz/tf": _sdk_channel(k + "viz/tf", fm.FrameTransforms),
             "viz/scene": _sdk_channel(k + "viz/scene", fm.SceneUpdate),
             "viz/log": _sdk_channel(k + "viz/log", fm.Log),
-            "viz/wrench": _json_channel(k + "viz/wrench", schema.WrenchViz),
-            "viz/loop": _json_channel(k + "viz/loop", schema.LoopViz),
+            schema.WRENCH_VIZ: _json_channel(k + schema.WRENCH_VIZ, schema.WRENCH_VIZ.type),
+            schema.LOOP_VIZ: _json_channel(k + schema.LOOP_VIZ, schema.LOOP_VIZ.type),
         }
 
     @classmethod
@@ -356,17 +356,17 @@ class Viz:
             if step % self._every:
                 return []
         try:
-            if topic == "plant/state":
+            if topic == schema.STATE:
                 return self._on_state(_STATE.decode(payload), log_ns)
-            if topic == "plant/truth":  # kept by step for the sample of that step
+            if topic == schema.TRUTH:  # kept by step for the sample of that step
                 tr = _TRUTH.decode(payload)
                 self._truths[tr.step] = self._truth = tr
                 if len(self._truths) > 256:  # a sample never comes: forget it
                     del self._truths[next(iter(self._truths))]
                 return []
-            if topic == "sensor/sample":
+            if topic == schema.SAMPLE:
                 return self._on_sample(_SAMPLE.decode(payload), log_ns)
-            if topic.startswith("event/"):
+            if topic.startswith(schema.EVENT + "/"):
                 ev = _EVENT.decode(payload)
                 msg = fm.Log(timestamp=_ts(log_ns), level=_LEVELS.get(ev.severity,
                                                                       fm.LogLevel.Unknown),
@@ -393,7 +393,7 @@ class Viz:
                               delay_steps=st.step - st.cmd_step if st.cmd_step >= 0 else -1)
         out = [(self.channels["viz/tf"], fm.FrameTransforms(
             transforms=[_transform(ns, p, c, T) for p, c, T in tfs]).encode(), ns),
-            (self.channels["viz/loop"], loop.to_json(), ns)]
+            (self.channels[schema.LOOP_VIZ], loop.to_json(), ns)]
         if st.step >= self._next_scene:
             self._next_scene = st.step + self._scene_every
             out.append((self.channels["viz/scene"], self._scene(ns).encode(), ns))
@@ -440,7 +440,7 @@ class Viz:
                               fz=float(f_W[2]), tx=float(t_W[0]), ty=float(t_W[1]),
                               tz=float(t_W[2]), f_n=float(-f_on_surface @ n),
                               f_n_true=true_n, f_des=self.f_des)
-        out = [(self.channels["viz/wrench"], wv.to_json(), ns)]
+        out = [(self.channels[schema.WRENCH_VIZ], wv.to_json(), ns)]
         fx, fy, fz = (float(v) for v in f_on_surface)
         mag = math.sqrt(fx * fx + fy * fy + fz * fz)
         arrows = []
@@ -517,9 +517,9 @@ def picture(log_path: Path, out: Path, at: float | None = None) -> tuple[Path, i
         raise ModelError(f"{log_path}: no URDF attached (a log of an older rig?)")
     joints, _ = parse_urdf(urdf, f"{log_path}: puma560.urdf")
     log = read_log(log_path)
-    states = {m["step"]: m for m in log.get("plant/state")}
-    truths = {m["step"]: m for m in log.get("plant/truth")}
-    samples = {m["step"]: m for m in log.get("sensor/sample")}
+    states = {m["step"]: m for m in log.get(schema.STATE)}
+    truths = {m["step"]: m for m in log.get(schema.TRUTH)}
+    samples = {m["step"]: m for m in log.get(schema.SAMPLE)}
     if not states:
         raise ModelError(f"{log_path}: no plant states to draw")
     if at is not None:
