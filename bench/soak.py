@@ -116,10 +116,10 @@ def _log_figures(out: Path) -> dict[str, Any]:
     lost = log_losses(log)
     cc = can_check(log)
     lag = _lag_ms(log)
-    return {"lost": {t: v["lost"] for t, v in lost.items()},
-            "sent": {t: v["sent"] for t, v in lost.items()},
-            "can_missing_from_log": cc.get("missing_from_log"),
-            "can_sent": cc.get("sensor_frames_sent"),
+    return {"lost": {t: v.lost for t, v in lost.items()},
+            "sent": {t: v.sent for t, v in lost.items()},
+            "can_missing_from_log": cc.missing_from_log,
+            "can_sent": cc.sensor_frames_sent,
             "recorder_missing": json.loads(log.metadata.get("recorder", {}).get("missing",
                                                                                  "{}")),
             "recorder_can_lag_ms": {"p50": float(np.median(lag)), "p99": float(

@@ -307,9 +307,10 @@ class Topic(str, Generic[M]):
     """A topic's name (under the prefix) with the type of the messages it carries.
 
     A ``str``, so it is the name wherever a name is used (a log's channel, a dict's key, a
-    counter): ``STATE == "plant/state"`` (but for msgspec, which encodes :attr:`name`). What it adds is ``.type``, so that a node's inbox
-    and a log's reader take the message type from the topic, said once here, rather than
-    pairing a name and a type again at each use.
+    counter): ``STATE == "plant/state"`` (but for msgspec, which encodes :attr:`name`).
+    What it adds is ``.type``, so that a node's inbox and a log's reader take the message
+    type from the topic, said once here, rather than pairing a name and a type again at
+    each use.
     """
 
     type: type[M]

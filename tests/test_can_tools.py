@@ -221,19 +221,19 @@ def test_bus_load_is_taken_over_the_senders_time():
     # though the recorder read them within 0.7 s (it lagged, then caught up)
     frames = _sensor_frames(1000, 1000.0, recv_squeeze=0.7)
     bl = bus_load(frames, 1e6)
-    assert bl["time_base"] == "send_ns"
-    assert bl["load_min"] == pytest.approx(0.222, rel=2e-3)
-    assert bl["load_max"] == pytest.approx(0.270, rel=2e-3)
+    assert bl.time_base == "send_ns"
+    assert bl.load_min == pytest.approx(0.222, rel=2e-3)
+    assert bl.load_max == pytest.approx(0.270, rel=2e-3)
     # the same frames without their senders' stamps: the recorder's span reads high
     for f in frames:
         f["send_ns"] = 0
     by_recv = bus_load(frames, 1e6)
-    assert by_recv["time_base"] == "recv_ns"
-    assert by_recv["load_min"] == pytest.approx(0.222 / 0.7, rel=2e-3)
+    assert by_recv.time_base == "recv_ns"
+    assert by_recv.load_min == pytest.approx(0.222 / 0.7, rel=2e-3)
     # ... unless the sensor's rate is known: n samples take n / rate of bus time
     by_rate = bus_load(frames, 1e6, sample_rate_hz=1000.0)
-    assert by_rate["time_base"] == "sample_rate" and by_rate["span_s"] == pytest.approx(1.0)
-    assert by_rate["load_min"] == pytest.approx(0.222) and by_rate["load_max"] == pytest.approx(
+    assert by_rate.time_base == "sample_rate" and by_rate.span_s == pytest.approx(1.0)
+    assert by_rate.load_min == pytest.approx(0.222) and by_rate.load_max == pytest.approx(
         0.270)
 
 
@@ -241,26 +241,26 @@ def test_bus_load_in_lockstep_is_taken_over_the_simulations_time():
     # lockstep: the sensor sent 1000 samples (1 s of simulated time at 1 kHz) in 4 s of
     # wall time; the bus's time is the simulation's, so the load is still 22-27 %
     frames = _sensor_frames(1000, 250.0)
-    assert bus_load(frames, 1e6)["load_min"] == pytest.approx(0.222 / 4, rel=2e-3)
+    assert bus_load(frames, 1e6).load_min == pytest.approx(0.222 / 4, rel=2e-3)
     bl = bus_load(frames, 1e6, sample_rate_hz=1000.0, lockstep=True)
-    assert bl["time_base"] == "sample_rate" and bl["span_s"] == pytest.approx(1.0)
-    assert bl["load_min"] == pytest.approx(0.222) and bl["frames_per_s"] == pytest.approx(2000)
+    assert bl.time_base == "sample_rate" and bl.span_s == pytest.approx(1.0)
+    assert bl.load_min == pytest.approx(0.222) and bl.frames_per_s == pytest.approx(2000)
     # in realtime the frames' own stamps win over the configured rate
-    assert bus_load(frames, 1e6, sample_rate_hz=1000.0)["time_base"] == "send_ns"
+    assert bus_load(frames, 1e6, sample_rate_hz=1000.0).time_base == "send_ns"
 
 
 def test_bus_load_edge_cases():
     frames = _sensor_frames(3, 1000.0)
-    assert bus_load(frames[:1], 1e6) == {}
-    assert bus_load(frames, 0.0) == {}
+    assert bus_load(frames[:1], 1e6) is None
+    assert bus_load(frames, 0.0) is None
     same = [dict(f, send_ns=1, recv_ns=1) for f in frames]
-    assert bus_load(same, 1e6) == {}  # no span: no estimate rather than a division by 0
+    assert bus_load(same, 1e6) is None  # no span: no estimate rather than a division by 0
     # a frame without a stamp (0: unknown) makes the stamps unusable as a whole
     mixed = [dict(f) for f in frames]
     mixed[2]["send_ns"] = 0
-    assert bus_load(mixed, 1e6)["time_base"] == "recv_ns"
+    assert bus_load(mixed, 1e6).time_base == "recv_ns"
     # out of order in the file (lockstep frames are put at their step): the span is min..max
-    assert bus_load(frames[::-1], 1e6)["span_s"] == pytest.approx(bus_load(frames, 1e6)["span_s"])
+    assert bus_load(frames[::-1], 1e6).span_s == pytest.approx(bus_load(frames, 1e6).span_s)
 
 
 @pytest.mark.parametrize(("clock", "squeeze"), [("realtime", 0.7), ("lockstep", 0.25)])
@@ -274,8 +274,8 @@ def test_can_check_reports_the_bus_load_from_bus_time(clock, squeeze):
                             recv_squeeze=squeeze)
     log = Log(path=Path("x.mcap"), metadata={"forcerig": {"scenario": scen.to_json()}},
               topics={"can/loopback": frames})
-    bl = can_check(log)["bus_load"]
-    assert bl["time_base"] == ("sample_rate" if clock == "lockstep" else "send_ns")
+    bl = can_check(log).bus_load
+    assert bl.time_base == ("sample_rate" if clock == "lockstep" else "send_ns")
     bits_min = 2 * 500 * 111  # 8-byte standard frames, no stuffing
     span = 500 / rate
-    assert bl["load_min"] == pytest.approx(bits_min / scen.link.can_bitrate / span, rel=3e-3)
+    assert bl.load_min == pytest.approx(bits_min / scen.link.can_bitrate / span, rel=3e-3)

@@ -139,7 +139,7 @@ def test_fault(tmp_path: Path, family, forcerig_run, who: str, how: str, clock: 
         assert not log.damage, log.damage
     if how == "SIGSTOP":  # a stall loses nothing, in either clock: every message is logged
         assert "the log is incomplete" not in said, said
-        lost = {t: g for t, g in log_losses(log).items() if g["lost"] or g["duplicates"]}
+        lost = {t: g for t, g in log_losses(log).items() if g.lost or g.duplicates}
         assert not lost, lost
     if how == "SIGSTOP" and clock == "lockstep" and code == 0:
         n = round(float(log.scenario.run.duration) / log.scenario.run.dt)

@@ -56,7 +56,7 @@ def _values(path: Path) -> dict[str, Any]:
 
 def _gaps(log: Any) -> dict[str, Any]:
     """What the senders sent and the log lacks or holds twice (none: {})."""
-    return {t: g for t, g in log_losses(log).items() if g["lost"] or g["duplicates"]}
+    return {t: g for t, g in log_losses(log).items() if g.lost or g.duplicates}
 
 
 def _links_of(tag: str) -> bool:

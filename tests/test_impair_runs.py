@@ -58,12 +58,12 @@ def test_impaired_lockstep_runs_replay_exactly_and_follow_the_seed(
     assert meta["seed"] == "3"
     assert json.loads(meta["command"])["jitter_dist"] == "normal"
     res = analyse_log(log)
-    links, recv = res["links"]["links"], res["links"]["receivers"]
+    links, recv = res.links.links, res.links.receivers
     assert links["state"]["lost"] > 0 and links["state"]["out_of_order"] > 0
     assert links["can"]["lost"] > 0  # a duplicated frame is the assembler's business (below)
     assert links["truth"]["duplicates"] > 0
     assert recv["plant"]["command_reused"] > 0 and recv["controller"]["state_reused"] > 0
-    decoder = res["can_check"]["decoder"]  # what the log's own frames say: all sent
+    decoder = res.can_check.decoder  # what the log's own frames say: all sent
     assert decoder["lost"] == 0
     stats = {m["node"]: m["counters"] for m in log.get("stats")}
     # half-pairs (a frame lost or duplicated) are counted by the frame assembler
@@ -76,8 +76,8 @@ def test_an_injected_command_delay_adds_whole_steps_to_the_loop(
     assert Orchestrator(s, tmp_path / "d.mcap", progress=False).run().ok
     ld = loop_delay(read_log(tmp_path / "d.mcap"), 1)
     # 1 structural + 3 injected; the first command (the handshake) is not delayed
-    assert max(ld["histogram"], key=lambda k: ld["histogram"][k]) == "4"
-    assert ld["max"] == 4
+    assert max(ld.histogram, key=lambda k: ld.histogram[k]) == "4"
+    assert ld.max == 4
 
 
 def test_realtime_impairment_acts_on_top_of_the_transport(
@@ -103,8 +103,8 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
     plant = next(m["counters"] for m in log.get("stats") if m["node"] == "plant")
     if plant["clock_slips"] == 0:
         assert np.percentile(d, 5) >= 5
-    lat = analyse_log(log)["latency"]["controller->plant (command)"]
-    assert lat["p50_us"] > 4000
+    lat = analyse_log(log).latency["controller->plant (command)"]
+    assert lat.p50_us is not None and lat.p50_us > 4000
 
 
 def _forcerig(args: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -125,16 +125,18 @@ def test_force_metrics_classes() -> None:
     t = np.arange(n) * DT
     conv = 10 + 5 * np.exp(-t / 0.05) * np.cos(60 * t)
     m = force_metrics(_log(list(conv), [True] * n), SCEN)
-    assert m["class"] == "converged" and m["error_window"] < 0.01
-    assert m["envelope_rate_per_s"] < -5
+    assert m.cls == "converged" and m.error_window < 0.01
+    assert m.envelope_rate_per_s < -5
     osc = 10 + 3 * np.sin(2 * np.pi * 7 * t)
     m = force_metrics(_log(list(osc), [True] * n), SCEN)
-    assert m["class"] == "oscillating" and m["oscillation_hz"] == pytest.approx(7, abs=1.0)
+    assert m.cls == "oscillating" and m.oscillation_hz == pytest.approx(7, abs=1.0)
     bounce = [12.0 if (i // 100) % 2 else 0.0 for i in range(n)]
     m = force_metrics(_log(bounce, [f > 0 for f in bounce]), SCEN)
-    assert m["class"] == "bouncing" and m["contact_losses"] >= 9
-    m = force_metrics(_log(list(conv), [True] * n, [{"kind": "limit_stop"}]), SCEN)
-    assert m["class"] == "diverging" and m["stopped_by_limit"]
+    assert m.cls == "bouncing" and m.contact_losses >= 9
+    stop = {"node": "plant", "kind": "limit_stop", "step": n - 1, "send_ns": 0,
+            "severity": "error", "detail": "a joint at its limit"}
+    m = force_metrics(_log(list(conv), [True] * n, [stop]), SCEN)
+    assert m.cls == "diverging" and m.stopped_by_limit
 
 
 def test_a_tracker_that_cannot_be_stable_is_refused_before_the_run(tmp_path: Path) -> None:

@@ -145,5 +145,5 @@ def test_can_frame_bits_and_bus_load_match_the_textbook() -> None:
     frames = [{"recv_ns": int(i * 1e9 / 1999), "dlc": 8, "is_extended_id": False}
               for i in range(2000)]
     bl = bus_load(frames, 1e6)
-    assert bl["load_min"] == pytest.approx(0.222) and bl["load_max"] == pytest.approx(0.270)
-    assert bus_load(frames[:1], 1e6) == {}
+    assert bl.load_min == pytest.approx(0.222) and bl.load_max == pytest.approx(0.270)
+    assert bus_load(frames[:1], 1e6) is None

@@ -107,8 +107,8 @@ def test_two_rigs_on_one_router_keep_to_their_prefixes(
         assert log.get("control")  # its start and stop, and only its
         assert len(log.topics["can/loopback"]) == 2 * n  # each rig its own CAN hub
         a = analyse_log(log)
-        assert all(v["lost"] == 0 and v["duplicates"] == 0 for v in a["lost"].values())
-        assert a["loop_delay"]["histogram"] == {"1": STEPS - 1}
+        assert all(v.lost == 0 and v.duplicates == 0 for v in a.lost.values())
+        assert a.loop_delay.histogram == {"1": STEPS - 1}
 
 
 def _lines(stream, into: list[str], ready: threading.Event) -> None:

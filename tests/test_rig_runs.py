@@ -19,10 +19,10 @@ from mcap.reader import make_reader
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
-from forcerig.rig.judging.verdict import analyse
+from forcerig.rig.judging.verdict import analyse, format_analysis
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.launch.setup import Setup
-from forcerig.rig.metrics.analysis import format_analysis, read_log
+from forcerig.rig.metrics.analysis import read_log
 
 pytestmark = pytest.mark.slow
 
@@ -86,11 +86,11 @@ def test_log_has_every_message_with_registered_schemas(out: Path, no_leftovers: 
     assert json.loads(meta["forcerig"]["scenario"])["run"]["seed"] == s.run.seed
     assert meta["forcerig"]["can"].startswith("loopback:127.0.0.1:")
     a = analyse(out)
-    assert all(v["lost"] == 0 for v in a["lost"].values())
-    assert a["can_check"]["samples_decoded"] == n + 1
-    assert a["can_check"]["decoded_differs_from_sent"] == 0
-    assert a["latency"]["plant->controller (state)"]["n"] == n + 1
-    assert a["loop_delay"]["histogram"] == {"1": n - 1}  # lockstep, command_delay = 1
+    assert all(v.lost == 0 for v in a.lost.values())
+    assert a.can_check.samples_decoded == n + 1
+    assert a.can_check.decoded_differs_from_sent == 0
+    assert a.latency["plant->controller (state)"].n == n + 1
+    assert a.loop_delay.histogram == {"1": n - 1}  # lockstep, command_delay = 1
 
 
 def in_background(orch: Orchestrator) -> tuple[threading.Thread, dict]:
@@ -228,7 +228,7 @@ def _realtime_demo(out: Path) -> tuple[scenario.Scenario, dict, list[dict], int]
     assert res.ok, res.failure
     a = analyse(out)
     log = read_log(out)
-    steps = int(a["stats"]["plant"]["values"]["steps"])
+    steps = int(a.stats["plant"].values["steps"])
     if steps < s.n_steps:  # stopped early: only by a limit, and it says so
         kinds = {e["kind"] for e in log.topics.get("forcerig/event/plant", [])}
         assert "limit_stop" in kinds
@@ -244,8 +244,8 @@ def test_realtime_run_paces_the_plant_and_reports_lateness(
     assert states[0]["step"] == 0 and states[-1]["step"] == steps
     span_s = (states[-1]["send_ns"] - states[0]["send_ns"]) / 1e9
     assert span_s >= 0.99 * steps * s.run.dt  # k steps took >= k dt of wall time
-    assert a["stats"]["plant"]["counters"]["commands_seen"] > 0
-    assert a["latency"]["end to end (state sent -> its command at the plant)"]["n"] > 0
+    assert a.stats["plant"].counters["commands_seen"] > 0
+    assert a.latency["end to end (state sent -> its command at the plant)"].n > 0
     assert os.path.getsize(out) > 0
 
 
@@ -253,9 +253,9 @@ def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
         out: Path, no_leftovers: None) -> None:
     _s, a, states, steps = _realtime_demo(out)
     assert len(states) == steps + 1  # every state the plant sent is in the log
-    ld = a["loop_delay"]  # the log's loop delays and the plant's own count agree
-    plant = a["stats"]["plant"]["counters"]
-    assert ld["n"] == plant["commands_seen"] > 0
+    ld = a.loop_delay  # the log's loop delays and the plant's own count agree
+    plant = a.stats["plant"].counters
+    assert ld.n == plant["commands_seen"] > 0
     assert ld["late"] == plant["late_commands"]
 
 
@@ -342,7 +342,7 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     assert np.max(np.abs(q[-1] - q[0])) < 0.01  # held, did not fall
     # a realtime run the watchdog held is no measurement of a law: analyse says so
     a = analyse(out)
-    assert "the watchdog held the arm" in a["timing"]
+    assert "the watchdog held the arm" in a.timing
     assert "timing: NOT MET (" in format_analysis(a)
 
 

@@ -45,8 +45,8 @@ def test_iv_4_guarded_approach_stops_at_f_des(out: Path, no_leftovers: None) -> 
     report = run_row("IV-4", out)
     s = scenario.load("IV-4")
     fm = force_metrics(read_log(out), s, 10.0)
-    assert fm["first_contact_s"] is not None
-    assert fm["mean_force_window"] == pytest.approx(10.0, rel=0.05)
+    assert fm.first_contact_s is not None
+    assert fm.mean_force_window == pytest.approx(10.0, rel=0.05)
     assert report.ok, report.text()
 
 
@@ -70,7 +70,7 @@ def test_v_2_min_d_des_by_bisection_within_20_percent(out: Path, no_leftovers: N
     report = run_row("V-2", out)
     b = report.bisections["base"]
     assert not b.failure
-    pred = next(c for c in report.row if "smallest stable D_des" in c["quantity"])
+    pred = next(c for c in report.row if "smallest stable D_des" in c.quantity)
     assert abs(b.threshold - pred["predicted"]) <= 0.2 * pred["predicted"]
     assert report.ok, report.text()
 
@@ -85,7 +85,7 @@ def test_v_3_stiff_against_soft_surface(out: Path, no_leftovers: None) -> None:
 def test_v_4_bouncing_below_the_bound(out: Path, no_leftovers: None) -> None:
     report = run_row("V-4", out)
     fm = force_metrics(read_log(out), scenario.load("V-4"))
-    assert fm["contact_losses"] >= 3
+    assert fm.contact_losses >= 3
     assert report.ok, report.text()
 
 
@@ -94,17 +94,17 @@ def test_v_5_direct_force_feedback_with_one_sample_delay(out: Path, no_leftovers
     s = scenario.load("V-5")
     low = force_metrics(read_log(out.with_name("run.kf_0.5.mcap")), s)
     high = force_metrics(read_log(out.with_name("run.kf_1.5.mcap")), s)
-    assert low["class"] == "converged"
-    assert low["mean_force_window"] == pytest.approx(10.0, rel=0.05)
-    assert high["class"] in ("diverging", "bouncing")  # the force runs away
-    assert np.isfinite(high["max_force"])  # stopped by the plant's limits, never NaN
+    assert low.cls == "converged"
+    assert low.mean_force_window == pytest.approx(10.0, rel=0.05)
+    assert high.cls in ("diverging", "bouncing")  # the force runs away
+    assert np.isfinite(high.max_force)  # stopped by the plant's limits, never NaN
     assert report.ok, report.text()
 
 
 def test_v_6_integral_force_feedback(out: Path, no_leftovers: None) -> None:
     report = run_row("V-6", out)
     b = report.bisections["stiff_small_kf"]
-    pred = next(c for c in report.row if "largest stable K_F" in c["quantity"])
+    pred = next(c for c in report.row if "largest stable K_F" in c.quantity)
     assert abs(b.threshold - pred["predicted"]) <= 0.2 * pred["predicted"]
     assert report.ok, report.text()
 

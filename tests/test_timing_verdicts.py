@@ -34,12 +34,18 @@ def test_overruns_slips_and_holds_are_each_named() -> None:
 
 def _report(timing: str) -> Report:
     """A finished realtime run whose one check agrees, with the given timing verdict."""
-    check = {"verdict": "agrees", "quantity": "theta_ss", "predicted": 1.0, "measured": 1.0,
-             "error": 0.0, "tol": 0.01, "unit": "rad"}
+    from forcerig.rig.judging.results import Analysis, Check, Comparison
+    from forcerig.rig.metrics.figures import CanCheck, LinkReport, LoopDelay
+
+    check = Check(verdict="agrees", quantity="theta_ss", predicted=1.0, measured=1.0,
+                  error=0.0, tol=0.01, unit="rad")
     rep = Report(RT)
     rep.runs["base"] = SimpleNamespace(ok=True, failure="", out=Path("x.mcap"), wall_s=1.0)
-    rep.analyses["base"] = {"theory": {"checks": [check]}, "latency": {},
-                            "loop_delay": {}, "timing": timing}
+    rep.analyses["base"] = Analysis(
+        file="x.mcap", scenario=RT.run.id, clock="realtime", seed=1, prefix="forcerig",
+        can="?", failure="", damage="", read=0, counts={}, lost={}, latency={},
+        loop_delay=LoopDelay(), links=LinkReport(), can_check=CanCheck(), steady_state=None,
+        stats={}, timing=timing, warnings=[], theory=Comparison(checks=[check]))
     return rep
 
 

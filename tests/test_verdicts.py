@@ -28,7 +28,7 @@ def _log(scen: scenario.Scenario, held_from: int | None) -> Log:
 def test_a_steady_force_with_the_commands_applied_has_converged() -> None:
     s = scenario.load("sweep-direct")
     fm = force_metrics(_log(s, None), s)
-    assert fm["class"] == "converged" and fm["held_window"] == 0.0
+    assert fm.cls == "converged" and fm.held_window == 0.0
     assert stability(fm)[0]
 
 
@@ -37,7 +37,7 @@ def test_a_steady_force_while_the_arm_is_held_is_not_convergence() -> None:
     n = s.n_steps + 1
     start = int(n * (1 - s.run.settle))
     fm = force_metrics(_log(s, start + int(0.5 * (n - start))), s)  # half the window held
-    assert fm["class"] == "held" and fm["held_window"] > HELD_MAX
+    assert fm.cls == "held" and fm.held_window > HELD_MAX
     assert not stability(fm)[0]  # a bisection counts it on the unstable side
     brief = force_metrics(_log(s, n - 2), s)  # one held state at the end: still judged
-    assert brief["class"] == "converged"
+    assert brief.cls == "converged"

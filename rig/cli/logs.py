@@ -25,8 +25,8 @@ def add_analyse(sub: Any) -> None:
 
 def cmd_analyse(args: argparse.Namespace) -> int:
     """forcerig analyse: figures from one MCAP log."""
-    from forcerig.rig.judging.verdict import analyse_log
-    from forcerig.rig.metrics.analysis import format_analysis, read_log
+    from forcerig.rig.judging.verdict import analyse_log, format_analysis
+    from forcerig.rig.metrics.analysis import read_log
 
     log = read_log(Path(args.mcap))
     if "scenario" not in log.metadata.get("forcerig", {}):
@@ -41,10 +41,10 @@ def cmd_analyse(args: argparse.Namespace) -> int:
         from forcerig.rig.judging.plot import plot_latency
 
         png = Path(args.plot) if args.plot else Path(args.mcap).with_suffix(".latency.png")
-        res["latency_plot"] = str(plot_latency(log, png))
-    print(json.dumps(res, indent=2) if args.json else format_analysis(res))
-    if not args.json and res.get("latency_plot"):
-        print(f"  latency plot: {res['latency_plot']}")
+        res.latency_plot = str(plot_latency(log, png))
+    print(json.dumps(res.to_dict(), indent=2) if args.json else format_analysis(res))
+    if not args.json and res.latency_plot:
+        print(f"  latency plot: {res.latency_plot}")
     return 0
 
 

@@ -20,21 +20,23 @@ from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
     from forcerig.rig.launch.setup import Setup
+    from forcerig.rig.metrics.figures import ForceMetrics
     from forcerig.rig.recording.recorder import LiveSink
 
 #: keys whose stable side is above the threshold (a minimum stable value)
 STABLE_ABOVE = {"controller.d_des_n"}
 
 
-def stability(fm: dict[str, Any]) -> tuple[bool, str]:
+def stability(fm: ForceMetrics) -> tuple[bool, str]:
     """(stable?, label) of a run from its force metrics.
 
     Stable if it converged, or if it still oscillates without losing contact while
     its envelope decays (near the boundary the decay is slow); the label says which.
     """
-    cls = fm["class"]
-    stable = cls == "converged" or (cls == "oscillating" and fm["contact_losses"] == 0
-                                    and fm["envelope_rate_per_s"] < 0)
+    cls = fm.cls
+    stable = cls == "converged" or (cls == "oscillating" and fm.contact_losses == 0
+                                    and fm.envelope_rate_per_s is not None
+                                    and fm.envelope_rate_per_s < 0)
     label = cls if cls != "oscillating" else "oscillating, " + (
         "decaying" if stable else "persisting")
     return stable, label

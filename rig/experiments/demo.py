@@ -112,7 +112,7 @@ def judge(v: Scenario, path: Path) -> DemoRow:
     fm = force_metrics(log, v)
     d = loop_delays(log)[1]
     p50 = float(np.median(d)) if d.size else math.nan
-    lat = latency(log).get("end to end (state sent -> its command at the plant)", {})
+    lat = latency(log).get("end to end (state sent -> its command at the plant)")
 
     def at_delay(samples: int) -> Scenario:
         # the theory at a delay the run measured, in whole samples; the network's own
@@ -129,19 +129,20 @@ def judge(v: Scenario, path: Path) -> DemoRow:
     if v.run.clock == "realtime" and math.isfinite(p50):
         at = at_delay(max(1, round(p50)))
     pred = force_prediction(at)
-    plant = next((m["counters"] for m in log.get(schema.STATS) if m["node"] == "plant"), {})
+    plant = log.stats().get("plant")
     steps = len(log.get(schema.STATE))
-    measured = fm["class"]
+    measured = fm.cls
     paper = paper_claim(v.controller.law, v.controller.k_f)
     return DemoRow(
         variant="", law=v.controller.law, k_f=v.controller.k_f, delay_p50=p50,
         delay_p99=float(np.percentile(d, 99)) if d.size else math.nan,
-        delay_max=int(d.max()) if d.size else -1, rtt_p50_us=float(lat.get("p50_us", math.nan)),
-        measured=measured, mean_force=fm.get("mean_force_window"), paper=paper,
+        delay_max=int(d.max()) if d.size else -1,
+        rtt_p50_us=math.nan if lat is None or lat.p50_us is None else lat.p50_us,
+        measured=measured, mean_force=fm.mean_force_window, paper=paper,
         sampled="converged" if pred["stable (sampled-data)"] else "unstable",
         radius=float(pred["spectral radius (sampled)"]),
         ok=(measured == "converged") == (paper == "converged"), log=path,
-        timing=timing_envelope(v, plant, steps, d, verdict_at))
+        timing=timing_envelope(v, plant.counters if plant else {}, steps, d, verdict_at))
 
 
 def table(rows: list[DemoRow]) -> str:

@@ -14,15 +14,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import msgspec
+
 from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.judging.checks import Check
+from forcerig.rig.judging.results import Analysis, Check
 from forcerig.rig.judging.rows import row_of
 from forcerig.rig.judging.verdict import bisection_checks, predict, row_checks, tracker_check
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
     from forcerig.rig.launch.setup import Setup
+    from forcerig.rig.metrics.analysis import Log
     from forcerig.rig.recording.recorder import LiveSink
 
 
@@ -39,7 +42,8 @@ class Report:
 
     scen: Scenario
     runs: dict[str, Any] = field(default_factory=dict)  # variant -> RunResult
-    analyses: dict[str, dict[str, Any]] = field(default_factory=dict)
+    analyses: dict[str, Analysis] = field(default_factory=dict)
+    logs: dict[str, Log] = field(default_factory=dict)  # variant -> its log, while judged
     row: list[Check] = field(default_factory=list)
     plot: Path | None = None
     bisections: dict[str, Any] = field(default_factory=dict)
@@ -47,18 +51,18 @@ class Report:
     @property
     def timing(self) -> dict[str, str]:
         """The realtime runs whose timing was not met, and why (``rig.analysis``)."""
-        return {n: a["timing"] for n, a in self.analyses.items() if a.get("timing")}
+        return {n: a.timing for n, a in self.analyses.items() if a.timing}
 
     @property
     def ok(self) -> bool:
         """Every run finished, kept its timing, and every check agrees."""
         return all(r.ok for r in self.runs.values()) and not any(
             b.failure for b in self.bisections.values()) and not self.timing and all(
-            c["verdict"] == "agrees" for c in self.all_checks())
+            c.agrees for c in self.all_checks())
 
     def all_checks(self) -> list[Check]:
         """Per-variant checks followed by the row's claim checks."""
-        out = [c for a in self.analyses.values() for c in a["theory"]["checks"]]
+        out = [c for a in self.analyses.values() for c in a.theory.checks]
         return out + self.row
 
     def text(self) -> str:
@@ -72,12 +76,12 @@ class Report:
             a = self.analyses.get(name)
             if a is None:
                 continue
-            lat = a["latency"].get("end to end (state sent -> its command at the plant)", {})
-            if lat.get("n"):
-                lines.append(f"   loop round trip p50 {lat['p50_us']:.0f} us, p99 "
-                             f"{lat['p99_us']:.0f} us; loop delay (steps: count) "
-                             f"{a['loop_delay'].get('histogram')}")
-            for c in a["theory"]["checks"]:
+            lat = a.latency.get("end to end (state sent -> its command at the plant)")
+            if lat is not None and lat.n:
+                lines.append(f"   loop round trip p50 {lat.p50_us:.0f} us, p99 "
+                             f"{lat.p99_us:.0f} us; loop delay (steps: count) "
+                             f"{a.loop_delay.histogram if a.loop_delay.n else None}")
+            for c in a.theory.checks:
                 lines.append(_fmtcheck(c))
         if self.row:
             lines.append("-- the row's claim across variants:")
@@ -102,18 +106,19 @@ class Report:
                 "bisections": {k: b.to_dict() for k, b in self.bisections.items()},
                 "runs": {n: {"ok": r.ok, "failure": r.failure, "out": str(r.out)}
                          for n, r in self.runs.items()},
-                "checks": self.all_checks(), "row_checks": self.row, "timing": self.timing}
+                "checks": msgspec.to_builtins(self.all_checks()),
+                "row_checks": msgspec.to_builtins(self.row), "timing": self.timing}
 
 
 def _fmtcheck(c: Check) -> str:
-    return (f"   {c['verdict']:9s} {c['quantity']}: predicted {c['predicted']}, measured "
-            f"{c['measured']}, error {c['error']:.3g} (tol {c['tol']:g} {c['unit']})")
+    return (f"   {c.verdict:9s} {c.quantity}: predicted {c.predicted}, measured "
+            f"{c.measured}, error {c.error:.3g} (tol {c.tol:g} {c.unit})")
 
 
-def incomplete(analysis: dict[str, Any]) -> str:
+def incomplete(analysis: Analysis) -> str:
     """What a run's log lacks of what its nodes say they sent ("" if nothing)."""
-    lost = {t.split("/", 1)[-1]: v for t, v in analysis["lost"].items() if v["lost"]}
-    return ", ".join(f"{t}: {v['lost']} of {v['sent'] if v.get('sent') is not None else '?'} "
+    lost = {t.split("/", 1)[-1]: v for t, v in analysis.lost.items() if v.lost}
+    return ", ".join(f"{t}: {v.lost} of {v.sent if v.sent is not None else '?'} "
                      "missing" for t, v in sorted(lost.items()))
 
 
@@ -146,8 +151,7 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
             break
         log = read_log(path)
         a = analyse_log(log)
-        a["_log"] = log
-        report.analyses[name] = a
+        report.analyses[name], report.logs[name] = a, log
         gaps = incomplete(a)
         if gaps:  # a claim judged on part of a run would be a guess: the run failed
             report.runs[name] = dataclasses.replace(
@@ -169,10 +173,9 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
     if report.analyses:
         from forcerig.rig.judging.plot import plot_report
 
-        runs = {n: (scen if n == "base" else scen_mod.variant(scen, n), a["_log"],
-                    a["theory"]["prediction"]) for n, a in report.analyses.items()}
+        runs = {n: (scen if n == "base" else scen_mod.variant(scen, n), report.logs[n],
+                    a.theory.prediction) for n, a in report.analyses.items()}
         report.plot = plot_report(scen, runs, out.with_suffix(".png"))
-    for a in report.analyses.values():
-        a.pop("_log", None)
+    report.logs.clear()  # a log is large: the report keeps what was judged of it
     return report
 

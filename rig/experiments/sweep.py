@@ -177,9 +177,9 @@ def run_point(s: Scenario, out: Path) -> dict[str, Any]:
         return {"ok": False, "error": r.failure, "log": str(out)}
     fm = force_metrics(read_log(out), s)
     stable, label = stability(fm)
-    return {"ok": True, "stable": stable, "label": label, "class": fm["class"],
-            "mean_force": fm["mean_force_window"], "swing": fm["swing_window"],
-            "contact_losses": fm["contact_losses"], "log": str(out)}
+    return {"ok": True, "stable": stable, "label": label, "class": fm.cls,
+            "mean_force": fm.mean_force_window, "swing": fm.swing_window,
+            "contact_losses": fm.contact_losses, "log": str(out)}
 
 
 def _point_main(argv: list[str]) -> int:

@@ -2,7 +2,7 @@
 
 The lowest layer of the judging: ``check`` makes a verdict from a predicted and a
 measured value with its tolerance, ``verdict`` one without a number; ``steady_force``
-and ``measured_bound`` are what both Section III (``rig/judging/section3.py``) and Sections IV-V
+are what both Section III (``rig/judging/section3.py``) and Sections IV-V
 (``rig/judging/claims.py``) read.
 """
 
@@ -13,10 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.rig.judging.results import Check
 from forcerig.rig.scenario import Scenario
-
-Check = dict[str, Any]
 
 
 def steady_force(scen: Scenario) -> np.ndarray:
@@ -39,20 +37,13 @@ def check(quantity: str, predicted: Any, measured: Any, error: float, tol: float
           unit: str = "") -> Check:
     """A verdict of a measured against a predicted value: agrees if ``error <= tol``."""
     ok = bool(math.isfinite(error) and error <= tol)
-    return {"quantity": quantity, "predicted": predicted, "measured": measured,
-            "error": error, "tol": tol, "unit": unit, "verdict": "agrees" if ok else "DISAGREES"}
+    return Check(quantity=quantity, predicted=predicted, measured=measured, error=error,
+                 tol=tol, unit=unit, verdict="agrees" if ok else "DISAGREES")
 
 
 def verdict(quantity: str, predicted: Any, measured: Any, ok: bool) -> Check:
     """A verdict with no number to hold against a tolerance (a class, a count, an order)."""
-    return {"quantity": quantity, "predicted": predicted, "measured": measured,
-            "error": 0.0 if ok else 1.0, "tol": 0.0, "unit": "",
-            "verdict": "agrees" if ok else "DISAGREES"}
+    return Check(quantity=quantity, predicted=predicted, measured=measured,
+                 error=0.0 if ok else 1.0, tol=0.0, verdict="agrees" if ok else "DISAGREES")
 
 
-def measured_bound(log: Any, settle: float) -> float:
-    """Largest distance of the disturbance point from its mean over the settle window."""
-    truths = log.get(schema.TRUTH)
-    n0 = int(len(truths) * (1 - settle))
-    p = np.asarray([t["p_dist_W"] for t in truths[n0:]])
-    return float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1)))

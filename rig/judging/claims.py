@@ -17,7 +17,9 @@ from typing import Any
 import numpy as np
 
 from forcerig.bus import schema
-from forcerig.rig.judging.checks import Check, check, verdict
+from forcerig.rig.judging.checks import check, verdict
+from forcerig.rig.judging.results import Analysis, Check
+from forcerig.rig.metrics.figures import SteadyState
 from forcerig.rig.scenario import Scenario
 
 TOL_REL = 0.05  # relative agreement of a steady quantity with its prediction
@@ -125,17 +127,17 @@ def p_contact_pd(scen: Scenario) -> dict[str, Any]:
 
 
 # -- checks of one run: (scenario, prediction, steady state, log) -> checks ----------
-def m_tip_displacement(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_tip_displacement(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                        log: Any) -> list[Check]:
     """IV-1 ... IV-3: the tip's steady displacement against the predicted one."""
     _, tip = _tips(log)
-    got = np.asarray(ss["tip"]) - tip[0]
+    got = np.asarray(ss.tip) - tip[0]
     key = "tip displacement" if "tip displacement" in pred else "tip displacement = impulse/D_des"
     want = np.asarray(pred[key])
     return [check(f"{key}, m", _r(want), _r(got), _rel(got, want), TOL_REL, "relative")]
 
 
-def m_no_drift(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_no_drift(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                log: Any) -> list[Check]:
     """IV-3: K_des = 0 leaves the tip where the push left it: no drift back after it."""
     _, tip = _tips(log)
@@ -146,21 +148,21 @@ def m_no_drift(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
                   "relative to the displacement")]
 
 
-def m_guarded(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_guarded(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
               log: Any) -> list[Check]:
     """IV-4: the approach speed in free space, then the contact force."""
     from forcerig.rig.metrics.analysis import force_metrics
 
     t, tip = _tips(log)
     fm = force_metrics(log, scen, pred["contact force, N"])
-    tc = fm["first_contact_s"]
+    tc = fm.first_contact_s
     if tc is None:
         return [verdict("contact made", "yes", "no", False)]
     v = np.linalg.norm(np.diff(tip, axis=0), axis=1) / scen.run.dt
     sel = (t[1:] > tc - 0.15) & (t[1:] < tc - 0.05)
     speed = float(np.median(v[sel])) if sel.any() else math.nan
     want = pred["approach speed f_des/D_des, m/s"]
-    f = fm["mean_force_window"]
+    f = fm.mean_force_window
     return [check("free-space speed, m/s", round(want, 6), round(speed, 6),
                   abs(speed - want) / want, TOL_REL, "relative"),
             check("contact force, N", pred["contact force, N"], round(f, 4),
@@ -168,21 +170,21 @@ def m_guarded(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
                   TOL_REL, "relative")]
 
 
-def m_rcc(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any], log: Any) -> list[Check]:
+def m_rcc(scen: Scenario, pred: dict[str, Any], ss: SteadyState, log: Any) -> list[Check]:
     """IV-5: the tip moves as a rotation about the centre of compliance b."""
     _, tip = _tips(log)
-    got = np.asarray(ss["tip"]) - tip[0]
+    got = np.asarray(ss.tip) - tip[0]
     want = np.asarray(pred["tip displacement, m"])
     return [check("tip displacement (rotation about b), m", _r(want), _r(got),
                   _rel(got, want), 0.10, "relative")]
 
 
-def m_compensation(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_compensation(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                    log: Any) -> list[Check]:
     """IV-6: the steady tip error K_p^-1 (F - F_appr); with the exact force, none."""
     _, tip = _tips(log)
     want = np.asarray(pred["tip error K_p^-1 (F - F_appr), m"])
-    got = np.asarray(ss["tip"]) - tip[0]
+    got = np.asarray(ss.tip) - tip[0]
     if scen.controller.compensation == "exact":  # "no steady error": against the PD's
         kp = scen.controller.kp_scale * np.asarray(scen.controller.kp_task)[3:]
         pd = float(np.linalg.norm(_push(scen) / kp))
@@ -193,15 +195,15 @@ def m_compensation(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
                   _rel(got, want), 0.10, "relative")]
 
 
-def m_contact_pd(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_contact_pd(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                  log: Any) -> list[Check]:
     """V-1: the joint angles of (5.5) and the contact force (5.4)."""
     from forcerig.rig.metrics.analysis import force_metrics
 
     th = np.asarray(pred["theta_ss (5.5)"])
-    q = np.asarray(ss["q"])
+    q = np.asarray(ss.q)
     fm = force_metrics(log, scen, pred["contact force (5.4), N"])
-    f = fm["mean_force_window"]
+    f = fm.mean_force_window
     return [check("theta_ss (5.5), rad", _r(th, 6), _r(q, 6), float(np.max(np.abs(q - th))),
                   1e-3, "rad"),
             check("contact force k_c(x_ss) (5.4), N", round(pred["contact force (5.4), N"], 4),
@@ -209,7 +211,7 @@ def m_contact_pd(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
                   pred["contact force (5.4), N"], TOL_REL, "relative")]
 
 
-def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                  log: Any) -> list[Check]:
     """V-2 ... V-6: the force loop converges to f_des where the sampled-data theory says.
 
@@ -220,29 +222,29 @@ def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
 
     fm = force_metrics(log, scen)
     expect = "converged" if pred.get("stable (sampled-data)") else "unstable"
-    got = fm["class"]
+    got = fm.cls
     ok = (got == "converged") == (expect == "converged")
     checks = [verdict(f"force loop (sampled-data theory: {expect})", expect,
-                      f"{got} (f {fm['mean_force_window']:.3g} N, swing "
-                      f"{fm['swing_window']:.3g} N, {fm['contact_losses']} contact "
+                      f"{got} (f {fm.mean_force_window:.3g} N, swing "
+                      f"{fm.swing_window:.3g} N, {fm.contact_losses} contact "
                       "losses)", ok)]
     if got == "converged":
         checks.append(check("steady force f -> f_des, N", scen.controller.f_des,
-                            round(fm["mean_force_window"], 4),
-                            fm["error_window"] / scen.controller.f_des, TOL_REL, "relative"))
+                            round(fm.mean_force_window, 4),
+                            fm.error_window / scen.controller.f_des, TOL_REL, "relative"))
     pred["measured"] = fm
     return checks
 
 
 # -- the claim across variants: (scenario, variant -> analysis) -> checks -------------
-def force_laws_across(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check]:
+def force_laws_across(scen: Scenario, results: dict[str, Analysis]) -> list[Check]:
     """V-5 and the demo: the paper's claims of (5.20) (K_F < 1 converges, K_F > 1 does
     not, with any delay) and of (5.22) (integral feedback holds f_des)."""
     out = []
     for res in results.values():
-        pred = res["theory"]["prediction"]
+        pred = res.theory.prediction
         k_f = float(pred.get("k_f", math.nan))
-        cls = pred["measured"]["class"]
+        cls = pred["measured"].cls
         if pred.get("law") == "force_integral":
             want, what = "converged", f"integral K_F = {k_f:g}: holds f_des"
         elif pred.get("law") == "force_direct":
@@ -254,14 +256,14 @@ def force_laws_across(scen: Scenario, results: dict[str, dict[str, Any]]) -> lis
     return out
 
 
-def bouncing_across(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check]:
+def bouncing_across(scen: Scenario, results: dict[str, Analysis]) -> list[Check]:
     """V-4: on a soft surface with too little damping the tool bounces."""
     out = []
     for res in results.values():
-        fm = res["theory"]["prediction"]["measured"]
+        fm = res.theory.prediction["measured"]
         out.append(verdict("bouncing: contact breaks and remakes persistently",
-                           ">= 3 contact losses", f"{fm['contact_losses']} ({fm['class']})",
-                           fm["contact_losses"] >= 3))
+                           ">= 3 contact losses", f"{fm.contact_losses} ({fm.cls})",
+                           fm.contact_losses >= 3))
     return out
 
 
@@ -352,7 +354,7 @@ def p_law_theory(scen: Scenario) -> dict[str, Any]:
     return {**out, **th, "stable (law's theory)": th["stable"]}
 
 
-def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
+def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                    log: Any) -> list[Check]:
     """A user's law by its measured behaviour, held against its theory when it says
     whether the loop is stable, else against the law's purpose: a contact law's force
@@ -367,15 +369,15 @@ def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any],
     if pred.get("contact"):
         fm = force_metrics(log, scen)
         pred["measured"] = fm
-        stable = fm["class"] == "converged"
-        what = (f"{fm['class']} (f {fm.get('mean_force_window', math.nan):.3g} N, swing "
-                f"{fm.get('swing_window', math.nan):.3g} N)")
+        stable = fm.cls == "converged"
+        f, sw = (math.nan if x is None else x for x in (fm.mean_force_window, fm.swing_window))
+        what = f"{fm.cls} (f {f:.3g} N, swing {sw:.3g} N)"
         checks = [verdict(f"force loop holds f_des ({said})", "converged" if expect
                           else "not converged", what, stable == expect)]
         if stable:
             checks.append(check("steady force f -> f_des, N", scen.controller.f_des,
-                                round(fm["mean_force_window"], 4),
-                                fm["error_window"] / scen.controller.f_des, TOL_REL,
+                                round(fm.mean_force_window, 4),
+                                fm.error_window / scen.controller.f_des, TOL_REL,
                                 "relative"))
         return checks
     spread = float(ss.get("tip_spread", math.nan))

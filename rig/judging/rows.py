@@ -27,7 +27,7 @@ from typing import Any
 
 from forcerig.errors import ConfigError
 from forcerig.rig.judging import claims, section3, series
-from forcerig.rig.judging.checks import Check
+from forcerig.rig.judging.results import Check
 from forcerig.rig.judging.series import Series
 from forcerig.rig.scenario import SCENARIO_DIR, Scenario
 

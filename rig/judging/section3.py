@@ -21,14 +21,16 @@ from forcerig.controller import theory
 from forcerig.controller.paper_laws import build_law
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.judging.checks import Check, check, measured_bound, steady_force, verdict
+from forcerig.rig.judging.checks import check, steady_force, verdict
+from forcerig.rig.judging.results import Analysis, Check
+from forcerig.rig.metrics.figures import SteadyState
 from forcerig.rig.scenario import Scenario
 
 TOL_THETA = 1e-3  # rad, III-1: |theta - theta_ss(3.5)|
 TOL_TASK = 0.02  # relative, III-2: |dx - K_p^-1 F| / |K_p^-1 F|
 TOL_RATIO = 0.10  # relative, III-3..5 ratios and bounds
 
-Results = dict[str, dict[str, Any]]  # variant -> its analysis (rig.verdict.analyse_log)
+Results = dict[str, Analysis]  # variant -> its analysis (rig.judging.verdict.analyse_log)
 
 
 def predict(scen: Scenario) -> dict[str, Any]:
@@ -73,53 +75,53 @@ def _r(v: Any, nd: int = 6) -> Any:
     return np.round(np.asarray(v, dtype=float), nd).tolist()
 
 
-def measure(scen: Scenario, pred: dict[str, Any], ss: dict[str, Any], log: Any) -> list[Check]:
+def measure(scen: Scenario, pred: dict[str, Any], ss: SteadyState, log: Any) -> list[Check]:
     """One run's steady state against :func:`predict`: the quantity of the law's claim."""
     checks: list[Check] = []
     c = scen.controller
     if scen.disturbance.kind == "sinusoid":
-        b = measured_bound(log, scen.run.settle)
+        b = ss.p_dist_bound
         p = pred["bound (3.11), linearised"]
         return [check("ultimate bound |x - x_ss| (3.11), m", round(p, 7), round(b, 7),
                       abs(b - p) / p if p else math.inf, TOL_RATIO, "relative")]
-    q = np.asarray(ss["q"])
+    q = np.asarray(ss.q)
     if c.law == "joint_pd":
         th = np.asarray(pred["theta_ss (3.5)"])
         checks.append(check("theta_ss (3.5), rad", _r(th), _r(q),
                             float(np.max(np.abs(q - th))), TOL_THETA, "rad"))
     elif c.law == "task_pd":
         dx_p = np.asarray(pred["dx_ss (3.9b)"])
-        dx_m = np.asarray(ss["tip"]) - np.asarray(pred["tip_d"])
+        dx_m = np.asarray(ss.tip) - np.asarray(pred["tip_d"])
         checks.append(check("x_ss - x_d (3.9b), m", _r(dx_p), _r(dx_m),
                             float(np.linalg.norm(dx_m - dx_p) / max(np.linalg.norm(dx_p), 1e-12)),
                             TOL_TASK, "relative"))
     else:
         e_p = pred["point_error"]
-        e_m = float(np.linalg.norm(np.asarray(ss["p_dist"]) - np.asarray(pred["point_d"])))
+        e_m = float(np.linalg.norm(np.asarray(ss.p_dist) - np.asarray(pred["point_d"])))
         checks.append(check(f"|x_{scen.disturbance.point} - x_d| (3.10), m", round(e_p, 7),
                             round(e_m, 7), abs(e_m - e_p) / max(e_p, 1e-12), TOL_RATIO,
                             "relative"))
-    checks.append(check("converged: spread of q over the window, rad", 0.0, ss["q_spread"],
-                        ss["q_spread"], 1e-4, "rad"))
+    checks.append(check("converged: spread of q over the window, rad", 0.0, ss.q_spread,
+                        ss.q_spread, 1e-4, "rad"))
     return checks
 
 
 # -- the claim of a row, across its variants ----------------------------------------
-def _error_of(res: dict[str, Any], scen: Scenario) -> float:
+def _error_of(res: Analysis, scen: Scenario) -> float:
     """The steady error the row's claim is about, for one variant's analysis."""
-    ss = res["steady_state"]
-    pred = res["theory"]["prediction"]
+    ss = res.steady_state
+    pred = res.theory.prediction
     if scen.disturbance.kind == "sinusoid":
-        return measured_bound(res["_log"], scen.run.settle)
+        return ss.p_dist_bound
     if scen.controller.law == "joint_pd":
-        return float(np.linalg.norm(np.asarray(ss["q"]) - np.asarray(scen.controller.q_d)))
+        return float(np.linalg.norm(np.asarray(ss.q) - np.asarray(scen.controller.q_d)))
     if scen.controller.law == "task_pd":
-        return float(np.linalg.norm(np.asarray(ss["tip"]) - np.asarray(pred["tip_d"])))
-    return float(np.linalg.norm(np.asarray(ss["p_dist"]) - np.asarray(pred["point_d"])))
+        return float(np.linalg.norm(np.asarray(ss.tip) - np.asarray(pred["tip_d"])))
+    return float(np.linalg.norm(np.asarray(ss.p_dist) - np.asarray(pred["point_d"])))
 
 
-def _pred_error_of(res: dict[str, Any], scen: Scenario) -> float:
-    pred = res["theory"]["prediction"]
+def _pred_error_of(res: Analysis, scen: Scenario) -> float:
+    pred = res.theory.prediction
     if scen.disturbance.kind == "sinusoid":
         return float(pred["bound (3.11), linearised"])
     if scen.controller.law == "joint_pd":
@@ -148,9 +150,9 @@ def configuration_across(scen: Scenario, results: Results) -> list[Check]:
     out = []
     for n in names[1:]:
         dxb = np.asarray(results[base]["steady_state"]["tip"]) - np.asarray(
-            results[base]["theory"]["prediction"]["tip_d"])
+            results[base].theory.prediction["tip_d"])
         dxn = np.asarray(results[n]["steady_state"]["tip"]) - np.asarray(
-            results[n]["theory"]["prediction"]["tip_d"])
+            results[n].theory.prediction["tip_d"])
         rel = float(np.linalg.norm(dxn - dxb) / np.linalg.norm(dxb))
         out.append(check(f"x_ss - x_d independent of configuration ({base} vs {n})",
                          _r(dxb), _r(dxn), rel, TOL_TASK, "relative"))

@@ -10,19 +10,22 @@ included.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forcerig.bus import schema
 from forcerig.controller import theory
 from forcerig.controller.paper_laws import build_law
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.judging.checks import Check
 from forcerig.rig.judging.claims import threshold_checks
+from forcerig.rig.judging.results import Analysis, Check, Comparison
 from forcerig.rig.judging.rows import row_of
+from forcerig.rig.metrics.figures import (
+    SteadyState,
+)
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -74,16 +77,16 @@ def tracker_check(scen: Scenario) -> None:
             file=scen.source, key="controller")
 
 
-def compare(scen: Scenario, ss: dict[str, Any], log: Any) -> dict[str, Any]:
+def compare(scen: Scenario, ss: SteadyState | None, log: Any) -> Comparison:
     """One run's steady state held against the theory's prediction, by its row's checks."""
-    if not ss:
-        return {"checks": [], "note": "too short a log for a steady state"}
+    if ss is None:
+        return Comparison(note="too short a log for a steady state")
     pred = predict(scen)
     checks = [c for measure in row_of(scen).measure for c in measure(scen, pred, ss, log)]
-    return {"prediction": pred, "checks": checks}
+    return Comparison(prediction=pred, checks=checks)
 
 
-def row_checks(scen: Scenario, results: dict[str, dict[str, Any]]) -> list[Check]:
+def row_checks(scen: Scenario, results: dict[str, Analysis]) -> list[Check]:
     """The claim of the row across its variants (III-3's 1/K_p ratios, V-5's K_F < 1, ...)."""
     return [c for across in row_of(scen).across for c in across(scen, results)]
 
@@ -95,14 +98,14 @@ def bisection_checks(scen: Scenario, bisections: dict[str, Any]) -> list[Check]:
         c for across in row_of(scen).bisection for c in across(scen, bisections)]
 
 
-def analyse(path: Path) -> dict[str, Any]:
-    """Everything ``forcerig analyse`` reports, as a JSON-able dict."""
+def analyse(path: Path) -> Analysis:
+    """Everything ``forcerig analyse`` reports of the log at ``path``."""
     from forcerig.rig.metrics.analysis import read_log
 
     return analyse_log(read_log(path))
 
 
-def analyse_log(log: Log) -> dict[str, Any]:
+def analyse_log(log: Log) -> Analysis:
     """The analysis of a log already read."""
     # here, not at the top: predicting (``forcerig predict``) needs no log reader, MCAP or CAN
     from forcerig.rig.metrics.analysis import (
@@ -116,30 +119,109 @@ def analyse_log(log: Log) -> dict[str, Any]:
         steady_state,
     )
 
-    path = log.path
     scen = log.scenario
-    counts = {t: len(v) for t, v in sorted(log.topics.items())}
-    events = log.events()
-    stats = {m["node"]: {"counters": m["counters"], "values": m["values"]}
-             for m in log.get(schema.STATS)}
-    lost = log_losses(log)
     nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
                else scen.link.command_delay)
-    res: dict[str, Any] = {
-        "file": str(path), "scenario": scen.run.id, "clock": scen.run.clock,
-        "seed": scen.run.seed, "prefix": log.prefix,
-        "can": log.metadata.get("forcerig", {}).get("can", "?"),
-        "failure": log.metadata.get("failure", {}).get("reason", ""),
-        "damage": log.damage, "read": log.read,
-        "counts": counts, "lost": lost, "latency": latency(log),
-        "loop_delay": loop_delay(log, nominal), "links": links(log),
-        "can_check": can_check(log),
-        "steady_state": steady_state(log, scen.run.settle), "stats": stats,
-        "timing": log_timing(log),  # "" = met (or lockstep): the run measured the law
-        "warnings": [f"{e['node']}@{e['step']}: {e['kind']}: {e['detail']}" for e in events
-                     if e["severity"] != "info"][:50],
-    }
-    if scen.environment.kind != "free":
-        res["force"] = force_metrics(log, scen)
-    res["theory"] = compare(scen, res["steady_state"], log)
-    return res
+    ss = steady_state(log, scen.run.settle)
+    return Analysis(
+        file=str(log.path), scenario=scen.run.id, clock=scen.run.clock, seed=scen.run.seed,
+        prefix=log.prefix, can=log.metadata.get("forcerig", {}).get("can", "?"),
+        failure=log.metadata.get("failure", {}).get("reason", ""),
+        damage=log.damage, read=log.read,
+        counts={t: len(v) for t, v in sorted(log.topics.items())},
+        lost=log_losses(log), latency=latency(log), loop_delay=loop_delay(log, nominal),
+        links=links(log), can_check=can_check(log), steady_state=ss, stats=log.stats(),
+        timing=log_timing(log),  # "" = met (or lockstep): the run measured the law
+        warnings=[f"{e.node}@{e.step}: {e.kind}: {e.detail}" for e in log.events()
+                  if e.severity != "info"][:50],
+        force=force_metrics(log, scen) if scen.environment.kind != "free" else None,
+        theory=compare(scen, ss, log))
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}" if math.isfinite(v) else str(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def format_analysis(res: Analysis) -> str:
+    """The analysis as text for a terminal."""
+    lines = [f"{res.file}: scenario {res.scenario} ({res.clock}, seed {res.seed}, "
+             f"CAN {res.can})"]
+    if res.damage:
+        lines.append(f"  DAMAGED LOG: {res.damage}; recovered {res.read} messages "
+                     "(forcerig recover LOG writes a finished copy)")
+    if res.failure:
+        lines.append(f"  RUN FAILED: {res.failure}")
+    head = res.prefix + "/"
+    lines.append("  messages: " + ", ".join(f"{k.removeprefix(head)}={v}"
+                                             for k, v in res.counts.items()))
+    lost = {k: v for k, v in res.lost.items() if v.lost or v.duplicates}
+    unknown = sorted(k.removeprefix(head) for k, v in res.lost.items() if v.sent is None)
+    lines.append("  lost/duplicate: " + (", ".join(
+        f"{k}: {v.lost}/{v.duplicates}" + (f" (sent {v.sent})" if v.sent is not None else "")
+        for k, v in lost.items()) or "none") + (
+        f"; held against the senders' counts except {', '.join(unknown)} (no final stats: "
+        "only gaps are seen)" if unknown else "; held against the senders' counts"
+        if res.lost else ""))
+    lines.append("  latency per hop (p50 / p99 / max, us):")
+    for hop, h in res.latency.items():
+        if h.n:
+            lines.append(f"    {hop:55s} {h.p50_us:8.0f} {h.p99_us:8.0f} "
+                         f"{h.max_us:8.0f}   (n={h.n})")
+    if res.clock == "realtime":
+        lines.append("  timing: " + (f"NOT MET ({res.timing}): the run measured this "
+                                     "machine's timing, not the law" if res.timing
+                                     else "met (overruns and watchdog within the envelope)"))
+    ld = res.loop_delay
+    if ld.n:
+        lines.append(f"  loop delay (steps: count): {ld.histogram}; late (> {ld.nominal}): "
+                     f"{ld.late} = {100 * ld.late_fraction:.2f}%")
+    lk = res.links
+    if any(lk.impairments.values()):
+        imps = {k: v for k, v in lk.impairments.items() if v}
+        lines.append(f"  impairments (seed {lk.seed}): {imps}")
+    if lk.links:
+        lines.append(f"  links: {lk.links}")
+    if lk.receivers:
+        lines.append(f"  receivers reusing old data: {lk.receivers}")
+    cc = res.can_check
+    if cc.frames:
+        bad = {k: v for k, v in cc.decoder.items() if k not in ("frames", "samples") and v}
+        lines.append(f"  CAN: {cc.frames} frames, {cc.samples_decoded} samples decoded "
+                     f"with the DBC; decoder counters {bad or 'clean'}")
+        if cc.sensor_frames_sent is not None:
+            miss = cc.missing_from_log
+            lines.append(f"    the sensor sent {cc.sensor_frames_sent} frames; "
+                         f"{cc.sensor_frames_recorded} are in the log"
+                         + (f": {miss} MISSING from the log" if miss else ", none missing"))
+        bl = cc.bus_load
+        if bl is not None:
+            lines.append(f"    bus load at {bl.bitrate / 1e3:g} kbit/s: "
+                         f"{100 * bl.load_min:.1f}-{100 * bl.load_max:.1f}% "
+                         f"({bl.frames_per_s:.0f} frames/s; estimated from the log)")
+        if cc.measured_minus_true_std is not None:
+            lines.append(f"    measured - true wrench: mean {_fmt(cc.measured_minus_true_mean)}"
+                         f", std {_fmt(cc.measured_minus_true_std)}")
+    for node, st in res.stats.items():
+        c = {k: v for k, v in st.counters.items() if v}
+        lines.append(f"  {node}: {c}")
+    for w in res.warnings[:10]:
+        lines.append(f"  warning: {w}")
+    fm = res.force
+    if fm is not None:
+        lines.append(f"  force on the surface: {fm.cls}; mean "
+                     f"{_fmt(fm.mean_force_window)} N (f_des {_fmt(fm.f_des)}), "
+                     f"swing {_fmt(fm.swing_window)} N, "
+                     f"{fm.contact_losses} contact losses, settling "
+                     f"{_fmt(fm.settling_time_s)} s"
+                     + (f", oscillation {fm.oscillation_hz:.3g} Hz"
+                        if fm.oscillation_hz is not None else ""))
+    lines.append("  theory vs measured:" + (f" {res.theory.note}" if res.theory.note else ""))
+    for c in res.theory.checks:
+        lines.append(f"    {c.quantity:38s} predicted {_fmt(c.predicted)}  "
+                     f"measured {_fmt(c.measured)}  error {_fmt(c.error)}"
+                     f" (tol {_fmt(c.tol)}) {c.verdict}")
+    return "\n".join(lines)

@@ -19,12 +19,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import msgspec
 import numpy as np
 
 from forcerig.bus import schema
 from forcerig.bus.canbus import Frame
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
+from forcerig.rig.metrics.figures import (
+    BusLoad,
+    CanCheck,
+    ForceMetrics,
+    HopLatency,
+    LinkReport,
+    LoopDelay,
+    Losses,
+    SteadyState,
+)
 from forcerig.rig.metrics.logtable import Index, Table, TableBuilder, column
 from forcerig.sensor import protocol
 from forcerig.sensor.protocol import FrameAssembler
@@ -61,10 +72,16 @@ class Log:
             raise RigError(f"{self.path}: no scenario in the MCAP metadata")
         return scen_mod.from_json(meta["scenario"])
 
-    def events(self, kind: str = "") -> list[dict[str, Any]]:
-        """Every node's events (``<prefix>/event/NODE``), or those of one ``kind``."""
-        return [m for t, v in self.topics.items() if "/event/" in t for m in v
-                if not kind or m["kind"] == kind]
+    def events(self, kind: str = "") -> list[schema.Event]:
+        """Every node's events (``<prefix>/event/NODE``), or those of one ``kind``, as the
+        schema's Events."""
+        return [msgspec.convert(dict(m), schema.Event) for t, v in self.topics.items()
+                if "/event/" in t for m in v if not kind or m["kind"] == kind]
+
+    def stats(self) -> dict[str, schema.Stats]:
+        """Each node's final Stats (its counters and figures), by node; the last one wins."""
+        return {s.node: s for s in (msgspec.convert(dict(m), schema.Stats)
+                                    for m in self.get(schema.STATS))}
 
     def array(self, topic: str, name: str) -> np.ndarray:
         """One field of every message of a topic as a numpy array."""
@@ -327,32 +344,31 @@ def recover(path: Path, out: Path) -> tuple[int, str]:
     return n, records.damage
 
 
-def _pct(values: list[float] | np.ndarray) -> dict[str, float]:
+def _pct(values: list[float] | np.ndarray) -> HopLatency:
     a = np.asarray(values, dtype=float)
     if a.size == 0:
-        return {"n": 0}
-    return {"n": int(a.size), "p50_us": float(np.percentile(a, 50) / 1e3),
-            "p99_us": float(np.percentile(a, 99) / 1e3), "max_us": float(a.max() / 1e3)}
+        return HopLatency(n=0)
+    return HopLatency(n=int(a.size), p50_us=float(np.percentile(a, 50) / 1e3),
+                      p99_us=float(np.percentile(a, 99) / 1e3), max_us=float(a.max() / 1e3))
 
 
-def sent_count(stats: dict[str, Any], topic: str) -> int | None:
-    """How many messages on ``topic`` its sender says it logged (its final Stats, as
-    ``{node: {"counters": ...}}``); None where no sender said."""
+def sent_count(stats: Mapping[str, schema.Stats], topic: str) -> int | None:
+    """How many messages on ``topic`` its sender says it logged (its final Stats, by
+    node); None where no sender said."""
     name = schema.sent_counter(topic.split("/", 1)[1] if "/" in topic else topic)
-    found = [s["counters"][name] for s in stats.values() if name in s["counters"]]
+    found = [s.counters[name] for s in stats.values() if name in s.counters]
     return sum(found) if found else None
 
 
-def log_losses(log: Log) -> dict[str, dict[str, Any]]:
+def log_losses(log: Log) -> dict[str, Losses]:
     """:func:`sequence_gaps` of every sequenced topic of a log, against its senders' counts."""
-    stats = {m["node"]: m for m in log.get(schema.STATS)}
+    stats = log.stats()
     return {t: sequence_gaps(v, sent_count(stats, t)) for t, v in sorted(log.topics.items())
             if not t.startswith("can/")
             and t.split("/")[1] not in (schema.EVENT, schema.STATS, schema.CONTROL, "viz")}
 
 
-def sequence_gaps(msgs: Sequence[Mapping[str, Any]], sent: int | None = None
-                  ) -> dict[str, Any]:
+def sequence_gaps(msgs: Sequence[Mapping[str, Any]], sent: int | None = None) -> Losses:
     """Messages received, lost and duplicated, of one topic.
 
     Without ``sent`` a loss is a gap in the seqs; with it (the sender's own count, from its
@@ -369,11 +385,10 @@ def sequence_gaps(msgs: Sequence[Mapping[str, Any]], sent: int | None = None
         lost = max(sent - uniq, 0)
     else:
         lost = seqs[-1] - seqs[0] + 1 - uniq if seqs else 0
-    return {"received": len(seqs), "lost": lost, "duplicates": len(seqs) - uniq,
-            "sent": sent}
+    return Losses(received=len(seqs), lost=lost, duplicates=len(seqs) - uniq, sent=sent)
 
 
-def latency(log: Log) -> dict[str, dict[str, float]]:
+def latency(log: Log) -> dict[str, HopLatency]:
     """Per-hop latency figures (p50/p99/max in us) from the send/receive stamps."""
     return {k: _pct(v) for k, v in latency_samples(log).items()}
 
@@ -440,15 +455,15 @@ def loop_delays(log: Log) -> tuple[np.ndarray, np.ndarray]:
             (column(states, "step", np.int64)[applied] - 1 - cmd_step[applied]).astype(int))
 
 
-def loop_delay(log: Log, nominal: int) -> dict[str, Any]:
+def loop_delay(log: Log, nominal: int) -> LoopDelay:
     """How many steps old the applied command was; late = older than ``nominal``."""
     a = loop_delays(log)[1]
     if not a.size:
-        return {"n": 0}
+        return LoopDelay()
     hist = {str(i): int(np.sum(a == i)) for i in range(int(a.min()), min(int(a.max()), 8) + 1)}
-    return {"n": int(a.size), "nominal": nominal, "histogram": hist,
-            "late": int(np.sum(a > nominal)), "late_fraction": float(np.mean(a > nominal)),
-            "max": int(a.max())}
+    return LoopDelay(n=int(a.size), nominal=nominal, histogram=hist,
+                     late=int(np.sum(a > nominal)), late_fraction=float(np.mean(a > nominal)),
+                     max=int(a.max()))
 
 
 LINK_COUNTERS = ("lost", "out_of_order", "duplicates", "in_flight_at_end", "deliver_errors")
@@ -457,7 +472,7 @@ REUSE_COUNTERS = {"plant": ("command_reused", "late_commands", "watchdog_trips")
                   "sensor": ("truth_reused",)}
 
 
-def links(log: Log) -> dict[str, Any]:
+def links(log: Log) -> LinkReport:
     """What the network did to each link and how the receivers coped, from their counters.
 
     Per link: messages lost, arriving out of order (older than one already used: dropped),
@@ -465,27 +480,27 @@ def links(log: Log) -> dict[str, Any]:
     reuse an old message (no fresh one had arrived), late commands, stale F/T readings.
     The impairment settings and seed come from the log's metadata.
     """
-    stats = {m["node"]: m["counters"] for m in log.get(schema.STATS)}
-    out: dict[str, Any] = {"impairments": {}, "links": {}, "receivers": {}}
+    stats = {node: m.counters for node, m in log.stats().items()}
+    out = LinkReport()
     for link, text in log.metadata.get("impairments", {}).items():
         if link == "seed":
-            out["seed"] = int(text)
+            out.seed = int(text)
             continue
         imp = json.loads(text)
         defaults = {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "ge_p": 0.0, "reorder": 0.0,
                     "duplicate": 0.0}
         changed = {k: v for k, v in imp.items() if k in defaults and v != defaults[k]}
-        out["impairments"][link] = changed
+        out.impairments[link] = changed
     link_names = ("state", "truth", "can", "command", "ft")
     for node, counters in stats.items():
         for link in link_names:
             for kind in LINK_COUNTERS:
                 v = counters.get(f"{link}_{kind}", 0)
                 if v:
-                    out["links"].setdefault(link, {})[kind] = v
+                    out.links.setdefault(link, {})[kind] = v
         for name in REUSE_COUNTERS.get(node, ()):
             if counters.get(name):
-                out["receivers"].setdefault(node, {})[name] = counters[name]
+                out.receivers.setdefault(node, {})[name] = counters[name]
     return out
 
 
@@ -505,7 +520,7 @@ def can_frame_bits(dlc: int, extended: bool = False) -> tuple[int, int]:
 
 
 def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
-             sample_rate_hz: float | None = None, lockstep: bool = False) -> dict[str, Any]:
+             sample_rate_hz: float | None = None, lockstep: bool = False) -> BusLoad | None:
     """The share of the bus's time the recorded frames took, at ``bitrate`` bit/s.
 
     An estimate from the log (the frames are not spaced on the rig's buses): between no
@@ -523,7 +538,7 @@ def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
       sensor's rate gives 22-27%).
     """
     if len(frames) < 2 or not bitrate > 0:
-        return {}
+        return None
 
     def field(name: str) -> list[Any]:  # a field of every frame, None where it has none
         if isinstance(frames, Table):
@@ -546,7 +561,7 @@ def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
         got = field("recv_ns")
         span_s, base = (max(got) - min(got)) / 1e9, "recv_ns"
     if span_s <= 0:
-        return {}
+        return None
     lo = hi = 0
     for key, count in Counter(  # the frames by (dlc, extended): the bits of each kind once
 zip((min(int(d), 8) for d in field("dlc")),
@@ -554,9 +569,9 @@ zip((min(int(d), 8) for d in field("dlc")),
                                   strict=True)).items():
         a, b = can_frame_bits(*key)
         lo, hi = lo + a * count, hi + b * count
-    return {"bitrate": bitrate, "span_s": span_s, "time_base": base,
-            "frames_per_s": len(frames) / span_s,
-            "load_min": lo / bitrate / span_s, "load_max": hi / bitrate / span_s}
+    return BusLoad(bitrate=bitrate, span_s=span_s, time_base=base,
+                   frames_per_s=len(frames) / span_s,
+                   load_min=lo / bitrate / span_s, load_max=hi / bitrate / span_s)
 
 
 def _frame_data(frames: Sequence[Mapping[str, Any]]) -> Iterator[bytes]:
@@ -569,11 +584,11 @@ def _frame_data(frames: Sequence[Mapping[str, Any]]) -> Iterator[bytes]:
     return (bytes(f["data"]) for f in frames)
 
 
-def can_check(log: Log) -> dict[str, Any]:
+def can_check(log: Log) -> CanCheck:
     """Decode the recorded CAN frames with the DBC and hold them against the sensor's log."""
     topic = next((t for t in log.topics if t.startswith("can/")), None)
     if topic is None:
-        return {"frames": 0}
+        return CanCheck()
     frames = log.topics[topic]
     asm = FrameAssembler()
     readings = []
@@ -603,48 +618,39 @@ def can_check(log: Log) -> dict[str, Any]:
     # carry no sequence of the sender's, so the sensor's final count is the check
     ids = (protocol.FT_DATA_A_ID, protocol.FT_DATA_B_ID)
     recorded = int(np.isin(column(frames, "arbitration_id", np.int64), ids).sum())
-    stats = {m["node"]: m["counters"] for m in log.get(schema.STATS)}
-    sent_frames = stats.get("sensor", {}).get("can_frames_sent")
-    out: dict[str, Any] = {"topic": topic, "frames": len(frames),
-                           "sensor_frames_sent": sent_frames, "sensor_frames_recorded": recorded,
-                           "missing_from_log": (None if sent_frames is None
-                                                else max(sent_frames - recorded, 0)),
-                           "samples_decoded": len(readings),
-                           "decoded_differs_from_sent": mismatch, "decoder": asm.counters,
-                           "bus_load": bus_load(frames,
-                                                log.scenario.link.can_bitrate,
-                                                log.scenario.sensor.rate_hz,
-                                                lockstep=log.scenario.run.clock == "lockstep")}
-    if len(err):
-        out["measured_minus_true_mean"] = err.mean(axis=0).round(5).tolist()
-        out["measured_minus_true_std"] = err.std(axis=0).round(5).tolist()
-    return out
+    sensor = log.stats().get("sensor")
+    sent_frames = sensor.counters.get("can_frames_sent") if sensor else None
+    return CanCheck(
+        topic=topic, frames=len(frames), sensor_frames_sent=sent_frames,
+        sensor_frames_recorded=recorded,
+        missing_from_log=None if sent_frames is None else max(sent_frames - recorded, 0),
+        samples_decoded=len(readings), decoded_differs_from_sent=mismatch,
+        decoder=dict(asm.counters),
+        bus_load=bus_load(frames, log.scenario.link.can_bitrate, log.scenario.sensor.rate_hz,
+                          lockstep=log.scenario.run.clock == "lockstep"),
+        measured_minus_true_mean=err.mean(axis=0).round(5).tolist() if len(err) else None,
+        measured_minus_true_std=err.std(axis=0).round(5).tolist() if len(err) else None)
 
 
-def steady_state(log: Log, settle: float) -> dict[str, Any]:
-    """Means and spreads over the last ``settle`` fraction of the run."""
+def steady_state(log: Log, settle: float) -> SteadyState | None:
+    """Means and spreads over the last ``settle`` fraction of the run (None: too short)."""
     states = log.get(schema.STATE)
     truths = log.get(schema.TRUTH)
     if len(states) < 10:
-        return {}
+        return None
     n0 = int(len(states) * (1 - settle))
     q = column(states[n0:], "q")
     tip = column(truths[n0:], "tip_W")
     pd = column(truths[n0:], "p_dist_W")
-    out = {"window_s": [states[n0]["t"], states[-1]["t"]], "q": q.mean(axis=0).tolist(),
-           "q_spread": float(np.max(q.max(axis=0) - q.min(axis=0))),
-           "tip": tip.mean(axis=0).tolist(),
-           "tip_spread": float(np.max(np.linalg.norm(tip - tip.mean(axis=0), axis=1))),
-           "p_dist": pd.mean(axis=0).tolist()}
-    return out
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.6g}" if math.isfinite(v) else str(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    return str(v)
+    # the disturbance point's largest distance from its mean (the bound (3.11) measured),
+    # over the truths' own window
+    p = np.asarray([t["p_dist_W"] for t in truths[int(len(truths) * (1 - settle)):]])
+    return SteadyState(
+        window_s=[states[n0]["t"], states[-1]["t"]], q=q.mean(axis=0).tolist(),
+        q_spread=float(np.max(q.max(axis=0) - q.min(axis=0))), tip=tip.mean(axis=0).tolist(),
+        tip_spread=float(np.max(np.linalg.norm(tip - tip.mean(axis=0), axis=1))),
+        p_dist=pd.mean(axis=0).tolist(),
+        p_dist_bound=float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1))))
 
 
 #: Overruns (plant wake-ups more than a period late) a realtime run may have, per step.
@@ -678,95 +684,10 @@ def realtime_timing(clock: str, plant: dict[str, int], steps: int) -> list[str]:
 
 def log_timing(log: Log) -> str:
     """:func:`realtime_timing` of a log, joined ("" = met, or lockstep)."""
-    plant = next((m["counters"] for m in log.get(schema.STATS) if m["node"] == "plant"), {})
+    plant = log.stats().get("plant")
     steps = len(log.get(schema.STATE))
-    return "; ".join(realtime_timing(log.scenario.run.clock, plant, steps))
-
-
-def format_analysis(res: dict[str, Any]) -> str:
-    """The analysis as text for a terminal."""
-    lines = [f"{res['file']}: scenario {res['scenario']} ({res['clock']}, seed {res['seed']}, "
-             f"CAN {res['can']})"]
-    if res.get("damage"):
-        lines.append(f"  DAMAGED LOG: {res['damage']}; recovered {res['read']} messages "
-                     "(forcerig recover LOG writes a finished copy)")
-    if res["failure"]:
-        lines.append(f"  RUN FAILED: {res['failure']}")
-    head = res.get("prefix", schema.PREFIX) + "/"
-    lines.append("  messages: " + ", ".join(f"{k.removeprefix(head)}={v}"
-                                             for k, v in res["counts"].items()))
-    lost = {k: v for k, v in res["lost"].items() if v["lost"] or v["duplicates"]}
-    unknown = sorted(k.removeprefix(head) for k, v in res["lost"].items()
-                     if v.get("sent") is None)
-    lines.append("  lost/duplicate: " + (", ".join(
-        f"{k}: {v['lost']}/{v['duplicates']}" + (f" (sent {v['sent']})" if v.get("sent")
-                                                 is not None else "")
-        for k, v in lost.items()) or "none") + (
-        f"; held against the senders' counts except {', '.join(unknown)} (no final stats: "
-        "only gaps are seen)" if unknown else "; held against the senders' counts"
-        if res["lost"] else ""))
-    lines.append("  latency per hop (p50 / p99 / max, us):")
-    for hop, v in res["latency"].items():
-        if v.get("n"):
-            lines.append(f"    {hop:55s} {v['p50_us']:8.0f} {v['p99_us']:8.0f} "
-                         f"{v['max_us']:8.0f}   (n={v['n']})")
-    if res.get("clock") == "realtime":
-        lines.append("  timing: " + (f"NOT MET ({res['timing']}): the run measured this "
-                                     "machine's timing, not the law" if res.get("timing")
-                                     else "met (overruns and watchdog within the envelope)"))
-    ld = res["loop_delay"]
-    if ld.get("n"):
-        lines.append(f"  loop delay (steps: count): {ld['histogram']}; late (> {ld['nominal']}): "
-                     f"{ld['late']} = {100 * ld['late_fraction']:.2f}%")
-    lk = res.get("links") or {}
-    if lk.get("impairments") and any(lk["impairments"].values()):
-        imps = {k: v for k, v in lk["impairments"].items() if v}
-        lines.append(f"  impairments (seed {lk.get('seed')}): {imps}")
-    if lk.get("links"):
-        lines.append(f"  links: {lk['links']}")
-    if lk.get("receivers"):
-        lines.append(f"  receivers reusing old data: {lk['receivers']}")
-    cc = res["can_check"]
-    if cc.get("frames"):
-        bad = {k: v for k, v in cc["decoder"].items()
-               if k not in ("frames", "samples") and v}
-        lines.append(f"  CAN: {cc['frames']} frames, {cc['samples_decoded']} samples decoded "
-                     f"with the DBC; decoder counters {bad or 'clean'}")
-        if cc.get("sensor_frames_sent") is not None:
-            miss = cc["missing_from_log"]
-            lines.append(f"    the sensor sent {cc['sensor_frames_sent']} frames; "
-                         f"{cc['sensor_frames_recorded']} are in the log"
-                         + (f": {miss} MISSING from the log" if miss else ", none missing"))
-        bl = cc.get("bus_load") or {}
-        if bl:
-            lines.append(f"    bus load at {bl['bitrate'] / 1e3:g} kbit/s: "
-                         f"{100 * bl['load_min']:.1f}-{100 * bl['load_max']:.1f}% "
-                         f"({bl['frames_per_s']:.0f} frames/s; estimated from the log)")
-        if "measured_minus_true_std" in cc:
-            lines.append(f"    measured - true wrench: mean {_fmt(cc['measured_minus_true_mean'])}"
-                         f", std {_fmt(cc['measured_minus_true_std'])}")
-    for node, st in res["stats"].items():
-        c = {k: v for k, v in st["counters"].items() if v}
-        lines.append(f"  {node}: {c}")
-    for w in res["warnings"][:10]:
-        lines.append(f"  warning: {w}")
-    fm = res.get("force")
-    if fm:
-        lines.append(f"  force on the surface: {fm['class']}; mean "
-                     f"{_fmt(fm['mean_force_window'])} N (f_des {_fmt(fm['f_des'])}), "
-                     f"swing {_fmt(fm['swing_window'])} N, "
-                     f"{fm['contact_losses']} contact losses, settling "
-                     f"{_fmt(fm['settling_time_s'])} s"
-                     + (f", oscillation {fm['oscillation_hz']:.3g} Hz"
-                        if "oscillation_hz" in fm else ""))
-    th = res.get("theory") or {}
-    if th:
-        lines.append("  theory vs measured:")
-        for row in th.get("checks", []):
-            lines.append(f"    {row['quantity']:38s} predicted {_fmt(row['predicted'])}  "
-                         f"measured {_fmt(row['measured'])}  error {_fmt(row['error'])}"
-                         f" (tol {_fmt(row['tol'])}) {row['verdict']}")
-    return "\n".join(lines)
+    return "; ".join(realtime_timing(log.scenario.run.clock, plant.counters if plant else {},
+                                     steps))
 
 
 def _envelope_rate(err: np.ndarray, dt: float, window_s: float = 0.1,
@@ -809,7 +730,7 @@ HELD_MAX = 0.05  # share of the settle window the arm may be held and a run stil
 
 
 def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
-                  ) -> dict[str, Any]:
+                  ) -> ForceMetrics:
     """Contact-force figures: final error, oscillation, divergence, contact losses.
 
     The force is the one the arm exerts on the surface along -normal (truth from the
@@ -823,7 +744,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     """
     truths = log.get(schema.TRUTH)
     if not truths:
-        return {"class": "no data"}
+        return ForceMetrics(cls="no data")
     n = -np.asarray(scen.environment.normal, dtype=float)
     n /= np.linalg.norm(n)
     t = column(truths, "t")
@@ -844,22 +765,20 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     tail = np.abs(f[first:] - target)
     half = tail.size // 2
     grows = half > 10 and float(tail[half:].max()) > 2.0 * float(tail[:half].max()) + 1.0
-    out: dict[str, Any] = {
-        "f_des": target, "first_contact_s": float(t[first]) if first < len(t) else None,
-        "contact_losses": losses, "solver_gaps_merged": gaps, "max_force": float(f.max()),
-        "mean_force_window": float(win.mean()) if win.size else None,
-        "error_window": float(abs(win.mean() - target)) if win.size else None,
-        "swing_window": swing,
-        "peak_to_peak_window": float(win.max() - win.min()) if win.size else math.inf,
-        "stopped_by_limit": bool(limit),
-        "duration_s": float(t[-1]),
-    }
+    out = ForceMetrics(
+        cls="", f_des=target, first_contact_s=float(t[first]) if first < len(t) else None,
+        contact_losses=losses, solver_gaps_merged=gaps, max_force=float(f.max()),
+        mean_force_window=float(win.mean()) if win.size else None,
+        error_window=float(abs(win.mean() - target)) if win.size else None,
+        swing_window=swing,
+        peak_to_peak_window=float(win.max() - win.min()) if win.size else math.inf,
+        stopped_by_limit=bool(limit), duration_s=float(t[-1]))
     # the arm held (commands refused, stale or missing) over the window: whatever the force
     # did, it is not the law's doing -- "converged" needs the commands to have been applied
     states = log.get(schema.STATE)
     modes = [m["mode"] for m in states[int(len(states) * (1 - scen.run.settle)):]]
     held = sum(1 for m in modes if m != "run") / len(modes) if modes else None
-    out["held_window"] = held  # None: a log without the plant's states
+    out.held_window = held  # None: a log without the plant's states
     if limit or grows:
         cls = "diverging"
     elif held is not None and held > HELD_MAX:
@@ -870,17 +789,17 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
         cls = "oscillating"
     else:
         cls = "converged"
-    out["class"] = cls
+    out.cls = cls
     # the trend of the force error's envelope after contact, 1/s (< 0: dying out):
     # near a stability boundary an oscillation decays too slowly to have settled
-    out["envelope_rate_per_s"] = _envelope_rate(tail, scen.run.dt)
+    out.envelope_rate_per_s = _envelope_rate(tail, scen.run.dt)
     if win.size > 16 and cls in ("oscillating", "bouncing"):
         spec = np.abs(np.fft.rfft(win - win.mean()))
         freqs = np.fft.rfftfreq(win.size, scen.run.dt)
-        out["oscillation_hz"] = float(freqs[1:][np.argmax(spec[1:])])
+        out.oscillation_hz = float(freqs[1:][np.argmax(spec[1:])])
     err = np.abs(f - target)
     settled = np.flatnonzero(err > 0.05 * max(abs(target), 1.0))
-    out["settling_time_s"] = (float(t[settled[-1] + 1]) if settled.size and
+    out.settling_time_s = (float(t[settled[-1] + 1]) if settled.size and
                               settled[-1] + 1 < len(t) else (float(t[first]) if not
                                                              settled.size else None))
     return out

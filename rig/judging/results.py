@@ -1,0 +1,85 @@
+"""What judging a log gives, as types: a check, a run's comparison with the theory, and
+the whole analysis of a log (``forcerig analyse``), each a msgspec Struct.
+
+At the bottom of ``rig.judging``, so that every layer above reads them by name: the rows'
+claims across variants (``section3``, ``claims``), the verdicts (``verdict``), the
+experiments and the terminal's summary. ``msgspec.to_builtins`` of each is its JSON.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgspec
+
+from forcerig.bus import schema
+from forcerig.rig.metrics.figures import (
+    CanCheck,
+    ForceMetrics,
+    HopLatency,
+    LinkReport,
+    LoopDelay,
+    Losses,
+    SteadyState,
+)
+
+
+class Check(msgspec.Struct, kw_only=True):
+    """One verdict: a quantity the theory predicted, what the run measured, and whether
+    they agree (``error <= tol``). It encodes to the JSON of a report under these names."""
+
+    quantity: str
+    predicted: Any
+    measured: Any
+    error: float
+    tol: float
+    unit: str = ""
+    verdict: str  # agrees | DISAGREES
+
+    @property
+    def agrees(self) -> bool:
+        """Whether the measurement agrees with the prediction."""
+        return self.verdict == "agrees"
+
+
+class Comparison(msgspec.Struct, kw_only=True):
+    """One run's steady state held against the theory: the prediction and its checks."""
+
+    checks: list[Check] = msgspec.field(default_factory=list)
+    prediction: dict[str, Any] | None = None  # the row's predicted quantities, by name
+    note: str = ""  # why nothing was compared ("" when it was)
+
+
+class Analysis(msgspec.Struct, kw_only=True):
+    """Everything ``forcerig analyse`` says of one log: what it holds, what the network and
+    the CAN bus did, the loop's timing, the steady state and the theory held against it.
+
+    ``msgspec.to_builtins`` of it is the JSON of ``forcerig analyse --json``.
+    """
+
+    file: str
+    scenario: str  # the row's id (run.id)
+    clock: str  # lockstep | realtime
+    seed: int
+    prefix: str
+    can: str  # the CAN bus the run used
+    failure: str  # why the run failed ("" = it did not)
+    damage: str  # what stopped the reading of a damaged log ("" = none)
+    read: int  # messages read
+    counts: dict[str, int]  # messages per topic
+    lost: dict[str, Losses]  # per sequenced topic
+    latency: dict[str, HopLatency]  # per hop of the loop
+    loop_delay: LoopDelay
+    links: LinkReport
+    can_check: CanCheck
+    steady_state: SteadyState | None  # None: too short a log
+    stats: dict[str, schema.Stats]  # each node's final counters and figures
+    timing: str  # why a realtime run's timing was not met ("" = met, or lockstep)
+    warnings: list[str]  # the nodes' warning and error events (the first 50)
+    force: ForceMetrics | None = None  # with a contact surface
+    theory: Comparison = msgspec.field(default_factory=Comparison)
+    latency_plot: str = ""  # the latency histogram written beside the log, if any
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-able form (``forcerig analyse --json``)."""
+        return msgspec.to_builtins(self)
