@@ -93,7 +93,7 @@ def test_a_controller_written_from_the_contract_alone_drives_the_rig(
     assert [c["seq"] for c in cmds] == list(range(len(cmds)))
     stats = {s["node"]: s for s in log.get("stats")}
     assert stats["controller"]["counters"]["sent_controller_command"] == len(cmds)
-    assert "controller" in {e["node"] for e in log.events("done")}
+    assert "controller" in {e.node for e in log.events("done")}
     # the plant applied every external command, as it does the rig's own controller's: the
     # state of step k says it was reached with the command that answered state k - 2
     assert all(s["mode"] == "run" and (s["cmd_step"], s["cmd_seq"]) == (s["step"] - 2,) * 2

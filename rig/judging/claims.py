@@ -380,12 +380,12 @@ def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                                 fm.error_window / scen.controller.f_des, TOL_REL,
                                 "relative"))
         return checks
-    spread = float(ss.get("tip_spread", math.nan))
+    spread = ss.tip_spread
     settled = spread < SETTLED_TIP_SPREAD
     what = f"spread {spread:.3g} m"
     stops = log.events("limit_stop")
     if stops:  # the plant stopped the run as unstable: whatever its last steps did
-        settled, what = False, f"stopped early by the plant's limits ({stops[0]['detail']})"
+        settled, what = False, f"stopped early by the plant's limits ({stops[0].detail})"
     return [verdict(f"tip settles, spread over the settle window < {SETTLED_TIP_SPREAD:g} m "
                     f"({said})", "settles" if expect else "does not settle", what,
                     settled == expect)]

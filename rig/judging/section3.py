@@ -149,9 +149,9 @@ def configuration_across(scen: Scenario, results: Results) -> list[Check]:
     base = names[0]
     out = []
     for n in names[1:]:
-        dxb = np.asarray(results[base]["steady_state"]["tip"]) - np.asarray(
+        dxb = np.asarray(results[base].steady_state.tip) - np.asarray(
             results[base].theory.prediction["tip_d"])
-        dxn = np.asarray(results[n]["steady_state"]["tip"]) - np.asarray(
+        dxn = np.asarray(results[n].steady_state.tip) - np.asarray(
             results[n].theory.prediction["tip_d"])
         rel = float(np.linalg.norm(dxn - dxb) / np.linalg.norm(dxb))
         out.append(check(f"x_ss - x_d independent of configuration ({base} vs {n})",
