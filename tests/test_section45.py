@@ -71,7 +71,7 @@ def test_v_2_min_d_des_by_bisection_within_20_percent(out: Path, no_leftovers: N
     b = report.bisections["base"]
     assert not b.failure
     pred = next(c for c in report.row if "smallest stable D_des" in c.quantity)
-    assert abs(b.threshold - pred["predicted"]) <= 0.2 * pred["predicted"]
+    assert abs(b.threshold - pred.predicted) <= 0.2 * pred.predicted
     assert report.ok, report.text()
 
 
@@ -105,7 +105,7 @@ def test_v_6_integral_force_feedback(out: Path, no_leftovers: None) -> None:
     report = run_row("V-6", out)
     b = report.bisections["stiff_small_kf"]
     pred = next(c for c in report.row if "largest stable K_F" in c.quantity)
-    assert abs(b.threshold - pred["predicted"]) <= 0.2 * pred["predicted"]
+    assert abs(b.threshold - pred.predicted) <= 0.2 * pred.predicted
     assert report.ok, report.text()
 
 

@@ -14,11 +14,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import msgspec
-
 from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.judging.results import Analysis, Check
+from forcerig.rig.judging.results import Analysis, Check, to_builtins
 from forcerig.rig.judging.rows import row_of
 from forcerig.rig.judging.verdict import bisection_checks, predict, row_checks, tracker_check
 from forcerig.rig.scenario import Scenario
@@ -106,8 +104,8 @@ class Report:
                 "bisections": {k: b.to_dict() for k, b in self.bisections.items()},
                 "runs": {n: {"ok": r.ok, "failure": r.failure, "out": str(r.out)}
                          for n, r in self.runs.items()},
-                "checks": msgspec.to_builtins(self.all_checks()),
-                "row_checks": msgspec.to_builtins(self.row), "timing": self.timing}
+                "checks": to_builtins(self.all_checks()),
+                "row_checks": to_builtins(self.row), "timing": self.timing}
 
 
 def _fmtcheck(c: Check) -> str:

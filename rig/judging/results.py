@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 import msgspec
+import numpy as np
 
 from forcerig.bus import schema
 from forcerig.rig.metrics.figures import (
@@ -22,6 +23,21 @@ from forcerig.rig.metrics.figures import (
     Losses,
     SteadyState,
 )
+
+
+def _numpy_as_python(obj: Any) -> Any:
+    """A numpy scalar or array as Python's own (msgspec encodes neither, not even the
+    float64 that is a subclass of float): what a prediction computed with numpy holds."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+def to_builtins(obj: Any) -> Any:
+    """``obj`` (a result, a list or dict of them) as JSON-able builtins."""
+    return msgspec.to_builtins(obj, enc_hook=_numpy_as_python)
 
 
 class Check(msgspec.Struct, kw_only=True):
@@ -82,4 +98,4 @@ class Analysis(msgspec.Struct, kw_only=True):
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-able form (``forcerig analyse --json``)."""
-        return msgspec.to_builtins(self)
+        return to_builtins(self)
