@@ -256,7 +256,7 @@ def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
     ld = a.loop_delay  # the log's loop delays and the plant's own count agree
     plant = a.stats["plant"].counters
     assert ld.n == plant["commands_seen"] > 0
-    assert ld["late"] == plant["late_commands"]
+    assert ld.late == plant["late_commands"]
 
 
 def test_sensor_obeys_a_tare_sent_on_the_can_bus(out: Path, no_leftovers: None) -> None:
