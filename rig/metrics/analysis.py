@@ -642,15 +642,19 @@ def steady_state(log: Log, settle: float) -> SteadyState | None:
     q = column(states[n0:], "q")
     tip = column(truths[n0:], "tip_W")
     pd = column(truths[n0:], "p_dist_W")
-    # the disturbance point's largest distance from its mean (the bound (3.11) measured),
-    # over the truths' own window
-    p = np.asarray([t["p_dist_W"] for t in truths[int(len(truths) * (1 - settle)):]])
+    # the bound (3.11) measured: over the truths' own window, which is the states' unless
+    # the log lacks some
+    nt = int(len(truths) * (1 - settle))
     return SteadyState(
         window_s=[states[n0]["t"], states[-1]["t"]], q=q.mean(axis=0).tolist(),
         q_spread=float(np.max(q.max(axis=0) - q.min(axis=0))), tip=tip.mean(axis=0).tolist(),
-        tip_spread=float(np.max(np.linalg.norm(tip - tip.mean(axis=0), axis=1))),
-        p_dist=pd.mean(axis=0).tolist(),
-        p_dist_bound=float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1))))
+        tip_spread=_spread(tip), p_dist=pd.mean(axis=0).tolist(),
+        p_dist_bound=_spread(pd if nt == n0 else column(truths[nt:], "p_dist_W")))
+
+
+def _spread(x: np.ndarray) -> float:
+    """The largest distance of a point of ``x`` (one a row) from their mean."""
+    return float(np.max(np.linalg.norm(x - x.mean(axis=0), axis=1)))
 
 
 #: Overruns (plant wake-ups more than a period late) a realtime run may have, per step.
