@@ -227,10 +227,7 @@ class LinkCfg(Config, frozen=True, dict=True):
 
     def check(self) -> None:
         """Each link's impairment, field by field, with its units (:mod:`bus.impair`)."""
-        try:
-            self.impairments  # noqa: B018 -- parsed (once) here, so refused here
-        except ConfigError as e:
-            raise ConfigError(e.message, key=e.key) from None
+        self.impairments  # noqa: B018 -- parsed (once) here, so a bad table is refused here
 
     @functools.cached_property
     def impairments(self) -> Mapping[str, LinkImpairment]:
