@@ -23,9 +23,7 @@ from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.claims import threshold_checks
 from forcerig.rig.judging.results import Analysis, Check, Comparison
 from forcerig.rig.judging.rows import row_of
-from forcerig.rig.metrics.figures import (
-    SteadyState,
-)
+from forcerig.rig.metrics.figures import SteadyState
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
