@@ -23,7 +23,7 @@ import threading
 
 from forcerig.bus.canloop import CanHub
 from forcerig.bus.clock import realtime_thread
-from forcerig.bus.node import exit_code
+from forcerig.bus.node import ORPHAN_EXIT, end_within, exit_code
 from forcerig.bus.session import start_router
 from forcerig.errors import BusError
 
@@ -62,9 +62,11 @@ def main(argv: list[str] | None = None) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)  # end_within: the kernel's own action
 
     def watch_stdin() -> None:
         sys.stdin.read()  # EOF: the parent is gone
+        end_within(ORPHAN_EXIT)  # a router's close may wait on a LAN that went with it
         stop.set()
 
     threading.Thread(target=watch_stdin, daemon=True).start()

@@ -23,6 +23,7 @@ import gc
 import json
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -51,6 +52,7 @@ PR_SET_PDEATHSIG = 1  # prctl(2)
 SIGNAL_POLL = 0.2  # s: how often the main thread turns a signal into a stop (a wake-up
 # of its own: under the microVM's emulation 50/s per node cost the vcan tier its margins)
 RECORD_WAIT = 10.0  # s a closing node waits for the recorder to confirm its log
+ORPHAN_EXIT = 5  # s an orphaned node (its orchestrator gone) has left to live, at most
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 
@@ -174,7 +176,7 @@ class NodeRuntime:
                 self.orphaned = True
                 self.request_stop()
 
-    def _orchestrator_lost(self) -> bool:
+    def orchestrator_lost(self) -> bool:
         """The orchestrator is gone: its token went, or the parent that started us died."""
         return self._orchestrator_gone or parent_gone()
 
@@ -306,12 +308,21 @@ class NodeRuntime:
         self._closers.append(fn)
 
     def close(self) -> None:
-        """Run clean-ups, publish counters, undeclare everything, close the session."""
+        """Run clean-ups, publish counters, undeclare everything, close the session.
+
+        An orphan (its orchestrator gone) runs its clean-ups and stops there: nobody is
+        left to record its counters, and Zenoh's close of a session whose LAN went with the
+        orchestrator waits on the dead link (10-14 s measured, ``--hosts netns``);
+        ``run_node`` then leaves the session to the kernel.
+        """
         for fn in reversed(self._closers):
             try:
                 fn()
             except Exception:
                 traceback.print_exc()
+        if self.orchestrator_lost():
+            self.stop.set()
+            return
         # the collector's runs since the node was ready, by generation
         for k, v in gc_counts().items():
             if (ran := v - self._gc_ready.get(k, v)) > 0:
@@ -366,7 +377,7 @@ class NodeRuntime:
         want = {t: n for t in schema.LOGGED if (n := self.counters.get(schema.sent_counter(t)))}
         key = schema.key(schema.RECORDER_SEEN, self.prefix)
         deadline = time.monotonic() + RECORD_WAIT
-        while not self._orchestrator_lost() and time.monotonic() < deadline:
+        while not self.orchestrator_lost() and time.monotonic() < deadline:
             try:
                 for reply in self.session.get(key, timeout=0.5):
                     if reply.ok is None:
@@ -378,7 +389,7 @@ class NodeRuntime:
             except (zenoh.ZError, ValueError, KeyError, TypeError):
                 return
             time.sleep(0.01)
-        if not self._orchestrator_lost():
+        if not self.orchestrator_lost():
             print(f"[{self.name}] warning: the recorder did not confirm this node's log "
                   f"within {RECORD_WAIT:g} s", flush=True)
 
@@ -438,6 +449,20 @@ def die_with_parent() -> None:
         raise SystemExit(128 + signal.SIGTERM)
 
 
+def end_within(seconds: int) -> None:
+    """End this process within ``seconds``, whatever its threads are doing then.
+
+    The kernel's SIGALRM (its default action ends the process; ``run_node`` keeps it so)
+    needs no thread of ours: it ends a process whose threads wait on a dead link or
+    on each other. An alarm already due sooner is kept. For an orphan, whose parent is
+    gone: it has nothing left to save, and a process left in a ``--hosts netns``
+    namespace keeps that namespace alive.
+    """
+    left = signal.alarm(seconds)
+    if 0 < left < seconds:
+        signal.alarm(left)
+
+
 def parent_gone() -> bool:
     """The orchestrator that started this node (``FORCERIG_PARENT_PID``) is no longer its
     parent: it died. False for a node started by hand."""
@@ -461,6 +486,7 @@ def run_node(
     the node belongs to (``--prefix``: rigs that share a router).
     """
     die_with_parent()
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)  # end_within: the kernel's own action
     zenoh.init_log_from_env_or("error")  # Zenoh's own errors into the node's log (RUST_LOG)
     granted = realtime_thread(rt_priority) if rt_priority > 0 else ""
     rt = NodeRuntime(name, connect, schema.check_prefix(prefix))
@@ -504,10 +530,20 @@ def run_node(
         loop.start()
         while loop.is_alive():
             loop.join(SIGNAL_POLL)
+            if rt.orchestrator_lost():
+                end_within(ORPHAN_EXIT)
             if rt.signalled and not rt.stop.is_set():
                 rt.request_stop()
     finally:
         rt.request_stop()
+        if rt.orchestrator_lost():
+            end_within(ORPHAN_EXIT)
         loop.join(5.0)
         rt.close()
+    if rt.orchestrator_lost():
+        # an orphan leaves its session to the kernel: the interpreter's exit would close
+        # it (and wait on a link that may be gone) and join a loop still blocked in Zenoh
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code[0])
     return code[0]

@@ -5,12 +5,14 @@ SIGSTOP x both clocks) is ``test_fault_matrix.py``."""
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from forcerig.bus.node import ORPHANED, exit_code
+from forcerig.bus.node import ORPHANED, end_within, exit_code
 from forcerig.rig.launch.orchestrator import exit_cause
 
 
@@ -22,6 +24,32 @@ def test_a_signal_or_a_lost_orchestrator_is_never_a_clean_exit() -> None:
     assert exit_cause(-9) == "killed by SIGKILL"
     assert exit_cause(143) == "stopped by SIGTERM (exit code 143)"
     assert exit_cause(1) == "exited with code 1"
+
+
+def test_end_within_ends_a_process_whose_threads_are_all_stuck() -> None:
+    """The orphan's bound (``bus.node.end_within``) is the kernel's: a process whose
+    threads wait on each other forever ends by SIGALRM."""
+    stuck = ("import threading, signal\n"
+             "from forcerig.bus.node import end_within\n"
+             "lock = threading.Lock(); lock.acquire()\n"
+             "end_within(1)\n"
+             "threading.Thread(target=lock.acquire).start()\n"
+             "lock.acquire()  # never released: only the kernel ends this\n")
+    r = subprocess.run([sys.executable, "-c", stuck], capture_output=True, timeout=60)
+    assert r.returncode == -signal.SIGALRM, r.stderr
+
+
+def test_end_within_keeps_an_alarm_due_sooner() -> None:
+    old = signal.signal(signal.SIGALRM, lambda *_: None)  # nothing of pytest's is ended
+    try:
+        signal.alarm(30)
+        end_within(60)
+        assert 0 < signal.alarm(0) <= 30  # the sooner one stays
+        end_within(60)
+        assert 30 < signal.alarm(0) <= 60  # none armed: this one
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ it); skipped where namespaces cannot be made.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -19,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from forcerig.bus.node import ORPHAN_EXIT, SIGNAL_POLL
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario
 from forcerig.rig.launch.hosts import Hosts, Netem, check_possible, parse_netem_arg
@@ -194,6 +196,56 @@ def test_a_killed_run_leaves_no_namespace_link_or_process(
         time.sleep(0.1)
     assert not _links_of(tag), f"the link {tag} outlived the killed run"
     assert not _procs_in(inodes), "processes outlived the killed run in its namespaces"
+
+
+@pytest.mark.slow
+@needs_netns
+def test_nodes_that_missed_the_routers_goodbye_end_within_the_orphans_bound(
+        tmp_path: Path, no_leftovers: None) -> None:
+    """SIGKILL to the orchestrator while its nodes are held (SIGSTOP), so the LAN is gone
+    before the router's TCP goodbye reaches them: their sessions' links are dead, not
+    closed. A node then ends on the parent-death signal within ``ORPHAN_EXIT`` (it leaves
+    its session to the kernel), where Zenoh's close of the dead link took 10-14 s here and
+    more than 15 s on a loaded machine (a CI run's failure of the test above)."""
+    p = _long_run(tmp_path / "o.mcap")
+    nodes: list[int] = []
+    try:
+        assert p.stderr is not None
+        inodes: set[int] = set()
+        for line in p.stderr:
+            if "hosts on the LAN" in line:
+                inodes = {int(x) for x in re.findall(r"net:\[(\d+)\]", line)}
+                inodes.discard(os.stat("/proc/self/ns/net").st_ino)
+            if "all nodes ready" in line:
+                break
+        else:
+            raise AssertionError(f"the run ended before it started (exit {p.wait()})")
+        nodes = [q for q in _procs_in(inodes)
+                 if b" node " in Path(f"/proc/{q}/cmdline").read_bytes().replace(b"\0", b" ")]
+        assert len(nodes) == 3, nodes
+        for q in nodes:
+            os.kill(q, signal.SIGSTOP)  # they are this run's: the test started it
+        p.kill()
+        p.wait()
+        tag = f"fr{p.pid % 100000}"
+        deadline = time.monotonic() + 10
+        while _links_of(tag) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _links_of(tag)  # the LAN is gone: nothing the router says reaches them
+    finally:
+        for q in nodes:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(q, signal.SIGCONT)
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    bound = ORPHAN_EXIT + 2 * SIGNAL_POLL + 2.0  # + the node's own wake-up, and a margin
+    t0 = time.monotonic()
+    while _procs_in(inodes) and time.monotonic() - t0 < 30:
+        time.sleep(0.05)
+    took = time.monotonic() - t0
+    assert not _procs_in(inodes), "processes outlived the killed run in its namespaces"
+    assert took <= bound, f"the orphaned nodes took {took:.1f} s to end (bound {bound:g} s)"
 
 
 def _recipe() -> list[str]:
