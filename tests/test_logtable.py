@@ -21,9 +21,9 @@ def _state(k: int, **over: Any) -> dict[str, Any]:
     return m
 
 
-def _build(msgs: list[Any], kind: Any = None, expect: int = 0, raw: list[bytes] | None = None
-           ) -> Any:
-    b = TableBuilder(kind, expect)
+def _build(msgs: list[Any], kind: Any = None, expect: int = 0, raw: list[bytes] | None = None,
+           keep: Any = None) -> Any:
+    b = TableBuilder(kind, expect, keep)
     payloads = raw if raw is not None else [json.dumps(m).encode() for m in msgs]
     for i in range(0, len(payloads), 1000):  # in pieces, as the chunks come
         b.extend(payloads[i:i + 1000])
@@ -60,6 +60,27 @@ def test_uneven_fields_stay_lists_and_odd_topics_stay_dicts(
     assert isinstance(table, list) and table == odd
     small = [_state(k) for k in range(10)]  # events, stats: as they were
     assert _build(small)[0] == small
+
+
+@pytest.mark.parametrize("kind", [None, JointState])
+def test_a_projection_keeps_its_fields_value_for_value_and_no_others(kind: Any) -> None:
+    """``keep``: the fields named, the same to the last digit as a whole read gives them,
+    in the type's order; the others are not made (``forcerig analyse`` reads so)."""
+    msgs = [_state(k) for k in range(3000)]
+    keep = {"seq", "q", "mode", "cmd_recv_ns"}
+    whole, _ = _build(msgs, kind)
+    part, _ = _build(msgs, kind, keep=keep)
+    assert isinstance(part, Table) and len(part) == len(whole) == 3000
+    assert set(part.cols) == keep
+    assert [dict(r) for r in part] == [{k: m[k] for k in m if k in keep} for m in msgs]
+    for k in keep:
+        assert np.array_equal(part.column(k), whole.column(k))
+    # a topic that falls back to dicts (a null the type refuses) is cut to them too
+    odd = [_state(k, cmd_recv_ns=None if k == 7 else 0) for k in range(600)]
+    got, _ = _build(odd, kind, keep=keep)
+    assert [dict(r) for r in got] == [{k: m[k] for k in m if k in keep} for m in odd]
+    counted, _ = _build(msgs, kind, keep=())  # named with no field: only counted
+    assert len(counted) == 3000 and not counted.cols
 
 
 def test_an_unreadable_message_is_left_out_with_its_place_known() -> None:

@@ -19,10 +19,10 @@ from mcap.reader import make_reader
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
 from forcerig.rig import scenario
-from forcerig.rig.judging.verdict import analyse, format_analysis
+from forcerig.rig.judging.verdict import analyse, analyse_log, format_analysis
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.launch.setup import Setup
-from forcerig.rig.metrics.analysis import read_log
+from forcerig.rig.metrics.analysis import ANALYSED, read_log
 
 pytestmark = pytest.mark.slow
 
@@ -50,6 +50,24 @@ def test_lockstep_same_seed_same_values_other_seed_other_noise(
     assert runs["a"] == runs["b"]  # bit for bit, every recorded value
     assert runs["a"][0] == runs["c"][0]  # the noise does not reach the Section III laws
     assert runs["a"][2] != runs["c"][2]  # but the sensor noise follows the seed
+
+
+@pytest.mark.parametrize("row", ["III-1", "V-1"])
+def test_the_analysis_of_the_fields_it_reads_is_that_of_the_whole_log(
+        row: str, tmp_path: Path, no_leftovers: None) -> None:
+    """``read_log(path, ANALYSED)`` (``forcerig analyse``, ``run``) keeps only the fields
+    the analysis reads: what it says is the same to the last digit as from the whole
+    log, free space and contact, CAN check included."""
+    out = tmp_path / "a.mcap"
+    res = Orchestrator(scenario.load(row, {"run.duration": 0.6}), out, progress=False).run()
+    assert res.ok, res.failure
+    whole, part = read_log(out), read_log(out, ANALYSED)
+    assert {t: len(v) for t, v in part.topics.items()} == {
+        t: len(v) for t, v in whole.topics.items()}
+    assert len(part.get("plant/state")[0]) < len(whole.get("plant/state")[0])  # cut
+    a, b = analyse_log(whole).to_dict(), analyse_log(part).to_dict()
+    assert a == b
+    assert b["can_check"]["samples_decoded"] > 0 and b["latency"]
 
 
 def test_log_has_every_message_with_registered_schemas(out: Path, no_leftovers: None) -> None:

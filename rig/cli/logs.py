@@ -26,9 +26,9 @@ def add_analyse(sub: Any) -> None:
 def cmd_analyse(args: argparse.Namespace) -> int:
     """forcerig analyse: figures from one MCAP log."""
     from forcerig.rig.judging.verdict import analyse_log, format_analysis
-    from forcerig.rig.metrics.analysis import read_log
+    from forcerig.rig.metrics.analysis import ANALYSED, read_log
 
-    log = read_log(Path(args.mcap))
+    log = read_log(Path(args.mcap), ANALYSED)  # the fields the figures read, no more
     if "scenario" not in log.metadata.get("forcerig", {}):
         raise RigError(f"{args.mcap}: no run's scenario in it ({log.read} messages read"
                        + (f"; {log.damage}" if log.damage else "") + "): not a forcerig log, "

@@ -71,7 +71,7 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
     """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs (each set up
     by ``setup``, its records also to ``live``)."""
     from forcerig.rig.launch.orchestrator import Orchestrator
-    from forcerig.rig.metrics.analysis import force_metrics, read_log
+    from forcerig.rig.metrics.analysis import ANALYSED, force_metrics, read_log
 
     b = scen.bisect
     base = scen_mod.variant(scen, variant) if variant else scen
@@ -86,7 +86,7 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
         if not r.ok:
             res.failure = r.failure
             return None
-        stable, label = stability(force_metrics(read_log(path), s))
+        stable, label = stability(force_metrics(read_log(path, ANALYSED), s))
         res.probes.append((value, label))
         if progress:
             progress(f"{b.key} = {value:.4g}: {label}")

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from forcerig.bus.schema import TRUTH
 from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.results import Analysis, Check, to_builtins
@@ -130,7 +131,7 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
     """
     from forcerig.rig.judging.verdict import analyse_log
     from forcerig.rig.launch.orchestrator import Orchestrator
-    from forcerig.rig.metrics.analysis import read_log
+    from forcerig.rig.metrics.analysis import ANALYSED, read_log
 
     names = list(scen.variants) or ["base"]
     row_of(scen)  # a row naming a kind that does not exist is refused before anything starts
@@ -147,7 +148,8 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
                            law=v.controller.law)
         if not res.ok:
             break
-        log = read_log(path)
+        # the fields the analysis and the figure read (the disturbance, drawn beside)
+        log = read_log(path, {**ANALYSED, TRUTH: ANALYSED[TRUTH] | {"f_dist_W"}})
         a = analyse_log(log)
         report.analyses[name], report.logs[name] = a, log
         gaps = incomplete(a)

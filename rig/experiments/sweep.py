@@ -170,12 +170,12 @@ def run_point(s: Scenario, out: Path) -> dict[str, Any]:
     """Run one point (lockstep) and classify it from its log."""
     from forcerig.rig.experiments.bisect import stability
     from forcerig.rig.launch.orchestrator import Orchestrator
-    from forcerig.rig.metrics.analysis import force_metrics, read_log
+    from forcerig.rig.metrics.analysis import ANALYSED, force_metrics, read_log
 
     r = Orchestrator(s, out, progress=False).run()
     if not r.ok:
         return {"ok": False, "error": r.failure, "log": str(out)}
-    fm = force_metrics(read_log(out), s)
+    fm = force_metrics(read_log(out, ANALYSED), s)
     stable, label = stability(fm)
     return {"ok": True, "stable": stable, "label": label, "class": fm.cls,
             "mean_force": fm.mean_force_window, "swing": fm.swing_window,

@@ -98,9 +98,9 @@ def bisection_checks(scen: Scenario, bisections: dict[str, Any]) -> list[Check]:
 
 def analyse(path: Path) -> Analysis:
     """Everything ``forcerig analyse`` reports of the log at ``path``."""
-    from forcerig.rig.metrics.analysis import read_log
+    from forcerig.rig.metrics.analysis import ANALYSED, read_log
 
-    return analyse_log(read_log(path))
+    return analyse_log(read_log(path, ANALYSED))
 
 
 def analyse_log(log: Log) -> Analysis:

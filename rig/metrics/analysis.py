@@ -246,11 +246,43 @@ def _message_counts(path: Path) -> dict[int, int]:
     return dict(stats.channel_message_counts) if stats is not None else {}
 
 
-def read_log(path: Path) -> Log:
+#: The fields of the per-step topics that the analysis of a log reads (analyse_log: the
+#: figures and the rows' checks), by topic (``can`` for the CAN topic); a topic named
+#: with none is only counted. read_log(path, ANALYSED) keeps these alone: a 60 s lockstep
+#: log's state, for one, without dq and tau, its command without tau and err.
+ANALYSED: dict[str, frozenset[str]] = {
+    schema.STATE: frozenset({"step", "t", "seq", "send_ns", "q", "cmd_step", "cmd_seq",
+                             "cmd_recv_ns", "mode"}),
+    schema.TRUTH: frozenset({"step", "t", "seq", "send_ns", "wrench_S", "tip_W",
+                             "f_contact_W", "p_dist_W", "in_contact"}),
+    schema.COMMAND: frozenset({"seq", "send_ns", "state_seq", "state_recv_ns", "ft_sample",
+                               "ft_recv_ns"}),
+    schema.SAMPLE: frozenset({"step", "seq", "send_ns", "sample", "truth_seq",
+                              "truth_recv_ns", "wrench_S"}),
+    "can": frozenset({"recv_ns", "arbitration_id", "is_extended_id", "dlc", "data",
+                      "send_ns"}),
+    schema.WRENCH_VIZ: frozenset(),
+    schema.LOOP_VIZ: frozenset(),
+}
+
+
+def _kept(topic: str, fields: Mapping[str, frozenset[str]] | None) -> frozenset[str] | None:
+    """The fields of ``topic`` (``<prefix>/<name>``, the prefix not known yet: the
+    metadata comes last) to keep; None: all."""
+    if fields is None:
+        return None
+    if topic.startswith("can/"):
+        return fields.get("can")
+    return next((v for k, v in fields.items() if topic.endswith("/" + k)), None)
+
+
+def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> Log:
     """Read every message and metadata record of an MCAP file.
 
-    A log that is unfinished or damaged at its end is read up to there: ``log.damage``
-    says what stopped the reading (and ``forcerig recover`` writes a finished copy).
+    ``fields``: by topic, the fields to keep (:data:`ANALYSED`: those the analysis reads);
+    the topics it does not name are read whole, and so is every topic without it. A log
+    that is unfinished or damaged at its end is read up to there: ``log.damage`` says what
+    stopped the reading (and ``forcerig recover`` writes a finished copy).
     """
     from mcap.records import Channel, Message, Metadata, Schema
 
@@ -289,7 +321,8 @@ def read_log(path: Path) -> Log:
                 channels[rec.id] = rec.topic
                 # the channel's schema names its type: a batch is decoded into it
                 kind = schema.BY_TYPE.get(schemas.get(rec.schema_id, ""))
-                tables.setdefault(rec.topic, TableBuilder(kind, counts.get(rec.id, 0)))
+                keep = _kept(rec.topic, fields)
+                tables.setdefault(rec.topic, TableBuilder(kind, counts.get(rec.id, 0), keep))
                 stamps.setdefault(rec.topic, (array("Q"), array("Q")))
         elif isinstance(rec, Schema):
             schemas[rec.id] = rec.name

@@ -24,7 +24,7 @@ import json
 import operator
 import sys
 import typing
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from typing import Any, overload
 
 import msgspec
@@ -252,10 +252,35 @@ def column(msgs: Sequence[Mapping[str, Any]], name: str, dtype: Any = None) -> n
     return np.asarray([m[name] for m in msgs], dtype=dtype)
 
 
-class TableBuilder:
-    """Gathers one topic's payloads and builds its :class:`Table` (or list of dicts)."""
+def projected(kind: type[msgspec.Struct], keep: Collection[str]) -> type[msgspec.Struct]:
+    """``kind`` with only the fields named in ``keep`` (in ``kind``'s order, with their
+    types and defaults): decoding into it reads the others past without making them, so
+    a reader that needs a few fields of a large message pays for those alone."""
+    fields = []
+    for f in msgspec.structs.fields(kind):
+        if f.name not in keep:
+            continue
+        if f.default is not msgspec.NODEFAULT:
+            fields.append((f.name, f.type, f.default))
+        elif f.default_factory is not msgspec.NODEFAULT:
+            fields.append((f.name, f.type, msgspec.field(default_factory=f.default_factory)))
+        else:
+            fields.append((f.name, f.type))
+    return msgspec.defstruct(kind.__name__, fields, frozen=True)
 
-    def __init__(self, kind: type[msgspec.Struct] | None = None, expect: int = 0) -> None:
+
+class TableBuilder:
+    """Gathers one topic's payloads and builds its :class:`Table` (or list of dicts).
+
+    ``keep``: the fields to keep (None: all). The rest of each message is read past, not
+    made: a reader that needs few fields (``forcerig analyse``) holds those alone.
+    """
+
+    def __init__(self, kind: type[msgspec.Struct] | None = None, expect: int = 0,
+                 keep: Collection[str] | None = None) -> None:
+        self._keep = None if keep is None else frozenset(keep)
+        if kind is not None and keep is not None:
+            kind = projected(kind, keep)
         #: the topic's message type, if known: a batch is decoded into it (twice as fast
         #: as into dicts), and into dicts if it does not fit (a null, a field missing)
         self._decoder = None if kind is None else msgspec.json.Decoder(list[kind])  # type: ignore[valid-type]
@@ -316,6 +341,9 @@ class TableBuilder:
         msgs = self._decoded()
         if not msgs:
             return
+        if (keep := self._keep) is not None:
+            msgs = [{k: v for k, v in m.items() if k in keep} if type(m) is dict else m
+                    for m in msgs]
         if self._rows is not None:
             self._rows += msgs
             return
