@@ -5,9 +5,16 @@ whether the two say the same to the last digit.
     bench/analyse.py LOG [LOG ...] [--base DIR] [--repeat 3]
 
 Each log is analysed ``--repeat`` times by this checkout and, with ``--base DIR`` (a
-folder put first on PYTHONPATH that holds another checkout's ``forcerig`` package, e.g.
-a ``git worktree`` of an older commit linked as ``DIR/forcerig``), by that one,
-alternating; it prints the medians of wall time and peak RSS (the child's own, from
+folder put first on PYTHONPATH that holds another checkout's ``forcerig`` package), by
+that one, alternating. The package's subpackages keep their folders at the top of the
+repository, so ``DIR/forcerig`` is made of links into a ``git worktree`` of the older
+commit, as pyproject.toml maps them::
+
+    git worktree add /tmp/base OLD && mkdir -p /tmp/pp/forcerig && cd /tmp/pp/forcerig
+    ln -s /tmp/base/forcerig/*.py . && for d in plant controller sensor bus rig scenarios
+    do ln -s /tmp/base/$d $d; done
+
+It prints the medians of wall time and peak RSS (the child's own, from
 ``wait4``) and their ratios, and whether the JSON outputs are identical. Run it on an
 idle machine: the figures are the machine's.
 """

@@ -17,6 +17,7 @@ import statistics
 import struct
 import threading
 import time
+import tracemalloc
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -32,13 +33,13 @@ from mcap.reader import make_reader
 from forcerig.bus import schema
 from forcerig.bus.schema import JointState, pack_log
 from forcerig.controller.arm_model import ArmModel
-from forcerig.errors import ConfigError
+from forcerig.errors import ConfigError, RigError
 from forcerig.plant.make_urdf import URDF_PATH
 from forcerig.rig import scenario
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.recording import viz
 from forcerig.rig.recording.liveview import LiveServer, parse_address
-from forcerig.rig.recording.recorder import Recorder
+from forcerig.rig.recording.recorder import Recorder, add_view
 
 # -- what Foxglove's JSON Schema parser takes ------------------------------------------------
 #: The rules of Foxglove's JSON Schema parser (``parseJsonSchema`` of its mcap-support
@@ -434,6 +435,59 @@ def test_a_realtime_run_not_watched_gets_its_view_after_the_run(
     # each view record sits at the time of the state it was drawn from
     states = {lt for lt, _, _ in log["topics"]["forcerig/plant/state"]}
     assert {lt for lt, _, _ in log["topics"]["forcerig/viz/tf"]} <= states
+
+
+class _NoView:
+    """A view that draws nothing: add_view's copy alone."""
+
+    prefix = "forcerig"
+
+    def feed(self, topic: str, payload: bytes, log_ns: int) -> list[Any]:
+        return []
+
+
+def _long_log(path: Path, n: int) -> None:
+    from mcap.writer import CompressionType, Writer
+
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        sid = w.register_schema("forcerig.JointState", "jsonschema", b"{}")
+        cid = w.register_channel("forcerig/plant/state", "json", sid)
+        for k in range(n):
+            w.add_message(cid, k, json.dumps({"step": k, "pad": "x" * 180}).encode(), k, k)
+        w.add_metadata("forcerig", {"prefix": "forcerig"})
+        w.finish()
+
+
+def test_the_view_is_added_a_chunk_at_a_time_and_never_to_a_damaged_log(
+        tmp_path: Path) -> None:
+    """A 20-minute realtime run's view took 5.7 GB when the copy read the log with mcap's
+    ``iter_messages(log_time_order=False)``, which queues every message of the file before
+    it gives the first. The copy streams: here a log of ~20 MB of messages is copied
+    holding under 6 MB at once (2.6 MB measured; the queued copy held 59.5 MB), everything
+    kept in order; a log whose end does not read is refused and left as it is."""
+    path = tmp_path / "long.mcap"
+    n = 100_000
+    _long_log(path, n)
+    tracemalloc.start()
+    try:
+        add_view(path, _NoView())  # type: ignore[arg-type]
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 6_000_000, f"the copy held {peak / 1e6:.1f} MB at once"
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        steps = [json.loads(m.data)["step"] for _, _, m in reader.iter_messages()]
+        assert steps == list(range(n))
+        assert {m.name for m in reader.iter_metadata()} == {"forcerig"}
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-5000])
+    before = cut.read_bytes()
+    with pytest.raises(RigError, match="not copied with its view"):
+        add_view(cut, _NoView())  # type: ignore[arg-type]
+    assert cut.read_bytes() == before and not (tmp_path / "cut.mcap.view-tmp").exists()
 
 
 def test_the_live_address_is_checked() -> None:

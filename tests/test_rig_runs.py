@@ -22,6 +22,7 @@ from forcerig.rig import scenario
 from forcerig.rig.judging.verdict import analyse, analyse_log, format_analysis
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.launch.setup import Setup
+from forcerig.rig.metrics import analysis
 from forcerig.rig.metrics.analysis import ANALYSED, read_log
 
 pytestmark = pytest.mark.slow
@@ -54,10 +55,11 @@ def test_lockstep_same_seed_same_values_other_seed_other_noise(
 
 @pytest.mark.parametrize("row", ["III-1", "V-1"])
 def test_the_analysis_of_the_fields_it_reads_is_that_of_the_whole_log(
-        row: str, tmp_path: Path, no_leftovers: None) -> None:
+        row: str, tmp_path: Path, no_leftovers: None, monkeypatch: pytest.MonkeyPatch) -> None:
     """``read_log(path, ANALYSED)`` (``forcerig analyse``, ``run``) keeps only the fields
     the analysis reads: what it says is the same to the last digit as from the whole
-    log, free space and contact, CAN check included."""
+    log, free space and contact, CAN check included (and that check the same whatever
+    the slices it takes the frames in)."""
     out = tmp_path / "a.mcap"
     res = Orchestrator(scenario.load(row, {"run.duration": 0.6}), out, progress=False).run()
     assert res.ok, res.failure
@@ -68,6 +70,9 @@ def test_the_analysis_of_the_fields_it_reads_is_that_of_the_whole_log(
     a, b = analyse_log(whole).to_dict(), analyse_log(part).to_dict()
     assert a == b
     assert b["can_check"]["samples_decoded"] > 0 and b["latency"]
+    whole_check = analysis.can_check(part)
+    monkeypatch.setattr(analysis, "CHECK_SLICE", 7)
+    assert analysis.can_check(part) == whole_check
 
 
 def test_log_has_every_message_with_registered_schemas(out: Path, no_leftovers: None) -> None:

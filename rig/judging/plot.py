@@ -63,15 +63,15 @@ def plot_latency(log: Log, path: Path) -> Path:
 
     hops = latency_samples(log)
     fig, (ax, axd) = plt.subplots(2, 1, figsize=(8.5, 7), height_ratios=[3, 2])
-    every = [v for v in hops.values() if v]
+    every = [v for v in hops.values() if v.size]
     if every:
-        lo = max(1.0, min(min(v) for v in every) / 1e3)
-        hi = max(max(v) for v in every) / 1e3
+        lo = max(1.0, min(float(v.min()) for v in every) / 1e3)
+        hi = max(float(v.max()) for v in every) / 1e3
         bins = np.geomspace(lo, max(hi, lo * 1.01), 60)
         for i, (name, v) in enumerate(hops.items()):
-            if not v:
+            if not v.size:
                 continue
-            us = np.asarray(v) / 1e3
+            us = v / 1e3
             ax.hist(np.clip(us, lo, None), bins=bins, histtype="step", lw=1.3, color=f"C{i}",
                     label=f"{name}: p50 {np.median(us):.0f}, p99 "
                           f"{np.percentile(us, 99):.0f} us")

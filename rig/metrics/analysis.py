@@ -13,7 +13,7 @@ import math
 import struct
 import zlib
 from array import array
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,7 +91,7 @@ class Log:
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-class _Records:
+class Records:
     """Every record of an MCAP file, read front to back (chunks decompressed) while it is
     iterated, so that a long log is never held whole as records; once iterated,
     ``damage`` says what stopped the reading of a file that does not end properly ("" for
@@ -280,7 +280,9 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
     """Read every message and metadata record of an MCAP file.
 
     ``fields``: by topic, the fields to keep (:data:`ANALYSED`: those the analysis reads);
-    the topics it does not name are read whole, and so is every topic without it. A log
+    the topics it does not name are read whole, and so is every topic without it. With
+    it, the recorder's stamps (``log_ns``, ``pub_ns``) are not kept: the figures use the
+    messages' own. A log
     that is unfinished or damaged at its end is read up to there: ``log.damage`` says what
     stopped the reading (and ``forcerig recover`` writes a finished copy).
     """
@@ -290,12 +292,13 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
         raise RigError(f"no such log: {path}")
     log = Log(path)
     counts = _message_counts(path)
-    records = _Records(path, batched=True)
+    records = Records(path, batched=True)
     channels: dict[int, str] = {}
     schemas: dict[int, str] = {}
     tables: dict[str, TableBuilder] = {}
     stamps: dict[str, tuple[array[int], array[int]]] = {}  # 8 bytes a stamp, not 36
     other = 0  # messages of channels that are not JSON (Foxglove's protobuf view)
+    stamped = fields is None  # the recorder's stamps: the figures read none (16 B a message)
     for rec in records:
         if isinstance(rec, Messages):
             for channel, (payloads, log_times, pub_times) in rec.by_channel.items():
@@ -304,18 +307,20 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
                     other += len(payloads)
                     continue
                 tables[topic].extend(payloads)
-                log_ns, pub_ns = stamps[topic]
-                log_ns.extend(log_times)
-                pub_ns.extend(pub_times)
+                if stamped:
+                    log_ns, pub_ns = stamps[topic]
+                    log_ns.extend(log_times)
+                    pub_ns.extend(pub_times)
         elif isinstance(rec, Message):  # one outside a chunk
             topic = channels.get(rec.channel_id)
             if topic is None:
                 other += 1
                 continue
             tables[topic].extend([rec.data])
-            log_ns, pub_ns = stamps[topic]
-            log_ns.append(rec.log_time)
-            pub_ns.append(rec.publish_time)
+            if stamped:
+                log_ns, pub_ns = stamps[topic]
+                log_ns.append(rec.log_time)
+                pub_ns.append(rec.publish_time)
         elif isinstance(rec, Channel):
             if rec.message_encoding == "json":
                 channels[rec.id] = rec.topic
@@ -333,6 +338,8 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
         if not msgs:
             continue
         log.topics[topic] = msgs
+        if not stamped:
+            continue
         log_ns, pub_ns = stamps[topic]
         if len(log_ns) != len(msgs):  # an unreadable message was left out: so are its stamps
             keep = builder.kept
@@ -351,7 +358,7 @@ def recover(path: Path, out: Path) -> tuple[int, str]:
     from mcap.records import Attachment, Channel, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
 
-    records = _Records(path)
+    records = Records(path)
     n = 0
     with out.open("wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
@@ -377,7 +384,7 @@ def recover(path: Path, out: Path) -> tuple[int, str]:
     return n, records.damage
 
 
-def _pct(values: list[float] | np.ndarray) -> HopLatency:
+def _pct(values: np.ndarray) -> HopLatency:
     a = np.asarray(values, dtype=float)
     if a.size == 0:
         return HopLatency(n=0)
@@ -426,18 +433,17 @@ def latency(log: Log) -> dict[str, HopLatency]:
     return {k: _pct(v) for k, v in latency_samples(log).items()}
 
 
-def latency_samples(log: Log) -> dict[str, list[float]]:
-    """Every per-hop latency of the run, ns, by hop (receive stamp minus send stamp).
+def latency_samples(log: Log) -> dict[str, np.ndarray]:
+    """Every per-hop latency of the run, ns, by hop (receive stamp minus send stamp), as
+    int64 arrays (as Python lists, a 20-minute run's were ~0.2 GB at once).
 
     Receive stamps are taken when a message is handed to the receiver's loop, so an
     injected impairment is included. Under lockstep they are real too (the transport's
     time), but the loop waits for them, so they say nothing about stability there.
     """
-    hops: dict[str, list[float]] = {"plant->controller (state)": [],
-                                    "controller->plant (command)": [],
-                                    "plant->sensor (truth)": [],
-                                    "sensor->controller (CAN)": [],
-                                    "end to end (state sent -> its command at the plant)": []}
+    hops: dict[str, np.ndarray] = {hop: np.zeros(0, np.int64) for hop in (
+        "plant->controller (state)", "controller->plant (command)", "plant->sensor (truth)",
+        "sensor->controller (CAN)", "end to end (state sent -> its command at the plant)")}
     st, tr = log.get(schema.STATE), log.get(schema.TRUTH)
     cm, sm = log.get(schema.COMMAND), log.get(schema.SAMPLE)
     i64 = np.int64
@@ -448,13 +454,12 @@ def latency_samples(log: Log) -> dict[str, list[float]]:
         recv = column(cm, "state_recv_ns", i64)
         found, at = by_seq.find(column(cm, "state_seq", i64))
         ok = found & (recv != 0)
-        hops["plant->controller (state)"] = (recv[ok] - st_send[at[ok]]).tolist()
+        hops["plant->controller (state)"] = recv[ok] - st_send[at[ok]]
     if cm and sm:
         recv = column(cm, "ft_recv_ns", i64)
         found, at = Index(column(sm, "sample", i64)).find(column(cm, "ft_sample", i64))
         ok = found & (recv != 0)
-        hops["sensor->controller (CAN)"] = (recv[ok] - column(sm, "send_ns", i64)[at[ok]]
-                                            ).tolist()
+        hops["sensor->controller (CAN)"] = recv[ok] - column(sm, "send_ns", i64)[at[ok]]
     if st and cm:
         # each command once, at the first state that says it was applied
         cmd_seq = column(st, "cmd_seq", i64)
@@ -463,16 +468,15 @@ def latency_samples(log: Log) -> dict[str, list[float]]:
         first[np.unique(cmd_seq, return_index=True)[1]] = True
         use = np.flatnonzero(found & first)
         arrived = column(st, "cmd_recv_ns", i64)[use]
-        hops["controller->plant (command)"] = (
-            arrived - column(cm, "send_ns", i64)[at[use]]).tolist()
+        hops["controller->plant (command)"] = arrived - column(cm, "send_ns", i64)[at[use]]
         found2, at2 = by_seq.find(column(cm, "state_seq", i64)[at[use]])
         hops["end to end (state sent -> its command at the plant)"] = (
-            arrived[found2] - st_send[at2[found2]]).tolist()
+            arrived[found2] - st_send[at2[found2]])
     if sm and tr:
         own = Index(column(sm, "sample", i64)).in_dict_order()  # one per sample, last wins
         found, at = Index(column(tr, "seq", i64)).find(column(sm, "truth_seq", i64)[own])
         hops["plant->sensor (truth)"] = (column(sm, "truth_recv_ns", i64)[own][found]
-                                         - column(tr, "send_ns", i64)[at[found]]).tolist()
+                                         - column(tr, "send_ns", i64)[at[found]])
     return hops
 
 
@@ -573,35 +577,43 @@ def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
     if len(frames) < 2 or not bitrate > 0:
         return None
 
-    def field(name: str) -> list[Any]:  # a field of every frame, None where it has none
-        if isinstance(frames, Table):
-            return (frames.column(name).tolist() if name in frames.cols
-                    else [None] * len(frames))
-        return [f.get(name) for f in frames]
+    def field(name: str, fill: int) -> np.ndarray:
+        """A field of every frame as one array, ``fill`` where a frame has none (numpy:
+        as Python lists, a 20-minute run's five fields were ~0.4 GB at once)."""
+        vals = (frames.cols.get(name) if isinstance(frames, Table)
+                else [f.get(name) for f in frames])
+        if vals is None:
+            return np.full(len(frames), fill, dtype=np.int64)
+        if isinstance(vals, np.ndarray):
+            return vals
+        return np.asarray([fill if v is None else v for v in vals])
 
     rate_span = 0.0
     if sample_rate_hz is not None and sample_rate_hz > 0:
-        n_samples = field("arbitration_id").count(protocol.FT_DATA_B_ID)
+        n_samples = int(np.count_nonzero(field("arbitration_id", -1) == protocol.FT_DATA_B_ID))
         rate_span = n_samples / sample_rate_hz
-    sent = field("send_ns")
+    sent = field("send_ns", 0)  # 0: none
     if lockstep and rate_span > 0:
         span_s, base = rate_span, "sample_rate"
-    elif all(sent):
-        span_s, base = (max(sent) - min(sent)) / 1e9, "send_ns"
+    elif bool(np.all(sent != 0)):
+        span_s, base = (int(sent.max()) - int(sent.min())) / 1e9, "send_ns"
     elif rate_span > 0:
         span_s, base = rate_span, "sample_rate"
     else:
-        got = field("recv_ns")
-        span_s, base = (max(got) - min(got)) / 1e9, "recv_ns"
+        got = column(frames, "recv_ns")
+        span_s, base = (int(got.max()) - int(got.min())) / 1e9, "recv_ns"
     if span_s <= 0:
         return None
+    # the frames by (dlc, extended), counted as 2 * dlc + extended: the bits of each kind once
+    dlc = np.minimum(column(frames, "dlc").astype(np.int64), 8)
+    if dlc.size and (low := int(dlc.min())) < 0:
+        can_frame_bits(low)  # refused, with the DLC it was given
+    kinds = np.bincount(2 * dlc + field("is_extended_id", 0).astype(bool), minlength=18)
     lo = hi = 0
-    for key, count in Counter(  # the frames by (dlc, extended): the bits of each kind once
-zip((min(int(d), 8) for d in field("dlc")),
-                                  (bool(e) for e in field("is_extended_id")),
-                                  strict=True)).items():
-        a, b = can_frame_bits(*key)
-        lo, hi = lo + a * count, hi + b * count
+    for kind, count in enumerate(kinds.tolist()):
+        if count:
+            a, b = can_frame_bits(kind // 2, bool(kind % 2))
+            lo, hi = lo + a * count, hi + b * count
     return BusLoad(bitrate=bitrate, span_s=span_s, time_base=base,
                    frames_per_s=len(frames) / span_s,
                    load_min=lo / bitrate / span_s, load_max=hi / bitrate / span_s)
@@ -617,6 +629,9 @@ def _frame_data(frames: Sequence[Mapping[str, Any]]) -> Iterator[bytes]:
     return (bytes(f["data"]) for f in frames)
 
 
+CHECK_SLICE = 1 << 16  # frames (readings) can_check takes as Python values (compares) at once
+
+
 def can_check(log: Log) -> CanCheck:
     """Decode the recorded CAN frames with the DBC and hold them against the sensor's log."""
     topic = next((t for t in log.topics if t.startswith("can/")), None)
@@ -624,25 +639,35 @@ def can_check(log: Log) -> CanCheck:
         return CanCheck()
     frames = log.topics[topic]
     asm = FrameAssembler()
-    readings = []
-    ids_, ext, dlc, recv = (column(frames, k).tolist()
-                            for k in ("arbitration_id", "is_extended_id", "dlc", "recv_ns"))
+    # each reading's sample and wrench, 8 bytes a number (as objects, with the frames'
+    # fields as Python lists, a 20-minute run's check held ~0.6 GB at once)
+    samples, wrenches = array("q"), array("d")
+    cols = [column(frames, k) for k in ("arbitration_id", "is_extended_id", "dlc", "recv_ns")]
     feed = asm.feed
-    for i, data in enumerate(_frame_data(frames)):
-        # a Frame reads as the can.Message it duck-types (bus.canbus), at a fraction of its cost
-        r = feed(Frame(ids_[i], ext[i], False, False, dlc[i], data), recv[i])  # type: ignore[arg-type]
-        if r is not None:
-            readings.append(r)
+    data = _frame_data(frames)
+    for lo in range(0, len(frames), CHECK_SLICE):  # the frames' fields a slice at a time
+        ids_, ext, dlc, recv = (c[lo:lo + CHECK_SLICE].tolist() for c in cols)
+        for i in range(len(ids_)):
+            # a Frame reads as the can.Message it duck-types (bus.canbus), at a fraction
+            # of its cost
+            r = feed(Frame(ids_[i], ext[i], False, False, dlc[i], next(data)), recv[i])  # type: ignore[arg-type]
+            if r is not None:
+                samples.append(r.sample)
+                wrenches.frombytes(np.asarray(r.wrench_S, np.float64).tobytes())
     sm, tr = log.get(schema.SAMPLE), log.get(schema.TRUTH)
     mismatch = 0
     err = np.zeros((0, 6))
-    if readings and sm:
+    if samples and sm:
         found, at = Index(column(sm, "sample", np.int64)).find(
-            np.asarray([r.sample for r in readings], dtype=np.int64))
-        got = np.asarray([r.wrench_S for r in readings], dtype=float)[found]
+            np.frombuffer(samples, dtype=np.int64))
+        got = np.frombuffer(wrenches, dtype=np.float64).reshape(-1, 6)[found]
         sent_w = column(sm, "wrench_S", float)[at[found]]
-        # np.allclose(reading, sent, atol=1e-12) of each sample, all at once
-        mismatch = int(np.sum(~np.isclose(got, sent_w, atol=1e-12).all(axis=1)))
+        # np.allclose(reading, sent, atol=1e-12) of each sample, a slice at a time (its
+        # temporaries, whole, were ~0.2 GB of a 20-minute run's check)
+        mismatch = sum(int(np.sum(~np.isclose(got[i:i + CHECK_SLICE],
+                                              sent_w[i:i + CHECK_SLICE], atol=1e-12).all(axis=1)))
+                       for i in range(0, len(got), CHECK_SLICE))
+        del sent_w
         if tr:
             f2, at2 = Index(column(tr, "step", np.int64)).find(
                 column(sm, "step", np.int64)[at[found]])
@@ -657,7 +682,7 @@ def can_check(log: Log) -> CanCheck:
         topic=topic, frames=len(frames), sensor_frames_sent=sent_frames,
         sensor_frames_recorded=recorded,
         missing_from_log=None if sent_frames is None else max(sent_frames - recorded, 0),
-        samples_decoded=len(readings), decoded_differs_from_sent=mismatch,
+        samples_decoded=len(samples), decoded_differs_from_sent=mismatch,
         decoder=dict(asm.counters),
         bus_load=bus_load(frames, log.scenario.link.can_bitrate, log.scenario.sensor.rate_hz,
                           lockstep=log.scenario.run.clock == "lockstep"),

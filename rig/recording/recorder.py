@@ -46,6 +46,7 @@ from mcap.writer import CompressionType, Writer
 
 from forcerig.bus import schema
 from forcerig.bus.schema import CanFrame, stamp_of
+from forcerig.errors import RigError
 from forcerig.rig.recording.viz import Channel as VizChannel
 from forcerig.rig.recording.viz import Viz
 
@@ -361,16 +362,21 @@ def add_view(path: Path, viz: Viz) -> int:
     only once it is whole; returns the records added.
 
     Not ``analysis.recover`` with a hook: that one rebuilds a damaged file from what can be
-    read of it (every CRC checked, schemas and channels registered anew); a finished log is
-    copied here as it is, streamed, however long the run was."""
-    from mcap.reader import make_reader
+    read of it; a finished log is copied here as it is, streamed front to back a chunk at a
+    time (``analysis.Records``), however long the run was. (mcap's own
+    ``iter_messages(log_time_order=False)`` queues every chunk's messages before it gives
+    the first: the whole log at once, 5.7 GB for a 20-minute realtime run.) A log that does
+    not read to its end is left as it is (a RigError says why)."""
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+
+    from forcerig.rig.metrics.analysis import Records
 
     tmp = path.with_name(path.name + ".view-tmp")
     added = 0
     head = viz.prefix + "/"
     try:
-        with path.open("rb") as f_in, tmp.open("wb") as f_out:
-            reader = make_reader(f_in)
+        with tmp.open("wb") as f_out:
+            records = Records(path)
             w = Writer(f_out, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
             w.start(profile="", library="forcerig")
             schemas: dict[tuple[str, str, bytes], int] = {}
@@ -385,7 +391,23 @@ def add_view(path: Path, viz: Viz) -> int:
                     got = channels[topic] = (w.register_channel(topic, msg_enc, sid), 0)
                 return got[0]
 
-            for sc, ch, m in reader.iter_messages(log_time_order=False):
+            file_schemas: dict[int, Schema] = {}
+            file_channels: dict[int, Channel] = {}
+            after: list[Attachment | Metadata] = []  # written after the messages, as before
+            for rec in records:
+                if isinstance(rec, Schema):
+                    file_schemas[rec.id] = rec
+                    continue
+                if isinstance(rec, Channel):
+                    file_channels[rec.id] = rec
+                    continue
+                if isinstance(rec, Attachment | Metadata):
+                    after.append(rec)
+                    continue
+                if not isinstance(rec, Message) or rec.channel_id not in file_channels:
+                    continue
+                m, ch = rec, file_channels[rec.channel_id]
+                sc = file_schemas.get(ch.schema_id)
                 cid = channel(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
                               sc.data if sc else b"", ch.message_encoding)
                 w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
@@ -398,10 +420,14 @@ def add_view(path: Path, viz: Viz) -> int:
                     w.add_message(vid, t, data, m.publish_time, n)
                     channels[vc.topic] = (vid, n + 1)
                     added += 1
-            for a in reader.iter_attachments():
-                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-            for md in reader.iter_metadata():
-                w.add_metadata(md.name, dict(md.metadata))
+            if records.damage:  # a copy of part of it must not replace the log
+                raise RigError(f"{path}: not copied with its view: {records.damage}")
+            for rec in after:
+                if isinstance(rec, Attachment):
+                    w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
+                                     rec.data)
+                else:
+                    w.add_metadata(rec.name, dict(rec.metadata))
             w.finish()
         tmp.replace(path)
     finally:
