@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 
 from forcerig.bus.schema import Command, JointState
 from forcerig.bus.session import free_port, open_session
+from forcerig.errors import RigError
 from forcerig.rig import scenario
 from forcerig.rig.judging.verdict import analyse, analyse_log, format_analysis
 from forcerig.rig.launch.orchestrator import Orchestrator
@@ -155,13 +156,23 @@ def _wait_for(pred, timeout: float) -> None:
         time.sleep(0.01)
 
 
+def _states_on_disk(path: Path) -> int:
+    """The states a log being written holds so far (0 before its first bytes are there)."""
+    try:
+        return len(read_log(path).get("plant/state"))
+    except RigError:
+        return 0
+
+
 def test_a_child_that_dies_stops_the_run_and_the_log_survives(
         out: Path, no_leftovers: None) -> None:
     orch = Orchestrator(short(**{"run.duration": 60.0}), out, progress=False)
     t, result = in_background(orch)
     _wait_for(lambda: "controller" in orch.children and orch.alive >= {"plant", "controller"},
               120)
-    time.sleep(0.5)
+    # the log on disk (the recorder puts its chunks there as it goes) holds > 100 states:
+    # how long that takes is the machine's (0.5 s of sleep was 72 steps on a slow CI run)
+    _wait_for(lambda: _states_on_disk(out) > 100, 120)
     killed = time.monotonic()
     orch.children["controller"].send_signal(signal.SIGKILL)
     t.join(30)
@@ -180,7 +191,7 @@ def test_ctrl_c_stops_everything_and_keeps_the_log(out: Path, no_leftovers: None
     rig = forcerig_run(["III-1", "--set", "run.duration=60", "--out", str(out),
                         "--no-progress"])
     rig.wait_ready()
-    time.sleep(0.5)
+    _wait_for(lambda: _states_on_disk(out) > 10, 120)  # running: the machine says how soon
     p = rig.p
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=30)
