@@ -88,6 +88,20 @@ def _long_run(out: Path, recorder_host: str = "rig") -> subprocess.Popen[str]:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
+def _namespaces_once_ready(p: subprocess.Popen[str]) -> set[int]:
+    """The plant's and the controller's network namespaces (inodes) that a ``_long_run``
+    says it made, read from its output until its nodes are ready."""
+    assert p.stderr is not None
+    inodes: set[int] = set()
+    for line in p.stderr:
+        if "hosts on the LAN" in line:
+            inodes = {int(x) for x in re.findall(r"net:\[(\d+)\]", line)}
+            inodes.discard(os.stat("/proc/self/ns/net").st_ino)  # the rig host: ours
+        if "all nodes ready" in line:
+            return inodes
+    raise AssertionError(f"the run ended before it started (exit {p.wait()})")
+
+
 @pytest.fixture(scope="module")
 def loopback_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The lockstep run on loopback that the runs across hosts are held against."""
@@ -172,16 +186,7 @@ def test_a_killed_run_leaves_no_namespace_link_or_process(
     to the process that holds the hosts while the orchestrator runs on that host."""
     p = _long_run(tmp_path / "k.mcap", recorder_host)
     try:
-        assert p.stderr is not None
-        inodes: set[int] = set()
-        for line in p.stderr:
-            if "hosts on the LAN" in line:
-                inodes = {int(x) for x in re.findall(r"net:\[(\d+)\]", line)}
-                inodes.discard(os.stat("/proc/self/ns/net").st_ino)  # the rig host: ours
-            if "all nodes ready" in line:
-                break
-        else:
-            raise AssertionError(f"the run ended before it started (exit {p.wait()})")
+        inodes = _namespaces_once_ready(p)
         tag = f"fr{p.pid % 100000}"
         assert len(inodes) == 2 and _links_of(tag) and _procs_in(inodes)
         time.sleep(1.0)  # running
@@ -210,16 +215,7 @@ def test_nodes_that_missed_the_routers_goodbye_end_within_the_orphans_bound(
     p = _long_run(tmp_path / "o.mcap")
     nodes: list[int] = []
     try:
-        assert p.stderr is not None
-        inodes: set[int] = set()
-        for line in p.stderr:
-            if "hosts on the LAN" in line:
-                inodes = {int(x) for x in re.findall(r"net:\[(\d+)\]", line)}
-                inodes.discard(os.stat("/proc/self/ns/net").st_ino)
-            if "all nodes ready" in line:
-                break
-        else:
-            raise AssertionError(f"the run ended before it started (exit {p.wait()})")
+        inodes = _namespaces_once_ready(p)
         nodes = [q for q in _procs_in(inodes)
                  if b" node " in Path(f"/proc/{q}/cmdline").read_bytes().replace(b"\0", b" ")]
         assert len(nodes) == 3, nodes

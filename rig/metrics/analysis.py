@@ -282,9 +282,9 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
     ``fields``: by topic, the fields to keep (:data:`ANALYSED`: those the analysis reads);
     the topics it does not name are read whole, and so is every topic without it. With
     it, the recorder's stamps (``log_ns``, ``pub_ns``) are not kept: the figures use the
-    messages' own. A log
-    that is unfinished or damaged at its end is read up to there: ``log.damage`` says what
-    stopped the reading (and ``forcerig recover`` writes a finished copy).
+    messages' own. A log that is unfinished or damaged at its end is read up to there:
+    ``log.damage`` says what stopped the reading (and ``forcerig recover`` writes a
+    finished copy).
     """
     from mcap.records import Channel, Message, Metadata, Schema
 
