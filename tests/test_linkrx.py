@@ -134,7 +134,8 @@ def test_wall_link_loss_is_counted() -> None:
 
 
 def test_can_frame_bits_and_bus_load_match_the_textbook() -> None:
-    from forcerig.rig.metrics.analysis import bus_load, can_frame_bits
+    from forcerig.rig.metrics.analysis import bus_load
+    from forcerig.rig.metrics.canfold import can_frame_bits
 
     assert can_frame_bits(8) == (111, 135)  # the classic 8-byte standard frame
     assert can_frame_bits(0) == (47, 55)

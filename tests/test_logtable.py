@@ -22,8 +22,8 @@ def _state(k: int, **over: Any) -> dict[str, Any]:
 
 
 def _build(msgs: list[Any], kind: Any = None, expect: int = 0, raw: list[bytes] | None = None,
-           keep: Any = None) -> Any:
-    b = TableBuilder(kind, expect, keep)
+           keep: Any = None, tap: Any = None) -> Any:
+    b = TableBuilder(kind, expect, keep, tap)
     payloads = raw if raw is not None else [json.dumps(m).encode() for m in msgs]
     for i in range(0, len(payloads), 1000):  # in pieces, as the chunks come
         b.extend(payloads[i:i + 1000])
@@ -83,6 +83,34 @@ def test_a_projection_keeps_its_fields_value_for_value_and_no_others(kind: Any) 
     assert len(counted) == 3000 and not counted.cols
 
 
+@pytest.mark.parametrize("kind", [None, JointState])
+@pytest.mark.parametrize("expect", [0, 3000])
+def test_a_tap_gets_every_batch_of_its_fields_and_the_table_keeps_its_own(
+        kind: Any, expect: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fold reads fields through the tap (rig.metrics.canfold): each batch's columns of
+    the kept and the tapped fields, in order; the table keeps only its own. A topic that
+    falls back to dicts is tapped the same (a field a message lacks: None)."""
+    monkeypatch.setattr(logtable, "BATCH", 700)
+    for msgs in ([_state(k) for k in range(3000)],
+                 [_state(k, cmd_recv_ns=None if k == 7 else 0) for k in range(3000)]):
+        got: dict[str, list[Any]] = {}
+        sizes: list[int] = []
+
+        def take(cols: dict[str, Any], n: int, got: dict[str, list[Any]] = got,
+                 sizes: list[int] = sizes) -> None:
+            sizes.append(n)
+            for k, v in cols.items():
+                assert len(v) == n
+                got.setdefault(k, []).extend(v.tolist() if isinstance(v, np.ndarray) else v)
+
+        table, _ = _build(msgs, kind, expect, keep={"seq", "mode"}, tap=({"q", "mode"}, take))
+        assert set(table.cols) == {"seq", "mode"}
+        assert [dict(r) for r in table] == [{"seq": m["seq"], "mode": m["mode"]} for m in msgs]
+        assert sum(sizes) == 3000 and set(got) == {"seq", "mode", "q"}
+        for k in got:
+            assert got[k] == [m[k] for m in msgs], k
+
+
 def test_an_unreadable_message_is_left_out_with_its_place_known() -> None:
     raw = [json.dumps(_state(k)).encode() for k in range(600)]
     raw[250] = b"{not json"
@@ -111,3 +139,9 @@ def test_an_index_finds_the_last_message_of_a_key_as_a_dict_would() -> None:
     assert at[found].tolist() == [as_dict[3], as_dict[5], as_dict[9]]
     assert idx.in_dict_order().tolist() == list(as_dict.values())
     assert Index(np.array([], dtype=int)).find(np.array([1]))[0].tolist() == [False]
+    # keys in increasing order (a topic's seqs, as a rule) are found without a sort
+    ordered = np.array([2, 4, 7, 8], dtype=np.int32)
+    idx = Index(ordered)
+    found, at = idx.find(np.array([7, 3, 2, 9, 8]))
+    assert found.tolist() == [True, False, True, False, True]
+    assert at.tolist() == [2, 0, 0, 0, 3] and idx.in_dict_order().tolist() == [0, 1, 2, 3]

@@ -71,8 +71,15 @@ def test_the_analysis_of_the_fields_it_reads_is_that_of_the_whole_log(
     a, b = analyse_log(whole).to_dict(), analyse_log(part).to_dict()
     assert a == b
     assert b["can_check"]["samples_decoded"] > 0 and b["latency"]
-    whole_check = analysis.can_check(part)
+    # the CAN check was folded as the log was read (none of its frames kept), and says
+    # what the check of the whole log says, whatever slices that one takes the frames in
+    assert whole.can is None and part.can is not None and part.can.exact
+    assert not part.get("plant/truth").cols.keys() & {"wrench_S"}
+    whole_check = analysis.can_check(whole)
+    assert analysis.can_check(part) == whole_check
     monkeypatch.setattr(analysis, "CHECK_SLICE", 7)
+    assert analysis.can_check(whole) == whole_check
+    part.can.exact = False  # joins the fold found ambiguous: the log is checked whole
     assert analysis.can_check(part) == whole_check
 
 

@@ -34,6 +34,7 @@ from forcerig.rig.metrics.analysis import (
     read_log,
     realtime_timing,
 )
+from forcerig.rig.metrics.logtable import column
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -179,9 +180,9 @@ def plot(rows: list[DemoRow], scen: Scenario, path: Path) -> Path:
     for i, r in enumerate(rows):
         log = read_log(r.log)
         truths = log.get(schema.TRUTH)
-        t = np.asarray([m["t"] for m in truths])
-        f = -np.asarray([m["f_contact_W"] for m in truths]) @ n
-        contact = np.asarray([m["in_contact"] for m in truths], dtype=bool)
+        t = column(truths, "t", float)
+        f = -column(truths, "f_contact_W", float) @ n
+        contact = column(truths, "in_contact", bool)
         f, _, _ = merge_solver_gaps(f, contact)
         label = (f"{LAW_NAMES.get(r.law, r.law)}, K_F = {r.k_f:g}: {r.measured}")
         ax.plot(t, f, lw=1.1, color=f"C{i}", label=label)

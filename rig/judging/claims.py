@@ -20,6 +20,7 @@ from forcerig.bus import schema
 from forcerig.rig.judging.checks import check, verdict
 from forcerig.rig.judging.results import Analysis, Check
 from forcerig.rig.metrics.figures import SteadyState
+from forcerig.rig.metrics.logtable import column
 from forcerig.rig.scenario import Scenario
 
 TOL_REL = 0.05  # relative agreement of a steady quantity with its prediction
@@ -42,7 +43,7 @@ def _r(v: Any, nd: int = 5) -> Any:
 
 def _tips(log: Any) -> tuple[np.ndarray, np.ndarray]:
     truths = log.get(schema.TRUTH)
-    return (np.asarray([m["t"] for m in truths]), np.asarray([m["tip_W"] for m in truths]))
+    return column(truths, "t", float), column(truths, "tip_W", float)
 
 
 def _impulse(scen: Scenario) -> np.ndarray:

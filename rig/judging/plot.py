@@ -19,6 +19,7 @@ import numpy as np
 from forcerig.bus import schema
 from forcerig.rig.judging.rows import row_of
 from forcerig.rig.metrics.analysis import Log
+from forcerig.rig.metrics.logtable import column
 from forcerig.rig.scenario import Scenario
 
 
@@ -35,12 +36,13 @@ def plot_report(scen: Scenario, runs: dict[str, tuple[Scenario, Log, dict[str, A
         ax.set_ylabel(s.label)
         ax.set_title(f"{name}", fontsize=9, loc="left")
         truths = log.get(schema.TRUTH)  # the second axis on the truths' own times
-        tt = np.asarray([m["t"] for m in truths])
-        f = np.asarray([np.linalg.norm(m["f_dist_W"]) for m in truths])
+        # columns, not a Python value a message (a 20-minute run's are 1.2M of them)
+        tt = column(truths, "t", float)
+        f = np.linalg.norm(column(truths, "f_dist_W", float).reshape(-1, 3), axis=1)
         if s.twin == "position" and truths:  # a force: where the tip is along the normal
             n = -np.asarray(v.environment.normal, dtype=float)
             n /= np.linalg.norm(n)
-            tip = np.asarray([m["tip_W"] for m in truths])
+            tip = column(truths, "tip_W", float)
             ax2 = ax.twinx()
             ax2.plot(tt, 1000 * (tip - tip[0]) @ n, color="0.6", lw=0.8)
             ax2.set_ylabel("tip along n (mm)", color="0.5")

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from forcerig.bus import schema
+from forcerig.rig.metrics.logtable import column
 from forcerig.rig.scenario import Scenario
 
 if TYPE_CHECKING:  # predicting (which resolves a row) needs no log reader, MCAP or CAN
@@ -35,7 +36,8 @@ class Series:
 
 def _truths(log: Log) -> tuple[list[dict[str, Any]], np.ndarray]:
     truths = log.get(schema.TRUTH)
-    return truths, np.asarray([m["t"] for m in truths])
+    # columns, not a Python value a message (a 20-minute run's are 1.2M of them)
+    return truths, column(truths, "t", float)
 
 
 def _force(log: Log, scen: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +45,7 @@ def _force(log: Log, scen: Scenario) -> tuple[np.ndarray, np.ndarray]:
     truths, t = _truths(log)
     n = -np.asarray(scen.environment.normal, dtype=float)
     n /= np.linalg.norm(n)
-    return t, -np.asarray([m["f_contact_W"] for m in truths]) @ n
+    return t, -column(truths, "f_contact_W", float) @ n
 
 
 def force(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
@@ -64,7 +66,7 @@ def contact_force(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
 def tip_displacement(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
     """Section IV: how far the tip moved from where it started, against the prediction."""
     truths, t = _truths(log)
-    tip = np.asarray([m["tip_W"] for m in truths])
+    tip = column(truths, "tip_W", float)
     key = next(k for k in pred if "displacement" in k or "tip error" in k)
     return Series(t, np.linalg.norm(tip - tip[0], axis=1), "|x_tip - x_tip(0)| (m)",
                   float(np.linalg.norm(pred[key])), "steady state", "disturbance")
@@ -76,24 +78,24 @@ def section_iii(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
     truths, t = _truths(log)
     law = scen.controller.law
     if scen.disturbance.kind == "sinusoid":
-        p = np.asarray([m["p_dist_W"] for m in truths])
+        p = column(truths, "p_dist_W", float)
         return Series(t, np.linalg.norm(p - np.asarray(pred["point_ss"]), axis=1),
                       "|x_point - x_ss| (m)", float(pred["bound (3.11), linearised"]), "bound",
                       "disturbance")
     if law == "joint_pd":  # the states' own times: a log short of some truths still plots
         states = log.get(schema.STATE)
-        q = np.asarray([m["q"] for m in states]).reshape(-1, 6)
+        q = column(states, "q", float).reshape(-1, 6)
         e = np.linalg.norm(q - np.asarray(scen.controller.q_d), axis=1)
         th = np.asarray(pred["theta_ss (3.5)"])
-        return Series(np.asarray([m["t"] for m in states]), e, "|theta - theta_d| (rad)",
+        return Series(column(states, "t", float), e, "|theta - theta_d| (rad)",
                       float(np.linalg.norm(th - np.asarray(scen.controller.q_d))),
                       "steady state", "disturbance")
     if law == "task_pd":
-        x = np.asarray([m["tip_W"] for m in truths])
+        x = column(truths, "tip_W", float)
         return Series(t, np.linalg.norm(x - np.asarray(pred["tip_d"]), axis=1),
                       "|x_tip - x_d| (m)", float(np.linalg.norm(pred["dx_ss (3.9b)"])),
                       "steady state", "disturbance")
-    p = np.asarray([m["p_dist_W"] for m in truths])
+    p = column(truths, "p_dist_W", float)
     return Series(t, np.linalg.norm(p - np.asarray(pred["point_d"]), axis=1),
                   f"|x_{scen.disturbance.point} - x_d| (m)", float(pred["point_error"]),
                   "steady state", "disturbance")
@@ -105,6 +107,6 @@ def tip_error(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
 
     truths, t = _truths(log)
     _, x_d = controller_model(scen).tip_pose(np.asarray(scen.controller.q_d, dtype=float))
-    x = np.asarray([m["tip_W"] for m in truths]).reshape(-1, 3)
+    x = column(truths, "tip_W", float).reshape(-1, 3)
     return Series(t, np.linalg.norm(x - x_d, axis=1), "|x_tip - x_d| (m)", 0.0, "x_d",
                   "disturbance")

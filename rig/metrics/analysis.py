@@ -23,9 +23,10 @@ import msgspec
 import numpy as np
 
 from forcerig.bus import schema
-from forcerig.bus.canbus import Frame
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
+from forcerig.rig.metrics import canfold
+from forcerig.rig.metrics.canfold import TAKES, CanFold, FrameCounts, frame_columns
 from forcerig.rig.metrics.figures import (
     BusLoad,
     CanCheck,
@@ -36,8 +37,7 @@ from forcerig.rig.metrics.figures import (
     Losses,
     SteadyState,
 )
-from forcerig.rig.metrics.logtable import Index, Table, TableBuilder, column
-from forcerig.sensor import protocol
+from forcerig.rig.metrics.logtable import Index, Table, TableBuilder, column, release_freed
 from forcerig.sensor.protocol import FrameAssembler
 
 
@@ -53,6 +53,9 @@ class Log:
     pub_ns: dict[str, Sequence[int]] = field(default_factory=dict)  # when the recorder got each
     damage: str = ""  # what stopped the reading of an unfinished or damaged file ("" = none)
     read: int = 0  # messages read, of every channel (Foxglove's not decoded)
+    #: the CAN check folded as the log was read (read_log with ``fields``); None: the
+    #: log's CAN topic is held, and checked whole
+    can: CanFold | None = None
 
     @property
     def prefix(self) -> str:
@@ -249,21 +252,27 @@ def _message_counts(path: Path) -> dict[int, int]:
 #: The fields of the per-step topics that the analysis of a log reads (analyse_log: the
 #: figures and the rows' checks), by topic (``can`` for the CAN topic); a topic named
 #: with none is only counted. read_log(path, ANALYSED) keeps these alone: a 60 s lockstep
-#: log's state, for one, without dq and tau, its command without tau and err.
+#: log's state, for one, without dq and tau, its command without tau and err. The CAN
+#: check's fields (canfold.TAKES: the frames, the wrenches) are folded as they are read,
+#: not kept.
 ANALYSED: dict[str, frozenset[str]] = {
     schema.STATE: frozenset({"step", "t", "seq", "send_ns", "q", "cmd_step", "cmd_seq",
                              "cmd_recv_ns", "mode"}),
-    schema.TRUTH: frozenset({"step", "t", "seq", "send_ns", "wrench_S", "tip_W",
-                             "f_contact_W", "p_dist_W", "in_contact"}),
+    schema.TRUTH: frozenset({"step", "t", "seq", "send_ns", "tip_W", "f_contact_W",
+                             "p_dist_W", "in_contact"}),
     schema.COMMAND: frozenset({"seq", "send_ns", "state_seq", "state_recv_ns", "ft_sample",
                                "ft_recv_ns"}),
     schema.SAMPLE: frozenset({"step", "seq", "send_ns", "sample", "truth_seq",
-                              "truth_recv_ns", "wrench_S"}),
-    "can": frozenset({"recv_ns", "arbitration_id", "is_extended_id", "dlc", "data",
-                      "send_ns"}),
+                              "truth_recv_ns"}),
+    "can": frozenset(),
     schema.WRENCH_VIZ: frozenset(),
     schema.LOOP_VIZ: frozenset(),
 }
+
+#: What the CAN check reads when it is done whole (can_check_whole): its own fields, the
+#: other per-step topics only counted.
+CHECKED: dict[str, frozenset[str]] = {
+    **{k: frozenset() for k in ANALYSED}, **{str(k): v for k, v in TAKES.items()}}
 
 
 def _kept(topic: str, fields: Mapping[str, frozenset[str]] | None) -> frozenset[str] | None:
@@ -276,15 +285,18 @@ def _kept(topic: str, fields: Mapping[str, frozenset[str]] | None) -> frozenset[
     return next((v for k, v in fields.items() if topic.endswith("/" + k)), None)
 
 
-def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> Log:
+def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None,
+             fold_can: bool | None = None) -> Log:
     """Read every message and metadata record of an MCAP file.
 
     ``fields``: by topic, the fields to keep (:data:`ANALYSED`: those the analysis reads);
     the topics it does not name are read whole, and so is every topic without it. With
     it, the recorder's stamps (``log_ns``, ``pub_ns``) are not kept: the figures use the
-    messages' own. A log that is unfinished or damaged at its end is read up to there:
-    ``log.damage`` says what stopped the reading (and ``forcerig recover`` writes a
-    finished copy).
+    messages' own. ``fold_can`` (by default: when ``fields`` is given): the CAN check is
+    folded as the log is read (``log.can``, a :class:`canfold.CanFold`), so that the
+    frames and the wrenches it reads need not be kept. A log that is unfinished or
+    damaged at its end is read up to there: ``log.damage`` says what stopped the reading
+    (and ``forcerig recover`` writes a finished copy).
     """
     from mcap.records import Channel, Message, Metadata, Schema
 
@@ -299,6 +311,7 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
     stamps: dict[str, tuple[array[int], array[int]]] = {}  # 8 bytes a stamp, not 36
     other = 0  # messages of channels that are not JSON (Foxglove's protobuf view)
     stamped = fields is None  # the recorder's stamps: the figures read none (16 B a message)
+    fold = CanFold() if (fields is not None if fold_can is None else fold_can) else None
     for rec in records:
         if isinstance(rec, Messages):
             for channel, (payloads, log_times, pub_times) in rec.by_channel.items():
@@ -327,7 +340,9 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
                 # the channel's schema names its type: a batch is decoded into it
                 kind = schema.BY_TYPE.get(schemas.get(rec.schema_id, ""))
                 keep = _kept(rec.topic, fields)
-                tables.setdefault(rec.topic, TableBuilder(kind, counts.get(rec.id, 0), keep))
+                tap = _fold_tap(fold, rec.topic) if fold is not None else None
+                tables.setdefault(rec.topic, TableBuilder(kind, counts.get(rec.id, 0), keep,
+                                                          tap))
                 stamps.setdefault(rec.topic, (array("Q"), array("Q")))
         elif isinstance(rec, Schema):
             schemas[rec.id] = rec.name
@@ -348,7 +363,28 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None) -> 
         log.log_ns[topic], log.pub_ns[topic] = log_ns, pub_ns
     log.damage = records.damage
     log.read = sum(len(v) for v in log.topics.values()) + other
+    release_freed()  # the batches' heap, left in pieces (~0.1 GB of a 20-minute run's)
+    if fold is not None:
+        # the check is of the log's first CAN topic (can_check_whole): the one folded?
+        first = next((t for t in log.topics if t.startswith("can/")), "")
+        if first != fold.topic:
+            fold.exact = False
+        log.can = fold
     return log
+
+
+def _fold_tap(fold: CanFold, topic: str) -> Any:
+    """The tap (TableBuilder's) by which ``topic``'s batches reach the CAN fold, if they
+    do: the first CAN topic's frames, the samples, the truths."""
+    if topic.startswith("can/"):
+        if fold.topic:
+            return None
+        fold.topic = topic
+        return TAKES["can"], fold.frames
+    for name, take in ((schema.SAMPLE, fold.samples), (schema.TRUTH, fold.truths)):
+        if topic.endswith("/" + name):
+            return TAKES[name], take
+    return None
 
 
 def recover(path: Path, out: Path) -> tuple[int, str]:
@@ -416,21 +452,28 @@ def sequence_gaps(msgs: Sequence[Mapping[str, Any]], sent: int | None = None) ->
     ones included. ``sent`` is None in the result where the sender's count is unknown.
     """
     if isinstance(msgs, Table):
-        seqs = msgs.column("seq", np.int64).tolist() if "seq" in msgs.cols else []
-        seqs.sort()
-    else:
-        seqs = sorted(m["seq"] for m in msgs if "seq" in m)
-    uniq = len(set(seqs))
+        seqs = np.sort(msgs.column("seq")) if "seq" in msgs.cols else np.zeros(0, np.int64)
+    else:  # numpy: as Python ints and their set, a 20-minute run's were ~0.1 GB at once
+        seqs = np.sort(np.asarray([m["seq"] for m in msgs if "seq" in m], dtype=np.int64))
+    uniq = int(np.count_nonzero(seqs[1:] != seqs[:-1])) + 1 if seqs.size else 0
     if sent is not None:
         lost = max(sent - uniq, 0)
     else:
-        lost = seqs[-1] - seqs[0] + 1 - uniq if seqs else 0
-    return Losses(received=len(seqs), lost=lost, duplicates=len(seqs) - uniq, sent=sent)
+        lost = int(seqs[-1]) - int(seqs[0]) + 1 - uniq if seqs.size else 0
+    return Losses(received=int(seqs.size), lost=lost, duplicates=int(seqs.size) - uniq,
+                  sent=sent)
+
+
+#: the hops whose latency a log gives, in the order the figures list them
+HOPS = ("plant->controller (state)", "controller->plant (command)", "plant->sensor (truth)",
+        "sensor->controller (CAN)", "end to end (state sent -> its command at the plant)")
 
 
 def latency(log: Log) -> dict[str, HopLatency]:
-    """Per-hop latency figures (p50/p99/max in us) from the send/receive stamps."""
-    return {k: _pct(v) for k, v in latency_samples(log).items()}
+    """Per-hop latency figures (p50/p99/max in us) from the send/receive stamps (a hop's
+    samples made, summed up and let go before the next one's)."""
+    got = {hop: _pct(v) for hop, v in _hop_samples(log)}
+    return {hop: got.get(hop, HopLatency(n=0)) for hop in HOPS}
 
 
 def latency_samples(log: Log) -> dict[str, np.ndarray]:
@@ -441,9 +484,12 @@ def latency_samples(log: Log) -> dict[str, np.ndarray]:
     injected impairment is included. Under lockstep they are real too (the transport's
     time), but the loop waits for them, so they say nothing about stability there.
     """
-    hops: dict[str, np.ndarray] = {hop: np.zeros(0, np.int64) for hop in (
-        "plant->controller (state)", "controller->plant (command)", "plant->sensor (truth)",
-        "sensor->controller (CAN)", "end to end (state sent -> its command at the plant)")}
+    got = dict(_hop_samples(log))
+    return {hop: got.get(hop, np.zeros(0, np.int64)) for hop in HOPS}
+
+
+def _hop_samples(log: Log) -> Iterator[tuple[str, np.ndarray]]:
+    """(hop, its latencies) of each hop the log has, one at a time (see latency_samples)."""
     st, tr = log.get(schema.STATE), log.get(schema.TRUTH)
     cm, sm = log.get(schema.COMMAND), log.get(schema.SAMPLE)
     i64 = np.int64
@@ -454,30 +500,42 @@ def latency_samples(log: Log) -> dict[str, np.ndarray]:
         recv = column(cm, "state_recv_ns", i64)
         found, at = by_seq.find(column(cm, "state_seq", i64))
         ok = found & (recv != 0)
-        hops["plant->controller (state)"] = recv[ok] - st_send[at[ok]]
+        yield "plant->controller (state)", recv[ok] - st_send[at[ok]]
+        del recv, found, at, ok
+        # each command once, at the first state that says it was applied
+        cmd_seq = column(st, "cmd_seq", i64)
+        found, at = Index(column(cm, "seq", i64)).find(cmd_seq)
+        if bool(np.all(cmd_seq[1:] >= cmd_seq[:-1])):  # as a rule: each where it changes
+            first = np.ones(len(cmd_seq), bool)
+            first[1:] = cmd_seq[1:] != cmd_seq[:-1]
+        else:
+            first = np.zeros(len(cmd_seq), bool)
+            first[np.unique(cmd_seq, return_index=True)[1]] = True
+        del cmd_seq
+        use = np.flatnonzero(found & first)
+        del found, first
+        at = at[use]
+        arrived = column(st, "cmd_recv_ns", i64)[use]
+        del use
+        yield "controller->plant (command)", arrived - column(cm, "send_ns", i64)[at]
+        found, at = by_seq.find(column(cm, "state_seq", i64)[at])
+        yield ("end to end (state sent -> its command at the plant)",
+               arrived[found] - st_send[at[found]])
+        del by_seq, st_send, arrived, found, at
     if cm and sm:
         recv = column(cm, "ft_recv_ns", i64)
         found, at = Index(column(sm, "sample", i64)).find(column(cm, "ft_sample", i64))
         ok = found & (recv != 0)
-        hops["sensor->controller (CAN)"] = recv[ok] - column(sm, "send_ns", i64)[at[ok]]
-    if st and cm:
-        # each command once, at the first state that says it was applied
-        cmd_seq = column(st, "cmd_seq", i64)
-        found, at = Index(column(cm, "seq", i64)).find(cmd_seq)
-        first = np.zeros(len(cmd_seq), bool)
-        first[np.unique(cmd_seq, return_index=True)[1]] = True
-        use = np.flatnonzero(found & first)
-        arrived = column(st, "cmd_recv_ns", i64)[use]
-        hops["controller->plant (command)"] = arrived - column(cm, "send_ns", i64)[at[use]]
-        found2, at2 = by_seq.find(column(cm, "state_seq", i64)[at[use]])
-        hops["end to end (state sent -> its command at the plant)"] = (
-            arrived[found2] - st_send[at2[found2]])
+        yield "sensor->controller (CAN)", recv[ok] - column(sm, "send_ns", i64)[at[ok]]
+        del recv, found, at, ok
     if sm and tr:
-        own = Index(column(sm, "sample", i64)).in_dict_order()  # one per sample, last wins
-        found, at = Index(column(tr, "seq", i64)).find(column(sm, "truth_seq", i64)[own])
-        hops["plant->sensor (truth)"] = (column(sm, "truth_recv_ns", i64)[own][found]
-                                         - column(tr, "send_ns", i64)[at[found]])
-    return hops
+        by_sample = Index(column(sm, "sample", i64))
+        own = None if by_sample.ordered else by_sample.in_dict_order()  # last wins
+        del by_sample
+        pick = (lambda c: c) if own is None else (lambda c: c[own])  # None: each its own
+        found, at = Index(column(tr, "seq", i64)).find(pick(column(sm, "truth_seq", i64)))
+        yield "plant->sensor (truth)", (pick(column(sm, "truth_recv_ns", i64))[found]
+                                        - column(tr, "send_ns", i64)[at[found]])
 
 
 def loop_delays(log: Log) -> tuple[np.ndarray, np.ndarray]:
@@ -541,21 +599,6 @@ def links(log: Log) -> LinkReport:
     return out
 
 
-def can_frame_bits(dlc: int, extended: bool = False) -> tuple[int, int]:
-    """Bits a classical CAN data frame occupies on the wire: (no stuffing, worst case).
-
-    Standard (11-bit id) frame: SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4, data 8*DLC,
-    CRC 15, CRC and ACK delimiters and slot 3, EOF 7, interframe space 3 = 47 + 8*DLC;
-    an extended (29-bit) frame adds 20. Bit stuffing (one bit after five equal ones)
-    covers SOF..CRC, at most one stuff bit per 4 bits after the first.
-    """
-    if not 0 <= dlc <= 8:
-        raise ValueError(f"classical CAN DLC is 0..8, got {dlc}")
-    base = 47 + 8 * dlc + (20 if extended else 0)
-    stuffed_span = 34 + 8 * dlc + (20 if extended else 0)
-    return base, base + (stuffed_span - 1) // 4
-
-
 def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
              sample_rate_hz: float | None = None, lockstep: bool = False) -> BusLoad | None:
     """The share of the bus's time the recorded frames took, at ``bitrate`` bit/s.
@@ -574,93 +617,53 @@ def bus_load(frames: Sequence[Mapping[str, Any]], bitrate: float,
       squeezes this span and the load reads high (29-35% in a demo log where the
       sensor's rate gives 22-27%).
     """
-    if len(frames) < 2 or not bitrate > 0:
-        return None
-
-    def field(name: str, fill: int) -> np.ndarray:
-        """A field of every frame as one array, ``fill`` where a frame has none (numpy:
-        as Python lists, a 20-minute run's five fields were ~0.4 GB at once)."""
-        vals = (frames.cols.get(name) if isinstance(frames, Table)
-                else [f.get(name) for f in frames])
-        if vals is None:
-            return np.full(len(frames), fill, dtype=np.int64)
-        if isinstance(vals, np.ndarray):
-            return vals
-        return np.asarray([fill if v is None else v for v in vals])
-
-    rate_span = 0.0
-    if sample_rate_hz is not None and sample_rate_hz > 0:
-        n_samples = int(np.count_nonzero(field("arbitration_id", -1) == protocol.FT_DATA_B_ID))
-        rate_span = n_samples / sample_rate_hz
-    sent = field("send_ns", 0)  # 0: none
-    if lockstep and rate_span > 0:
-        span_s, base = rate_span, "sample_rate"
-    elif bool(np.all(sent != 0)):
-        span_s, base = (int(sent.max()) - int(sent.min())) / 1e9, "send_ns"
-    elif rate_span > 0:
-        span_s, base = rate_span, "sample_rate"
-    else:
-        got = column(frames, "recv_ns")
-        span_s, base = (int(got.max()) - int(got.min())) / 1e9, "recv_ns"
-    if span_s <= 0:
-        return None
-    # the frames by (dlc, extended), counted as 2 * dlc + extended: the bits of each kind once
-    dlc = np.minimum(column(frames, "dlc").astype(np.int64), 8)
-    if dlc.size and (low := int(dlc.min())) < 0:
-        can_frame_bits(low)  # refused, with the DLC it was given
-    kinds = np.bincount(2 * dlc + field("is_extended_id", 0).astype(bool), minlength=18)
-    lo = hi = 0
-    for kind, count in enumerate(kinds.tolist()):
-        if count:
-            a, b = can_frame_bits(kind // 2, bool(kind % 2))
-            lo, hi = lo + a * count, hi + b * count
-    return BusLoad(bitrate=bitrate, span_s=span_s, time_base=base,
-                   frames_per_s=len(frames) / span_s,
-                   load_min=lo / bitrate / span_s, load_max=hi / bitrate / span_s)
-
-
-def _frame_data(frames: Sequence[Mapping[str, Any]]) -> Iterator[bytes]:
-    """The data bytes of each recorded CAN frame (a Table's column cut once, all at once)."""
-    col = frames.cols["data"] if isinstance(frames, Table) else None
-    if isinstance(col, np.ndarray) and col.size and 0 <= col.min() and col.max() <= 255:
-        width = col.shape[1]
-        blob = col.astype(np.uint8).tobytes()
-        return (blob[i:i + width] for i in range(0, len(blob), width))
-    return (bytes(f["data"]) for f in frames)
+    counts = FrameCounts()
+    counts.add(frame_columns(frames), len(frames))
+    return counts.load(bitrate, sample_rate_hz, lockstep=lockstep)
 
 
 CHECK_SLICE = 1 << 16  # frames (readings) can_check takes as Python values (compares) at once
 
 
 def can_check(log: Log) -> CanCheck:
-    """Decode the recorded CAN frames with the DBC and hold them against the sensor's log."""
+    """Decode the recorded CAN frames with the DBC and hold them against the sensor's log:
+    as the log was read (``log.can``), or whole (:func:`can_check_whole`) for a log held
+    whole, or whose joins the fold found ambiguous (the log is then read again for it)."""
+    fold = log.can
+    if fold is None:
+        return can_check_whole(log)
+    if not fold.exact:
+        return can_check_whole(read_log(log.path, CHECKED, fold_can=False))
+    scen = log.scenario
+    return fold.result(log.stats(), scen.link.can_bitrate, scen.sensor.rate_hz,
+                       lockstep=scen.run.clock == "lockstep")
+
+
+def can_check_whole(log: Log) -> CanCheck:
+    """:func:`can_check` of a log whose CAN topic and wrenches are held: the reference
+    the fold (rig.metrics.canfold) is the same as."""
     topic = next((t for t in log.topics if t.startswith("can/")), None)
     if topic is None:
         return CanCheck()
     frames = log.topics[topic]
-    asm = FrameAssembler()
-    # each reading's sample and wrench, 8 bytes a number (as objects, with the frames'
-    # fields as Python lists, a 20-minute run's check held ~0.6 GB at once)
-    samples, wrenches = array("q"), array("d")
-    cols = [column(frames, k) for k in ("arbitration_id", "is_extended_id", "dlc", "recv_ns")]
-    feed = asm.feed
-    data = _frame_data(frames)
+    asm, counts = FrameAssembler(), FrameCounts()
+    cols = frame_columns(frames)
+    samples, wrenches = [], []
     for lo in range(0, len(frames), CHECK_SLICE):  # the frames' fields a slice at a time
-        ids_, ext, dlc, recv = (c[lo:lo + CHECK_SLICE].tolist() for c in cols)
-        for i in range(len(ids_)):
-            # a Frame reads as the can.Message it duck-types (bus.canbus), at a fraction
-            # of its cost
-            r = feed(Frame(ids_[i], ext[i], False, False, dlc[i], next(data)), recv[i])  # type: ignore[arg-type]
-            if r is not None:
-                samples.append(r.sample)
-                wrenches.frombytes(np.asarray(r.wrench_S, np.float64).tobytes())
+        part = {k: v[lo:lo + CHECK_SLICE] for k, v in cols.items()}
+        n = min(CHECK_SLICE, len(frames) - lo)
+        counts.add(part, n)
+        keys, got = canfold.decode(asm, part, n)
+        samples.append(keys)
+        wrenches.append(got)
+    keys = np.concatenate(samples) if samples else np.zeros(0, np.int64)
     sm, tr = log.get(schema.SAMPLE), log.get(schema.TRUTH)
     mismatch = 0
     err = np.zeros((0, 6))
-    if samples and sm:
-        found, at = Index(column(sm, "sample", np.int64)).find(
-            np.frombuffer(samples, dtype=np.int64))
-        got = np.frombuffer(wrenches, dtype=np.float64).reshape(-1, 6)[found]
+    if keys.size and sm:
+        found, at = Index(column(sm, "sample", np.int64)).find(keys)
+        got = np.concatenate(wrenches)[found]
+        del wrenches
         sent_w = column(sm, "wrench_S", float)[at[found]]
         # np.allclose(reading, sent, atol=1e-12) of each sample, a slice at a time (its
         # temporaries, whole, were ~0.2 GB of a 20-minute run's check)
@@ -672,22 +675,10 @@ def can_check(log: Log) -> CanCheck:
             f2, at2 = Index(column(tr, "step", np.int64)).find(
                 column(sm, "step", np.int64)[at[found]])
             err = got[f2] - column(tr, "wrench_S", float)[at2[f2]]
-    # every frame the sensor says it put on the bus must be in the log: the CAN records
-    # carry no sequence of the sender's, so the sensor's final count is the check
-    ids = (protocol.FT_DATA_A_ID, protocol.FT_DATA_B_ID)
-    recorded = int(np.isin(column(frames, "arbitration_id", np.int64), ids).sum())
-    sensor = log.stats().get("sensor")
-    sent_frames = sensor.counters.get("can_frames_sent") if sensor else None
-    return CanCheck(
-        topic=topic, frames=len(frames), sensor_frames_sent=sent_frames,
-        sensor_frames_recorded=recorded,
-        missing_from_log=None if sent_frames is None else max(sent_frames - recorded, 0),
-        samples_decoded=len(samples), decoded_differs_from_sent=mismatch,
-        decoder=dict(asm.counters),
-        bus_load=bus_load(frames, log.scenario.link.can_bitrate, log.scenario.sensor.rate_hz,
-                          lockstep=log.scenario.run.clock == "lockstep"),
-        measured_minus_true_mean=err.mean(axis=0).round(5).tolist() if len(err) else None,
-        measured_minus_true_std=err.std(axis=0).round(5).tolist() if len(err) else None)
+    scen = log.scenario
+    return canfold.check(topic, counts, asm, int(keys.size), mismatch, err, log.stats(),
+                         scen.link.can_bitrate, scen.sensor.rate_hz,
+                         lockstep=scen.run.clock == "lockstep")
 
 
 def steady_state(log: Log, settle: float) -> SteadyState | None:

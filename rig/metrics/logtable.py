@@ -24,7 +24,7 @@ import json
 import operator
 import sys
 import typing
-from collections.abc import Collection, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from typing import Any, overload
 
 import msgspec
@@ -134,9 +134,12 @@ def _converters(kind: type[msgspec.Struct]) -> dict[str, Any]:
     return out
 
 
-def _fits(batch: np.ndarray, column: np.ndarray) -> bool:
+def _fits(batch: Column, column: Column) -> bool:
     """A batch can be written into a full-length column: the same shape per message and
-    the same kind of value (integers of any width: the column is widened to take them)."""
+    the same kind of value (integers of any width: the column is widened to take them),
+    or lists both (a column of strings)."""
+    if isinstance(batch, list) or isinstance(column, list):  # strings: a list's slice
+        return isinstance(batch, list) and isinstance(column, list)
     if batch.shape[1:] != column.shape[1:]:
         return False
     if batch.dtype.kind in "iu" and column.dtype.kind in "iu":
@@ -274,10 +277,22 @@ class TableBuilder:
 
     ``keep``: the fields to keep (None: all). The rest of each message is read past, not
     made: a reader that needs few fields (``forcerig analyse``) holds those alone.
+    ``tap``: (fields, a callable) -- each batch's columns of ``keep`` and these fields go
+    to the callable, with the batch's length, as they are decoded; the fields not in
+    ``keep`` are then let go. A fold of a topic (``rig.metrics.canfold``) reads it so
+    without the topic being held.
     """
 
     def __init__(self, kind: type[msgspec.Struct] | None = None, expect: int = 0,
-                 keep: Collection[str] | None = None) -> None:
+                 keep: Collection[str] | None = None,
+                 tap: tuple[Collection[str], Callable[[dict[str, Column], int], None]]
+                 | None = None) -> None:
+        tapped = frozenset(tap[0]) if tap is not None else frozenset()
+        self._tap = tap[1] if tap is not None else None
+        #: the tapped fields the table does not keep: decoded, handed over, let go
+        self._drop = frozenset() if keep is None else tapped - frozenset(keep)
+        if keep is not None:
+            keep = frozenset(keep) | tapped
         self._keep = None if keep is None else frozenset(keep)
         if kind is not None and keep is not None:
             kind = projected(kind, keep)
@@ -285,6 +300,7 @@ class TableBuilder:
         #: as into dicts), and into dicts if it does not fit (a null, a field missing)
         self._decoder = None if kind is None else msgspec.json.Decoder(list[kind])  # type: ignore[valid-type]
         self._fields = () if kind is None else kind.__struct_fields__
+        self._stored = tuple(f for f in self._fields if f not in self._drop)
         self._convert = {} if kind is None else _converters(kind)
         self._pending: list[bytes] = []
         self._parts: dict[str, list[Column]] = {}
@@ -296,7 +312,7 @@ class TableBuilder:
         #: instead of joined at the end. Joining held every batch and the joined column at
         #: once, and left the allocator's heap in pieces: ~40 MB of a 60 s log's peak.
         self._expect = expect
-        self._full: dict[str, np.ndarray] | None = None
+        self._full: dict[str, Column] | None = None
         self._added = 0  # payloads added, readable or not
         self.dropped: list[int] = []  # the unreadable ones, by their place among them
 
@@ -330,13 +346,14 @@ class TableBuilder:
                 pass  # as dicts, below
             else:
                 self._pending = []
-                if self._keys in (None, self._fields):
-                    self._keys = self._fields
+                if self._keys in (None, self._stored):
+                    self._keys = self._stored
                     batch = {k: self._convert[k](list(map(operator.attrgetter(k), structs)))
                              for k in self._fields}
-                    self._add_columns(batch, len(structs))
+                    self._add_columns(self._tapped(batch, len(structs)), len(structs))
                     return
-                self._rows = self._as_rows() + [msgspec.structs.asdict(m) for m in structs]
+                rows = [msgspec.structs.asdict(m) for m in structs]
+                self._rows = self._as_rows() + self._tapped_rows(rows)
                 return
         msgs = self._decoded()
         if not msgs:
@@ -344,6 +361,7 @@ class TableBuilder:
         if (keep := self._keep) is not None:
             msgs = [{k: v for k, v in m.items() if k in keep} if type(m) is dict else m
                     for m in msgs]
+        msgs = self._tapped_rows(msgs)
         if self._rows is not None:
             self._rows += msgs
             return
@@ -355,22 +373,48 @@ class TableBuilder:
         self._keys = keys
         self._add_columns({k: _column([m[k] for m in msgs]) for k in keys}, len(msgs))
 
+    def _tapped(self, batch: dict[str, Column], n: int) -> dict[str, Column]:
+        """A batch's columns handed to the tap; those the table keeps."""
+        if self._tap is None:
+            return batch
+        self._tap(batch, n)
+        return {k: v for k, v in batch.items() if k not in self._drop}
+
+    def _tapped_rows(self, msgs: list[Any]) -> list[Any]:
+        """Decoded messages (dicts, or any JSON value) handed to the tap as columns (a
+        field a message lacks: None); the messages as the table keeps them."""
+        if self._tap is None:
+            return msgs
+        dicts = [m if type(m) is dict else {} for m in msgs]
+        fields = self._keep if self._keep is not None else {k for m in dicts for k in m}
+        self._tap({k: [m.get(k) for m in dicts] for k in fields}, len(msgs))
+        drop = self._drop
+        return [{k: v for k, v in m.items() if k not in drop} if type(m) is dict else m
+                for m in msgs] if drop else msgs
+
     def _add_columns(self, batch: dict[str, Column], n: int) -> None:
         """A batch's columns: into the full-length columns while they fit, else kept."""
         at = self._n_cols
         full = self._full
-        fits = self._expect and at + n <= self._expect and all(
-            isinstance(c, np.ndarray) for c in batch.values())
+        fits = self._expect and at + n <= self._expect
         if fits and full is None and at == 0:
-            full = self._full = {k: np.empty((self._expect, *c.shape[1:]), c.dtype)  # type: ignore[union-attr]
-                                 for k, c in batch.items()}
+            # a list column (strings: ``mode``) is a list of the full length too: joining a
+            # topic's batches held them and the joined columns at once (0.13 GB of a
+            # 20-minute run's states)
+            full = self._full = {
+                k: np.empty((self._expect, *c.shape[1:]), c.dtype) if isinstance(c, np.ndarray)
+                else [None] * self._expect for k, c in batch.items()}
         if fits and full is not None and all(
-                k in full and _fits(c, full[k]) for k, c in batch.items()):  # type: ignore[arg-type]
+                k in full and _fits(c, full[k]) for k, c in batch.items()):
             for k, c in batch.items():
-                if not np.can_cast(c.dtype, full[k].dtype):  # type: ignore[union-attr]
+                col = full[k]
+                if isinstance(col, list):
+                    col[at:at + n] = c
+                    continue
+                if not np.can_cast(c.dtype, col.dtype):  # type: ignore[union-attr]
                     # wider integers than the batches before: the column is widened once
-                    full[k] = full[k].astype(np.result_type(full[k], c))
-                full[k][at:at + n] = c
+                    col = full[k] = col.astype(np.result_type(col, c))
+                col[at:at + n] = c
         else:
             if full is not None:  # no longer fits: what is written becomes a batch
                 self._parts = {k: [a[:at]] for k, a in full.items()}
@@ -389,7 +433,7 @@ class TableBuilder:
             return None
         if self._full is not None:
             n = self._n_cols
-            cols = {k: a[:n] if n == len(a) or n > len(a) // 2 else a[:n].copy()
+            cols = {k: a if n == len(a) else a[:n] if n > len(a) // 2 else a[:n].copy()
                     for k, a in self._full.items()}
             self._full = None
             return Table(cols, n)
@@ -422,11 +466,23 @@ class Index:
 
     def __init__(self, keys: np.ndarray) -> None:
         keys = np.asarray(keys, dtype=np.int64)
+        #: the keys as they came, if they came in increasing order (a topic's seqs, as a
+        #: rule): each is its own message's, and sorting them (its copies, ~50 MB for a
+        #: 20-minute run's topic) is not needed; None: sorted apart
+        self._ordered = keys if bool(np.all(keys[1:] > keys[:-1])) else None
+        if self._ordered is not None:
+            self.keys, self.at = keys, None
+            return
         rev_keys, rev_first = np.unique(keys[::-1], return_index=True)
         self.keys = rev_keys
         self.at = len(keys) - 1 - rev_first  # the place of each key's last message
         # the places of each key's first message, for the dict's own order (insertion)
         self._first = np.unique(keys, return_index=True)[1]
+
+    @property
+    def ordered(self) -> bool:
+        """The keys came in increasing order: each message is its key's only one."""
+        return self.at is None
 
     def find(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(found, place) for each key of ``query``: whether a message has it, and where
@@ -435,10 +491,14 @@ class Index:
         pos = np.searchsorted(self.keys, query)
         pos = np.minimum(pos, max(len(self.keys) - 1, 0))
         found = (self.keys[pos] == query) if len(self.keys) else np.zeros(len(query), bool)
-        return found, np.where(found, self.at[pos] if len(self.keys) else 0, 0)
+        if not len(self.keys):
+            return found, np.zeros(len(query), np.int64)
+        return found, np.where(found, pos if self.at is None else self.at[pos], 0)
 
     def in_dict_order(self) -> np.ndarray:
         """The places of the messages a dict keyed so would hold, in its order: each
         key's last message, the keys in the order they first came."""
+        if self.at is None:
+            return np.arange(len(self.keys))
         order = np.argsort(self._first, kind="stable")
         return self.at[order]
