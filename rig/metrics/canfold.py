@@ -38,7 +38,7 @@ TAKES: dict[str, frozenset[str]] = {
     schema.TRUTH: frozenset({"step", "wrench_S"}),
 }
 
-WINDOW = 1 << 16  # messages a partner may come from its own (65 s at 1 kHz)
+WINDOW = 1 << 14  # messages a partner may come from its own (16 s at 1 kHz)
 _KEY_LIMIT = 1 << 31  # a key outside [0, this) is not joined in a window: done whole
 
 
