@@ -31,6 +31,7 @@ nav:
   - The paper, row by row: paper.md
   - CAN and SocketCAN: can.md
   - Foxglove and live views: live.md
+  - ROS 2 bags: ros2.md
   - Hosts and clusters: hosts.md
   - Realtime figures: realtime.md
   - Writing a law: writing-a-law.md

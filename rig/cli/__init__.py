@@ -28,6 +28,7 @@ examples:
   forcerig predict III-1                   # what the theory says
   forcerig sweep sweep-direct --vary controller.k_f=0.25:2:8 --vary link.command.delay=0:5ms:6
   forcerig analyse runs/III-1.mcap --json  # what the log says
+  forcerig export ros2 runs/III-1.mcap     # ... as a ROS 2 bag: ros2 bag play runs/III-1.ros2
   forcerig node plant --connect tcp/127.0.0.1:7447 --config-json cfg.json
   forcerig run III-1 --prefix rig-a --router tcp/127.0.0.1:7447  # share a router
   forcerig topics                          # a running rig's keys, rates, types
@@ -39,6 +40,7 @@ examples:
 #: The subcommands in the order ``--help`` lists them: each adds its parser and handler.
 SUBCOMMANDS = (runs.add_run, runs.add_demo, studies.add_sweep, studies.add_predict,
                studies.add_paper, logs.add_analyse, logs.add_recover, logs.add_replay,
+               logs.add_export,
                wire.add_vcan, runs.add_node, live.add_topics, live.add_echo, wire.add_schema)
 
 

@@ -1,5 +1,5 @@
-"""``forcerig analyse``, ``recover`` and ``replay``: what a log of a run says, a finished
-copy of a damaged one, and the run again."""
+"""``forcerig analyse``, ``recover``, ``replay`` and ``export``: what a log of a run says, a
+finished copy of a damaged one, the run again, and the log in a ROS 2 bag."""
 
 from __future__ import annotations
 
@@ -64,15 +64,55 @@ def cmd_recover(args: argparse.Namespace) -> int:
     """forcerig recover: a finished copy of an unfinished or damaged log."""
     from forcerig.rig.metrics.analysis import recover
 
-    src = Path(args.mcap)
-    if not src.is_file():
-        raise RigError(f"no such log: {src}")
-    out = Path(args.out) if args.out else src.with_name(f"{src.stem}.recovered{src.suffix}")
+    src, out = _log_and_out(args, f".recovered{Path(args.mcap).suffix}")
     if out.resolve() == src.resolve():
         raise RigError(f"--out {out}: that is the log itself; give another file")
     n, damage = recover(src, out)
     print(f"{src}: {damage or 'a finished log, nothing to recover'}; wrote {n} messages to "
           f"{out}")
+    return 0
+
+
+def _log_and_out(args: argparse.Namespace, ending: str) -> tuple[Path, Path]:
+    """The log a command reads (refused if there is none) and what it writes: ``--out``,
+    or the log's name with ``ending`` beside it."""
+    src = Path(args.mcap)
+    if not src.is_file():
+        raise RigError(f"no such log: {src}")
+    return src, Path(args.out) if args.out else src.with_name(src.stem + ending)
+
+
+def add_export(sub: Any) -> None:
+    """The ``export`` subcommand's options."""
+    ex = sub.add_parser(
+        "export", help="a log as a ROS 2 bag (ros2 bag play, rviz, PlotJuggler)",
+        description="Write a run's log in another tool's format. ros2: a rosbag2 (MCAP "
+        "storage, CDR) of standard ROS 2 messages -- /joint_states, /tf, "
+        "/robot_description, /ft_sensor/wrench and /ft_sensor/wrench_true, /can/rx "
+        "(can_msgs/Frame), /controller/command, /controller/f_des, /plant/loop_delay -- "
+        "stamped with the log's times (a lockstep run plays at simulated time).")
+    ex.add_argument("format", choices=["ros2"], help="the format: ros2 (a rosbag2 folder)")
+    ex.add_argument("mcap", help="the run's finished log (.mcap)")
+    ex.add_argument("-o", "--out", help="the bag's folder, which must not exist (default: "
+                    "<name>.ros2 beside the log)")
+    ex.add_argument("--no-progress", action="store_true", help="no progress lines")
+    ex.set_defaults(fn=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """forcerig export: a log as a ROS 2 bag."""
+    from forcerig.rig.recording.ros2bag import export_ros2
+
+    src, out = _log_and_out(args, ".ros2")
+
+    def say(n: int, total: int) -> None:
+        print(f"[export] {n} of {total} messages", file=sys.stderr, flush=True)
+
+    bag = export_ros2(src, out, progress=None if args.no_progress else say)
+    print(f"{src}: wrote the ROS 2 bag {out} ({sum(bag.counts.values())} messages)")
+    for topic, n in bag.counts.items():
+        print(f"  {topic:26s} {n}")
+    print(f"  play it: ros2 bag play {out}")
     return 0
 
 
