@@ -311,7 +311,9 @@ def read_log(path: Path, fields: Mapping[str, frozenset[str]] | None = None,
     stamps: dict[str, tuple[array[int], array[int]]] = {}  # 8 bytes a stamp, not 36
     other = 0  # messages of channels that are not JSON (Foxglove's protobuf view)
     stamped = fields is None  # the recorder's stamps: the figures read none (16 B a message)
-    fold = CanFold() if (fields is not None if fold_can is None else fold_can) else None
+    if fold_can is None:
+        fold_can = fields is not None
+    fold = CanFold() if fold_can else None
     for rec in records:
         if isinstance(rec, Messages):
             for channel, (payloads, log_times, pub_times) in rec.by_channel.items():

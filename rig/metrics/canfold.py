@@ -249,18 +249,17 @@ class _Ring:
         self.keys[slots], self.extra[slots], self.rows[slots] = keys, extra, rows
         return True
 
-    def take(self, keys: np.ndarray, remove: bool) -> np.ndarray:
-        """Where each of ``keys`` is held (a bool per key); held ones are then removed if
-        ``remove``. Read their rows with :meth:`at` before removing."""
+    def find(self, keys: np.ndarray, remove: bool = False
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(held, their ints, their rows): whether each of ``keys`` is held, and the held
+        ones' values; those are then let go if ``remove``."""
         slots = keys % WINDOW
         hit = self.keys[slots] == keys
+        slots = slots[hit]
+        extra, rows = self.extra[slots], self.rows[slots]
         if remove:
-            self.keys[slots[hit]] = -1
-        return hit
-
-    def at(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        slots = keys % WINDOW
-        return self.extra[slots], self.rows[slots]
+            self.keys[slots] = -1
+        return hit, extra, rows
 
 
 class CanFold:
@@ -305,17 +304,9 @@ class CanFold:
         if steps is None or sent is None:
             self.exact = False
             return
-        hit = self._readings.take(keys, remove=False)
-        if hit.any():  # readings that came first: paired now
-            places, got = self._readings.at(keys[hit])
-            self._readings.take(keys[hit], remove=True)
-            self._paired(places, steps[hit], got, sent[hit])
-        wait = ~hit
-        early = self._seen["reading"].has(keys[wait])
-        if early.any():  # its reading came and left the window unpaired
-            self.exact = False
-        if wait.any() and not self._samples.put(keys[wait], steps[wait], sent[wait]):
-            self.exact = False
+        hit, places, got = self._meet(keys, steps, sent, self._samples, self._readings,
+                                      "reading")
+        self._paired(places, steps[hit], got, sent[hit])
 
     def truths(self, cols: Mapping[str, Any], n: int) -> None:
         """A batch of the plant's truths (step, wrench_S)."""
@@ -352,20 +343,25 @@ class CanFold:
         return keys
 
     def _readings_in(self, keys: np.ndarray, places: np.ndarray, got: np.ndarray) -> None:
-        if int(keys.min()) < 0 or int(keys.max()) >= _KEY_LIMIT:
-            self.exact = False
+        keys = self._keys(keys, keys.size, "reading")  # strictly increasing: the assembler's
+        if keys is None:
             return
-        self._seen["reading"].add(keys)  # strictly increasing: the assembler's own
-        hit = self._samples.take(keys, remove=False)
-        if hit.any():
-            steps, sent = self._samples.at(keys[hit])
-            self._samples.take(keys[hit], remove=True)
-            self._paired(places[hit], steps, got[hit], sent)
+        hit, steps, sent = self._meet(keys, places, got, self._readings, self._samples,
+                                      "sample")
+        self._paired(places[hit], steps, got[hit], sent)
+
+    def _meet(self, keys: np.ndarray, extra: np.ndarray, rows: np.ndarray, mine: _Ring,
+              theirs: _Ring, their_side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A batch of one side of the reading-sample join against the other side's
+        waiting ones: (met, the partners' ints, their rows); the others wait in ``mine``.
+        One whose partner came and left the window makes the fold inexact."""
+        hit, their_extra, their_rows = theirs.find(keys, remove=True)
         wait = ~hit
-        if self._seen["sample"].has(keys[wait]).any():  # its sample came and left
+        if self._seen[their_side].has(keys[wait]).any():  # its partner came and left
             self.exact = False
-        if wait.any() and not self._readings.put(keys[wait], places[wait], got[wait]):
+        if wait.any() and not mine.put(keys[wait], extra[wait], rows[wait]):
             self.exact = False
+        return hit, their_extra, their_rows
 
     def _paired(self, places: np.ndarray, steps: np.ndarray, got: np.ndarray,
                 sent: np.ndarray) -> None:
@@ -374,13 +370,13 @@ class CanFold:
         self._with_truths(places, steps, got)
 
     def _with_truths(self, places: np.ndarray, steps: np.ndarray, got: np.ndarray) -> None:
-        hit = self._truths.take(steps, remove=False)
+        hit, _, true = self._truths.find(steps)
         if hit.any():
             at = places[hit]
             if at[0] < (self._err_at[-1] if self._err_at else -1) or np.any(at[1:] < at[:-1]):
                 self._err_ordered = False
             self._err_at.frombytes(at.astype(np.int64).tobytes())
-            self._err.frombytes((got[hit] - self._truths.at(steps[hit])[1]).tobytes())
+            self._err.frombytes((got[hit] - true).tobytes())
         wait = ~hit
         if wait.any():
             if self._seen["truth"].has(steps[wait]).any():  # its truth came and left
