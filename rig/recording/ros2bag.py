@@ -119,8 +119,9 @@ class _Messages:
             QosTime,
         )
 
-        from forcerig.rig.recording.viz import parse_urdf
+        from forcerig.rig.recording.viz import joint_transforms, parse_urdf, quaternion
 
+        self._transforms, self._quaternion = joint_transforms, quaternion  # once, not a state
         self.T = ts.types
         self.joints = parse_urdf(urdf, URDF_ATTACHMENT)[0] if urdf else []
         self.names = ([j.name for j in self.joints if j.revolute]
@@ -156,16 +157,14 @@ class _Messages:
     def tf(self, ns: int, q: list[float]) -> Any:
         """Every joint's transform, parent to child, at ``q`` (the URDF's, as the Foxglove
         view draws the arm)."""
-        from forcerig.rig.recording.viz import joint_transforms, quaternion
-
-        T = self.T
+        T, quaternion = self.T, self._quaternion
         return T["tf2_msgs/msg/TFMessage"](transforms=[
             T["geometry_msgs/msg/TransformStamped"](
                 header=self.header(ns, parent), child_frame_id=child,
                 transform=T["geometry_msgs/msg/Transform"](
                     translation=self.vec(M[:3, 3]),
                     rotation=T["geometry_msgs/msg/Quaternion"](*quaternion(M[:3, :3]))))
-            for parent, child, M in joint_transforms(self.joints, q)])
+            for parent, child, M in self._transforms(self.joints, q)])
 
     def command(self, cm: schema.Command) -> Any:
         T = self.T
