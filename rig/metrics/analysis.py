@@ -524,14 +524,14 @@ def _hop_samples(log: Log) -> Iterator[tuple[str, np.ndarray]]:
         yield ("end to end (state sent -> its command at the plant)",
                arrived[found] - st_send[at[found]])
         del by_seq, st_send, arrived, found, at
-    if cm and sm:
+    by_sample = Index(column(sm, "sample", i64)) if sm else None  # both hops below
+    if cm and by_sample is not None:
         recv = column(cm, "ft_recv_ns", i64)
-        found, at = Index(column(sm, "sample", i64)).find(column(cm, "ft_sample", i64))
+        found, at = by_sample.find(column(cm, "ft_sample", i64))
         ok = found & (recv != 0)
         yield "sensor->controller (CAN)", recv[ok] - column(sm, "send_ns", i64)[at[ok]]
         del recv, found, at, ok
-    if sm and tr:
-        by_sample = Index(column(sm, "sample", i64))
+    if by_sample is not None and tr:
         own = None if by_sample.ordered else by_sample.in_dict_order()  # last wins
         del by_sample
         pick = (lambda c: c) if own is None else (lambda c: c[own])  # None: each its own
