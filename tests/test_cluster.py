@@ -108,6 +108,55 @@ def test_a_dask_sweep_gives_the_local_pools_results_and_writes_its_map(
     assert not [f for f in dask.iterdir() if f.name.startswith(".forcerig-sweep-")]
 
 
+# a cube of 2 x 2 x 2 short points: integral force feedback (5.22) on a soft and on a stiff
+# surface, where the sampled-data boundary moves with the stiffness and the delay
+CUBE = ["sweep", "sweep-integral", "--vary", "controller.k_f=4,12", "--vary",
+        "link.command.delay=0,4ms", "--vary", "environment.k_e=1e4,3e5", "--set",
+        "run.duration=0.8", "--cluster", "dask", "--no-progress"]
+
+
+def test_a_cube_on_dask_is_drawn_in_slices_and_started_again_runs_only_what_it_lacks(
+        tmp_path: Path, no_leftovers: None) -> None:
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "cube"
+    r1 = _forcerig([*CUBE, "--out", str(out)], tmp_path)
+    assert r1.returncode == 0, r1.stdout + r1.stderr
+    assert "8 runs in" in r1.stdout.splitlines()[0] and "kept" not in r1.stdout
+    for k_e in ("10000", "300000"):  # a score per slice, and the map's slices
+        assert f"at environment.k_e = {k_e}: right at" in r1.stdout
+    assert "next to it" in r1.stdout
+    rows = list(csv.DictReader((out / "sweep.csv").open()))
+    assert len(rows) == 8 and {r["environment.k_e"] for r in rows} == {"10000.0", "300000.0"}
+    table = pq.read_table(out / "sweep.parquet").to_pylist()  # the CSV's rows, typed
+    assert [str(t["environment.k_e"]) for t in table] == [r["environment.k_e"] for r in rows]
+    assert [t["stable"] for t in table] == [r["stable"] == "True" for r in rows]
+    assert [t["log"] for t in table] == [r["log"] for r in rows]
+    assert all(Path(t["log"]).is_file() for t in table)
+    assert (out / "map.png").stat().st_size > 10_000
+    kept = sorted(f.name for f in (out / "points").iterdir())
+    assert kept == [f"{i}_{j}_{k}.json" for i in "01" for j in "01" for k in "01"]
+
+    # as if the first start had been killed before two points were measured: one lost
+    # its result, the other's log is gone too; a third was kept for another scenario
+    (out / "points" / "1_1_1.json").unlink()
+    (out / "points" / "0_1_0.json").unlink()
+    (out / "sweep-integral.0_1_0.mcap").unlink()
+    other = json.loads((out / "points" / "0_0_1.json").read_text())
+    (out / "points" / "0_0_1.json").write_text(json.dumps({**other, "config": "another"}))
+    stamps = {f.name: f.stat().st_mtime_ns for f in out.glob("*.mcap")}
+    r2 = _forcerig([*CUBE, "--out", str(out)], tmp_path)
+    assert r2.returncode == 0, r2.stdout + r2.stderr
+    assert "(5 of them kept from an earlier start)" in r2.stdout.splitlines()[0]
+    assert "5 of 8 points kept from an earlier start" in r2.stdout
+    again = {f.name: f.stat().st_mtime_ns for f in out.glob("*.mcap")}
+    rerun = sorted(n for n in again if again[n] != stamps.get(n))
+    assert rerun == [f"sweep-integral.{n}.mcap" for n in ("0_0_1", "0_1_0", "1_1_1")]
+    # the same lockstep points: the same table, the same scores
+    assert list(csv.DictReader((out / "sweep.csv").open())) == rows
+    assert r2.stdout.splitlines()[1:-3] == r1.stdout.splitlines()[1:-2]
+
+
 def test_a_dask_paper_row_gives_the_local_pools_verdict(
         tmp_path: Path, no_leftovers: None) -> None:
     runs = {}

@@ -479,6 +479,54 @@ def test_sweep_axes_parse_with_units_and_refuse_bad_keys():
         assert frag in str(info.value), (bad, str(info.value))
 
 
+def test_a_kept_point_is_used_only_for_its_own_scenario_run_and_log(tmp_path: Path) -> None:
+    from forcerig.rig.experiments import sweep
+
+    s = sm.load("sweep-direct")
+    want = sweep.digest(s)
+    assert want == sweep.digest(sm.load("sweep-direct"))  # a digest of what it is
+    assert want != sweep.digest(sm.with_overrides(s, {"controller.k_f": 0.7}, "test"))
+    log = tmp_path / "p.mcap"
+    log.write_bytes(b"x")
+    kept = tmp_path / "0_0.json"
+    measured = {"ok": True, "stable": True, "label": "converged", "log": str(log)}
+    sweep._keep(kept, want, measured)
+    assert sweep._kept(kept, want) == measured
+    assert not list(tmp_path.glob("*.part"))  # written aside, then renamed
+    assert sweep._kept(kept, "another scenario") is None
+    log.unlink()
+    assert sweep._kept(kept, want) is None  # its log is gone: run it again
+    log.write_bytes(b"x")
+    sweep._keep(kept, want, {"ok": False, "error": "boom", "log": str(log)})
+    assert sweep._kept(kept, want) is None  # a failed run is run again
+    kept.write_text('{"config": "')  # cut short
+    assert sweep._kept(kept, want) is None
+    assert sweep._kept(tmp_path / "none.json", want) is None
+
+
+def test_a_cubes_scores_split_by_slice_and_by_distance_to_the_boundary() -> None:
+    from forcerig.rig.experiments.sweep import Axis, Sweep
+
+    axes = [Axis("controller.k_f", (1.0, 2.0)), Axis("controller.f_des", (5.0,)),
+            Axis("environment.k_e", (1e4, 1e5))]
+    stable = {(0, 0, 0): True, (1, 0, 0): True, (0, 0, 1): True, (1, 0, 1): False}
+    measured = {(0, 0, 0): True, (1, 0, 0): True, (0, 0, 1): False, (1, 0, 1): False}
+    sw = Sweep(sm.load("sweep-integral"), axes, [
+        {"index": list(i), "values": {}, "name": "_".join(map(str, i)),
+         "predicted": {"sampled": stable[i], "continuous": True},
+         "measured": {"ok": True, "stable": measured[i]}} for i in stable])
+    acc = sw.accuracy()
+    # (1,0,1) differs from its neighbours (0,0,1) and (1,0,0): those three are near
+    assert acc["sampled"]["right"] == 3 and acc["sampled"]["of"] == 4
+    assert (acc["sampled_away"]["right"], acc["sampled_away"]["of"]) == (1, 1)
+    assert (acc["sampled_near"]["right"], acc["sampled_near"]["of"]) == (2, 3)
+    (f0, p0), (f1, p1) = sw.slices()
+    assert f0 == {"environment.k_e": 1e4} and f1 == {"environment.k_e": 1e5}
+    assert [p["name"] for p in p0] == ["0_0_0", "1_0_0"]
+    assert sw.accuracy(p1)["sampled"]["right"] == 1
+    assert sw.accuracy(p0)["sampled_near"]["of"] == 1  # a neighbour in the next slice
+
+
 class _Section(Config, frozen=True):
     """A section of a subsystem's own, as plant/config.py declares them."""
 

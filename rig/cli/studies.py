@@ -24,24 +24,35 @@ def _show(v: Any) -> str:
 
 def add_sweep(sub: Any) -> None:
     """The ``sweep`` subcommand's options."""
-    sw = sub.add_parser("sweep", help="a grid of runs over one or two values: a stability map",
+    sw = sub.add_parser("sweep", help="a grid of runs over one to three values: a stability map",
                         description="Run the scenario at every point of a grid (lockstep, "
                         "--workers at a time, progress bar), classify each run from its log "
                         "(stable, oscillating, bouncing, diverging), and write a PNG map "
                         "with the paper's continuous-time and the sampled-data boundaries "
-                        "overlaid, plus a CSV; reports the share of points the theory got "
-                        "right. Axis values: LO:HI:N (linear), LO:HI:N:log, or A,B,C; times "
-                        "take s, ms or us.")
+                        "overlaid, plus a CSV and a Parquet table of the points; reports the "
+                        "share of points the theory got right, away from its boundary and "
+                        "next to it. A third --vary makes a cube, drawn as one slice per "
+                        "value of the third axis. Each point's result is kept as it comes "
+                        "(OUT/points): started again, a sweep runs only the points it lacks. "
+                        "Axis values: LO:HI:N (linear), LO:HI:N:log, or A,B,C; times take s, "
+                        "ms or us.",
+                        epilog="example: forcerig sweep sweep-integral --vary "
+                        "controller.k_f=4:16:4 --vary link.command.delay=0:6ms:4 --vary "
+                        "environment.k_e=1e4,1e5,3e5 --cluster dask",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     opt.scenario_args(sw, default="")
     sw.add_argument("--replot", metavar="DIR", help="redraw the map of a finished sweep "
                     "from DIR/sweep.json (no runs)")
     sw.add_argument("--vary", action="append", metavar="KEY=LO:HI:N",
-                    help="an axis (once or twice), e.g. controller.k_f=0.2:3:12 or "
-                    "link.command.delay=0:5ms:6")
+                    help="an axis (one to three times: x, y, then the slices), e.g. "
+                    "controller.k_f=0.2:3:12, link.command.delay=0:5ms:6 or "
+                    "environment.k_e=1e4,1e5,3e5")
     sw.add_argument("--variant", help="the scenario's variant to sweep (if it has any)")
     sw.add_argument("--workers", type=int, default=2, help="runs at the same time (2 cores)")
-    sw.add_argument("--out", help="folder for logs, map.png and sweep.csv "
+    sw.add_argument("--out", help="folder for logs, map.png, sweep.csv and sweep.parquet "
                     "(default runs/sweep-<id>)")
+    sw.add_argument("--fresh", action="store_true", help="run every point again, even those "
+                    "an earlier start in --out kept")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     opt.cluster_options(sw, "points")
     sw.set_defaults(fn=cmd_sweep)
@@ -57,6 +68,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         summary,
         write_csv,
         write_json,
+        write_parquet,
     )
 
     if args.replot:
@@ -72,23 +84,30 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     elif scen.variants:
         raise RigError(f"{scen.run.id} has variants ({', '.join(scen.variants)}): "
                        "choose one with --variant")
-    if not 1 <= len(args.vary or []) <= 2:
-        raise RigError("give one or two --vary KEY=LO:HI:N (the map's axes)")
+    if not 1 <= len(args.vary or []) <= 3:
+        raise RigError("give one to three --vary KEY=LO:HI:N (the map's axes: x, y, slices)")
     axes = [parse_vary(v, scen) for v in args.vary]
+    if len({a.key for a in axes}) < len(axes):
+        raise RigError("each --vary must name another key")
     scheduler = opt.cluster_args(args)
     out = Path(args.out or f"runs/sweep-{scen.run.id}")
     sw = run_sweep(scen, axes, out, workers=args.workers, progress=not args.no_progress,
                    cluster=args.cluster, scheduler=scheduler,
-                   allow_remote=args.allow_remote_scheduler)
+                   allow_remote=args.allow_remote_scheduler, fresh=args.fresh)
     csv_path = write_csv(sw, out / "sweep.csv")
+    parquet = write_parquet(sw, out / "sweep.parquet")
     write_json(sw, out / "sweep.json")
     png = plot_map(sw, out / "map.png")
     if args.json:
         print(json.dumps({"points": sw.points, "accuracy": sw.accuracy(), "csv": str(csv_path),
-                          "map": str(png), "wall_s": sw.wall_s}, indent=2, default=str))
+                          "parquet": str(parquet), "map": str(png), "wall_s": sw.wall_s,
+                          "resumed": sw.resumed}, indent=2, default=str))
     else:
         print(summary(sw))
-        print(f"map: {png}\ncsv: {csv_path}")
+        if sw.resumed:
+            print(f"{sw.resumed} of {len(sw.points)} points kept from an earlier start in "
+                  f"{out} (--fresh runs them again)")
+        print(f"map: {png}\ntable: {csv_path}, {parquet}")
     return 0 if sw.accuracy()["failed_runs"] == 0 else 1
 
 

@@ -1,23 +1,32 @@
-"""``forcerig sweep``: a grid of real runs over one or two scenario values, as a stability map.
+"""``forcerig sweep``: a grid of real runs over one to three scenario values, as a stability map.
 
 ``--vary controller.k_f=0.2:3:12 --vary link.command.delay=0:5ms:6`` runs every point of
-the grid (lockstep, a child process per point, two at a time), classifies each from its
+the grid (lockstep, a child process per point, two at a time, or a task per point on a
+Dask cluster), classifies each from its
 own log (:func:`rig.analysis.force_metrics`: converged / oscillating / bouncing /
 diverging; stable = converged or a decaying oscillation, as the bisections judge), and
 holds it against the theory at that point: the paper's continuous-time verdict and the
 sampled-data one (the force loop at the point's loop delay, and the position tracker it
-rides on). Writes a CSV of the points and a PNG map with both theories' boundaries, and
-reports the share of points the sampled-data theory got right -- over all points and
-over those away from its boundary (no neighbour on the grid predicted differently).
+rides on). Writes a CSV and a Parquet table of the points and a PNG map with both
+theories' boundaries, and reports the share of points the sampled-data theory got right
+-- over all points, over those away from its boundary (no neighbour on the grid predicted
+differently) and over those next to it. A third ``--vary`` makes the grid a cube: the map
+is then a row of slices, one per value of the third axis, each with its own boundaries.
+
+Each point's result is kept in ``points/NAME.json`` beside its log as soon as it is
+measured, with a digest of the point's scenario: a sweep started again in the same
+folder (after a Ctrl-C, a crash, a lost worker) runs only the points it lacks.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import itertools
 import json
 import math
+import os
 import re
 import signal
 import sys
@@ -56,6 +65,10 @@ class Axis:
     def shown(self, v: float) -> float:
         """A value in the unit the user wrote."""
         return v / _TIME_UNITS[self.unit] if self.unit else v
+
+    def at(self, v: float) -> str:
+        """``key = value unit``, for a slice's title."""
+        return f"{self.key} = {self.shown(v):g}{' ' + self.unit if self.unit else ''}"
 
 
 def _number(text: str, key: str) -> tuple[float, str]:
@@ -196,6 +209,35 @@ def _point_main(argv: list[str]) -> int:
 
 
 # -- the grid ------------------------------------------------------------------------
+KEPT = "points"
+"""The folder, under a sweep's out folder, of its points' results as each is measured."""
+
+
+def digest(s: Scenario) -> str:
+    """What a kept result was measured for: a digest of the point's whole scenario."""
+    return hashlib.sha256(s.to_json().encode()).hexdigest()[:16]
+
+
+def _kept(path: Path, want: str) -> dict[str, Any] | None:
+    """A point's kept measurement, if it was made for this scenario, ran, and its log is
+    there; else None (the point is run again)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    m = data.get("measured") if isinstance(data, dict) else None
+    if data.get("config") != want or not isinstance(m, dict) or not m.get("ok"):
+        return None
+    return m if Path(str(m.get("log", ""))).is_file() else None
+
+
+def _keep(path: Path, config: str, measured: dict[str, Any]) -> None:
+    """Keep a point's measurement, whole or not at all (written aside, then renamed)."""
+    part = path.with_name(path.name + ".part")
+    part.write_text(json.dumps({"config": config, "measured": measured}, default=str))
+    os.replace(part, path)
+
+
 @dataclass
 class Sweep:
     """A finished sweep: its axes and, per point, the measurement and the theory."""
@@ -204,13 +246,15 @@ class Sweep:
     axes: list[Axis]
     points: list[dict[str, Any]] = field(default_factory=list)
     wall_s: float = 0.0
+    resumed: int = 0  # points whose measurement was kept from an earlier start
 
     def grid_index(self) -> dict[tuple[int, ...], dict[str, Any]]:
         """Points by their index on the grid."""
         return {tuple(p["index"]): p for p in self.points}
 
     def near_boundary(self, p: dict[str, Any]) -> bool:
-        """Whether a grid neighbour of ``p`` is predicted (sampled-data) otherwise."""
+        """Whether a grid neighbour of ``p`` (along any axis) is predicted (sampled-data)
+        otherwise."""
         idx = self.grid_index()
         for dim in range(len(self.axes)):
             for step in (-1, 1):
@@ -221,10 +265,22 @@ class Sweep:
                     return True
         return False
 
-    def accuracy(self) -> dict[str, Any]:
-        """How many measured points each theory predicted right."""
-        done = [p for p in self.points if p["measured"].get("ok")]
-        away = [p for p in done if not self.near_boundary(p)]
+    def slices(self) -> list[tuple[dict[str, float], list[dict[str, Any]]]]:
+        """The map's panels: for a cube, one per value of the third axis (that value and
+        its points); else the whole grid as one."""
+        if len(self.axes) < 3:
+            return [({}, self.points)]
+        third = self.axes[2]
+        return [({third.key: v}, [p for p in self.points if p["index"][2] == k])
+                for k, v in enumerate(third.values)]
+
+    def accuracy(self, points: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+        """How many measured points (of ``points``, default all) each theory predicted
+        right: all of them, those away from the sampled-data boundary, those next to it."""
+        points = self.points if points is None else points
+        done = [p for p in points if p["measured"].get("ok")]
+        near = [p for p in done if self.near_boundary(p)]
+        away = [p for p in done if p not in near]
 
         def share(ps: list[dict[str, Any]], which: str) -> dict[str, Any]:
             ps = [p for p in ps if p["predicted"][which] is not None]  # a law with no theory
@@ -233,18 +289,21 @@ class Sweep:
                     "share": right / len(ps) if ps else math.nan}
 
         return {"sampled": share(done, "sampled"), "sampled_away": share(away, "sampled"),
+                "sampled_near": share(near, "sampled"),
                 "continuous": share(done, "continuous"),
-                "failed_runs": len(self.points) - len(done)}
+                "failed_runs": len(points) - len(done)}
 
 
 def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 2,
               progress: bool = True, cluster: str = "local", scheduler: str = "",
-              allow_remote: bool = False) -> Sweep:
+              allow_remote: bool = False, fresh: bool = False) -> Sweep:
     """Run every point of the grid (lockstep), ``workers`` at a time.
 
     ``cluster``, ``scheduler``: the engine (:func:`rig.cluster.run_jobs`), a child
     process per point on this machine or a task per point on a Dask cluster; on Dask the
     points' configurations are written under ``outdir`` (which its workers must reach).
+    A point whose result an earlier start kept in ``outdir/points`` (same scenario, its
+    log there) is not run again, unless ``fresh``.
     """
     from tqdm import tqdm
 
@@ -254,27 +313,36 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
     base = scen_mod.with_overrides(base, {"run.clock": "lockstep"}, "sweep")
     if scheduler:
         outdir = outdir.absolute()  # a relative path means another folder on another host
-    outdir.mkdir(parents=True, exist_ok=True)
+    kept_dir = outdir / KEPT
+    kept_dir.mkdir(parents=True, exist_ok=True)
     sw = Sweep(base, axes)
     jobs: dict[str, list[str]] = {}
+    digests: dict[str, str] = {}
     tmp = Path(tempfile.mkdtemp(prefix=".forcerig-sweep-" if cluster == "dask" else
                                 "forcerig-sweep-", dir=outdir if cluster == "dask" else None))
     for index in itertools.product(*(range(len(a.values)) for a in axes)):
         values = {a.key: a.values[i] for a, i in zip(axes, index, strict=True)}
         s = point(base, values)
         name = "_".join(f"{i}" for i in index)
+        digests[name] = digest(s)
+        kept = None if fresh else _kept(kept_dir / f"{name}.json", digests[name])
+        sw.points.append({"index": list(index), "values": values, "name": name,
+                          "predicted": predicted(s), "measured": kept or {}})
+        if kept:
+            sw.resumed += 1
+            continue
         cfg = tmp / f"{name}.json"
         cfg.write_text(s.to_json())
-        sw.points.append({"index": list(index), "values": values, "name": name,
-                          "predicted": predicted(s), "measured": {}})
         jobs[name] = [sys.executable, "-m", "forcerig.rig.experiments.sweep", "point", str(cfg),
                       str(outdir / f"{base.run.id}.{name}.mcap")]
     by_name = {p["name"]: p for p in sw.points}
-    bar = tqdm(total=len(jobs), unit="run", desc=f"sweep {base.run.id}", disable=not progress)
+    bar = tqdm(total=len(sw.points), initial=sw.resumed, unit="run",
+               desc=f"sweep {base.run.id}", disable=not progress)
 
     def done(name: str, res: dict[str, Any]) -> None:
         res.pop("stderr", None)
         by_name[name]["measured"] = res
+        _keep(kept_dir / f"{name}.json", digests[name], res)
         p = by_name[name]
         right = res.get("ok") and p["predicted"]["sampled"] == res["stable"]
         bar.set_postfix_str(f"{res.get('label', 'FAILED')} ({'as' if right else 'NOT as'} "
@@ -299,7 +367,8 @@ def write_json(sw: Sweep, path: Path) -> Path:
     path.write_text(json.dumps({
         "scenario": json.loads(sw.scen.to_json()),
         "axes": [{"key": a.key, "values": list(a.values), "unit": a.unit} for a in sw.axes],
-        "points": sw.points, "wall_s": sw.wall_s}, indent=1, default=str))
+        "points": sw.points, "wall_s": sw.wall_s, "resumed": sw.resumed}, indent=1,
+        default=str))
     return path
 
 
@@ -310,60 +379,101 @@ def read_json(path: Path) -> Sweep:
     data = json.loads(path.read_text())
     scen = scen_mod.from_json(json.dumps(data["scenario"]))
     axes = [Axis(a["key"], tuple(a["values"]), a["unit"]) for a in data["axes"]]
-    return Sweep(scen, axes, data["points"], data.get("wall_s", 0.0))
+    return Sweep(scen, axes, data["points"], data.get("wall_s", 0.0), data.get("resumed", 0))
+
+
+COLUMNS = ("measured", "stable", "mean_force_N", "swing_N", "contact_losses",
+           "predicted_sampled_stable", "predicted_continuous_stable", "radius_force",
+           "radius_tracker", "loop_delay_samples", "near_boundary", "log")
+"""The table's columns after the axes' values (CSV and Parquet alike)."""
+
+
+def table_rows(sw: Sweep) -> list[dict[str, Any]]:
+    """One row per point, typed (None where a failed run measured nothing): the axes'
+    values, the measurement, both predictions, the log's path."""
+    rows = []
+    for p in sw.points:
+        m, pr = p["measured"], p["predicted"]
+        rows.append({**{a.key: p["values"][a.key] for a in sw.axes},
+                     "measured": m.get("label", "FAILED: " + str(m.get("error", ""))),
+                     "stable": m.get("stable"), "mean_force_N": m.get("mean_force"),
+                     "swing_N": m.get("swing"), "contact_losses": m.get("contact_losses"),
+                     "predicted_sampled_stable": pr["sampled"],
+                     "predicted_continuous_stable": pr["continuous"],
+                     "radius_force": pr["radius_force"], "radius_tracker": pr["radius_tracker"],
+                     "loop_delay_samples": pr["delay_samples"],
+                     "near_boundary": sw.near_boundary(p), "log": m.get("log", "")})
+    return rows
 
 
 def write_csv(sw: Sweep, path: Path) -> Path:
     """One row per point: the values, the measurement, both predictions."""
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow([a.key for a in sw.axes] + [
-            "measured", "stable", "mean_force_N", "swing_N", "contact_losses",
-            "predicted_sampled_stable", "predicted_continuous_stable", "radius_force",
-            "radius_tracker", "loop_delay_samples", "near_boundary", "log"])
-        for p in sw.points:
-            m, pr = p["measured"], p["predicted"]
-            w.writerow([p["values"][a.key] for a in sw.axes] + [
-                m.get("label", "FAILED: " + str(m.get("error", ""))), m.get("stable", ""),
-                m.get("mean_force", ""), m.get("swing", ""), m.get("contact_losses", ""),
-                pr["sampled"], pr["continuous"], f"{pr['radius_force']:.6f}",
-                f"{pr['radius_tracker']:.6f}", pr["delay_samples"], sw.near_boundary(p),
-                m.get("log", "")])
+        w.writerow([a.key for a in sw.axes] + list(COLUMNS))
+        for row in table_rows(sw):
+            w.writerow(f"{v:.6f}" if k.startswith("radius_") else "" if v is None else v
+                       for k, v in row.items())
+    return path
+
+
+def write_parquet(sw: Sweep, path: Path) -> Path:
+    """The CSV's rows as a typed Parquet table (pandas, polars, DuckDB read it as is)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    types = {"measured": pa.string(), "stable": pa.bool_(), "mean_force_N": pa.float64(),
+             "swing_N": pa.float64(), "contact_losses": pa.int64(),
+             "predicted_sampled_stable": pa.bool_(),
+             "predicted_continuous_stable": pa.bool_(), "radius_force": pa.float64(),
+             "radius_tracker": pa.float64(), "loop_delay_samples": pa.int64(),
+             "near_boundary": pa.bool_(), "log": pa.string()}
+    schema = pa.schema([(a.key, pa.float64()) for a in sw.axes]
+                       + [(c, types[c]) for c in COLUMNS])
+    pq.write_table(pa.Table.from_pylist(table_rows(sw), schema=schema), path)
     return path
 
 
 MARKERS = {"converged": ("o", "C2"), "oscillating, decaying": ("o", "C8"),
            "oscillating, persisting": ("s", "C1"), "bouncing": ("^", "C4"),
            "diverging": ("X", "C3")}
+THEORIES = (("sampled", "-", "k", 2.4, "sampled-data theory (rig timing)"),
+            ("continuous", "--", "C0", 1.4, "paper (continuous-time)"))
 
 
-def _boundary_field(sw: Sweep, which: str, n: int = 41) -> tuple[np.ndarray, ...]:
-    """The theory's verdict on a fine grid spanning the map (for its contour)."""
+def _boundary_fields(sw: Sweep, fixed: dict[str, float], n: int
+                     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """Both theories' verdicts on a fine n x n grid spanning the first two axes, the
+    others held at ``fixed`` (for their contours): one prediction a grid point."""
     ax, ay = sw.axes[0], sw.axes[1]
     xs = np.linspace(ax.values[0], ax.values[-1], n)
     ys = np.linspace(ay.values[0], ay.values[-1], n)
-    z = np.zeros((n, n))
+    z = {which: np.full((n, n), math.nan) for which, *_ in THEORIES}
     for i, x in enumerate(xs):
         for j, y in enumerate(ys):
             try:
-                z[j, i] = float(predicted(point(sw.scen, {ax.key: x, ay.key: y}))[which])
+                pr = predicted(point(sw.scen, {**fixed, ax.key: x, ay.key: y}))
             except ConfigError:
-                z[j, i] = math.nan
+                continue
+            for which in z:
+                z[which][j, i] = float(pr[which]) if pr[which] is not None else math.nan
     return xs, ys, z
 
 
-def plot_map(sw: Sweep, path: Path) -> Path:
-    """The stability map: measured classes as markers, the two theories as boundaries."""
-    import matplotlib
+def _score(acc: dict[str, Any], which: str) -> str:
+    a = acc[which]
+    return f"{a['right']}/{a['of']}"
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(10, 6))
-    two = len(sw.axes) == 2
+def _draw_slice(ax: Any, sw: Sweep, fixed: dict[str, float], pts: list[dict[str, Any]],
+                fine: int, legend: dict[str, Any]) -> None:
+    """One panel: the measured classes as markers, the two theories as boundaries; what
+    it drew goes into ``legend`` (label -> a handle), once for all the panels."""
+    from matplotlib.lines import Line2D
+
     ax_x = sw.axes[0]
-    seen: set[str] = set()
-    for p in sw.points:
+    two = len(sw.axes) >= 2
+    for p in pts:
         m = p["measured"]
         label = m.get("label", "run failed")
         marker, color = MARKERS.get(label, ("x", "k"))
@@ -371,36 +481,61 @@ def plot_map(sw: Sweep, path: Path) -> Path:
         y = sw.axes[1].shown(p["values"][sw.axes[1].key]) if two else 0.0
         wrong = m.get("ok") and p["predicted"]["sampled"] != m["stable"]
         ax.scatter([x], [y], marker=marker, c=color, s=70,
-                   edgecolors="k" if wrong else "none", linewidths=1.5,
-                   label=None if label in seen else label, zorder=3)
-        seen.add(label)
-    if two:
+                   edgecolors="k" if wrong else "none", linewidths=1.5, zorder=3)
+        legend.setdefault(label, Line2D([], [], marker=marker, color=color, ls="",
+                                        markersize=8))
+    if two and all(len(a.values) > 1 for a in sw.axes[:2]):  # else nothing to span
         ay = sw.axes[1]
-        for which, style, color, width, name in (
-                ("sampled", "-", "k", 2.4, "sampled-data theory (rig timing)"),
-                ("continuous", "--", "C0", 1.4, "paper (continuous-time)")):
-            xs, ys, z = _boundary_field(sw, which)
-            if np.nanmin(z) < 0.5 < np.nanmax(z):
-                ax.contour(ax_x.shown(xs), ay.shown(ys), z, levels=[0.5], colors=color,
-                           linestyles=style, linewidths=width, zorder=2)
-                ax.plot([], [], color=color, ls=style, lw=width, label=f"{name} boundary")
-            else:
-                ax.plot([], [], color=color, ls=style, lw=width,
-                        label=f"{name}: no boundary in this range")
-        ax.set_ylabel(ay.label)
-    ax.set_xlabel(ax_x.label)
-    acc = sw.accuracy()
-    a, b = acc["sampled"], acc["sampled_away"]
-    ax.set_title(f"{sw.scen.run.id}: {sw.scen.controller.law}, lockstep, {len(sw.points)} runs\n"
-                 f"sampled-data theory right at {a['right']}/{a['of']} points, "
-                 f"{b['right']}/{b['of']} away from its boundary (ringed: predicted wrong)",
-                 fontsize=9)
+        xs, ys, z = _boundary_fields(sw, fixed, fine)
+        for which, style, color, width, name in THEORIES:
+            drawn = np.nanmin(z[which]) < 0.5 < np.nanmax(z[which])
+            if drawn:
+                ax.contour(ax_x.shown(xs), ay.shown(ys), z[which], levels=[0.5],
+                           colors=color, linestyles=style, linewidths=width, zorder=2)
+            key = f"{name} boundary" if drawn else f"{name}: no boundary here"
+            legend.setdefault(key, Line2D([], [], color=color, ls=style, lw=width))
     for axis, set_lim in ((sw.axes[0], ax.set_xlim), (sw.axes[1] if two else None, ax.set_ylim)):
         if axis is not None:  # room around the outer points (contour draws tight)
             lo, hi = axis.shown(axis.values[0]), axis.shown(axis.values[-1])
             pad = 0.06 * (hi - lo or 1.0)
             set_lim(lo - pad, hi + pad)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+
+
+def plot_map(sw: Sweep, path: Path) -> Path:
+    """The stability map: measured classes as markers, the two theories as boundaries;
+    a cube's map is a row of slices, one per value of its third axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = sw.slices()
+    n = len(panels)
+    fig, axs = plt.subplots(1, n, figsize=(10, 6) if n == 1 else (3.6 * n + 2.6, 4.6),
+                            sharex=True, sharey=True, squeeze=False)
+    legend: dict[str, Any] = {}
+    acc = sw.accuracy()
+    for ax, (fixed, pts) in zip(axs[0], panels, strict=True):
+        _draw_slice(ax, sw, fixed, pts, 41 if n == 1 else 25, legend)
+        ax.set_xlabel(sw.axes[0].label)
+        if fixed:
+            third = sw.axes[2]
+            a = sw.accuracy(pts)
+            ax.set_title(f"{third.at(fixed[third.key])}\n"
+                         f"right {_score(a, 'sampled')}: {_score(a, 'sampled_away')} away, "
+                         f"{_score(a, 'sampled_near')} near", fontsize=9)
+    if len(sw.axes) >= 2:
+        axs[0][0].set_ylabel(sw.axes[1].label)
+    head = f"{sw.scen.run.id}: {sw.scen.controller.law}, lockstep, {len(sw.points)} runs"
+    score = (f"sampled-data theory right at {_score(acc, 'sampled')} points: "
+             f"{_score(acc, 'sampled_away')} away from its boundary, "
+             f"{_score(acc, 'sampled_near')} next to it (ringed: predicted wrong)")
+    if n == 1:
+        axs[0][0].set_title(f"{head}\n{score}", fontsize=9)
+    else:
+        fig.suptitle(f"{head}\n{score}", fontsize=10)
+    axs[0][-1].legend(list(legend.values()), list(legend), fontsize=8, loc="upper left",
+                      bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -410,8 +545,9 @@ def plot_map(sw: Sweep, path: Path) -> Path:
 def summary(sw: Sweep) -> str:
     """The terminal report."""
     acc = sw.accuracy()
-    a, b, c = acc["sampled"], acc["sampled_away"], acc["continuous"]
-    lines = [f"{sw.scen.run.id}: {len(sw.points)} runs in {sw.wall_s:.0f} s"]
+    a, b, c, near = acc["sampled"], acc["sampled_away"], acc["continuous"], acc["sampled_near"]
+    lines = [f"{sw.scen.run.id}: {len(sw.points)} runs in {sw.wall_s:.0f} s"
+             + (f" ({sw.resumed} of them kept from an earlier start)" if sw.resumed else "")]
     head = [a_.label for a_ in sw.axes] + ["measured", "sampled-data", "paper"]
     lines.append("  " + " | ".join(f"{h:>22s}" for h in head))
     for p in sw.points:
@@ -424,7 +560,14 @@ def summary(sw: Sweep) -> str:
         lines.append("  " + " | ".join(cells) + mark)
     lines.append(f"sampled-data theory: right at {a['right']} of {a['of']} points "
                  f"({100 * a['share']:.0f}%); away from its boundary {b['right']} of {b['of']} "
-                 f"({100 * b['share']:.0f}%)")
+                 f"({100 * b['share']:.0f}%), next to it {near['right']} of {near['of']}")
+    if len(sw.axes) == 3:
+        third = sw.axes[2]
+        for fixed, pts in sw.slices():
+            s = sw.accuracy(pts)
+            lines.append(f"  at {third.at(fixed[third.key])}: "
+                         f"right at {_score(s, 'sampled')}, away {_score(s, 'sampled_away')}, "
+                         f"near {_score(s, 'sampled_near')}")
     lines.append(f"paper's continuous-time theory: right at {c['right']} of {c['of']} points "
                  f"({100 * c['share']:.0f}%)")
     if acc["failed_runs"]:
