@@ -124,6 +124,14 @@ def _plain(v: Any) -> Any:
     return v
 
 
+@functools.cache
+def _declared(section: type) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A section's fields (msgspec's view) and its type hints: read once a class, since
+    reading them costs ~1 ms and a sweep's map validates thousands of scenarios."""
+    info = {f.name: f for f in msgspec.inspect.type_info(section).fields}
+    return info, typing.get_type_hints(section, include_extras=True)
+
+
 def from_table(section: type[C], table: dict[str, Any], file: str | None, prefix: str) -> C:
     """Build and validate one section from its table (a parsed TOML table).
 
@@ -131,8 +139,7 @@ def from_table(section: type[C], table: dict[str, Any], file: str | None, prefix
     what the field allows: an unknown key, a wrong type, a value outside the field's
     constraints, a number that is not finite, and what the section's ``check`` refuses.
     """
-    info = {f.name: f for f in msgspec.inspect.type_info(section).fields}
-    hints = typing.get_type_hints(section, include_extras=True)
+    info, hints = _declared(section)
 
     def infinite_ok(name: str) -> bool:
         return any(isinstance(m, MayBeInfinite) for m in getattr(hints[name], "__metadata__", ()))

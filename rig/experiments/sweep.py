@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import hashlib
 import itertools
 import json
@@ -126,13 +127,19 @@ def parse_vary(arg: str, base: Scenario) -> Axis:
     return axis
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """A section's type hints, read once (a map's fine grid asks for thousands of points)."""
+    return typing.get_type_hints(cls)
+
+
 def point(base: Scenario, values: dict[str, float]) -> Scenario:
     """The scenario at one grid point (validated)."""
     over: dict[str, Any] = {}
     for k, v in values.items():
         sec, _, name = k.partition(".")
         cls = scen_mod.SECTIONS.get(sec) if sec != "link" or k.count(".") == 1 else None
-        hints = typing.get_type_hints(cls) if cls else {}
+        hints = _hints(cls) if cls else {}
         over[k] = round(v) if hints.get(name) is int else v
     return scen_mod.with_overrides(base, over, "option.vary")
 
@@ -155,6 +162,12 @@ def _tracker_radius(s: Scenario) -> float:
     return _TRACKER[key]
 
 
+_PREDICTED: dict[str, dict[str, Any]] = {}
+"""The paper's laws' predictions by what they depend on: a map's fine grid spans a delay
+axis in many more values than the whole samples they round to."""
+_PREDICTED_MAX = 100_000
+
+
 def predicted(s: Scenario) -> dict[str, Any]:
     """The paper's continuous verdict and the sampled-data one at a point (a user's law:
     its own theory's, as both, or None for neither when it gives none)."""
@@ -167,15 +180,23 @@ def predicted(s: Scenario) -> dict[str, Any]:
         stable = p_law_theory(s).get("stable (law's theory)")
         return {"continuous": stable, "sampled": stable, "radius_force": math.nan,
                 "radius_tracker": math.nan, "delay_samples": scen_mod.loop_delay_steps(s)}
-    loop = force_loop(s)
-    g = gains(s)
     d = scen_mod.loop_delay_steps(s)
-    r_force = (tf.sampled_radius(loop, g, s.run.dt, d) if loop.rigid else arm_radius(s))
-    r_track = _tracker_radius(s)
-    return {"continuous": bool(tf.continuous_stable(loop, g)),
-            "sampled": bool(r_force < 1.0 and r_track < 1.0),
-            "radius_force": float(r_force), "radius_tracker": float(r_track),
-            "delay_samples": d}
+    # what the paper's laws' theories read of a scenario: the links only as whole samples
+    key = json.dumps([msgspec.to_builtins(s.controller), msgspec.to_builtins(s.plant),
+                      msgspec.to_builtins(s.environment), s.run.dt, d,
+                      scen_mod.tracker_delay_steps(s)], sort_keys=True, default=str)
+    if key not in _PREDICTED:
+        if len(_PREDICTED) >= _PREDICTED_MAX:
+            _PREDICTED.clear()
+        loop = force_loop(s)
+        g = gains(s)
+        r_force = (tf.sampled_radius(loop, g, s.run.dt, d) if loop.rigid else arm_radius(s))
+        r_track = _tracker_radius(s)
+        _PREDICTED[key] = {"continuous": bool(tf.continuous_stable(loop, g)),
+                           "sampled": bool(r_force < 1.0 and r_track < 1.0),
+                           "radius_force": float(r_force), "radius_tracker": float(r_track),
+                           "delay_samples": d}
+    return dict(_PREDICTED[key])
 
 
 # -- one point, in a child process ---------------------------------------------------
