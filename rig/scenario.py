@@ -12,6 +12,7 @@ runs each variant (III-3 runs Kp x1, x2, x4 this way).
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 import tomllib
@@ -173,18 +174,28 @@ def from_dict(data: dict[str, Any], file: str | None = None) -> Scenario:
     return scen
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """A config class's field types, read once a class (a map's fine grid asks thousands
+    of times)."""
+    return typing.get_type_hints(cls)
+
+
+def key_type(s: Scenario, key: str) -> Any:
+    """The type of the field ``key`` names: a section's (``controller.k_f``) or its law's
+    parameters' (``controller.params.k_p``); None for any other key."""
+    parts = key.split(".")
+    if len(parts) == 3 and parts[:2] == ["controller", "params"]:
+        return _hints(lawfind.law_class(s.controller.law).Config).get(parts[2])
+    sec, _, name = key.partition(".")
+    cls = SECTIONS.get(sec)
+    return _hints(cls).get(name) if cls else None
+
+
 def is_number_key(s: Scenario, key: str) -> bool:
     """Whether ``key`` names a number of the scenario (``controller.k_f``) or of its law's
     parameters (``controller.params.k_p``): what a sweep or a bisection may vary."""
-    parts = key.split(".")
-    if len(parts) == 3 and parts[:2] == ["controller", "params"]:
-        cls = lawfind.law_class(s.controller.law).Config
-        hints = typing.get_type_hints(cls)
-        return hints.get(parts[2]) in (float, int)
-    sec, _, name = key.partition(".")
-    cls = SECTIONS.get(sec)
-    hints = typing.get_type_hints(cls) if cls else {}
-    return hints.get(name) in (float, int)
+    return key_type(s, key) in (float, int)
 
 
 def check_consistency(s: Scenario, file: str | None) -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import functools
 import hashlib
 import itertools
 import json
@@ -33,7 +32,6 @@ import signal
 import sys
 import tempfile
 import time
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -127,20 +125,9 @@ def parse_vary(arg: str, base: Scenario) -> Axis:
     return axis
 
 
-@functools.cache
-def _hints(cls: type) -> dict[str, Any]:
-    """A section's type hints, read once (a map's fine grid asks for thousands of points)."""
-    return typing.get_type_hints(cls)
-
-
 def point(base: Scenario, values: dict[str, float]) -> Scenario:
     """The scenario at one grid point (validated)."""
-    over: dict[str, Any] = {}
-    for k, v in values.items():
-        sec, _, name = k.partition(".")
-        cls = scen_mod.SECTIONS.get(sec) if sec != "link" or k.count(".") == 1 else None
-        hints = _hints(cls) if cls else {}
-        over[k] = round(v) if hints.get(name) is int else v
+    over = {k: round(v) if scen_mod.key_type(base, k) is int else v for k, v in values.items()}
     return scen_mod.with_overrides(base, over, "option.vary")
 
 
@@ -273,18 +260,20 @@ class Sweep:
         """Points by their index on the grid."""
         return {tuple(p["index"]): p for p in self.points}
 
-    def near_boundary(self, p: dict[str, Any]) -> bool:
-        """Whether a grid neighbour of ``p`` (along any axis) is predicted (sampled-data)
-        otherwise."""
+    def near_boundary(self) -> set[str]:
+        """The names of the points with a grid neighbour (along any axis) that is
+        predicted (sampled-data) otherwise."""
         idx = self.grid_index()
-        for dim in range(len(self.axes)):
-            for step in (-1, 1):
+        near = set()
+        for p in self.points:
+            for dim, step in itertools.product(range(len(self.axes)), (-1, 1)):
                 j = list(p["index"])
                 j[dim] += step
                 q = idx.get(tuple(j))
                 if q is not None and q["predicted"]["sampled"] != p["predicted"]["sampled"]:
-                    return True
-        return False
+                    near.add(p["name"])
+                    break
+        return near
 
     def slices(self) -> list[tuple[dict[str, float], list[dict[str, Any]]]]:
         """The map's panels: for a cube, one per value of the third axis (that value and
@@ -300,8 +289,9 @@ class Sweep:
         right: all of them, those away from the sampled-data boundary, those next to it."""
         points = self.points if points is None else points
         done = [p for p in points if p["measured"].get("ok")]
-        near = [p for p in done if self.near_boundary(p)]
-        away = [p for p in done if p not in near]
+        by_boundary = self.near_boundary()
+        near = [p for p in done if p["name"] in by_boundary]
+        away = [p for p in done if p["name"] not in by_boundary]
 
         def share(ps: list[dict[str, Any]], which: str) -> dict[str, Any]:
             ps = [p for p in ps if p["predicted"][which] is not None]  # a law with no theory
@@ -413,6 +403,7 @@ def table_rows(sw: Sweep) -> list[dict[str, Any]]:
     """One row per point, typed (None where a failed run measured nothing): the axes'
     values, the measurement, both predictions, the log's path."""
     rows = []
+    near = sw.near_boundary()
     for p in sw.points:
         m, pr = p["measured"], p["predicted"]
         rows.append({**{a.key: p["values"][a.key] for a in sw.axes},
@@ -423,7 +414,7 @@ def table_rows(sw: Sweep) -> list[dict[str, Any]]:
                      "predicted_continuous_stable": pr["continuous"],
                      "radius_force": pr["radius_force"], "radius_tracker": pr["radius_tracker"],
                      "loop_delay_samples": pr["delay_samples"],
-                     "near_boundary": sw.near_boundary(p), "log": m.get("log", "")})
+                     "near_boundary": p["name"] in near, "log": m.get("log", "")})
     return rows
 
 
