@@ -6,7 +6,8 @@ CAN hub's relay waited for the GIL (up to 5 ms a frame) and the router's threads
 at normal priority behind the SCHED_FIFO nodes. ``python -m forcerig.bus.busproc`` starts
 them, prints ``ZENOH tcp/127.0.0.1:PORT`` and (with ``--can-hub``) ``CANHUB
 127.0.0.1:PORT`` on stdout, then ``CLIENTS n`` whenever the number of CAN clients
-changes, and runs until SIGINT/SIGTERM or until its stdin closes (its parent died).
+changes (and ``SCHED`` with the scheduling it was granted, ``bus.sched``), and runs
+until SIGINT/SIGTERM or until its stdin closes (its parent died).
 The router listens on loopback only (or, with ``--host``, on the one address of its
 host given: ``--hosts netns``), and on more endpoints only when given them on
 purpose (``--listen``); ``--no-zenoh`` runs the CAN hub alone, for a rig that uses a
@@ -21,8 +22,8 @@ import signal
 import sys
 import threading
 
+from forcerig.bus import sched
 from forcerig.bus.canloop import CanHub
-from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import ORPHAN_EXIT, end_within, exit_code
 from forcerig.bus.session import start_router
 from forcerig.errors import BusError
@@ -51,8 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--can-hub", action="store_true", help="also run the loopback CAN hub")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = none)")
     args = p.parse_args(argv)
-    if args.priority > 0:
-        realtime_thread(args.priority)  # before the router: its threads inherit it
+    # before the router: its threads inherit it (no custom slice: it is off the loop's
+    # critical path but for the CAN hub's relay, and at most SCHED_FIFO helps it)
+    granted = sched.best(args.priority, 0) if args.priority > 0 else None
     stop = threading.Event()
     signalled = [0]  # a signal's stop is reported in the exit code (bus.node.exit_code)
 
@@ -81,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     hub = CanHub() if args.can_hub else None
     if hub is not None:
         _say(f"CANHUB {hub.address}")
+    if granted is not None:
+        _say(f"SCHED {granted.text()}")
     clients = -1
     try:
         while not stop.wait(0.005) and not signalled[0]:

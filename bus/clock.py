@@ -20,7 +20,6 @@ and the time given up is in ``slipped_ns``: a run's report says how its clock fa
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -79,7 +78,7 @@ class WallClock:
         """Sleep until the next step's deadline; returns how late we woke, ns.
 
         Sleeps to the absolute deadline (no spinning: on a 2-core machine a spin steals
-        the peers' CPU); with a 1 us timer slack (``realtime_thread``) the wake-up comes
+        the peers' CPU); with a 1 us timer slack (``bus.sched.best``) the wake-up comes
         ~50-100 us after the deadline. A step overruns when it wakes more than dt late;
         one more than ``slip_after`` late slips the clock: the next step is due dt after
         this one (counted in ``slips``, the time given up in ``slipped_ns``).
@@ -105,31 +104,6 @@ def steps_per(rate_hz: float, dt: float) -> int:
     """Plant steps per period of something at ``rate_hz`` (the sensor's samples, the view's
     frames): the one rounding of 1 / (rate dt) every node and the recorder use."""
     return max(1, round(1.0 / (rate_hz * dt)))
-
-
-def realtime_thread(priority: int) -> str:
-    """Ask for SCHED_FIFO at ``priority`` and a 1 us timer slack; say what was granted.
-
-    The rig's realtime clock needs the plant (and its peers) to wake on time on a
-    shared 2-core machine; without the privilege it runs at normal priority and the
-    log says so.
-    """
-    granted = []
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        PR_SET_TIMERSLACK = 29
-        if libc.prctl(PR_SET_TIMERSLACK, 1000, 0, 0, 0) == 0:
-            granted.append("timer slack 1 us")
-    except (OSError, AttributeError):
-        pass
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        granted.append(f"SCHED_FIFO {priority}")
-    except (PermissionError, OSError, AttributeError) as exc:
-        granted.append(f"normal priority ({type(exc).__name__})")
-    return ", ".join(granted)
 
 
 def make_clock(kind: str, dt: float) -> LockstepClock | WallClock:

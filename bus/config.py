@@ -202,6 +202,9 @@ class RunCfg(Config, frozen=True):
     settle: Annotated[float, FRACTION] = 0.25
     # realtime clock: SCHED_FIFO priority asked for the nodes (0 = none)
     rt_priority: Annotated[int, NONNEGATIVE] = 50
+    # realtime clock, where SCHED_FIFO is refused: the custom time slice (EEVDF, Linux >=
+    # 6.12) the loop nodes ask for instead, us (0 = the kernel's default)
+    rt_slice_us: Annotated[int, msgspec.Meta(ge=0, le=100_000)] = 100
     # Hz of Foxglove's view in the log (the arm's transforms, the force arrow and plot);
     # 0: none (the rig's own channels only)
     viz_rate: Annotated[float, msgspec.Meta(ge=0, le=1000)] = 100.0

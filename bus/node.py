@@ -30,15 +30,17 @@ import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator
 from types import FrameType
-from typing import Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
 
 import zenoh
 
-from forcerig.bus import schema
-from forcerig.bus.clock import realtime_thread
+from forcerig.bus import sched, schema
 from forcerig.bus.schema import Event, Message, Stats
 from forcerig.bus.session import encoding_for, open_session, wait_peers
 from forcerig.errors import ProtocolError
+
+if TYPE_CHECKING:
+    from forcerig.bus.config import RunCfg
 
 M = TypeVar("M", bound=Message)
 
@@ -144,6 +146,7 @@ class NodeRuntime:
         self.signalled = 0  # the signal that stopped the node, 0 = none
         self._gc_ready: dict[str, int] = {}  # gc_counts() when the node said it was ready
         self.orphaned = False  # the orchestrator's token went away: it is gone
+        self.scheduling: sched.Scheduling | None = None  # what run_node was granted
         self._orchestrator_seen = False
         self._orchestrator_gone = False
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -296,6 +299,8 @@ class NodeRuntime:
         self._publisher(f"{schema.LOG}/{self.name}")  # declared before the run, not at step 0
         have = wait_peers(self.session, peers, timeout)
         self.values["zenoh_peers"] = float(have)
+        if self.scheduling is not None:  # before the token: the orchestrator has it at ready
+            self.event("scheduling", self.scheduling.text())
         settle_heap()
         self._gc_ready = gc_counts()
         self._token = self.session.liveliness().declare_token(
@@ -475,24 +480,35 @@ def node_priority(clock: str, base: int, below: int = 0) -> int:
     return max(base - below, 1) if clock == "realtime" and base > 0 else 0
 
 
+def loop_scheduling(run: RunCfg, below: int = 0) -> tuple[int, int]:
+    """What a node on the control loop asks for: (SCHED_FIFO priority, custom slice in us),
+    both 0 under lockstep (nothing there waits on the wall clock)."""
+    prio = node_priority(run.clock, run.rt_priority, below)
+    return prio, run.rt_slice_us if run.clock == "realtime" else 0
+
+
 def run_node(
-    name: str, connect: str, body: Callable[[NodeRuntime], int], rt_priority: int = 0,
-    prefix: str = schema.PREFIX,
+    name: str, connect: str, body: Callable[[NodeRuntime], int],
+    scheduling: tuple[int, int] = (0, 0), prefix: str = schema.PREFIX,
 ) -> int:
     """Run a node's body with a runtime; report a crash as an event; always close.
 
-    ``rt_priority`` > 0 asks for SCHED_FIFO before the session opens, so that Zenoh's
-    own threads inherit it (realtime clock only). ``prefix`` heads every key of the rig
-    the node belongs to (``--prefix``: rigs that share a router).
+    ``scheduling`` (from :func:`loop_scheduling`): the SCHED_FIFO priority, else the custom
+    slice, asked for before the session opens, so that Zenoh's own threads share what was
+    granted (``bus.sched.best``); the node says what it got on its stdout and in a
+    ``scheduling`` event, which the run's header and its log carry. ``prefix`` heads
+    every key of the rig the node belongs to (``--prefix``: rigs that share a router).
     """
     die_with_parent()
     signal.signal(signal.SIGALRM, signal.SIG_DFL)  # end_within: the kernel's own action
     zenoh.init_log_from_env_or("error")  # Zenoh's own errors into the node's log (RUST_LOG)
-    granted = realtime_thread(rt_priority) if rt_priority > 0 else ""
+    granted = sched.best(*scheduling) if any(scheduling) else None
     rt = NodeRuntime(name, connect, schema.check_prefix(prefix))
-    if granted:
-        print(f"[{name}] realtime: {granted}", flush=True)
-        rt.values["sched_fifo"] = float(rt_priority if "SCHED_FIFO" in granted else 0)
+    if granted is not None:
+        print(f"[{name}] scheduling: {granted.text()}", flush=True)
+        rt.scheduling = granted
+        rt.values["sched_fifo"] = float(granted.priority)
+        rt.values["sched_slice_us"] = float(granted.slice_us)
     code = [1]
 
     def work() -> None:

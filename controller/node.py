@@ -34,7 +34,7 @@ from forcerig.bus.linkrx import (
     receiving_end,
 )
 from forcerig.bus.mailbox import ByStep
-from forcerig.bus.node import NodeRuntime, node_priority, run_node
+from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
 from forcerig.bus.schema import COMMAND, PREFIX, STATE, Command, JointState
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.runner import LawRunner
@@ -247,5 +247,5 @@ def _body(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
 
 def main(scen: ControllerSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:
     """Run the controller process (its keys under ``prefix``); returns its exit code."""
-    prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
+    prio = loop_scheduling(scen.run, 5)
     return run_node("controller", connect, lambda rt: _body(rt, scen, can_spec), prio, prefix)

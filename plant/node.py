@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from forcerig.bus.clock import make_clock
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.mailbox import ByStep
-from forcerig.bus.node import NodeRuntime, node_priority, run_node
+from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
 from forcerig.bus.schema import COMMAND, PREFIX, STATE, TRUTH, Command, JointState, PlantTruth
 from forcerig.plant.config import PlantSetup
 from forcerig.plant.disturbance import disturbance_force
@@ -340,5 +340,5 @@ def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:
 
     ``prefix`` heads the keys of the rig it belongs to (``forcerig node --prefix``).
     """
-    prio = node_priority(scen.run.clock, scen.run.rt_priority, 0)
+    prio = loop_scheduling(scen.run, 0)
     return run_node("plant", connect, lambda rt: PlantNode(rt, scen).run(), prio, prefix)

@@ -22,7 +22,7 @@ import numpy as np
 from forcerig.bus.canbus import CanInput, open_can
 from forcerig.bus.clock import steps_per
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
-from forcerig.bus.node import NodeRuntime, node_priority, run_node
+from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
 from forcerig.bus.schema import PREFIX, SAMPLE, TRUTH, PlantTruth, SensorSample
 from forcerig.sensor import protocol
 from forcerig.sensor.config import SensorSetup
@@ -158,6 +158,6 @@ class SensorNode:
 
 def main(scen: SensorSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:
     """Run the sensor process (its keys under ``prefix``); returns its exit code."""
-    prio = node_priority(scen.run.clock, scen.run.rt_priority, 5)
+    prio = loop_scheduling(scen.run, 5)
     return run_node("sensor", connect, lambda rt: SensorNode(rt, scen, can_spec).run(), prio,
                     prefix)

@@ -294,6 +294,17 @@ def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
         out: Path, no_leftovers: None) -> None:
     _s, a, states, steps = _realtime_demo(out)
     assert len(states) == steps + 1  # every state the plant sent is in the log
+    # what each process was granted is in the log, as each node's Stats say it
+    got = read_log(out).metadata["scheduling"]
+    assert {"plant", "sensor", "controller", "recorder", "bus"} <= set(got), got
+    for node in ("plant", "sensor", "controller"):
+        values = a.stats[node].values
+        if values["sched_fifo"] > 0:
+            assert got[node] == f"SCHED_FIFO {values['sched_fifo']:.0f}"
+        else:
+            assert got[node].startswith("fair"), got[node]
+            assert (f"slice {values['sched_slice_us']:.0f} us" in got[node]) == (
+                values["sched_slice_us"] > 0)
     ld = a.loop_delay  # the log's loop delays and the plant's own count agree
     plant = a.stats["plant"].counters
     assert ld.n == plant["commands_seen"] > 0

@@ -28,7 +28,7 @@ from collections import Counter
 
 import zenoh
 
-from forcerig.bus.clock import realtime_thread
+from forcerig.bus.sched import best
 from forcerig.bus.session import PEER_LISTEN, free_port, zenoh_config
 
 KEY = "forcerig-test/stall"
@@ -45,7 +45,7 @@ def _session(endpoint: str, shm: bool, mode: str = "peer") -> zenoh.Session:
 
 def publish(endpoint: str, shm: bool, size: int, rate: float, seconds: float) -> None:
     """Send ``seconds`` of numbered payloads; print how many and the longest put."""
-    realtime_thread(50)
+    best(50, 0)
     s = _session(endpoint, shm)
     pub = s.declare_publisher(KEY, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
                               reliability=zenoh.Reliability.RELIABLE)
@@ -65,7 +65,7 @@ def publish(endpoint: str, shm: bool, size: int, rate: float, seconds: float) ->
 
 def subscribe(endpoint: str, shm: bool, seconds: float) -> None:
     """Take payloads for ``seconds``; print their numbers as runs of consecutive ones."""
-    realtime_thread(47)
+    best(47, 0)
     s = _session(endpoint, shm)
     sub = s.declare_subscriber(KEY, zenoh.handlers.FifoChannel(1 << 16))
     got: list[int] = []

@@ -40,10 +40,9 @@ import can
 import zenoh
 from tqdm import tqdm
 
-from forcerig.bus import schema
+from forcerig.bus import sched, schema
 from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
 from forcerig.bus.canloop import FLAG_EXTENDED
-from forcerig.bus.clock import realtime_thread
 from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
 from forcerig.bus.schema import Event, RunControl
 from forcerig.bus.session import (
@@ -283,6 +282,9 @@ class Orchestrator:
         self._threads: list[threading.Thread] = []
         self._can_recording: _CanRecording | None = None  # the recorder's CAN bus
         self._rt = False  # this thread holds the recorder's SCHED_FIFO priority
+        # what each process of the run was granted (bus.sched), as it says: the recorder's
+        # here, the bus process's on its stdout, the nodes' in their scheduling events
+        self.scheduling: dict[str, str] = {}
         self.endpoint = ""  # the run's Zenoh router, once the bus is up
         self.failure = ""  # why the run failed, the first reason given ("": it did not)
 
@@ -382,12 +384,12 @@ class Orchestrator:
         if prio <= 0:
             return ""
         if on:
-            granted = realtime_thread(prio)
-            self._rt = "SCHED_FIFO" in granted
-            return granted
+            granted = sched.best(prio, 0)
+            self._rt = granted.realtime
+            self.scheduling["recorder"] = granted.text()
+            return granted.text()
         if self._rt:
-            with contextlib.suppress(PermissionError, OSError):
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            sched.drop_realtime()
             self._rt = False
         return ""
 
@@ -444,6 +446,8 @@ class Orchestrator:
                 words = raw.decode().split()
                 if words[:1] == ["CLIENTS"]:
                     self.hub_clients = int(words[1])
+                elif words[:1] == ["SCHED"]:
+                    self.scheduling["bus"] = raw.decode().strip()[6:]
 
         threading.Thread(target=watch, name="bus-stdout", daemon=True).start()
         return proc, said
@@ -658,7 +662,7 @@ class Orchestrator:
         stack.callback(self._stop_hub)  # what of the bus process started, if it fails
         endpoint, hub_address = self._start_bus(hub)
         self.endpoint = endpoint
-        with self._recorder_priority_window() as rt_granted:
+        with self._recorder_priority_window():
             # the session's threads and the recorder's inherit this thread's priority
             session = open_session(endpoint)
             stack.callback(session.close)
@@ -689,8 +693,8 @@ class Orchestrator:
             # the per-step messages come in the nodes' log batches; the rest as sent
             self._record(session, recorder, [schema.key(k, prefix) for k in RECORDED])
             stack.callback(self._stop_recording_threads)
-        if rt_granted:  # taken back: the nodes start at normal priority
-            self.say(f"recorder: {rt_granted}")
+        # the recorder's priority is taken back here: the nodes start at normal priority
+        # and ask for their own; what the recorder's threads hold is said with theirs
         stack.callback(session.declare_subscriber(f"{prefix}/event/*",
                                                   self._on_event).undeclare)
         # a closing node asks what is recorded of it, and waits for it (bus.node)
@@ -715,6 +719,7 @@ class Orchestrator:
         if self.setup.external:
             self._say_external(endpoint, spec)
         self._wait_ready()
+        self._say_scheduling(recorder)
         peers = wait_peers(session, len(NODES), 3.0)
         self.say(f"all nodes ready ({peers} direct Zenoh links to the recorder): start")
         session.put(f"{prefix}/control", RunControl("start", time.monotonic_ns()).to_json(),
@@ -812,6 +817,21 @@ class Orchestrator:
             **{link: json.dumps(dataclasses.asdict(imp))
                for link, imp in self.scen.link.impairments.items()},
         })
+
+    def _say_scheduling(self, recorder: Recorder) -> None:
+        """The run's header line and the log's ``scheduling`` record: what each process
+        was granted (realtime only: under lockstep nothing asks)."""
+        with self._lock:
+            for e in self.events:
+                if e.kind == "scheduling":
+                    self.scheduling[e.node] = e.detail
+        if not self.scheduling:
+            return
+        order = [*NODES, "recorder", "bus"]
+        got = {n: self.scheduling[n] for n in sorted(self.scheduling, key=lambda n: (
+            order.index(n) if n in order else len(order), n))}
+        self.say("scheduling: " + "; ".join(f"{n}: {t}" for n, t in got.items()))
+        recorder.metadata("scheduling", got)
 
     def _say_external(self, endpoint: str, spec: str) -> None:
         """How to start the nodes the run waits for (on another host: through the address

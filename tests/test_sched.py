@@ -1,0 +1,66 @@
+"""bus.sched: each process takes the best scheduling it may have, and says what it got."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from forcerig.bus import sched
+from forcerig.bus.sched import Scheduling
+
+# a child without CAP_SYS_NICE (dropped from its bounding set before exec: root's children
+# then lack it too) and with RLIMIT_RTPRIO 0: exactly a plain user's scheduling privileges
+AS_PLAIN_USER = """
+import ctypes, json, os, resource, sys
+libc = ctypes.CDLL(None, use_errno=True)
+if os.geteuid() == 0:
+    assert libc.prctl(24, 23, 0, 0, 0) == 0  # PR_CAPBSET_DROP, CAP_SYS_NICE
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+os.execv(sys.executable, [sys.executable, "-c", sys.argv[1]])
+"""
+BEST = """
+import json
+from forcerig.bus import sched
+g = sched.best(50, 100)
+print(json.dumps([g.policy, g.priority, g.slice_us, g.why, g.text(), sched.set_slice(100)]))
+"""
+
+
+def test_each_level_says_what_it_got_and_why_not_better() -> None:
+    assert Scheduling("fifo", 50).text() == "SCHED_FIFO 50"
+    assert Scheduling("fair", 0, 100, "no realtime priority").text() == \
+        "fair, slice 100 us (no realtime priority)"
+    assert Scheduling("fair", 0, 0, "no realtime priority").text() == \
+        "fair (no realtime priority)"
+    assert Scheduling("fair").text() == "fair"
+    assert Scheduling("fifo", 45).realtime and not Scheduling("fair", 0, 100).realtime
+
+
+def test_a_plain_user_gets_the_fair_scheduler_with_a_slice_where_the_kernel_has_them() -> None:
+    r = subprocess.run([sys.executable, "-c", AS_PLAIN_USER, BEST], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    policy, prio, slice_us, why, text, slices_here = json.loads(r.stdout)
+    assert (policy, prio) == ("fair", 0)
+    assert why.startswith("no realtime priority")
+    if slices_here:  # this kernel has custom slices (Linux >= 6.12): the short one is held
+        assert slice_us == 100 and text == "fair, slice 100 us (no realtime priority)"
+    else:
+        assert slice_us == 0 and "no custom slices" in why
+
+
+def test_predict_leaves_the_calling_thread_as_it_was() -> None:
+    before = os.sched_getscheduler(0)
+    got = sched.predict(0, 100)
+    assert os.sched_getscheduler(0) == before
+    assert got.policy == "fair" and got.slice_us in (0, 100)
+
+
+@pytest.mark.skipif(sched.predict(1, 0).policy != "fifo", reason="no SCHED_FIFO for this user")
+def test_with_the_privilege_a_node_gets_sched_fifo() -> None:
+    got = sched.predict(10, 100)
+    assert got.text() == "SCHED_FIFO 10" and got.slice_us == 0
