@@ -79,7 +79,7 @@ class FakeRuntime:
     def publish(self, topic: str, msg: Any, *, wire: bool = True) -> None:
         payload = msg.to_json()
         if wire:
-            for box in self._routes.get(topic, []):
+            for box in self._routes.get(str(topic), []):
                 box.queue.append(payload)
         self._log.append((topic, payload))
         if len(self._log) > 30:
@@ -88,9 +88,10 @@ class FakeRuntime:
             pack_log(self._log)
             self._log = []
 
-    def inbox(self, topic: str, kind: type) -> FakeInbox:
-        box = FakeInbox(kind)
-        self._routes.setdefault(topic, []).append(box)
+    def inbox(self, topic: Any) -> FakeInbox:
+        """An input on ``topic`` (a ``bus.schema.Topic``: its name and its messages' type)."""
+        box = FakeInbox(topic.type)
+        self._routes.setdefault(str(topic), []).append(box)
         return box
 
     def event(self, kind: str, detail: str = "", severity: str = "info") -> None:
