@@ -156,8 +156,10 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
                for k in NODES for kind in ("python", "zenoh")}
     log = read_log(out)
     d = loop_delays(log)[1]
-    plant = next((m["counters"] for m in log.get("stats") if m["node"] == "plant"), {})
-    e2e = latency(log).get("end to end (state sent -> its command at the plant)", {})
+    stats = log.stats().get("plant")
+    plant = dict(stats.counters) if stats is not None else {}
+    e2e = latency(log).get("end to end (state sent -> its command at the plant)")
+    rtt = e2e.p50_us if e2e is not None and e2e.p50_us is not None else float("nan")
     return {
         "cores_total": sum(per.values()), "per_process": per,
         "us_per_step": {k: v * dt * 1e6 for k, v in per.items()},
@@ -170,7 +172,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
         "max": int(d.max()) if d.size else -1,
         "hist": {int(k): int(v) for k, v in zip(*np.unique(d, return_counts=True),
                                                  strict=True)},
-        "rtt_p50_us": e2e.get("p50_us", float("nan")), "exit": p.returncode,
+        "rtt_p50_us": rtt, "exit": p.returncode,
         # a node that was gone when the window closed: the run ended early (e.g. a limit
         # stop), its CPU figures cover less than the window and are not comparable
         "ended_early": gone,
