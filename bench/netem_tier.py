@@ -320,10 +320,19 @@ def check_possible() -> str:
         hosts_possible()
     except Exception as e:  # what is missing, said
         return str(e)
-    if subprocess.run(["modprobe", "sch_netem"], capture_output=True).returncode != 0 and \
-            not Path("/sys/module/sch_netem").exists():
-        return "this kernel has no netem (sch_netem)"
-    return ""
+    if Path("/sys/module/sch_netem").exists():
+        return ""
+    # a module not loaded yet (modprobe), or netem built into the kernel (no /sys/module
+    # entry then): a netem qdisc on the loopback of a throwaway network namespace says
+    for probe in (["modprobe", "sch_netem"],
+                  ["unshare", "--net", "sh", "-c", "ip link set lo up && "
+                   "tc qdisc add dev lo root netem delay 1ms"]):
+        try:
+            if subprocess.run(probe, capture_output=True, timeout=10).returncode == 0:
+                return ""
+        except (OSError, subprocess.TimeoutExpired):  # no modprobe (a container), no tc
+            pass
+    return "this kernel has no netem (sch_netem)"
 
 
 def duration(text: str) -> float:
