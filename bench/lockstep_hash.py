@@ -12,6 +12,9 @@ are bit for bit the same and, where not, the largest difference in q, dq and tau
 
     .venv/bin/python bench/lockstep_hash.py --out runs/hash-new.json [ROW ...]
     .venv/bin/python bench/lockstep_hash.py --compare runs/hash-old.json runs/hash-new.json
+
+``--set SECTION.KEY=VALUE`` is handed to each run (``--set run.duration=0.5``: short runs,
+to be compared only with fingerprints made with the same overrides).
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ def fingerprint(path: Path) -> dict[str, Any]:
             "trajectories": traj}
 
 
-def run_rows(rows: list[str], out: Path) -> None:
+def run_rows(rows: list[str], out: Path, sets: tuple[str, ...] = ()) -> None:
     from forcerig.rig.judging.rows import paper_rows
 
     known = paper_rows()
@@ -86,10 +89,14 @@ def run_rows(rows: list[str], out: Path) -> None:
             log = Path(tmp) / f"{row}.mcap"
             p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run",
                                 str(known[row].path), "--clock", "lockstep", "--no-progress",
-                                "--set", "bisect.key=", "--out", str(log)], cwd=ROOT,
+                                "--set", "bisect.key=", *(w for kv in sets for w in
+                                                          ("--set", kv)),
+                                "--out", str(log)], cwd=ROOT,
                                capture_output=True, text=True)
-            logs = sorted(Path(tmp).glob(f"{row}.*mcap")) + ([log] if log.exists() else [])
-            for lg in sorted(set(logs)):
+            # the row's log and its variants' (ROW.VARIANT.mcap), each once
+            logs = sorted(set(Path(tmp).glob(f"{row}.*mcap")) | ({log} if log.exists()
+                                                                  else set()))
+            for lg in logs:
                 result[lg.name] = fingerprint(lg)
             verdict = (p.stdout.strip().splitlines() or ["?"])[-1]
             print(f"{row}: {len(logs)} run(s), {verdict} ({time.monotonic() - t0:.0f} s)",
@@ -132,10 +139,13 @@ def main() -> int:
     p.add_argument("rows", nargs="*", help="rows to run (default: all of the paper's)")
     p.add_argument("--out", default="runs/lockstep-hash.json", help="fingerprints file")
     p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="compare two files")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   dest="sets", help="passed to each forcerig run (repeatable), e.g. "
+                   "run.duration=0.5 for short runs (compare only files made alike)")
     args = p.parse_args()
     if args.compare:
         return compare(Path(args.compare[0]), Path(args.compare[1]))
-    run_rows(args.rows, Path(args.out))
+    run_rows(args.rows, Path(args.out), tuple(args.sets))
     return 0
 
 
