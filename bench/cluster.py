@@ -7,12 +7,15 @@ machine's load falls on both), medians printed:
 - the sweep: ``run_sweep`` of ``sweep-direct`` on a 2 x 2 grid (K_F 0.5, 1.5 x command
   delay 0, 2 ms; lockstep, ``run.duration`` 1 s), ``--workers`` at a time, wall time of
   the whole call (the embedded cluster's start and close included; no map drawn);
+  ``--grid 2x1`` (K_F alone) and ``--duration`` make it smaller (the test suite's
+  ``--repeat 1 --jobs 2 --grid 2x1 --duration 0.2``: ~20 s);
 - the overhead: ``--jobs`` children that print ``{}`` and exit, through ``run_many`` and
   ``run_many_dask``: what each engine adds to a job beyond the job itself.
 
 Every process is the engines' own children, stopped by them. Run lockstep only, niced:
 
     nice -n 10 .venv/bin/python bench/cluster.py [--repeat 3] [--workers 2] [--jobs 8]
+        [--grid 2x2] [--duration 1]
 """
 
 from __future__ import annotations
@@ -29,12 +32,16 @@ from forcerig.rig.experiments.sweep import parse_vary, run_sweep
 from forcerig.rig.launch.cluster import run_many_dask
 from forcerig.rig.launch.pool import run_many
 
+#: the grids ``--grid`` names: the axes' ``--vary`` specs
+GRIDS = {"2x2": ("controller.k_f=0.5,1.5", "link.command.delay=0,2ms"),
+         "2x1": ("controller.k_f=0.5,1.5",)}
 
-def sweep_once(engine: str, workers: int) -> float:
-    """Wall time of one small sweep on ``engine`` (local | dask), seconds."""
-    base = scen_mod.load("sweep-direct", {"run.duration": 1.0})
-    axes = [parse_vary("controller.k_f=0.5,1.5", base),
-            parse_vary("link.command.delay=0,2ms", base)]
+
+def sweep_once(engine: str, workers: int, duration: float = 1.0, grid: str = "2x2") -> float:
+    """Wall time of one small sweep on ``engine`` (local | dask), seconds: ``grid``'s
+    points (:data:`GRIDS`), each a lockstep run of ``duration`` s."""
+    base = scen_mod.load("sweep-direct", {"run.duration": duration})
+    axes = [parse_vary(spec, base) for spec in GRIDS[grid]]
     with tempfile.TemporaryDirectory(prefix="forcerig-bench-") as out:
         t0 = time.monotonic()
         sw = run_sweep(base, axes, Path(out), workers=workers, progress=False, cluster=engine)
@@ -63,19 +70,24 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=8)
+    ap.add_argument("--duration", type=float, default=1.0,
+                    help="run.duration of each point, s (default 1)")
+    ap.add_argument("--grid", choices=sorted(GRIDS), default="2x2",
+                    help="2x2: K_F x command delay (default); 2x1: K_F alone")
     args = ap.parse_args()
     sweeps: dict[str, list[float]] = {"local": [], "dask": []}
     noops: dict[str, list[float]] = {"local": [], "dask": []}
     for i in range(args.repeat):
         for engine in ("local", "dask"):
             noops[engine].append(overhead_once(engine, args.workers, args.jobs))
-            sweeps[engine].append(sweep_once(engine, args.workers))
+            sweeps[engine].append(sweep_once(engine, args.workers, args.duration, args.grid))
             print(f"[{i + 1}/{args.repeat}] {engine:5s} sweep {sweeps[engine][-1]:6.1f} s, "
                   f"{args.jobs} no-op jobs {noops[engine][-1]:5.2f} s", file=sys.stderr)
     med = {k: statistics.median(v) for k, v in sweeps.items()}
     nop = {k: statistics.median(v) for k, v in noops.items()}
     print(f"medians of {args.repeat}, {args.workers} workers:")
-    print(f"  sweep-direct 2x2 (lockstep, 1 s runs): local pool {med['local']:.1f} s, "
+    print(f"  sweep-direct {args.grid} (lockstep, {args.duration:g} s runs): local pool "
+          f"{med['local']:.1f} s, "
           f"embedded dask {med['dask']:.1f} s ({med['dask'] - med['local']:+.1f} s, "
           f"{100 * (med['dask'] / med['local'] - 1):+.0f}%)")
     print(f"  {args.jobs} no-op jobs: local pool {nop['local']:.2f} s, embedded dask "
