@@ -11,6 +11,9 @@ hosts (``--hosts netns``, root), N of each, so that the two meet the same machin
 Everything it starts is its own child and is stopped by PID.
 
     .venv/bin/python bench/demo_repeat.py N [--load] [--no-fifo] [--hosts] [--out runs/repeat]
+        [--set run.duration=2 ...]
+
+``--set`` is handed to each ``forcerig demo`` (shorter demos: ``--set run.duration=2``).
 """
 
 from __future__ import annotations
@@ -27,11 +30,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from realtime import ROOT, busy_core
 
 
-def one(i: int, out: Path, no_fifo: bool, hosts: bool = False) -> tuple[str, str]:
+def one(i: int, out: Path, no_fifo: bool, hosts: bool = False,
+        sets: tuple[str, ...] = ()) -> tuple[str, str]:
     """One demo: (outcome, the lines worth keeping). Outcome: reproduced / timing / disagrees
-    / failed."""
+    / failed. ``sets``: ``forcerig demo --set`` overrides (``run.duration=2``)."""
     cmd = [sys.executable, "-m", "forcerig.rig.cli", "demo", "--out", str(out / f"demo{i}"),
            "--no-progress", "--json"]
+    for kv in sets:
+        cmd += ["--set", kv]
     if no_fifo:
         cmd += ["--set", "run.rt_priority=0"]
     if hosts:
@@ -63,6 +69,9 @@ def main() -> int:
     p.add_argument("--hosts", action="store_true",
                    help="alternate loopback and --hosts netns demos (N of each; root)")
     p.add_argument("--out", default="runs/repeat", help="folder for the demos' logs")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   dest="sets", help="passed to forcerig demo (repeatable), e.g. "
+                   "run.duration=2 for short demos")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -73,7 +82,7 @@ def main() -> int:
         for i in range(args.n):
             for kind in kinds:
                 outcome, notes = one(i if kind == "loopback" else 1000 + i, out,
-                                     args.no_fifo, kind == "hosts")
+                                     args.no_fifo, kind == "hosts", tuple(args.sets))
                 tally[kind][outcome] += 1
                 print(f"[{i + 1}/{args.n} {kind}] {outcome:10s} {notes}", flush=True)
     cond = ", ".join(w for w, on in (("one core busy", args.load),
