@@ -14,6 +14,7 @@
 # shares. For bus/orchestrator, py-spy (the test extra) samples the process for SECONDS-4 s
 # into runs/profile-NODE.txt (raw folded stacks; py-spy needs ptrace: root, or
 # kernel.yama.ptrace_scope = 0). The run is this script's own child, stopped by PID.
+# PROFILE_OUT=DIR writes the profile there instead of runs/ (relative: to the repository).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 node=${1:?usage: bench/profile.sh NODE [SECONDS] [SCENARIO] [options...]}
@@ -24,7 +25,8 @@ case "$node" in plant|sensor|controller|bus|orchestrator) ;;
     *) echo "NODE must be one of plant, sensor, controller, bus, orchestrator" >&2; exit 2 ;;
 esac
 PY=.venv/bin/python
-mkdir -p runs
+out=${PROFILE_OUT:-runs}
+mkdir -p "$out"
 tmp=$(mktemp -d)
 run=""
 cleanup() {
@@ -42,8 +44,8 @@ plant|sensor|controller)
     wait "$run" || true
     run=""
     [ -f "$tmp/$node.prof" ] || { echo "no profile from $node:"; tail "$tmp/run.out"; exit 1; }
-    cp "$tmp/$node.prof" "runs/profile-$node.prof"
-    "$PY" - "runs/profile-$node.prof" <<'PYEOF'
+    cp "$tmp/$node.prof" "$out/profile-$node.prof"
+    "$PY" - "$out/profile-$node.prof" <<'PYEOF'
 import pstats, sys
 st = pstats.Stats(sys.argv[1])
 print(f"{sys.argv[1]}: {st.total_tt:.2f} s of the loop thread's CPU (cProfile, ~2x inflated)")
@@ -62,7 +64,7 @@ PYEOF
         done
     fi
     "$SPY" record -p "$pid" -d $(( secs > 5 ? secs - 4 : 1 )) -r 250 -f raw \
-        -o "runs/profile-$node.txt" --nonblocking > /dev/null 2>&1
-    echo "py-spy raw folded stacks of $node (pid $pid): runs/profile-$node.txt"
+        -o "$out/profile-$node.txt" --nonblocking > /dev/null 2>&1
+    echo "py-spy raw folded stacks of $node (pid $pid): $out/profile-$node.txt"
     ;;
 esac
