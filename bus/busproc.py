@@ -51,10 +51,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="no router (the rig uses one of its own): the CAN hub only")
     p.add_argument("--can-hub", action="store_true", help="also run the loopback CAN hub")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = none)")
+    p.add_argument("--nice", type=int, default=0,
+                   help="without SCHED_FIFO: the nice value to run at (off the loop: "
+                   "the realtime nodes first)")
     args = p.parse_args(argv)
     # before the router: its threads inherit it (no custom slice: it is off the loop's
-    # critical path but for the CAN hub's relay, and at most SCHED_FIFO helps it)
-    granted = sched.best(args.priority, 0) if args.priority > 0 else None
+    # critical path but for the CAN hub's relay; without SCHED_FIFO it gives way)
+    granted = sched.best(args.priority, 0, args.nice) if args.priority or args.nice else None
     stop = threading.Event()
     signalled = [0]  # a signal's stop is reported in the exit code (bus.node.exit_code)
 

@@ -19,7 +19,10 @@ Zenoh's threads share it.
 
 Which processes get a slice is measured, not guessed (the commit that chose it says how):
 the nodes on the loop (plant, sensor, controller) do; the recorder, which wakes every 20 ms
-for a batch, does not (with it on every process the loop got worse, not better).
+for a batch, does not (with it on every process the loop got worse, not better). What is
+off the loop (the recorder, the bus process) and gets no SCHED_FIFO is instead given a
+higher nice value (:data:`OFF_LOOP_NICE`): any user may lower a task's own priority, and
+the fair scheduler then lets the loop's nodes run first when the two CPUs are contended.
 """
 
 from __future__ import annotations
@@ -41,6 +44,9 @@ LOOP_SLICE_US: Final = 100
 _SYSCALLS: Final = {"x86_64": (314, 315), "i686": (351, 352), "aarch64": (274, 275),
                     "armv7l": (380, 381), "riscv64": (274, 275), "ppc64le": (355, 356),
                     "s390x": (345, 346)}
+#: The nice value of what is off the loop (recorder, bus process) without SCHED_FIFO:
+#: its weight is then ~1/10 of a loop node's (the kernel's table: 110 against 1024).
+OFF_LOOP_NICE: Final = 10
 
 
 class _SchedAttr(ctypes.Structure):
@@ -68,6 +74,7 @@ class Scheduling:
     slice_us: int = 0
     why: str = ""
     timer_slack_ns: int = 0
+    nice: int = 0
 
     @property
     def realtime(self) -> bool:
@@ -80,6 +87,8 @@ class Scheduling:
         if self.realtime:
             return f"SCHED_FIFO {self.priority}"
         head = f"fair, slice {self.slice_us} us" if self.slice_us else "fair"
+        if self.nice:
+            head += f", nice {self.nice}"
         return f"{head} ({self.why})" if self.why else head
 
 
@@ -144,24 +153,39 @@ def rtprio_limit() -> int:
     return 99 if soft == resource.RLIM_INFINITY else int(soft)
 
 
-def best(priority: int, slice_us: int) -> Scheduling:
+def best(priority: int, slice_us: int, nice: int = 0) -> Scheduling:
     """Take the best scheduling this thread may have: SCHED_FIFO at ``priority`` (0: not
     asked), else the fair scheduler with a ``slice_us`` slice (0: not asked), else the
-    default. Also sets a 1 us timer slack. Call it before the threads that should share it
-    are created."""
+    default; at the fair scheduler, a ``nice`` value above this thread's own is taken too
+    (what is off the loop). Also sets a 1 us timer slack. Call it before the threads that
+    should share it are created."""
     slack = set_timer_slack()
     why = ""
     if priority > 0:
         why = _fifo(priority)
         if not why:
             return Scheduling("fifo", priority, 0, "", slack)
+    niced = lower_priority(0, nice) if nice > 0 else 0
     if slice_us > 0:
         got = set_slice(slice_us)
         if got:
-            return Scheduling("fair", 0, got, why, slack)
+            return Scheduling("fair", 0, got, why, slack, niced)
         why = "; ".join(w for w in (why, "this kernel has no custom slices (Linux < 6.12)")
                         if w)
-    return Scheduling("fair", 0, 0, why, slack)
+    return Scheduling("fair", 0, 0, why, slack, niced)
+
+
+def lower_priority(tid: int, nice: int) -> int:
+    """Raise the nice value of thread ``tid`` (0: this one) to ``nice`` if it is lower;
+    returns the nice value it has now (0 where it could not be read). Unprivileged: any
+    user may lower the priority of their own threads (raising it back is privileged)."""
+    try:
+        now = os.getpriority(os.PRIO_PROCESS, tid)
+        if now < nice:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)  # on Linux: that thread alone
+        return os.getpriority(os.PRIO_PROCESS, tid)
+    except OSError:
+        return 0
 
 
 def drop_realtime() -> None:

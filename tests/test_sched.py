@@ -64,3 +64,16 @@ def test_predict_leaves_the_calling_thread_as_it_was() -> None:
 def test_with_the_privilege_a_node_gets_sched_fifo() -> None:
     got = sched.predict(10, 100)
     assert got.text() == "SCHED_FIFO 10" and got.slice_us == 0
+
+
+def test_what_is_off_the_loop_gives_way_without_realtime_priority() -> None:
+    """The recorder and the bus process, refused SCHED_FIFO, take a higher nice value
+    (any user may): a thread of their own, not the caller's."""
+    code = BEST.replace("g = sched.best(50, 100)", "g = sched.best(50, 0, sched.OFF_LOOP_NICE)")
+    code = code.replace("sched.set_slice(100)", "os.getpriority(os.PRIO_PROCESS, 0)")
+    r = subprocess.run([sys.executable, "-c", AS_PLAIN_USER, "import os\n" + code],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    policy, _prio, slice_us, _why, text, nice_now = json.loads(r.stdout)
+    assert (policy, slice_us, nice_now) == ("fair", 0, sched.OFF_LOOP_NICE)
+    assert text == f"fair, nice {sched.OFF_LOOP_NICE} (no realtime priority)"

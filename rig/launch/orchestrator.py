@@ -285,6 +285,8 @@ class Orchestrator:
         # what each process of the run was granted (bus.sched), as it says: the recorder's
         # here, the bus process's on its stdout, the nodes' in their scheduling events
         self.scheduling: dict[str, str] = {}
+        self._tids: set[str] = set()  # this process's threads before the recorder's window
+        self._recorder_sched: sched.Scheduling | None = None
         self.endpoint = ""  # the run's Zenoh router, once the bus is up
         self.failure = ""  # why the run failed, the first reason given ("": it did not)
 
@@ -386,11 +388,19 @@ class Orchestrator:
         if on:
             granted = sched.best(prio, 0)
             self._rt = granted.realtime
+            self._recorder_sched = granted
             self.scheduling["recorder"] = granted.text()
+            self._tids = set(os.listdir("/proc/self/task"))
             return granted.text()
         if self._rt:
             sched.drop_realtime()
             self._rt = False
+        else:  # no SCHED_FIFO: what the window made (Zenoh's threads, ours) gives way
+            niced = [sched.lower_priority(int(tid), sched.OFF_LOOP_NICE)
+                     for tid in set(os.listdir("/proc/self/task")) - self._tids]
+            if niced and self._recorder_sched is not None:
+                self.scheduling["recorder"] = dataclasses.replace(
+                    self._recorder_sched, nice=min(niced)).text()
         return ""
 
     def _start_bus(self, can_hub: bool) -> tuple[str, str | None]:
@@ -404,7 +414,9 @@ class Orchestrator:
         if self.setup.router and not can_hub:
             return self.setup.router, None
         prio = node_priority(self.scen.run.clock, self.scen.run.rt_priority, 2)
-        base = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio)]
+        nice = sched.OFF_LOOP_NICE if self.scen.run.clock == "realtime" else 0
+        base = [sys.executable, "-m", "forcerig.bus.busproc", "--priority", str(prio),
+                "--nice", str(nice)]
         if self.net is not None:
             on = self.net.router_on
             both = can_hub and on == "controller"
