@@ -1,8 +1,8 @@
 """The ``forcerig`` command: run experiments, predict, analyse, run single nodes.
 
 Argument parsing lives only in this package: each subcommand's parser is beside its
-handler (``runs``, ``studies``, ``logs``, ``live``, ``wire``), over what they share
-(``options``); every handler calls a ``main``-style function with a validated
+handler (``runs``, ``studies``, ``logs``, ``live``, ``wire``, ``doctor``), over what they
+share (``options``); every handler calls a ``main``-style function with a validated
 configuration, and errors raised below name no flag.
 """
 
@@ -14,7 +14,7 @@ import sys
 
 from forcerig import __version__
 from forcerig.errors import RigError
-from forcerig.rig.cli import live, logs, runs, studies, wire
+from forcerig.rig.cli import doctor, live, logs, runs, studies, wire
 from forcerig.rig.cli.options import flags_named, parser_flags
 
 EXAMPLES = """
@@ -35,13 +35,15 @@ examples:
   forcerig echo plant/state --count 3      # its messages as JSON lines
   forcerig schema --out /tmp/contract      # the wire contract, to write a node of your own
   forcerig run III-1 --external controller # ... and run the rig with it in the controller's place
+  forcerig doctor                          # what a realtime run gets here, and what to change
 """
 
 #: The subcommands in the order ``--help`` lists them: each adds its parser and handler.
 SUBCOMMANDS = (runs.add_run, runs.add_demo, studies.add_sweep, studies.add_predict,
                studies.add_paper, logs.add_analyse, logs.add_recover, logs.add_replay,
                logs.add_export,
-               wire.add_vcan, runs.add_node, live.add_topics, live.add_echo, wire.add_schema)
+               wire.add_vcan, runs.add_node, live.add_topics, live.add_echo, wire.add_schema,
+               doctor.add_doctor)
 
 
 def build_parser() -> argparse.ArgumentParser:
