@@ -16,6 +16,31 @@ Measurements: realtime (paced chain: CPU per process and per step, loop delay), 
 (paced plant + controller only), lockstep (the chain as fast as it goes), pingpong
 (64-byte round trip). Children run as ``bench/floor.py --child ROLE`` in their own
 sessions; every one is stopped by PID at the end, whatever happens.
+
+``--work``: the same processes also do the rig's irreducible work per step, so that what
+is left between the rig and this floor is the rig's own overhead, not physics, maths or
+the recorder's inputs. It is the floor the rig's CPU is held against: the rig must stay
+within 1.25x of it. Per step, on top of the messages:
+
+- the plant: DART's ``world.step()`` of the PUMA 560 built as the rig's plant builds it
+  (``plant.model.load_arm`` of ``plant/puma560.urdf`` into a world with gravity and the
+  plant period as its time step, at the demo's q0), its joint forces set to the gravity
+  load each step so that it stays put; the state carries its q and dq, the truth six
+  numbers (the gravity load: a stand-in for the wrench, whose computation is the rig's);
+- the controller: Pinocchio (``import pinocchio``, from the same URDF) on the received
+  state's q: forward kinematics, the tool frame's placement and its frame Jacobian, and
+  ``computeGeneralizedGravity``, which the command carries; the CAN payloads it drains are
+  unpacked (``struct``);
+- the sensor: noise on the truth's six numbers (a numpy Generator), quantised, and the
+  ``struct.pack`` of its two 8-byte CAN payloads (FT_DATA_A, FT_DATA_B), one in each frame;
+- every node sends a log batch every 10 ms on ``<prefix>/log/<role>``: the bytes it sent
+  since the last batch, concatenated (the rig's batches, ``bus.schema.pack_log``, add a
+  small header a record); the recorder subscribes only to ``<prefix>/log/*`` and
+  ``<prefix>/can/*`` (and the one ``quit``), as the rig's recorder takes log batches and
+  CAN frames rather than every key, and drains them every 20 ms at normal priority, as
+  the rig's does.
+
+The JSON then says ``"work": true``.
 """
 
 from __future__ import annotations
@@ -44,8 +69,16 @@ from forcerig.bus.session import PEER_LISTEN, open_session, wait_peers
 
 ROOT = Path(__file__).resolve().parents[1]
 HDR = struct.Struct("<q")  # step index at the start of every payload; shorter = quit
-TAIL = {k: bytes(n - HDR.size) for k, n in
-        {"state": 420, "truth": 380, "can": 24, "command": 330, "ping": 64}.items()}
+SIZE = {"state": 420, "truth": 380, "can": 24, "command": 330, "ping": 64}
+TAIL = {k: bytes(n - HDR.size) for k, n in SIZE.items()}
+# --work: what the payloads carry after the step index (then zeros to the same sizes)
+STATE_W = struct.Struct("<q12d")  # step, q, dq
+SIX_W = struct.Struct("<q6d")  # step, six numbers: the truth's (gravity load), the command's tau
+CAN_A, CAN_B = struct.Struct("<4h"), struct.Struct("<2hBB")  # Fx Tx Fy Ty | Fz Tz status n
+LOG_FLUSH = 0.01  # s between a node's log batches (bus.node.LOG_FLUSH)
+DRAIN_PERIOD = 0.02  # s between the recorder's drains (rig.launch.orchestrator.DRAIN_PERIOD)
+COUNTS = 100.0  # counts per N (and per N m) of the sensor's quantisation
+NOISE = 0.05  # the sensor's noise, std, N (N m)
 _RUNS = itertools.count()
 Spec = tuple[str, int, Sequence[str]]  # role, SCHED_FIFO priority (0 = normal), extra args
 
@@ -81,17 +114,122 @@ def _say(word: str, obj: dict[str, Any]) -> None:
     print(word, json.dumps(obj), flush=True)
 
 
+def _padded(body: bytes, kind: str) -> bytes:
+    """``body`` (the step index first) with zeros to the payload size of ``kind``."""
+    return body + bytes(SIZE[kind] - len(body))
+
+
+class _Batch:
+    """--work: a node's log batch, the bytes it sent, put on ``log/<role>`` every 10 ms."""
+
+    def __init__(self, s: zenoh.Session, a: argparse.Namespace) -> None:
+        self.pub = _pub(s, f"{a.prefix}/log/{a.child}")
+        self.parts: list[bytes] = []
+        self.at = time.monotonic()
+
+    def add(self, *payloads: bytes) -> None:
+        self.parts += payloads
+        now = time.monotonic()
+        if now - self.at >= LOG_FLUSH:
+            self.at = now
+            self.pub.put(b"".join(self.parts))
+            self.parts.clear()
+
+
+class _Arm:
+    """--work: the plant's DART world, built as ``plant.node.Plant`` builds it."""
+
+    def __init__(self, dt: float) -> None:
+        import tomllib
+
+        import dartpy as dart
+        import numpy as np
+
+        from forcerig.plant.model import load_arm
+
+        self.world = dart.simulation.World()
+        self.world.setTimeStep(dt)
+        self.world.setGravity(np.array([0.0, 0.0, -9.81]))
+        self.skel = load_arm(self.world).skeleton
+        with (ROOT / "scenarios" / "demo.toml").open("rb") as f:
+            self.skel.setPositions(np.asarray(tomllib.load(f)["plant"]["q0"], dtype=float))
+
+    def step(self, k: int) -> tuple[bytes, bytes]:
+        """The state and truth payloads of step ``k``, then one DART step held by gravity."""
+        skel = self.skel
+        g = skel.getGravityForces()
+        state = _padded(STATE_W.pack(k, *skel.getPositions().tolist(),
+                                     *skel.getVelocities().tolist()), "state")
+        truth = _padded(SIX_W.pack(k, *g.tolist()), "truth")
+        skel.setForces(g)
+        self.world.step()
+        return state, truth
+
+
+class _Model:
+    """--work: the controller's Pinocchio model of the same URDF, and its pass on a state."""
+
+    def __init__(self) -> None:
+        import numpy as np
+        import pinocchio as pin
+
+        from forcerig.plant.model import URDF_PATH
+
+        self.pin, self.np = pin, np
+        self.model = pin.buildModelFromUrdf(str(URDF_PATH))
+        self.data = self.model.createData()
+        self.tool = self.model.getFrameId("tool")
+
+    def command(self, state: bytes) -> bytes:
+        """The command for a state payload: FK, the tool's placement and Jacobian, gravity."""
+        pin, m, d = self.pin, self.model, self.data
+        k, *qdq = STATE_W.unpack_from(state)
+        q = self.np.array(qdq[:6])
+        pin.forwardKinematics(m, d, q)
+        pin.updateFramePlacement(m, d, self.tool)
+        pin.computeFrameJacobian(m, d, q, self.tool, pin.LOCAL_WORLD_ALIGNED)
+        tau = pin.computeGeneralizedGravity(m, d, q)
+        return _padded(SIX_W.pack(k, *tau.tolist()), "command")
+
+
+class _Sensor:
+    """--work: the sensor's noise on six numbers and its two CAN payloads."""
+
+    def __init__(self) -> None:
+        import numpy as np
+
+        self.np, self.rng, self.n = np, np.random.default_rng(1), 0
+
+    def frames(self, truth: bytes) -> tuple[bytes, bytes]:
+        """The ``can/a`` and ``can/b`` payloads (step, then 8 data bytes) for a truth."""
+        np = self.np
+        k = HDR.unpack_from(truth)[0]
+        w = np.frombuffer(truth, "<f8", 6, HDR.size) + self.rng.normal(0.0, NOISE, 6)
+        tx, ty, tz, fx, fy, fz = np.clip(np.rint(w * COUNTS), -32768, 32767).astype(int).tolist()
+        self.n = (self.n + 1) % 256
+        head = HDR.pack(k)
+        return (_padded(head + CAN_A.pack(fx, tx, fy, ty), "can"),
+                _padded(head + CAN_B.pack(fz, tz, 0, self.n), "can"))
+
+
 def _plant(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
     """Paced plant (``--lockstep``: wait for command k before step k+1), see module doc."""
     st, cmd = _pub(s, f"{a.prefix}/state"), _sub(s, f"{a.prefix}/command")
     tr = None if a.no_truth else _pub(s, f"{a.prefix}/truth")
+    arm, log = (_Arm(a.dt), _Batch(s, a)) if a.work else (None, None)
     _ready(s, a)
     sys.stdin.readline()  # "go"
     if a.lockstep:
         t0 = time.perf_counter()
         for k in range(a.steps):
-            st.put(HDR.pack(k) + TAIL["state"])
-            tr.put(HDR.pack(k) + TAIL["truth"])
+            if arm is not None and log is not None:
+                state, truth = arm.step(k)
+                st.put(state)
+                tr.put(truth)
+                log.add(state, truth)
+            else:
+                st.put(HDR.pack(k) + TAIL["state"])
+                tr.put(HDR.pack(k) + TAIL["truth"])
             end = time.monotonic() + 5.0
             while k == 0 and cmd.try_recv() is None:  # the first route may lag: never hang
                 if time.monotonic() > end:
@@ -127,9 +265,18 @@ def _plant(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
         while (smp := cmd.try_recv()) is not None:
             last = c if (c := _step(smp)) is not None else last
         delays.append(k - last if last >= 0 else -1)
-        st.put(HDR.pack(k) + TAIL["state"])
-        if tr is not None:
-            tr.put(HDR.pack(k) + TAIL["truth"])
+        if arm is not None and log is not None:
+            state, truth = arm.step(k)
+            st.put(state)
+            if tr is not None:
+                tr.put(truth)
+                log.add(state, truth)
+            else:
+                log.add(state)
+        else:
+            st.put(HDR.pack(k) + TAIL["state"])
+            if tr is not None:
+                tr.put(HDR.pack(k) + TAIL["truth"])
         k += 1
     s0, s1 = [min(k, max(0, -(-(m - t0) // dt_ns))) for m in marks[:2]] if len(marks) > 1 \
         else (0, k)  # first steps due at/after each mark
@@ -145,6 +292,17 @@ def _sensor(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
     """Answer each truth with two CAN-sized frames carrying its step."""
     truth = _sub(s, f"{a.prefix}/truth")
     ca, cb = _pub(s, f"{a.prefix}/can/a"), _pub(s, f"{a.prefix}/can/b")
+    if a.work:
+        model, log = _Sensor(), _Batch(s, a)
+        _ready(s, a)
+        n = 0
+        while len(pl := truth.recv().payload.to_bytes()) >= HDR.size:
+            fa, fb = model.frames(pl)
+            ca.put(fa)
+            cb.put(fb)
+            log.add(fa, fb)
+            n += 1
+        return {"truths": n}
     _ready(s, a)
     n = 0
     while (k := _step(truth.recv())) is not None:
@@ -158,6 +316,8 @@ def _controller(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
     """Answer each state with a command; drain CAN (paced) or wait for both of k (lockstep)."""
     state, cmd = _sub(s, f"{a.prefix}/state"), _pub(s, f"{a.prefix}/command")
     can = None if a.no_can else _sub(s, f"{a.prefix}/can/*")
+    if a.work:
+        return _controller_work(s, a, state, cmd, can)
     _ready(s, a)
     n = ncan = 0
     while (k := _step(state.recv())) is not None:
@@ -174,8 +334,55 @@ def _controller(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
     return {"states": n, "can": ncan}
 
 
+def _controller_work(s: zenoh.Session, a: argparse.Namespace, state: zenoh.Subscriber,
+                     cmd: zenoh.Publisher, can: zenoh.Subscriber | None) -> dict[str, Any]:
+    """--work: :func:`_controller`, the CAN payloads unpacked and the command Pinocchio's."""
+    model, log = _Model(), _Batch(s, a)
+    _ready(s, a)
+    n = ncan = 0
+
+    def frame(smp: zenoh.Sample) -> int | None:
+        """The step of a CAN payload, its 8 bytes unpacked by its frame (a or b)."""
+        pl = smp.payload.to_bytes()
+        if len(pl) < HDR.size:
+            return None
+        (CAN_B if str(smp.key_expr).endswith("/b") else CAN_A).unpack_from(pl, HDR.size)
+        return HDR.unpack_from(pl)[0]
+
+    while len(pl := state.recv().payload.to_bytes()) >= HDR.size:
+        k, got = HDR.unpack_from(pl)[0], 0
+        while can is not None and a.lockstep and got < 2:
+            if (c := frame(can.recv())) is None:
+                return {"states": n, "can": ncan}
+            got, ncan = got + (c == k), ncan + 1
+        while can is not None and not a.lockstep and (smp := can.try_recv()) is not None:
+            frame(smp)
+            ncan += 1
+        out = model.command(pl)
+        cmd.put(out)
+        log.add(out)
+        n += 1
+    return {"states": n, "can": ncan}
+
+
 def _recorder(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
-    """Receive everything under the prefix, count messages and bytes; stop on ``/quit``."""
+    """Receive everything under the prefix, count messages and bytes; stop on ``/quit``.
+
+    --work: only the log batches and the CAN frames (and the quit), drained every 20 ms.
+    """
+    if a.work:
+        subs = [s.declare_subscriber(f"{a.prefix}/{k}", zenoh.handlers.RingChannel(4096))
+                for k in ("log/*", "can/*", "quit")]
+        _ready(s, a)
+        n = nbytes = 0
+        while True:
+            time.sleep(DRAIN_PERIOD)
+            for sub in subs:
+                while (smp := sub.try_recv()) is not None:
+                    pl = smp.payload.to_bytes()
+                    n, nbytes = n + 1, nbytes + len(pl)
+                    if sub is subs[-1]:
+                        return {"messages": n, "bytes": nbytes}
     sub = _sub(s, f"{a.prefix}/**")
     _ready(s, a)
     n = nbytes = 0
@@ -339,6 +546,11 @@ def _cpu(c0: dict[str, float], c1: dict[str, float], window: float, steps: int) 
             "us_per_step_total": sum(us.values()), "window_s": window}
 
 
+def _worked(specs: list[Spec], work: bool) -> list[Spec]:
+    """``specs`` with ``--work`` given to every child when ``work``."""
+    return [(r, p, [*x, "--work"]) for r, p, x in specs] if work else specs
+
+
 def _paced(specs: list[Spec], quits: Sequence[str], seconds: float, mode: str,
            rt_priority: int, warmup: float) -> dict[str, Any]:
     with _Rig(specs, mode, rt_priority - 2 if rt_priority > 0 else 0) as rig:
@@ -362,31 +574,38 @@ def _paced(specs: list[Spec], quits: Sequence[str], seconds: float, mode: str,
                sched={r: v["sched"] for r, v in rig.ready.items()})
     if "recorder" in others:
         out["recorded"] = others["recorder"]["messages"]
+        out["recorded_bytes"] = others["recorder"]["bytes"]
     return out
 
 
 def realtime_floor(seconds: float = 10.0, dt: float = 0.001, mode: str = "peer",
-                   rt_priority: int = 50, warmup: float = 2.0) -> dict[str, Any]:
-    """Paced plant + sensor + controller + recorder: CPU over a steady window, loop delay."""
+                   rt_priority: int = 50, warmup: float = 2.0,
+                   work: bool = False) -> dict[str, Any]:
+    """Paced plant + sensor + controller + recorder: CPU over a steady window, loop delay.
+    ``work``: each does the rig's irreducible work too (module doc, ``--work``)."""
     side = max(rt_priority - 5, 1) if rt_priority > 0 else 0
     specs = [("recorder", 0, []), ("sensor", side, []), ("controller", side, []),
              ("plant", rt_priority, ["--dt", str(dt)])]
-    return _paced(specs, ("truth", "state", "quit"), seconds, mode, rt_priority, warmup)
+    out = _paced(_worked(specs, work), ("truth", "state", "quit"), seconds, mode, rt_priority,
+                 warmup)
+    return {**out, "work": work}
 
 
 def two_process_loop(seconds: float = 10.0, dt: float = 0.001, mode: str = "peer",
-                     rt_priority: int = 50, warmup: float = 2.0) -> dict[str, Any]:
+                     rt_priority: int = 50, warmup: float = 2.0,
+                     work: bool = False) -> dict[str, Any]:
     """Paced plant (state only) and a controller answering each state: the bare loop."""
     side = max(rt_priority - 5, 1) if rt_priority > 0 else 0
     specs = [("controller", side, ["--no-can"]),
              ("plant", rt_priority, ["--dt", str(dt), "--no-truth"])]
-    return _paced(specs, ("state",), seconds, mode, rt_priority, warmup)
+    return {**_paced(_worked(specs, work), ("state",), seconds, mode, rt_priority, warmup),
+            "work": work}
 
 
-def lockstep_floor(steps: int = 5000, mode: str = "peer") -> dict[str, Any]:
+def lockstep_floor(steps: int = 5000, mode: str = "peer", work: bool = False) -> dict[str, Any]:
     """The whole chain in lockstep, as fast as it goes: steps/s and CPU; no SCHED_FIFO."""
-    specs = [("recorder", 0, []), ("sensor", 0, []), ("controller", 0, ["--lockstep"]),
-             ("plant", 0, ["--lockstep", "--steps", str(steps)])]
+    specs = _worked([("recorder", 0, []), ("sensor", 0, []), ("controller", 0, ["--lockstep"]),
+                     ("plant", 0, ["--lockstep", "--steps", str(steps)])], work)
     with _Rig(specs, mode, 0) as rig:
         plant = rig.kids["plant"]
         plant.send("go")
@@ -399,7 +618,8 @@ def lockstep_floor(steps: int = 5000, mode: str = "peer") -> dict[str, Any]:
     fig = _cpu(c0, c1, window, steps)
     return {"steps_per_s": res["steps_per_s"], "cores_total": fig["cores_total"],
             "per_process": fig["per_process"], "us_per_step": fig["us_per_step"],
-            "recorded": rec["messages"], "peers": {r: v["peers"] for r, v in rig.ready.items()}}
+            "recorded": rec["messages"], "peers": {r: v["peers"] for r, v in rig.ready.items()},
+            "work": work}
 
 
 def ping_pong(n: int = 2000, mode: str = "peer") -> dict[str, Any]:
@@ -437,6 +657,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lockstep-steps", type=int, default=5000)
     p.add_argument("--pings", type=int, default=2000, help="ping-pong round trips")
     p.add_argument("--only", choices=("realtime", "loop", "lockstep", "pingpong"))
+    p.add_argument("--work", action="store_true",
+                   help="the processes do the rig's irreducible work per step too (DART's "
+                   "step, Pinocchio's pass, the sensor's noise and frames, log batches to a "
+                   "recorder of log batches and CAN): the floor the rig is held to 1.25x of")
     p.add_argument("--child", choices=sorted(ROLES), help=argparse.SUPPRESS)
     for opt in ("--endpoint", "--prefix"):
         p.add_argument(opt, help=argparse.SUPPRESS)
@@ -455,15 +679,23 @@ def main(argv: list[str] | None = None) -> int:
             s.close()
         return 0
     out: dict[str, Any] = {"mode": a.mode, "dt": a.dt, "rt_priority": a.rt_priority}
+    if a.work:
+        out["work"] = True
+        print("with the rig's irreducible work per step (--work): DART's step, Pinocchio's "
+              "pass, the sensor's noise and frames, log batches", flush=True)
     if a.only in (None, "realtime"):
-        out["realtime"] = realtime_floor(a.seconds, a.dt, a.mode, a.rt_priority, a.warmup)
+        out["realtime"] = realtime_floor(a.seconds, a.dt, a.mode, a.rt_priority, a.warmup,
+                                         a.work)
         _print_paced("realtime", out["realtime"])
-        print(f"realtime recorded {out['realtime']['recorded']} messages")
+        print(f"realtime recorded {out['realtime']['recorded']} messages"
+              + (f", {out['realtime']['recorded_bytes']} B (log batches and CAN)"
+                 if a.work else ""))
     if a.only in (None, "loop"):
-        out["loop"] = two_process_loop(a.seconds, a.dt, a.mode, a.rt_priority, a.warmup)
+        out["loop"] = two_process_loop(a.seconds, a.dt, a.mode, a.rt_priority, a.warmup,
+                                       a.work)
         _print_paced("loop", out["loop"])
     if a.only in (None, "lockstep"):
-        r = out["lockstep"] = lockstep_floor(a.lockstep_steps, a.mode)
+        r = out["lockstep"] = lockstep_floor(a.lockstep_steps, a.mode, a.work)
         per = "  ".join(f"{k} {v:.3f}" for k, v in r["per_process"].items())
         print(f"lockstep {r['steps_per_s']:.0f} steps/s  {r['cores_total']:.3f} cores ({per})")
     if a.only in (None, "pingpong"):
