@@ -205,6 +205,8 @@ def test_the_realtime_remedy_fits_the_account() -> None:
     assert "CAP_SYS_NICE" in remedy(Account("root", 0))
     stale = remedy(Account("bob", 1001, 0, in_group=True, session_has_group=False))
     assert "bob is in the group `realtime`" in stale and "log in again" in stale
+    unlimited = remedy(Account("dan", 1003, 0, in_group=True, session_has_group=True))
+    assert "pam_limits.so" in unlimited and "sudo ./dev realtime-setup dan" in unlimited
     low = remedy(Account("carol", 1002, 40, in_group=False))
     assert "RLIMIT_RTPRIO is 40" in low and "run.rt_priority at 40 or under" in low
     assert "sudo ./dev realtime-setup carol" in low

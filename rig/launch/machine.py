@@ -410,6 +410,11 @@ def _realtime_remedy(account: Account) -> str:
     if account.in_group and not account.session_has_group:
         return (f"{account.name} is in the group `{REALTIME_GROUP}` but this login predates "
                 f"it: log in again (then `ulimit -r` shows {REALTIME_RTPRIO})")
+    if account.in_group and account.rtprio == 0:
+        return (f"{account.name} is in the group `{REALTIME_GROUP}` and this login has it, "
+                "but not its limit (`ulimit -r` says 0): the PAM service of this kind of "
+                "login does not load pam_limits.so (/etc/pam.d), or "
+                f"/{LIMITS_FILE} is missing: {setup}")
     if account.rtprio > 0:
         return (f"RLIMIT_RTPRIO is {account.rtprio}, under what the rig asks: {setup}; or "
                 f"ask for less: the scenario key run.rt_priority at {account.rtprio} or under")
