@@ -30,6 +30,7 @@ from __future__ import annotations
 import ctypes
 import os
 import platform
+import re
 import resource
 import threading
 from dataclasses import dataclass
@@ -90,6 +91,21 @@ class Scheduling:
         if self.nice:
             head += f", nice {self.nice}"
         return f"{head} ({self.why})" if self.why else head
+
+
+    @classmethod
+    def parse(cls, text: str) -> Scheduling:
+        """The inverse of :meth:`text` (what a log or a run's header says)."""
+        m = _TEXT.fullmatch(text.strip())
+        if m is None:
+            raise ValueError(f"not a scheduling: {text!r}")
+        if m["fifo"]:
+            return cls("fifo", int(m["fifo"]))
+        return cls("fair", 0, int(m["slice"] or 0), m["why"] or "", 0, int(m["nice"] or 0))
+
+
+_TEXT: Final = re.compile(r"SCHED_FIFO (?P<fifo>\d+)|fair(?:, slice (?P<slice>\d+) us)?"
+                          r"(?:, nice (?P<nice>-?\d+))?(?: \((?P<why>.*)\))?")
 
 
 def _libc() -> ctypes.CDLL:

@@ -40,7 +40,8 @@ def _report(timing: str) -> Report:
     check = Check(verdict="agrees", quantity="theta_ss", predicted=1.0, measured=1.0,
                   error=0.0, tol=0.01, unit="rad")
     rep = Report(RT)
-    rep.runs["base"] = SimpleNamespace(ok=True, failure="", out=Path("x.mcap"), wall_s=1.0)
+    rep.runs["base"] = SimpleNamespace(ok=True, failure="", out=Path("x.mcap"), wall_s=1.0,
+                                       scheduling={}, host=None, rig_cores=None)
     rep.analyses["base"] = Analysis(
         file="x.mcap", scenario=RT.run.id, clock="realtime", seed=1, prefix="forcerig",
         can="?", failure="", damage="", read=0, counts={}, lost={}, latency={},

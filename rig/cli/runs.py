@@ -69,6 +69,7 @@ def add_demo(sub: Any) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     """forcerig demo: direct vs integral force feedback with real transport latency."""
     from forcerig.rig.experiments.demo import run_demo, table
+    from forcerig.rig.experiments.experiment import timing_causes
 
     scen = opt.load(args)
     t0 = time.monotonic()
@@ -79,14 +80,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
         rows, fig, report = run_demo(scen, Path(args.out), setup,
                                      progress=not args.no_progress, live=live)
     failed = [f"{n}: {r.failure}" for n, r in report.runs.items() if not r.ok]
+    lockstep = demo_lockstep(scen, rows)
+    causes = {n: timing_causes(report.runs[n], cmd) for n, cmd in lockstep.items()}
     if args.json:
-        print(opt.flags_named(json.dumps({"rows": [r.to_dict() for r in rows],
+        print(opt.flags_named(json.dumps({"rows": [r.to_dict() | {"causes": [
+            c.to_dict() for c in causes.get(r.variant, [])]} for r in rows],
                                           "plot": str(fig), "failed": failed}, indent=2),
                               args.flags))
     else:
         print(f"\n{scen.run.title} ({scen.run.clock}, {time.monotonic() - t0:.0f} s)")
         print(f"  claim: {scen.run.claim}\n")
         print(table(rows))
+        from forcerig.rig.experiments.experiment import causes_text, host_figures
+
+        for name, cmd in lockstep.items():
+            print(f"  why {name} missed its timing{host_figures(report.runs[name])}:")
+            print(causes_text(report.runs[name], cmd, "    "))
         for f in failed:
             print(opt.flags_named(f"RUN FAILED: {f}", args.flags))
         print(f"\nplot: {fig}\nlogs: {args.out}/")
@@ -101,6 +110,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if not ok and not late:
             print("  (a run that disagrees is a finding: see its log with forcerig analyse)")
     return 0 if rows and all(r.ok and r.timing_ok for r in rows) and not failed else 1
+
+
+def demo_lockstep(scen: Any, rows: list[Any]) -> dict[str, str]:
+    """For each demo run that missed its timing, the lockstep command that runs the demo
+    with the loop delay it measured injected."""
+    from forcerig.rig.experiments.experiment import lockstep_command
+
+    return {r.variant: lockstep_command(scen, round(r.delay_p50), "demo")
+            for r in rows if not r.timing_ok}
 
 
 def add_node(sub: Any) -> None:

@@ -89,7 +89,10 @@ class Report:
             lines.append(f"plot: {self.plot}")
         failed = [n for n, r in self.runs.items() if not r.ok]
         for name, why in self.timing.items():
-            lines.append(f"-- {name}: timing not met: {why}")
+            lines.append(f"-- {name}: timing not met: {why}{host_figures(self.runs[name])}")
+            v = s if name == "base" else scen_mod.variant(s, name)
+            cmd = lockstep_command(v, typical_delay(self.analyses.get(name)))
+            lines.append(causes_text(self.runs[name], cmd))
         lines.append("verdict: " + ("REPRODUCED" if self.ok else
                                     f"NOT JUDGED (run {failed[0]} failed)" if failed else
                                     f"TIMING NOT MET in {', '.join(self.timing)}: those runs "
@@ -107,6 +110,57 @@ class Report:
                          for n, r in self.runs.items()},
                 "checks": to_builtins(self.all_checks()),
                 "row_checks": to_builtins(self.row), "timing": self.timing}
+
+
+def lockstep_command(scen: Scenario, delay_steps: int, command: str = "run") -> str:
+    """The command that runs the same experiment deterministically, with the loop delay a
+    realtime run measured injected (``link.command_delay``, whole steps)."""
+    what = "" if command == "demo" and scen.run.id == "demo" else f" {scen.source or scen.run.id}"
+    return (f"forcerig {command}{what} --clock lockstep "
+            f"--set link.command_delay={max(delay_steps, 1)}")
+
+
+def typical_delay(analysis: Analysis | None) -> int:
+    """The loop delay a realtime run had most often, steps (1 when it is not known)."""
+    hist = analysis.loop_delay.histogram if analysis is not None else {}
+    return int(max(hist, key=lambda k: hist[k])) if hist else 1
+
+
+def host_figures(res: Any) -> str:
+    """The machine beside a run's overruns: the host's steal and the other processes' CPU
+    over the run ("" when not measured: lockstep, or a run too short to sample)."""
+    if res.host is None:
+        return ""
+    return (f" (host steal {res.host.steal_share:.1%} of CPU time over the run; other "
+            f"processes {res.host.other_cores(res.rig_cores):.2f} cores, the rig "
+            f"{res.rig_cores:.2f})")
+
+
+def timing_causes(res: Any, lockstep_cmd: str, indent: str = "   ") -> list[Any]:
+    """The measured causes of a realtime run's missed timing, with their remedies
+    (``rig.launch.machine.causes`` of what the run's ``RunResult`` holds)."""
+    from forcerig.bus.sched import Scheduling
+    from forcerig.rig.launch import machine
+
+    got = {}
+    for node, text in res.scheduling.items():
+        try:
+            got[node] = Scheduling.parse(text)
+        except ValueError:
+            continue
+    window = res.host
+    return machine.causes(got, window, res.rig_cores if window is not None else None,
+                          lockstep_cmd)
+
+
+def causes_text(res: Any, lockstep_cmd: str, indent: str = "   ") -> str:
+    """What a run that missed its timing prints: each measured cause with its remedy, and
+    the run that does not depend on this machine's timing at all."""
+    from forcerig.rig.launch.machine import format_causes
+
+    return (format_causes(timing_causes(res, lockstep_cmd), indent) + f"\n{indent}or, "
+            f"whatever the machine: the same experiment in lockstep, with the delay this run "
+            f"measured injected: `{lockstep_cmd}`")
 
 
 def _fmtcheck(c: Check) -> str:

@@ -62,7 +62,9 @@ from forcerig.errors import (
     RigTimeoutError,
 )
 from forcerig.plant.make_urdf import URDF_PATH
+from forcerig.rig.launch import machine
 from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError
+from forcerig.rig.launch.machine import HostWindow
 from forcerig.rig.launch.setup import NODES, Setup
 from forcerig.rig.recording.recorder import LiveSink, Recorder, add_view
 from forcerig.rig.recording.viz import Viz
@@ -75,6 +77,7 @@ T = TypeVar("T")
 #: (CI saw 120 s run out); a node that dies before it is ready is said at once
 READY_TIMEOUT = 300.0
 GRACE = 3.0  # s between SIGINT and SIGKILL
+HOST_SAMPLE_PERIOD = 0.5  # s between looks at the machine during a realtime run
 #: What the recorder subscribes to (the per-step topics arrive in the log batches).
 RECORDED = (f"{schema.LOG}/*", f"{schema.EVENT}/*", schema.STATS, schema.CONTROL)
 BUS_EXIT_GRACE = 1.0  # s a bus process whose CAN hub hung up on the recorder may take to exit
@@ -107,6 +110,12 @@ class RunResult:
     events: list[Event] = field(default_factory=list)
     missing: dict[str, int] = field(default_factory=dict)  # never reached the recorder
     law_error: str = ""  # the controller's law failed (a LawError): what is wrong
+    # realtime: what each process was granted (bus.sched's words), the machine over the
+    # run's steady part and the cores the rig's own processes used in it (the causes of
+    # a missed timing are judged from these: rig.launch.machine.causes)
+    scheduling: dict[str, str] = field(default_factory=dict)
+    host: HostWindow | None = None
+    rig_cores: float | None = None
 
 
 class _TerminatedError(Exception):
@@ -287,6 +296,7 @@ class Orchestrator:
         self.scheduling: dict[str, str] = {}
         self._tids: set[str] = set()  # this process's threads before the recorder's window
         self._recorder_sched: sched.Scheduling | None = None
+        self.host: tuple[machine.HostWindow, float] | None = None  # realtime: over the run
         self.endpoint = ""  # the run's Zenoh router, once the bus is up
         self.failure = ""  # why the run failed, the first reason given ("": it did not)
 
@@ -654,7 +664,8 @@ class Orchestrator:
         return RunResult(self.out, not self.failure, self.can_spec or self.can_choice,
                          self.endpoint, time.monotonic() - t0, self.failure,
                          dict(recorder.counts), list(self.events), recorder.missing,
-                         self._law_error(self.failure))
+                         self._law_error(self.failure), dict(self.scheduling),
+                         *(self.host or (None, None)))
 
     def _fail(self, why: str) -> None:
         """The run failed: the first reason given is the one it says."""
@@ -803,6 +814,7 @@ class Orchestrator:
         view added to the finished file."""
         if self.failure:
             recorder.metadata("failure", {"reason": self.failure})
+        self._write_host(recorder)
         recorder.close()
         if self._view_after is not None and recorder.finished:
             try:
@@ -881,6 +893,20 @@ class Orchestrator:
                     f"not ready after {READY_TIMEOUT:g} s: {', '.join(missing)}")
             time.sleep(0.02)
 
+    def _host_sample(self) -> machine.HostSample | None:
+        """The machine and the CPU of the rig's processes now (realtime only)."""
+        if self.scen.run.clock != "realtime":
+            return None
+        pids = [os.getpid(), *(p.pid for p in (*self.children.values(), self.hub,
+                                              self.can_proc) if p is not None)]
+        return machine.take_sample(pids)
+
+    def _write_host(self, recorder: Recorder) -> None:
+        """The log's ``host`` record: the machine over the run (realtime)."""
+        if self.host is not None:
+            window, rig = self.host
+            recorder.metadata("host", {**window.to_dict(), "rig_cores": rig})
+
     def _supervise(self, recorder: Recorder) -> str:
         n = self.scen.n_steps
         bar = tqdm(total=n, unit="step", disable=not self.progress, file=self.log,
@@ -890,11 +916,18 @@ class Orchestrator:
                   else self.scen.n_steps * 0.05) + 60.0
         deadline = time.monotonic() + budget
         done = 0
+        first = last = self._host_sample()
         try:
             while True:
                 dead = self._dead_child()
                 if dead:
                     return dead
+                if first is not None and time.monotonic() - last.at >= HOST_SAMPLE_PERIOD:
+                    now = self._host_sample()
+                    if now is not None and len(now.pid_cpu) == len(first.pid_cpu):
+                        last = now  # every process of the rig is still there to be read
+                        self.host = machine.measure(first, last) if last.at > first.at \
+                            else None
                 seen = min(recorder.state_count, n + 1)
                 if seen > done:
                     bar.update(min(seen, n) - min(done, n))
