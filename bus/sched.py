@@ -217,11 +217,11 @@ def drop_realtime() -> None:
         _libc().syscall(calls[0], 0, ctypes.byref(attr), 0)
 
 
-def predict(priority: int, slice_us: int) -> Scheduling:
+def predict(priority: int, slice_us: int, nice: int = 0) -> Scheduling:
     """What :func:`best` would grant a process of this user here, found in a thread that is
     thrown away (scheduling is per thread): this process keeps what it has."""
     out: list[Scheduling] = []
-    t = threading.Thread(target=lambda: out.append(best(priority, slice_us)),
+    t = threading.Thread(target=lambda: out.append(best(priority, slice_us, nice)),
                          name="sched-probe")
     t.start()
     t.join()

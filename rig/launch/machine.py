@@ -352,7 +352,8 @@ class RigProcess:
 
 #: The rig's processes as they ask (plant/node.py, sensor/node.py, controller/node.py:
 #: ``loop_scheduling(scen.run, BELOW)``; rig/launch/orchestrator.py: the bus process at
-#: base - 2 and the recorder at base - RECORDER_BELOW, neither with a slice).
+#: base - 2 and the recorder at base - RECORDER_BELOW, neither with a slice; without
+#: SCHED_FIFO both at nice ``bus.sched.OFF_LOOP_NICE``).
 #: tests/test_machine.py holds this table to those sources.
 RIG_PROCESSES: Final = (RigProcess("plant", 0, True), RigProcess("sensor", 5, True),
                         RigProcess("controller", 5, True), RigProcess("bus", 2, False),
@@ -377,7 +378,9 @@ def predict_rig(base: int = DEFAULT_RT_PRIORITY,
     """What each process of a realtime run would get here, as this user
     (``bus.sched.predict``: asked in a thread thrown away)."""
     sched = _sched()
-    return {name: sched.predict(prio, sl) for name, (prio, sl) in rig_asks(base, slice_us).items()}
+    off_loop = {p.name for p in RIG_PROCESSES if not p.loop}  # they give way without FIFO
+    return {name: sched.predict(prio, sl, sched.OFF_LOOP_NICE if name in off_loop else 0)
+            for name, (prio, sl) in rig_asks(base, slice_us).items()}
 
 
 # -- the causes of a missed timing -------------------------------------------------------
@@ -608,7 +611,8 @@ def format_report(r: Report) -> str:
     width = max(len(s.text()) for s in r.scheduling.values())
     for name, s in r.scheduling.items():
         prio, sl = r.asks[name]
-        asked = f"asks SCHED_FIFO {prio}" + (f", else a {sl} us slice" if sl else "")
+        asked = f"asks SCHED_FIFO {prio}" + (f", else a {sl} us slice" if sl else
+                                             ", else gives way (nice 10)")
         lines.append(f"  {name + ':':12s}{s.text():{width}s}  ({asked})")
     if r.window is None:
         lines.append("host: not sampled")
