@@ -121,12 +121,15 @@ def open_can(spec: str, **kwargs: Any) -> can.BusABC:
 
     ``kwargs`` go to the backend, python-can's options as for any bus (e.g.
     ``receive_own_messages``, ``fd=True`` for CAN FD on socketcan and loopback,
-    ``can_filters``).
+    ``can_filters``). A loopback bus opens in direct mode (``bus.canloop``: no relay
+    wakes per frame) unless ``direct=False`` is given.
     """
     kind, sep, channel = str(spec).partition(":")
     if not sep or kind not in BACKENDS or not channel:
         raise BusError(f"cannot open CAN bus {spec!r}: not a resolved spec ({ALLOWED_FORMS})")
     module_name, class_name = BACKENDS[kind]
+    if kind == "loopback":  # the rig's own buses send to each other, not through the hub
+        kwargs.setdefault("direct", True)
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
         return cls(channel=channel, **kwargs)

@@ -30,6 +30,29 @@ behaves as a SocketCAN bus does for python-can users:
   flags them MSG_DONTROUTE); here, as on a real bus and python-can's virtual bus, only a
   bus's own frames are.
 
+**Direct mode** (``LoopbackBus(..., direct=True)``, what the rig's own nodes open): no relay
+process wakes for every frame. Each direct bus binds a UDP socket on 127.0.0.1 and tells
+the hub its address (a control record); the hub keeps the members' list and sends it to
+every direct bus whenever it changes, and a direct bus sends each frame itself, one
+datagram to each member (the frames of one ``send_many`` in one datagram). The hub
+stays the bus for everyone else: a client that never says it is direct (python-can's
+``LoopbackBus`` by default, a raw TCP client written from this page, a candump-style
+reader) is relayed to as before, and while there is one the hub is itself a member and
+relays the direct buses' frames to it. What direct mode gives up: the frames of two
+senders may interleave differently at two readers (each sender's own stay in order); a
+frame that cannot be queued at a reader (its socket buffer full) is dropped and counted
+(``dropped``), as a CAN controller overruns; a malformed datagram is counted
+(``bad_datagrams``) and dropped. A direct bus's constructor returns once the hub's
+list holds it, so a frame sent after another direct bus was opened reaches it. A direct
+bus's ``recv_records`` also gives each frame's arrival in this process, the kernel's
+stamp of its datagram (``SO_TIMESTAMPNS``).
+
+Control records (hub <-> direct bus, on the TCP stream) are classic records whose byte 15
+is ``CONTROL`` (1) and whose arbitration id is the command: ``CTRL_JOIN`` (bus -> hub,
+data: the bus's UDP port, uint16 LE), ``CTRL_MEMBERS`` (hub -> bus, data[0..1]: how many
+``CTRL_MEMBER`` records follow, each with a member's UDP port as data). A hub that does
+not know them disconnects such a client, as it does any malformed record.
+
 Wire format, both directions: a stream of records, each a 16-byte header and its data
 (little endian). The kind gives the size, as SocketCAN's 16-byte ``can_frame`` and
 72-byte ``canfd_frame`` do: a classic record is 24 bytes (``RECORD``,
@@ -112,6 +135,15 @@ FLAG_ECHO: Final = 0x40
 FD_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 #: Bytes queued for one slow client before its frames are dropped (~170k classic frames).
 MAX_BACKLOG: Final = 4 << 20
+CONTROL: Final = 1  # header byte 15 of a control record (direct mode)
+CTRL_JOIN: Final = 1  # bus -> hub: "I am direct, my UDP port is data"
+CTRL_MEMBERS: Final = 2  # hub -> bus: the members' list follows (data: their count)
+CTRL_MEMBER: Final = 3  # hub -> bus: one member's UDP port (data)
+_PORT: Final = struct.Struct("<H")
+#: Receive buffer asked for a direct bus's datagrams (the kernel caps it at rmem_max,
+#: ~208 KiB by default: ~270 small datagrams, a quarter second of the sensor's at 1 kHz)
+DGRAM_RCVBUF: Final = 4 << 20
+SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 def _record_kinds() -> dict[bytes, tuple[struct.Struct, bool, bool, bool, bool]]:
@@ -139,6 +171,28 @@ def _record_kinds() -> dict[bytes, tuple[struct.Struct, bool, bool, bool, bool]]
 
 
 _KINDS: Final = _record_kinds()
+#: Header bytes 12..15 of every valid control record (classic, no flags).
+_CONTROL_KEYS: Final = frozenset(bytes((n, 0, WIRE_VERSION, CONTROL)) for n in range(9))
+
+
+def control_record(command: int, data: bytes = b"") -> bytes:
+    """A control record (direct mode): ``command`` in the id field, up to 8 data bytes."""
+    return RECORD.pack(0, command, len(data), 0, WIRE_VERSION, CONTROL, data)
+
+
+def _parse_controls(buf: bytearray) -> tuple[list[tuple[int, bytes]], int]:
+    """The whole control records at the start of ``buf``, and the bytes they took; a record
+    that is no control record is a protocol error (ValueError)."""
+    out, off = [], 0
+    while off + _CLASSIC_SIZE <= len(buf):
+        key = bytes(buf[off + 12 : off + 16])
+        if key not in _CONTROL_KEYS:
+            raise ValueError("expected a control record, got header "
+                             f"{bytes(buf[off:off + 16]).hex()}")
+        _ts, cmd, n, _f, _v, _r, data = RECORD.unpack_from(buf, off)
+        out.append((cmd, data[:n]))
+        off += _CLASSIC_SIZE
+    return out, off
 #: Header bytes 12..15 -> record size, for the hub (which only relays).
 _SIZES: Final = {key: kind[0].size for key, kind in _KINDS.items()}
 _FD_PAD: Final = tuple(min(n for n in FD_LENGTHS if n >= k) for k in range(65))
@@ -225,6 +279,37 @@ def unpack_frame(record: bytes, channel: str | None = None) -> can.Message:
     return msg
 
 
+#: Bytes of records in one datagram at most (whole records only).
+_MAX_DATAGRAM: Final = 60000
+
+
+def datagrams(records: list[bytes]) -> list[bytes]:
+    """Records joined into datagrams of at most _MAX_DATAGRAM bytes, none cut."""
+    out, cur, size = [], [], 0
+    for rec in records:
+        if size + len(rec) > _MAX_DATAGRAM and cur:
+            out.append(b"".join(cur))
+            cur, size = [], 0
+        cur.append(rec)
+        size += len(rec)
+    if cur:
+        out.append(b"".join(cur))
+    return out
+
+
+def split_datagram(dgram: bytes) -> list[bytes] | None:
+    """The records of one datagram (direct mode), or None if any is malformed (a datagram
+    is whole or nothing: the reader counts it and drops it)."""
+    out, off, n = [], 0, len(dgram)
+    while off < n:
+        size = _SIZES.get(dgram[off + 12 : off + 16])
+        if size is None or off + size > n:
+            return None
+        out.append(dgram[off : off + size])
+        off += size
+    return out if out else None
+
+
 def parse_loopback_address(address: str) -> tuple[str, int]:
     """``"127.0.0.1:PORT"`` -> (host, port); LoopbackBusError unless host is 127.0.0.0/8."""
     host, sep, port_s = str(address).rpartition(":")
@@ -248,7 +333,7 @@ def parse_loopback_address(address: str) -> tuple[str, int]:
 class _Client:
     """Hub-side state of one connection."""
 
-    __slots__ = ("inbuf", "name", "outbuf", "sock", "want_write")
+    __slots__ = ("inbuf", "name", "outbuf", "sock", "udp", "want_write")
 
     def __init__(self, sock: socket.socket, name: str) -> None:
         self.sock = sock
@@ -256,6 +341,7 @@ class _Client:
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.want_write = False  # registered for EVENT_WRITE (a backlog is waiting)
+        self.udp = 0  # direct mode: the UDP port it reads its frames on (0: relayed to)
 
 
 class CanHub:
@@ -286,10 +372,20 @@ class CanHub:
                 "clients_closed",
                 "dropped",
                 "bad_records",
+                "bad_datagrams",
                 "callback_errors",
             ),
             0,
         )
+        self._host = host
+        # direct mode: the hub's own member socket, for the clients it relays to
+        self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._udp.bind((host, 0))
+        self._udp.setblocking(False)
+        with contextlib.suppress(OSError):
+            self._udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, DGRAM_RCVBUF)
+        self._udp_port = int(self._udp.getsockname()[1])
+        self._members: tuple[int, ...] = ()  # the list the direct clients were last sent
         self._listener = socket.create_server((host, port), backlog=16)
         self._listener.setblocking(False)
         bound_host, bound_port = self._listener.getsockname()[:2]
@@ -299,6 +395,7 @@ class CanHub:
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        self._sel.register(self._udp, selectors.EVENT_READ, "udp")
         self._stop = threading.Event()
         self._changed = threading.Condition()
         self._thread = threading.Thread(target=self._run, name=f"CanHub:{self.port}", daemon=True)
@@ -316,8 +413,9 @@ class CanHub:
 
     @property
     def n_clients(self) -> int:
-        """Currently connected clients."""
-        return len(self._clients)
+        """Currently connected clients (each counted once the direct buses know of it)."""
+        with self._changed:
+            return len(self._clients)
 
     def wait_for_clients(self, n: int, timeout: float | None = 5.0) -> bool:
         """Block until at least ``n`` clients are connected; False on timeout.
@@ -354,6 +452,8 @@ class CanHub:
                     elif key.data == "wake":
                         with contextlib.suppress(OSError):
                             self._wake_r.recv(64)
+                    elif key.data == "udp":
+                        self._read_udp()
                     else:
                         client: _Client = key.data
                         if events & selectors.EVENT_READ:
@@ -365,7 +465,7 @@ class CanHub:
         finally:
             for client in list(self._clients.values()):
                 self._drop(client)
-            for s in (self._listener, self._wake_r, self._wake_w):
+            for s in (self._listener, self._wake_r, self._wake_w, self._udp):
                 with contextlib.suppress(OSError):
                     s.close()
             self._sel.close()
@@ -378,10 +478,12 @@ class CanHub:
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         client = _Client(sock, f"{peer[0]}:{peer[1]}")
-        self._clients[sock.fileno()] = client
-        self._sel.register(sock, selectors.EVENT_READ, client)
-        self.stats["clients_accepted"] += 1
+        # counted (wait_for_clients) only once the direct buses have the list it changes
         with self._changed:
+            self._clients[sock.fileno()] = client
+            self._sel.register(sock, selectors.EVENT_READ, client)
+            self.stats["clients_accepted"] += 1
+            self._tell_members()
             self._changed.notify_all()
 
     def _read(self, client: _Client) -> None:
@@ -401,13 +503,22 @@ class CanHub:
         else:
             data = chunk
         size_of, on_frame = _SIZES, self._on_frame
-        others = [c for c in self._clients.values() if c is not client]
+        others = [c for c in self._clients.values() if c is not client and not c.udp]
+        direct = [c.udp for c in self._clients.values() if c is not client and c.udp]
+        to_direct: list[bytes] = []
         n_data = len(data)
         off = n_frames = 0
         echoed = False
         try:
             while off + HEADER_SIZE <= n_data:
                 size = size_of.get(data[off + 12 : off + 16])
+                if size is None and data[off + 12 : off + 16] in _CONTROL_KEYS:
+                    if off + _CLASSIC_SIZE > n_data:
+                        break
+                    if not self._control(client, data[off : off + _CLASSIC_SIZE]):
+                        return
+                    off += _CLASSIC_SIZE
+                    continue
                 if size is None:
                     self.stats["bad_records"] += 1
                     LOG.warning("CanHub: malformed record from %s (header %s), disconnecting it",
@@ -425,6 +536,8 @@ class CanHub:
                     rec = rec[:13] + bytes((flags & ~FLAG_ECHO,)) + rec[14:]
                 for other in others:
                     self._queue(other, rec)
+                if direct:
+                    to_direct.append(rec)
                 if on_frame is not None:
                     self._notify(rec, recv_ns)
                 n_frames += 1
@@ -432,6 +545,8 @@ class CanHub:
         finally:
             if off < n_data or client.inbuf:
                 client.inbuf = bytearray(data[off:])
+            if to_direct:
+                self._send_direct(to_direct, direct)
             # one send per client for all the records of this read (a sensor's A and B
             # frames usually come in one read): syscalls, not Python, were the hub's cost
             for other in (*others, client) if echoed else others:
@@ -440,6 +555,72 @@ class CanHub:
             # counted once handed to the receivers' sockets (or queued for a slow one):
             # a test that sees the count can wait on the receivers' kernel buffers alone
             self.stats["frames"] += n_frames
+
+    # -- direct mode -------------------------------------------------------------------
+    def _control(self, client: _Client, rec: bytes) -> bool:
+        """A control record from ``client``; False if it was refused (and the client let go)."""
+        _ts, cmd, n, _f, _v, _r, data = RECORD.unpack(rec)
+        if cmd != CTRL_JOIN or n != _PORT.size:
+            self.stats["bad_records"] += 1
+            LOG.warning("CanHub: bad control record from %s (%s), disconnecting it",
+                        client.name, rec.hex())
+            self._drop(client)
+            return False
+        client.udp = _PORT.unpack(data[:n])[0]
+        self._tell_members()
+        return True
+
+    def _tell_members(self) -> None:
+        """Send the members' list to every direct client, if it changed: the direct clients'
+        UDP ports, and the hub's own while it relays to a client that is not direct."""
+        members = [c.udp for c in self._clients.values() if c.udp]
+        if self._on_frame is not None or any(not c.udp for c in self._clients.values()):
+            members.append(self._udp_port)
+        if tuple(members) == self._members:
+            return
+        self._members = tuple(members)
+        msg = control_record(CTRL_MEMBERS, _PORT.pack(len(members))) + b"".join(
+            control_record(CTRL_MEMBER, _PORT.pack(port)) for port in members)
+        for c in list(self._clients.values()):
+            if c.udp:
+                self._queue(c, msg)
+                if not c.want_write:
+                    self._flush(c)
+
+    def _send_direct(self, records: list[bytes], ports: list[int]) -> None:
+        """Frames read from a relayed client, to the direct clients (datagrams of whole
+        records)."""
+        for dgram in datagrams(records):
+            for port in ports:
+                try:
+                    self._udp.sendto(dgram, (self._host, port))
+                except OSError:  # its buffer full, or it has just gone
+                    self.stats["dropped"] += 1
+
+    def _read_udp(self) -> None:
+        """Datagrams of the direct clients: relayed to the clients that are not direct."""
+        while True:
+            try:
+                dgram = self._udp.recv(1 << 16)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            recs = split_datagram(dgram)
+            if recs is None:
+                self.stats["bad_datagrams"] += 1
+                continue
+            recv_ns = time.monotonic_ns()
+            relayed = [c for c in self._clients.values() if not c.udp]
+            for rec in recs:
+                for c in relayed:
+                    self._queue(c, rec)
+                if self._on_frame is not None:
+                    self._notify(rec, recv_ns)
+            for c in relayed:
+                if c.outbuf and not c.want_write:
+                    self._flush(c)
+            self.stats["frames"] += len(recs)
 
     def _notify(self, rec: bytes, recv_ns: int) -> None:
         """Hand one frame to ``on_frame`` (its failures are counted, never raised)."""
@@ -481,6 +662,8 @@ class CanHub:
         with contextlib.suppress(OSError):
             client.sock.close()
         self.stats["clients_closed"] += 1
+        if not self._stop.is_set():
+            self._tell_members()
         with self._changed:
             self._changed.notify_all()
 
@@ -502,6 +685,7 @@ class LoopbackBus(can.BusABC):
         receive_own_messages: bool = False,
         fd: bool = False,
         connect_timeout: float = 5.0,
+        direct: bool = False,
         **kwargs: Any,
     ) -> None:
         host, port = parse_loopback_address(str(channel))
@@ -524,11 +708,139 @@ class LoopbackBus(can.BusABC):
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         #: FD frames received and skipped because this bus was opened without fd=True.
         self.fd_frames_skipped = 0
+        #: direct mode: frames not sent to a member (its buffer full), malformed datagrams
+        self.dropped = 0
+        self.bad_datagrams = 0
+        self._udp: socket.socket | None = None
+        self._members: list[tuple[str, int]] = []  # direct: the others' UDP addresses
+        self._ctrl = bytearray()  # direct: control records read from the hub, not yet whole
+        self._listing: list[int] | None = None  # direct: a members' list being read
+        self._want = 0  # direct: how many members the list being read has
+        self._hub_gone = ""
+        self._in_list = False  # direct: the hub's last members' list holds this bus
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        if direct:
+            self._go_direct(host, connect_timeout)
+
+    # -- direct mode ---------------------------------------------------------------------
+    def _go_direct(self, host: str, timeout: float) -> None:
+        """Bind this bus's UDP socket, join, and wait for a members' list that holds it."""
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            udp.bind((host, 0))
+            with contextlib.suppress(OSError):
+                udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, DGRAM_RCVBUF)
+            with contextlib.suppress(OSError):
+                udp.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            udp.setblocking(False)
+            self._udp, self._own = udp, (host, int(udp.getsockname()[1]))
+            self._sel.unregister(self._sock)
+            self._sel.register(self._sock, selectors.EVENT_READ, "hub")
+            self._sel.register(udp, selectors.EVENT_READ, "udp")
+            self._send_record(control_record(CTRL_JOIN, _PORT.pack(self._own[1])), timeout)
+            deadline = time.monotonic() + timeout
+            while not self._in_list:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LoopbackBusError(f"CAN hub {self._channel} did not take this bus "
+                                           f"as a direct member within {timeout:g} s")
+                _wait_readable(self._sock, left)
+                self._pump_control()
+        except BaseException:
+            self._is_shutdown = True  # never opened: nothing for shutdown() to do
+            udp.close()
+            self._sel.close()
+            self._sock.close()
+            raise
+
+    def _pump_control(self) -> None:
+        """Read what the hub sent (direct mode: members' lists), without waiting."""
+        while True:
+            try:
+                chunk = self._sock.recv(1 << 16)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self._hub_gone = f"receive from CAN hub {self._channel} failed: {exc}"
+                return
+            if not chunk:
+                self._hub_gone = f"CAN hub {self._channel} closed the connection"
+                return
+            self._ctrl += chunk
+            try:
+                recs, used = _parse_controls(self._ctrl)
+            except ValueError as exc:
+                self._hub_gone = f"CAN hub {self._channel} sent a bad record: {exc}"
+                return
+            del self._ctrl[:used]
+            for cmd, data in recs:
+                if cmd == CTRL_MEMBERS:
+                    self._listing, self._want = [], _PORT.unpack(data)[0]
+                elif cmd == CTRL_MEMBER and self._listing is not None:
+                    self._listing.append(_PORT.unpack(data)[0])
+                if self._listing is not None and len(self._listing) == self._want:
+                    host = self._own[0]
+                    self._in_list = self._own[1] in self._listing
+                    self._members = [(host, p) for p in self._listing if p != self._own[1]]
+                    self._listing = None
+
+    def _send_datagram(self, records: bytes, echo: bytes | None) -> None:
+        """Direct mode: ``records`` to every member (``echo``, the same records marked as
+        this bus's own, to this bus)."""
+        if self._is_shutdown:
+            raise LoopbackBusError(f"loopback CAN bus {self._channel} is shut down")
+        self._pump_control()
+        if self._hub_gone:
+            raise LoopbackBusError(self._hub_gone)
+        udp = self._udp
+        assert udp is not None
+        for addr in self._members:
+            try:
+                udp.sendto(records, addr)
+            except (BlockingIOError, InterruptedError):
+                self.dropped += 1  # that reader's buffer is full: as a controller overruns
+            except OSError:
+                self.dropped += 1  # a member gone between two lists
+        if echo is not None:
+            with contextlib.suppress(OSError):
+                udp.sendto(echo, self._own)
+
+    def _direct_send(self, msgs: list[can.Message]) -> None:
+        for m in msgs:
+            if m.is_fd and not self._fd:
+                raise LoopbackBusError(
+                    f"a CAN FD frame needs the bus opened with fd=True ({self._channel})")
+        now = time.time_ns()
+        recs = [pack_frame(m, now) for m in msgs]
+        echo = None
+        if self._receive_own:
+            echo = b"".join(r[:13] + bytes((r[13] | FLAG_ECHO,)) + r[14:] for r in recs)
+        self._send_datagram(b"".join(recs), echo)
+
+    def _read_datagrams(self) -> int:
+        """Direct mode: every datagram waiting, its records into the receive buffer (a
+        malformed one counted and dropped); returns how many records came."""
+        udp = self._udp
+        assert udp is not None
+        n = 0
+        while True:
+            try:
+                dgram = udp.recv(1 << 16)
+            except (BlockingIOError, InterruptedError):
+                return n
+            except OSError as exc:
+                raise LoopbackBusError(f"loopback CAN bus {self._channel} closed: {exc}") from exc
+            recs = split_datagram(dgram)
+            if recs is None:
+                self.bad_datagrams += 1
+                continue
+            self._rbuf += dgram
+            n += len(recs)
 
     def fileno(self) -> int:
-        """The socket to the hub (readable when frames arrive), as SocketCAN's bus has."""
-        return self._sock.fileno()
+        """The socket frames arrive on (the hub's, or in direct mode this bus's UDP socket),
+        as SocketCAN's bus has."""
+        return (self._udp or self._sock).fileno()
 
     def buffered(self) -> bool:
         """Whether bytes of frames were read from the socket and not yet returned by recv."""
@@ -541,6 +853,9 @@ class LoopbackBus(can.BusABC):
         a record has started it is always completed, since a partial record would
         corrupt the stream. Raises LoopbackBusError (a can.CanOperationError too).
         """
+        if self._udp is not None:
+            self._direct_send([msg])
+            return
         self._send_record(self._pack(msg), timeout)
 
     def _pack(self, msg: can.Message) -> bytes:
@@ -577,7 +892,11 @@ class LoopbackBus(can.BusABC):
                 _wait_writable(self._sock, wait)
 
     def send_many(self, msgs: list[can.Message], timeout: float | None = None) -> None:
-        """Send frames back to back in one write (the hub relays them in one read too)."""
+        """Send frames back to back in one write (the hub relays them in one read too; in
+        direct mode, one datagram to each member)."""
+        if self._udp is not None:
+            self._direct_send(msgs)
+            return
         record = b"".join([self._pack(m) for m in msgs])
         self._send_record(record, timeout)
 
@@ -616,6 +935,15 @@ class LoopbackBus(can.BusABC):
                 if deadline is not None and time.monotonic() >= deadline:
                     return None, False
                 continue
+            if self._udp is not None:  # direct: frames on our socket, lists from the hub
+                for key, _ev in ready:
+                    if key.data == "hub":
+                        self._pump_control()
+                    else:
+                        self._read_datagrams()
+                if self._hub_gone:
+                    raise LoopbackBusError(self._hub_gone)
+                continue
             try:
                 chunk = self._sock.recv(65536)
             except (BlockingIOError, InterruptedError):
@@ -642,7 +970,12 @@ class LoopbackBus(can.BusABC):
             if self._is_shutdown:
                 raise LoopbackBusError(f"loopback CAN bus {self._channel} is shut down")
             rbuf = self._rbuf
-            while True:
+            if self._udp is not None:  # direct: the datagrams waiting, and the hub's lists
+                self._pump_control()
+                if self._hub_gone:
+                    raise LoopbackBusError(self._hub_gone)
+                self._read_datagrams()
+            while self._udp is None:
                 try:
                     chunk = self._sock.recv(1 << 16)
                 except (BlockingIOError, InterruptedError):
@@ -700,6 +1033,9 @@ class LoopbackBus(can.BusABC):
                 self._sel.close()
             with contextlib.suppress(OSError):
                 self._sock.close()
+            if self._udp is not None:
+                with contextlib.suppress(OSError):
+                    self._udp.close()
         finally:
             if idle:
                 self._recv_lock.release()
@@ -720,6 +1056,12 @@ def _drain_until_eof(sock: socket.socket, timeout: float) -> None:
                 continue
             except OSError:
                 return
+
+
+def _wait_readable(sock: socket.socket, timeout: float | None) -> None:
+    with selectors.DefaultSelector() as sel:
+        sel.register(sock, selectors.EVENT_READ)
+        sel.select(timeout)
 
 
 def _wait_writable(sock: socket.socket, timeout: float | None) -> None:

@@ -742,3 +742,94 @@ def test_drain_frames_reads_the_hubs_records_as_python_can_would() -> None:
     finally:
         v1.shutdown()
         v2.shutdown()
+
+
+class TestBack2BackLoopbackDirect(TestBack2BackLoopback):
+    """The same suite on direct buses (what the rig's nodes open): each sends its frames
+    to the others itself, and the hub only keeps the members' list."""
+
+    def open(self, **kw) -> can.BusABC:
+        return super().open(direct=True, **kw)
+
+    def test_three_buses_see_one_order(self):
+        """Direct mode keeps each sender's order at every reader, not one order across
+        senders (no relay puts them in a line): every frame arrives, each sender's in turn."""
+        buses = [self.open(receive_own_messages=True) for _ in range(3)]
+        n = 300
+        for i in range(n):
+            for k, bus_ in enumerate(buses):
+                bus_.send(msg(i, aid=0x100 * (k + 1)))
+        for bus_ in buses:
+            got = [bus_.recv(self.TIMEOUT) for _ in range(3 * n)]
+            assert all(g is not None for g in got)
+            seq = [(g.arbitration_id, struct.unpack("<I", bytes(g.data[:4]))[0]) for g in got]
+            for k in range(3):
+                assert [i for a, i in seq if a == 0x100 * (k + 1)] == list(range(n))
+            assert sum(not g.is_rx for g in got) == n
+            assert bus_.recv(0.05) is None
+
+
+def test_direct_and_relayed_buses_share_one_bus(hub, recorder):
+    """A direct bus reaches a relayed one (and the hub's callback) and back; the relay is
+    there only while someone needs it: with direct buses alone the hub reads no frame."""
+    a, b = LoopbackBus(hub.address, direct=True), LoopbackBus(hub.address, direct=True)
+    try:
+        a.send(msg(1))
+        assert b.recv(2.0).data == msg(1).data
+        assert recorder.wait_for(1) == 1  # the hub's callback makes it a member
+        plain = LoopbackBus(hub.address)
+        assert hub.wait_for_clients(3)
+        a.send_many([msg(2), msg(3)])
+        assert [struct.unpack("<I", bytes(plain.recv(2.0).data[:4]))[0]
+                for _ in range(2)] == [2, 3]
+        assert [struct.unpack("<I", bytes(b.recv(2.0).data[:4]))[0]
+                for _ in range(2)] == [2, 3]
+        plain.send(msg(4, aid=0x1B0))
+        for bus_ in (a, b):
+            assert bus_.recv(2.0).arbitration_id == 0x1B0
+        plain.shutdown()
+        assert wait_until(lambda: hub.n_clients == 2)
+        assert a.dropped == b.dropped == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_without_a_relayed_client_the_hub_reads_no_frame():
+    quiet = CanHub()  # no callback: nobody needs the relay
+    a, b = LoopbackBus(quiet.address, direct=True), LoopbackBus(quiet.address, direct=True)
+    try:
+        for i in range(100):
+            a.send(msg(i))
+        assert all(b.recv(2.0) is not None for _ in range(100))
+        assert quiet.stats["frames"] == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+        quiet.close()
+
+
+def test_a_malformed_datagram_is_counted_and_dropped(hub):
+    a = LoopbackBus(hub.address, direct=True)
+    try:
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.sendto(b"\x00" * 24, a._own)  # version 0: no record of this wire
+        good = pack_frame(msg(7))
+        raw.sendto(good + b"\x01\x02", a._own)  # a cut record after a good one: all dropped
+        raw.sendto(good, a._own)
+        raw.close()
+        got = a.recv(2.0)
+        assert got is not None and struct.unpack("<I", bytes(got.data[:4]))[0] == 7
+        assert a.recv(0.1) is None and a.bad_datagrams == 2
+    finally:
+        a.shutdown()
+
+
+def test_open_can_opens_the_rigs_loopback_buses_direct(hub):
+    bus_ = open_can(f"loopback:{hub.address}")
+    plain = open_can(f"loopback:{hub.address}", direct=False)
+    try:
+        assert bus_._udp is not None and plain._udp is None
+    finally:
+        bus_.shutdown()
+        plain.shutdown()
