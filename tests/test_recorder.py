@@ -88,3 +88,35 @@ def test_no_tick_is_due_before_the_flush_period(tmp_path: Path) -> None:
     assert read_log(path).get("plant/state") == []  # still in the open chunk
     rec.close()
     assert len(read_log(path).get("plant/state")) == 50
+
+
+def test_the_fast_writer_writes_mcaps_file_byte_for_byte() -> None:
+    """FastWriter is mcap's Writer with a cheaper add_message: the same messages, schemas,
+    channels, metadata and chunking give the same bytes."""
+    import io
+    import random
+
+    from mcap.writer import CompressionType, Writer
+
+    from forcerig.rig.recording.fastmcap import FastWriter
+
+    rng = random.Random(3)
+    msgs = [(rng.randrange(3), rng.randrange(10**18), rng.randbytes(rng.randrange(0, 900)),
+             rng.randrange(10**18), rng.randrange(2**32)) for _ in range(5000)]
+    files = []
+    for cls in (Writer, FastWriter):
+        f = io.BytesIO()
+        w = cls(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        w.start(profile="", library="forcerig")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        for i in range(3):
+            w.register_channel(f"t{i}", "json", sid)
+        for k, (ch, log_time, data, pub, seq) in enumerate(msgs):
+            w.add_message(ch, log_time, data, pub, seq)
+            if k == 2500:
+                w.add_metadata("m", {"k": "v"})
+                w.flush()  # a chunk closed early, as the recorder's tick does
+        w.finish()
+        files.append(f.getvalue())
+    assert FastWriter(io.BytesIO()).fast  # this mcap has what it reads: the fast path ran
+    assert files[0] == files[1]

@@ -42,11 +42,12 @@ from typing import Any, Final, Literal
 
 import can
 import msgspec
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 from forcerig.bus import schema
 from forcerig.bus.schema import CanFrame, stamp_of
 from forcerig.errors import RigError
+from forcerig.rig.recording.fastmcap import FastWriter
 from forcerig.rig.recording.viz import Channel as VizChannel
 from forcerig.rig.recording.viz import Viz
 
@@ -93,7 +94,8 @@ class Recorder:
         self.prefix = prefix
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file = path.open("wb")
-        self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = FastWriter(self._file, chunk_size=chunk_size,
+                             compression=CompressionType.ZSTD)
         self._w.start(profile="", library="forcerig")
         self._file.flush()  # a run killed before its first chunk leaves an MCAP, not nothing
         self._lock = threading.Lock()
@@ -377,7 +379,7 @@ def add_view(path: Path, viz: Viz) -> int:
     try:
         with tmp.open("wb") as f_out:
             records = Records(path)
-            w = Writer(f_out, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+            w = FastWriter(f_out, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
             w.start(profile="", library="forcerig")
             schemas: dict[tuple[str, str, bytes], int] = {}
             channels: dict[str, tuple[int, int]] = {}  # topic -> (channel id, next sequence)
