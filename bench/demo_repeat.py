@@ -4,10 +4,12 @@ The headline of the rig is a realtime demo on whatever machine a user has; one g
 proves little. This runs it N times in a row and counts the runs that reproduced all
 three verdicts, the runs whose timing was not met (``forcerig demo`` says which run and
 why; those verdicts measure the machine, not the law), and the runs that disagreed.
-``--load`` keeps one core busy with ``stress-ng --cpu 1`` meanwhile; ``--no-fifo`` runs
-the nodes at normal priority (``run.rt_priority=0``), as a user without the privilege
-for SCHED_FIFO would. ``--hosts`` alternates loopback demos and demos across network
-hosts (``--hosts netns``, root), N of each, so that the two meet the same machine.
+``--load`` keeps one core busy with ``stress-ng --cpu 1`` meanwhile; ``--no-fifo`` (or
+``--as-user``) runs each demo with exactly a plain user's scheduling privileges (no
+CAP_SYS_NICE, RLIMIT_RTPRIO 0: ``realtime.as_plain_user``), so the rig asks for SCHED_FIFO
+as always, is refused, and takes what a plain user gets. ``--hosts`` alternates loopback
+demos and demos across network hosts (``--hosts netns``, root), N of each, so that the
+two meet the same machine.
 Everything it starts is its own child and is stopped by PID.
 
     .venv/bin/python bench/demo_repeat.py N [--load] [--no-fifo] [--hosts] [--out runs/repeat]
@@ -27,7 +29,7 @@ from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from realtime import ROOT, busy_core
+from realtime import ROOT, as_plain_user, busy_core
 
 
 def one(i: int, out: Path, no_fifo: bool, hosts: bool = False,
@@ -38,11 +40,10 @@ def one(i: int, out: Path, no_fifo: bool, hosts: bool = False,
            "--no-progress", "--json"]
     for kv in sets:
         cmd += ["--set", kv]
-    if no_fifo:
-        cmd += ["--set", "run.rt_priority=0"]
     if hosts:
         cmd += ["--hosts", "netns"]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                       preexec_fn=as_plain_user if no_fifo else None)
     try:
         res = json.loads(p.stdout)
     except ValueError:
@@ -65,7 +66,10 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("n", type=int, help="how many demos to run")
     p.add_argument("--load", action="store_true", help="keep one core busy (stress-ng)")
-    p.add_argument("--no-fifo", action="store_true", help="normal priority, no SCHED_FIFO")
+    p.add_argument("--no-fifo", "--as-user", action="store_true",
+                   help="a plain user's privileges: each demo without CAP_SYS_NICE and with "
+                   "RLIMIT_RTPRIO 0, so SCHED_FIFO is refused and the rig falls back as a "
+                   "plain user's does")
     p.add_argument("--hosts", action="store_true",
                    help="alternate loopback and --hosts netns demos (N of each; root)")
     p.add_argument("--out", default="runs/repeat", help="folder for the demos' logs")
@@ -86,7 +90,8 @@ def main() -> int:
                 tally[kind][outcome] += 1
                 print(f"[{i + 1}/{args.n} {kind}] {outcome:10s} {notes}", flush=True)
     cond = ", ".join(w for w, on in (("one core busy", args.load),
-                                     ("no SCHED_FIFO", args.no_fifo)) if on) or "idle machine"
+                                     ("a plain user's privileges", args.no_fifo))
+                     if on) or "idle machine"
     for kind, t in tally.items():
         print(f"\n{kind}: {t['reproduced']} of {args.n} demos gave the three verdicts ({cond}; "
               f"{time.monotonic() - t0:.0f} s in all); timing not met {t['timing']}, "

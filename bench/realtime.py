@@ -116,10 +116,25 @@ def base_scenario(tmp: Path) -> Path:
     return path
 
 
+def as_plain_user() -> None:
+    """In a child before it runs the rig (``preexec_fn``): exactly a plain user's scheduling
+    privileges. CAP_SYS_NICE leaves the bounding set (root's children then lack it too:
+    their capabilities after exec are bounded by it) and RLIMIT_RTPRIO goes to 0, so that
+    SCHED_FIFO is refused as it is to a user who was granted no realtime priority, and
+    the rig takes what it takes then (a custom slice, nice for what is off the loop)."""
+    import ctypes
+    import resource
+
+    if os.geteuid() == 0:
+        ctypes.CDLL(None, use_errno=True).prctl(24, 23, 0, 0, 0)  # PR_CAPBSET_DROP SYS_NICE
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+
+
 def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: int,
-            out: Path, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+            out: Path, extra: tuple[str, ...] = (), plain_user: bool = False) -> dict[str, Any]:
     """One realtime run of the rig: CPU per process over the window, loop figures.
-    ``extra``: more ``forcerig run`` arguments (bench/foxglove.py)."""
+    ``extra``: more ``forcerig run`` arguments (bench/foxglove.py); ``plain_user``: with a
+    plain user's privileges (:func:`as_plain_user`)."""
     from forcerig.rig.metrics.analysis import latency, loop_delays, read_log
 
     cmd = [sys.executable, "-m", "forcerig.rig.cli", "run", str(scen), "--clock", "realtime",
@@ -128,7 +143,7 @@ def rig_run(scen: Path, seconds: float, warmup: float, dt: float, rt_priority: i
            "--set", f"run.rt_priority={rt_priority}", "--out", str(out), "--no-progress",
            *extra]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         cwd=ROOT)
+                         cwd=ROOT, preexec_fn=as_plain_user if plain_user else None)
     assert p.stdout is not None
     said = []
     try:
@@ -212,10 +227,13 @@ def realtime(args: argparse.Namespace) -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory() as tmp, busy_core(args.load):
         scen = base_scenario(Path(tmp))
         for i in range(args.runs):
-            fl = floor.realtime_floor(args.seconds, args.dt, "peer", prio, args.warmup)
+            fl = floor.realtime_floor(args.seconds, args.dt, "peer", prio, args.warmup,
+                                      work=not args.bare_floor)
             lp = floor.two_process_loop(args.seconds, args.dt, "peer", prio, args.warmup)
             pp = floor.ping_pong(1000, "peer")
-            rg = rig_run(scen, args.seconds, args.warmup, args.dt, prio, Path(tmp) / f"{i}.mcap")
+            # --no-fifo: the rig asks as always, with a plain user's privileges
+            rg = rig_run(scen, args.seconds, args.warmup, args.dt, 50, Path(tmp) / f"{i}.mcap",
+                         plain_user=args.no_fifo)
             row = {"floor": fl, "loop_floor": lp, "ping_pong": {k: v for k, v in pp.items()
                                                                if k != "rtt_us"}, "rig": rg}
             rows.append(row)
@@ -265,7 +283,8 @@ def summary(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
     rig, fl = med(lambda r: r["rig"]["cores_total"]), med(lambda r: r["floor"]["cores_total"])
     ratio = med(lambda r: r["rig"]["cores_total"] / r["floor"]["cores_total"])
     print(f"  {'all':12s} {rig:10.3f} {med(lambda r: r['rig']['us_per_step_total']):8.0f} "
-          f"{'':21s}{fl:12.3f}   -> rig / floor {ratio:.2f}x (target <= 1.3x)")
+          f"{'':21s}{fl:12.3f}   -> rig / floor {ratio:.2f}x (target <= "
+          f"{'1.3x, the bare floor' if args.bare_floor else '1.25x, the --work floor'})")
     print(f"  commands at 1 sample: rig {100 * med(lambda r: r['rig']['at_one']):.1f}%, bare "
           f"loop {100 * med(lambda r: r['loop_floor']['at_one']):.1f}%, floor pattern "
           f"{100 * med(lambda r: r['floor']['at_one']):.1f}%; rig p99 "
@@ -307,7 +326,13 @@ def main() -> int:
     p.add_argument("--warmup", type=float, default=2.0, help="s before the window opens")
     p.add_argument("--dt", type=float, default=0.001, help="plant period, s (0.0005: 2 kHz)")
     p.add_argument("--load", action="store_true", help="keep one core busy (stress-ng)")
-    p.add_argument("--no-fifo", action="store_true", help="no SCHED_FIFO (rt_priority 0)")
+    p.add_argument("--no-fifo", action="store_true",
+                   help="a plain user's privileges: no SCHED_FIFO for the floor, and the rig "
+                   "run without CAP_SYS_NICE and with RLIMIT_RTPRIO 0 (it falls back as a "
+                   "plain user's does)")
+    p.add_argument("--bare-floor", action="store_true",
+                   help="hold the rig against the bare floor (the transport alone) instead "
+                   "of bench/floor.py --work (the transport and the rig's irreducible work)")
     p.add_argument("--lockstep", action="store_true", help="lockstep steps/s vs its floor")
     p.add_argument("--steps", type=int, default=10000, help="--lockstep: steps per run")
     p.add_argument("--json", help="write every figure to this JSON file")
