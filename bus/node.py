@@ -289,18 +289,24 @@ class NodeRuntime:
             ),
         )
 
-    def ready(self, peers: int = 3, timeout: float = 3.0) -> None:
+    def ready(self, peers: int = 3, timeout: float = 3.0,
+              publishes: tuple[str, ...] = ()) -> None:
         """Declare readiness (liveliness token); the orchestrator then sends start.
 
-        First waits (up to ``timeout`` s) for direct links to ``peers`` peers -- in the rig
-        the other two nodes and the orchestrator -- so that the run starts on one-hop
-        links; a node whose peers are elsewhere goes on through the router.
+        First declares the publishers of ``publishes`` (the topics the loop sends on) and
+        of the log batches: declared at the first put, each cost the run's first steps
+        milliseconds (the plant's step 0 was 2-4 ms late). Then waits (up to ``timeout``
+        s) for direct links to ``peers`` peers -- in the rig the other two nodes and the
+        orchestrator -- so that the run starts on one-hop links; a node whose peers are
+        elsewhere goes on through the router.
         """
-        self._publisher(f"{schema.LOG}/{self.name}")  # declared before the run, not at step 0
+        for topic in (*publishes, f"{schema.LOG}/{self.name}"):  # before the run, not at step 0
+            self._publisher(topic)
         have = wait_peers(self.session, peers, timeout)
         self.values["zenoh_peers"] = float(have)
         if self.scheduling is not None:  # before the token: the orchestrator has it at ready
             self.event("scheduling", self.scheduling.text())
+        schema.warm()
         settle_heap()
         self._gc_ready = gc_counts()
         self._token = self.session.liveliness().declare_token(
@@ -480,11 +486,20 @@ def node_priority(clock: str, base: int, below: int = 0) -> int:
     return max(base - below, 1) if clock == "realtime" and base > 0 else 0
 
 
-def loop_scheduling(run: RunCfg, below: int = 0) -> tuple[int, int]:
+def loop_scheduling(run: RunCfg, below: int = 0, paced: bool = False) -> tuple[int, int]:
     """What a node on the control loop asks for: (SCHED_FIFO priority, custom slice in us),
-    both 0 under lockstep (nothing there waits on the wall clock)."""
+    both 0 under lockstep (nothing there waits on the wall clock).
+
+    The custom slice goes to the node the wall clock paces (``paced``: the plant) only.
+    Measured as a plain user (the demo, 3 runs of its 3 variants each, /proc/stat steal
+    under 0.05%): with the slice on the plant, the sensor and the controller, 6-22 and up
+    to 48 overruns in a variant's 3001 steps; on the plant alone, 0-10. The nodes it wakes
+    each step (its state and truth go to them) preempted it, with their short slices,
+    right after it published: 1-3% of its commands were then the answer to the state of
+    the same step (a loop delay of 0 samples).
+    """
     prio = node_priority(run.clock, run.rt_priority, below)
-    return prio, run.rt_slice_us if run.clock == "realtime" else 0
+    return prio, run.rt_slice_us if run.clock == "realtime" and paced else 0
 
 
 def run_node(

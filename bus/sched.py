@@ -17,12 +17,19 @@ that its sleeps end at their deadlines. The scheduling is per thread and inherit
 threads a thread creates afterwards: a node asks before it opens its Zenoh session, so that
 Zenoh's threads share it.
 
-Which processes get a slice is measured, not guessed (the commit that chose it says how):
-the nodes on the loop (plant, sensor, controller) do; the recorder, which wakes every 20 ms
-for a batch, does not (with it on every process the loop got worse, not better). What is
+Which processes get a slice is measured, not guessed (``bus.node.loop_scheduling`` says
+how): the plant, which the wall clock paces, does; the sensor and the controller, which it
+wakes every step, do not (with theirs they preempted it right after it published), and
+neither does the recorder (with it on every process the loop got worse, not better). What is
 off the loop (the recorder, the bus process) and gets no SCHED_FIFO is instead given a
 higher nice value (:data:`OFF_LOOP_NICE`): any user may lower a task's own priority, and
 the fair scheduler then lets the loop's nodes run first when the two CPUs are contended.
+Where the kernel groups tasks by session (``CONFIG_SCHED_AUTOGROUP``, on here: every node
+runs in a session of its own), a nice value weighs only inside its session's group, so a
+process that leads its own session (the bus process) sets its group's nice too
+(``/proc/self/autogroup``); the recorder's threads share the orchestrator's session with
+the user's shell, whose group it leaves alone, so there their nice weighs only against
+the orchestrator's own thread.
 """
 
 from __future__ import annotations
@@ -182,6 +189,8 @@ def best(priority: int, slice_us: int, nice: int = 0) -> Scheduling:
         if not why:
             return Scheduling("fifo", priority, 0, "", slack)
     niced = lower_priority(0, nice) if nice > 0 else 0
+    if niced and os.getsid(0) == os.getpid():  # its session is its own: so is its group
+        _autogroup_nice(nice)
     if slice_us > 0:
         got = set_slice(slice_us)
         if got:
@@ -202,6 +211,15 @@ def lower_priority(tid: int, nice: int) -> int:
         return os.getpriority(os.PRIO_PROCESS, tid)
     except OSError:
         return 0
+
+
+def _autogroup_nice(nice: int) -> None:
+    """This session's scheduling group (autogroup) at ``nice``, where the kernel has them."""
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:
+        pass
 
 
 def drop_realtime() -> None:

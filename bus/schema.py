@@ -18,6 +18,8 @@ Conventions (see docs/wire.md):
 
 from __future__ import annotations
 
+import functools
+import json
 import re
 import struct
 from typing import Annotated, Any, ClassVar, Generic, Self, TypeVar
@@ -353,6 +355,27 @@ TOPICS: dict[str, type[Message]] = {
 BY_TYPE: dict[str, type[Message]] = {
     m.TYPE: m for m in (JointState, PlantTruth, Command, SensorSample, Event, Stats, RunControl,
                         CanFrame, WrenchViz, LoopViz)}
+
+
+
+def warm() -> None:
+    """Make every message type's decoder now, and with it the type information msgspec
+    builds on first use (its annotations evaluated: ~1 ms a type) and its encoder shares.
+
+    A node calls it before it says it is ready: made on first use, they cost the run's
+    first steps a millisecond each (the plant's decode of its first command made its step
+    1 ~1.3 ms late), at the moment every node starts at once.
+    """
+    for cls in BY_TYPE.values():
+        if cls not in _DECODERS:
+            _DECODERS[cls] = msgspec.json.Decoder(cls)
+
+
+@functools.cache
+def json_schema_bytes(cls: type[Message]) -> bytes:
+    """:meth:`Message.json_schema` as the recorder stores it (made once a type: ~1-2 ms)."""
+    return json.dumps(cls.json_schema()).encode()
+
 
 ALIVE = "alive"  # liveliness tokens: <prefix>/alive/<node>
 LOG = "log"  # log batches: <prefix>/log/<node> (see pack_log)

@@ -191,7 +191,7 @@ class ControllerNode:
     def run(self) -> int:
         """Say ready, wait for the start, answer states until the run ends; the exit code."""
         rt, scen = self.rt, self.scen
-        rt.ready()
+        rt.ready(publishes=(COMMAND,))
         if not rt.wait_start():
             return 0
         timeout = scen.plant.lockstep_timeout

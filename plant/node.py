@@ -288,7 +288,7 @@ class PlantNode:
     def run(self) -> int:
         """Say ready, wait for the start, step until the run ends; the node's exit code."""
         rt, clock = self.rt, self.clock
-        rt.ready()
+        rt.ready(publishes=(STATE, TRUTH))
         if not rt.wait_start():
             return 0
         clock.start()
@@ -340,5 +340,5 @@ def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:
 
     ``prefix`` heads the keys of the rig it belongs to (``forcerig node --prefix``).
     """
-    prio = loop_scheduling(scen.run, 0)
+    prio = loop_scheduling(scen.run, 0, paced=True)
     return run_node("plant", connect, lambda rt: PlantNode(rt, scen).run(), prio, prefix)

@@ -150,6 +150,8 @@ def test_the_table_of_processes_is_what_their_sources_ask() -> None:
         below = calls[0][1].args[1]
         assert isinstance(below, ast.Constant) and below.value == table[name].below, name
         assert table[name].loop
+        paced = {k.arg: k.value for k in calls[0][1].keywords}.get("paced")
+        assert (isinstance(paced, ast.Constant) and paced.value is True) == table[name].paced
     orch = ROOT / "rig/launch/orchestrator.py"
     consts = {t.id: n.value.value for n in ast.parse(orch.read_text()).body
               if isinstance(n, ast.Assign) and isinstance(n.value, ast.Constant)
@@ -169,9 +171,9 @@ def test_the_table_of_processes_is_what_their_sources_ask() -> None:
 
 def test_rig_asks_priorities_below_the_base_never_under_one() -> None:
     asks = machine.rig_asks(50, 100)
-    assert asks == {"plant": (50, 100), "sensor": (45, 100), "controller": (45, 100),
+    assert asks == {"plant": (50, 100), "sensor": (45, 0), "controller": (45, 0),
                     "bus": (48, 0), "recorder": (47, 0)}
-    assert machine.rig_asks(3, 100)["sensor"] == (1, 100)
+    assert machine.rig_asks(3, 100)["sensor"] == (1, 0)
     assert machine.rig_asks(0, 0)["plant"] == (0, 0)
 
 

@@ -343,19 +343,21 @@ def rt_throttle_text(runtime_us: int | None, period_us: int | None) -> str:
 @dataclass(frozen=True)
 class RigProcess:
     """One process of a realtime run and what it asks for: SCHED_FIFO at the run's base
-    priority less ``below``, and the custom slice if it is on the loop (``loop``)."""
+    priority less ``below``; on the loop (``loop``: refused SCHED_FIFO, a cause), and the
+    custom slice if the wall clock paces it (``paced``: the plant)."""
 
     name: str
     below: int
     loop: bool
+    paced: bool = False
 
 
 #: The rig's processes as they ask (plant/node.py, sensor/node.py, controller/node.py:
-#: ``loop_scheduling(scen.run, BELOW)``; rig/launch/orchestrator.py: the bus process at
-#: base - 2 and the recorder at base - RECORDER_BELOW, neither with a slice; without
+#: ``loop_scheduling(scen.run, BELOW[, paced=True])``; rig/launch/orchestrator.py: the
+#: bus process at base - 2 and the recorder at base - RECORDER_BELOW, no slice; without
 #: SCHED_FIFO both at nice ``bus.sched.OFF_LOOP_NICE``).
 #: tests/test_machine.py holds this table to those sources.
-RIG_PROCESSES: Final = (RigProcess("plant", 0, True), RigProcess("sensor", 5, True),
+RIG_PROCESSES: Final = (RigProcess("plant", 0, True, True), RigProcess("sensor", 5, True),
                         RigProcess("controller", 5, True), RigProcess("bus", 2, False),
                         RigProcess("recorder", 3, False))
 #: The nodes on the control loop: one of them without SCHED_FIFO is a cause.
@@ -369,7 +371,7 @@ def rig_asks(base: int = DEFAULT_RT_PRIORITY,
              slice_us: int = DEFAULT_SLICE_US) -> dict[str, tuple[int, int]]:
     """What each process of a realtime run asks for: (SCHED_FIFO priority, slice in us),
     as ``bus.node.node_priority`` gives it (never under 1; 0 when the base is 0)."""
-    return {p.name: (max(base - p.below, 1) if base > 0 else 0, slice_us if p.loop else 0)
+    return {p.name: (max(base - p.below, 1) if base > 0 else 0, slice_us if p.paced else 0)
             for p in RIG_PROCESSES}
 
 
@@ -611,8 +613,9 @@ def format_report(r: Report) -> str:
     width = max(len(s.text()) for s in r.scheduling.values())
     for name, s in r.scheduling.items():
         prio, sl = r.asks[name]
-        asked = f"asks SCHED_FIFO {prio}" + (f", else a {sl} us slice" if sl else
-                                             ", else gives way (nice 10)")
+        asked = f"asks SCHED_FIFO {prio}" + (
+            f", else a {sl} us slice" if sl else "" if name in LOOP_NODES
+            else f", else gives way (nice {_sched().OFF_LOOP_NICE})")
         lines.append(f"  {name + ':':12s}{s.text():{width}s}  ({asked})")
     if r.window is None:
         lines.append("host: not sampled")

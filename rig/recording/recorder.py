@@ -98,6 +98,11 @@ class Recorder:
                              compression=CompressionType.ZSTD)
         self._w.start(profile="", library="forcerig")
         self._file.flush()  # a run killed before its first chunk leaves an MCAP, not nothing
+        # each type's JSON Schema and decoder made now, not by the first messages: those
+        # all come at the run's start, when every node starts at once (~1-2 ms a type)
+        schema.warm()
+        for kind in schema.BY_TYPE.values():
+            schema.json_schema_bytes(kind)
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, _Channel | None] = {}  # topic -> channel; None: unknown
@@ -303,8 +308,7 @@ class Recorder:
         ch = self._channels.get(topic)
         if ch is not None:
             return ch
-        desc = VizChannel(topic, kind.TYPE, "jsonschema",
-                          json.dumps(kind.json_schema()).encode(), "json")
+        desc = VizChannel(topic, kind.TYPE, "jsonschema", schema.json_schema_bytes(kind), "json")
         ch = self._raw_channel(topic, desc)
         if ch is not None:
             self._channels[topic] = ch
