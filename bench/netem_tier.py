@@ -10,8 +10,9 @@ controller's host pings, the plant's echoes. It runs under four kinds of link:
 - **netem**: the kernel's netem on the plant's link, both ways, as ``--netem plant.FIELD``
   puts it (``Hosts.netem``);
 - **model**: a clean link, and the rig's own model on both ends, as ``--link`` applies it
-  to a received message (``bus.linkrx.WallLink``: an ``Impairer`` and a ``DelayLine``),
-  with the same parameters: the ping link impaired at the echo, the pong link at the pinger.
+  to a received message (``bus.linkrx.DueLine``: an ``Impairer``, each copy due at its
+  arrival plus its delay and taken on the receiver's own thread when due), with the same
+  parameters: the ping link impaired at the echo, the pong link at the pinger.
 
 For each setting (pure delay, delay + jitter, delay + loss) it prints the quantiles of the
 round trip beyond the baseline's median, for netem and for the model, how many pings came
@@ -75,32 +76,67 @@ def _stop_event() -> threading.Event:
     return stop
 
 
+class _Receiver:
+    """A receiving end as a rig node's is: Zenoh's thread stamps each sample's arrival and
+    queues it, and one loop (:meth:`run`) takes them, passes the impaired ones through the
+    model's ``DueLine`` and hands each on (``deliver(payload, ns)``, ns when it was taken)
+    once due, sleeping until the next is due or a sample arrives."""
+
+    def __init__(self, link: str, impairer: Any, counters: Counter[str]) -> None:
+        from forcerig.bus.linkrx import DueLine
+        from forcerig.bus.sched import set_timer_slack
+
+        set_timer_slack()  # as the rig's nodes: a sleep to a due time ends at it
+        self.queue: list[tuple[bytes, int]] = []
+        self.lock = threading.Lock()
+        self.ready = threading.Event()
+        self.line = DueLine(link, impairer, counters) if impairer is not None else None
+
+    def arrived(self, sample: Any) -> None:
+        with self.lock:
+            self.queue.append((sample.payload.to_bytes(), time.monotonic_ns()))
+        self.ready.set()
+
+    def run(self, stop: threading.Event, deliver: Any, warm: Any) -> None:
+        while not stop.is_set():
+            with self.lock:
+                got, self.queue = self.queue, []
+            for payload, ns in got:
+                index, _ = FRAME.unpack_from(payload)
+                if index < 0:
+                    warm(payload)  # a warm-up: never impaired
+                elif self.line is None:
+                    deliver(payload, ns)
+                else:
+                    self.line.offer(index, payload, ns)
+            wait = 0.1
+            if self.line is not None:
+                for payload, _due in self.line.due(time.monotonic_ns()):
+                    deliver(payload, time.monotonic_ns())
+                nxt = self.line.next_due_ns
+                if nxt is not None:
+                    wait = max(0.0, min(wait, (nxt - time.monotonic_ns()) / 1e9))
+            if wait > 0:
+                self.ready.wait(wait)
+            self.ready.clear()
+        if self.line is not None:
+            self.line.close()
+
+
 def echo(listen: str, impair: str, seed: int) -> int:
     """The plant's end: every ping back as a pong, after the model's ping link if any."""
     import zenoh
 
-    from forcerig.bus.linkrx import WallLink
     from forcerig.bus.session import zenoh_config
 
     stop = _stop_event()
     counters: Counter[str] = Counter()
     with zenoh.open(zenoh_config("peer", listen=[listen])) as session:
         pub = session.declare_publisher(PONG)
-        link = WallLink("command", _impairer(impair, seed, "command"),
-                        lambda payload, _ns: pub.put(payload), counters)
-
-        def on_ping(sample: Any) -> None:
-            payload = sample.payload.to_bytes()
-            index, _ = FRAME.unpack_from(payload)
-            if index < 0:
-                pub.put(payload)  # a warm-up: straight back
-            else:
-                link.offer(index, payload, time.monotonic_ns())
-
-        session.declare_subscriber(PING, on_ping)
+        rx = _Receiver("command", _impairer(impair, seed, "command"), counters)
+        session.declare_subscriber(PING, rx.arrived)
         print("READY", flush=True)
-        stop.wait()
-        link.close()
+        rx.run(stop, lambda payload, _ns: pub.put(payload), pub.put)
     return 0
 
 
@@ -108,7 +144,6 @@ def ping(connect: str, impair: str, seed: int, count: int, rate: float, out: Pat
     """The controller's end: ``count`` pings at ``rate`` Hz, each one's round trip."""
     import zenoh
 
-    from forcerig.bus.linkrx import WallLink
     from forcerig.bus.session import zenoh_config
 
     stop = _stop_event()
@@ -121,17 +156,12 @@ def ping(connect: str, impair: str, seed: int, count: int, rate: float, out: Pat
         rtt.setdefault(index, (recv_ns - sent_ns) / 1e6)  # ms; a copy again is not counted
 
     with zenoh.open(zenoh_config("peer", connect=[connect])) as session:
-        link = WallLink("state", _impairer(impair, seed, "state"), arrived, counters)
-
-        def on_pong(sample: Any) -> None:
-            payload = sample.payload.to_bytes()
-            index, _ = FRAME.unpack_from(payload)
-            if index < 0:
-                warm.set()
-            else:
-                link.offer(index, payload, time.monotonic_ns())
-
-        session.declare_subscriber(PONG, on_pong)
+        rx = _Receiver("state", _impairer(impair, seed, "state"), counters)
+        done = threading.Event()
+        loop = threading.Thread(target=rx.run, args=(done, arrived, lambda _p: warm.set()),
+                                daemon=True)
+        loop.start()
+        session.declare_subscriber(PONG, rx.arrived)
         pub = session.declare_publisher(PING)
         deadline = time.monotonic() + START_TIMEOUT_S
         while not warm.is_set():  # until the echo answers (its session and subscriber up)
@@ -152,7 +182,9 @@ def ping(connect: str, impair: str, seed: int, count: int, rate: float, out: Pat
                 return 1
             pub.put(FRAME.pack(i, time.monotonic_ns()))
         stop.wait(DRAIN_S)
-        link.close()
+        done.set()
+        rx.ready.set()
+        loop.join(2.0)
     out.write_text(json.dumps({"rtt_ms": [rtt.get(i) for i in range(count)],
                                "sent_late": late, "model_lost": counters["state_lost"]}))
     return 0

@@ -206,17 +206,30 @@ class CanInput:
             self._poll = select.poll()
             self._poll.register(fd, select.POLLIN)
         self._buffered = getattr(bus, "buffered", None)  # the loopback bus's own buffer
+        # SocketCAN stamps each frame as the kernel received it (python-can's timestamp)
+        sock = getattr(bus, "socket", None)
+        self._kernel_stamps = isinstance(sock, socket.socket) and \
+            sock.family == getattr(socket, "AF_CAN", -1)
         self._records = getattr(bus, "recv_records", None)  # its frames in bulk, raw
 
     def recv(self, timeout: float) -> tuple[can.Message, int] | None:
-        """The next frame and its arrival time (monotonic ns), waiting up to ``timeout`` s."""
+        """The next frame and its arrival time (monotonic ns), waiting up to ``timeout`` s:
+        on SocketCAN the kernel's receive stamp (python-can's ``timestamp``), elsewhere
+        when it was read."""
         try:
             msg = self.bus.recv(timeout=timeout)
         except (can.CanError, OSError, ValueError):
             self.errors += 1
             time.sleep(min(timeout, 0.01))  # a closed bus raises at once: do not spin
             return None
-        return None if msg is None else (msg, time.monotonic_ns())
+        if msg is None:
+            return None
+        now = time.monotonic_ns()
+        if self._kernel_stamps and msg.timestamp:
+            kernel = round(msg.timestamp * 1e9) - (time.time_ns() - now)
+            if 0 <= now - kernel < 10_000_000_000:  # a plausible stamp: the kernel's own
+                return msg, kernel
+        return msg, now
 
     def drain_frames(self, limit: int = 256) -> list[tuple[Frame, int]]:
         """Like :meth:`drain`, as :class:`Frame` s: on the loopback hub straight from its
@@ -224,14 +237,18 @@ class CanInput:
         raw = self._records
         if raw is None:
             return [(_frame_of(m), t) for m, t in self.drain(limit)]
+        arrived: list[int] = []
         try:
-            got = raw(limit)
+            got = raw(limit, arrived)
         except (can.CanError, OSError, ValueError):
             self.errors += 1
             return []
         now = time.monotonic_ns()
+        if len(arrived) != len(got):
+            arrived = [0] * len(got)
         return [(Frame(aid, bool(fl & _F_EXT), bool(fl & _F_RTR), bool(fl & _F_ERR), n, data,
-                       ts / 1e9, bool(fl & _F_FD)), now) for ts, aid, fl, n, data in got]
+                       ts / 1e9, bool(fl & _F_FD)), a or now)
+                for (ts, aid, fl, n, data), a in zip(got, arrived, strict=True)]
 
     def drain(self, limit: int = 256) -> list[tuple[can.Message, int]]:
         """Every frame already received (at most ``limit``), without waiting."""

@@ -88,6 +88,7 @@ overruns, instead of stalling the hub for everyone.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ipaddress
 import logging
@@ -144,6 +145,7 @@ _PORT: Final = struct.Struct("<H")
 #: ~208 KiB by default: ~270 small datagrams, a quarter second of the sensor's at 1 kHz)
 DGRAM_RCVBUF: Final = 4 << 20
 SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC: Final = struct.Struct("@qq")  # struct timespec of SCM_TIMESTAMPNS (64-bit Linux)
 
 
 def _record_kinds() -> dict[bytes, tuple[struct.Struct, bool, bool, bool, bool]]:
@@ -718,6 +720,9 @@ class LoopbackBus(can.BusABC):
         self._want = 0  # direct: how many members the list being read has
         self._hub_gone = ""
         self._in_list = False  # direct: the hub's last members' list holds this bus
+        # direct: each record in the receive buffer's arrival (the kernel's stamp of its
+        # datagram, monotonic ns), in the buffer's order
+        self._arrivals: collections.deque[int] = collections.deque()
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
         if direct:
             self._go_direct(host, connect_timeout)
@@ -823,9 +828,10 @@ class LoopbackBus(can.BusABC):
         udp = self._udp
         assert udp is not None
         n = 0
+        wall_minus_mono = time.time_ns() - time.monotonic_ns()
         while True:
             try:
-                dgram = udp.recv(1 << 16)
+                dgram, anc, _flags, _addr = udp.recvmsg(1 << 16, _TIMESPEC.size * 2)
             except (BlockingIOError, InterruptedError):
                 return n
             except OSError as exc:
@@ -834,7 +840,14 @@ class LoopbackBus(can.BusABC):
             if recs is None:
                 self.bad_datagrams += 1
                 continue
+            arrived = 0  # the kernel's stamp of the datagram, as monotonic ns
+            for level, kind, data in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and \
+                        len(data) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(data)
+                    arrived = sec * 1_000_000_000 + nsec - wall_minus_mono
             self._rbuf += dgram
+            self._arrivals.extend([arrived or time.monotonic_ns()] * len(recs))
             n += len(recs)
 
     def fileno(self) -> int:
@@ -915,6 +928,8 @@ class LoopbackBus(can.BusABC):
                 if len(rbuf) >= size:
                     rec = bytes(rbuf[:size])
                     del rbuf[:size]
+                    if self._arrivals:
+                        self._arrivals.popleft()
                     if fd and not self._fd:
                         self.fd_frames_skipped += 1
                         continue
@@ -956,11 +971,14 @@ class LoopbackBus(can.BusABC):
                 raise LoopbackBusError(f"CAN hub {self._channel} closed the connection")
             rbuf += chunk
 
-    def recv_records(self, limit: int = 4096) -> list[tuple[int, int, int, int, bytes]]:
+    def recv_records(self, limit: int = 4096, arrivals: list[int] | None = None,
+                     ) -> list[tuple[int, int, int, int, bytes]]:
         """Every frame already arrived (at most ``limit``), without waiting and without a
         can.Message each: ``(timestamp_ns, arbitration_id, flags, length, data)`` as the
         record carries them (``FLAG_*``; ``data`` the ``length`` bytes used, none for a
-        remote frame, whose ``length`` is the DLC it asks for).
+        remote frame, whose ``length`` is the DLC it asks for). ``arrivals``, if given,
+        gets each returned frame's arrival in this process (direct mode: the kernel's
+        stamp of its datagram, monotonic ns; 0 where it is not known).
 
         For a reader that takes frames in bulk, as the recorder does: a can.Message and
         python-can's recv per frame were most of its cost. FD frames on a bus opened
@@ -1002,11 +1020,14 @@ class LoopbackBus(can.BusABC):
                     break
                 ts, aid, length, flags, _v, _r, data = kind[0].unpack_from(rbuf, off)
                 off += size
+                arrived = self._arrivals.popleft() if self._arrivals else 0
                 if flags & FLAG_FD and not self._fd:
                     self.fd_frames_skipped += 1
                     continue
                 out.append((ts, aid, flags, length,
                             b"" if flags & FLAG_REMOTE else data[:length]))
+                if arrivals is not None:
+                    arrivals.append(arrived)
             del rbuf[:off]
             return out
 

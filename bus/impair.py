@@ -5,7 +5,7 @@ What Linux ``tc netem`` does to an interface, done to one of the rig's four link
 The model is pure logic: :class:`Impairer` says what happens to message number ``i``
 (lost, delivered once after some delay, or delivered twice), and the transport applies
 it, either in plant steps under the lockstep clock (:meth:`Impairer.fate_steps`) or in
-seconds on the wall clock through a :class:`DelayLine`.
+seconds on the wall clock (``bus.linkrx.DueLine``).
 
 Reproducible by construction: apart from the Gilbert–Elliott chain (which has memory),
 the fate of message ``i`` is a function of ``(seed, link, i)`` alone, whatever the
@@ -18,12 +18,8 @@ jitter a message gets, and a rerun with the same seed replays the same network.
 from __future__ import annotations
 
 import hashlib
-import heapq
-import itertools
 import math
 import re
-import threading
-import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
@@ -510,135 +506,3 @@ class Impairer:
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
         return tuple(max(0, math.ceil(d / dt - 1e-9)) for d in self.fate(index))
-
-
-# --------------------------------------------------------------------------- wall clock
-
-_MAX_WAIT_S = 0.05
-"""Longest single wait of the DelayLine's thread, s, so a clock other than
-``time.monotonic`` (which the condition's timeout uses) is re-read at least this often."""
-
-
-class DelayLine:
-    """Delivers payloads after their delay, on its own thread, in order of release time.
-
-    ``put(payload, delay_s)`` schedules ``send(payload)`` at ``clock() + delay_s``; ties
-    go in the order they were put. The thread sleeps to the earliest absolute deadline
-    and re-reads the clock before sending, so nothing is released early; ``send`` runs on
-    the thread, outside the lock. A failing ``send`` (or clock) is counted in ``errors``
-    and kept in ``last_error``: the thread never dies of it. ``close()`` drops what is
-    still pending (a network that goes down loses what is in flight) and counts it in
-    ``dropped``; ``close(flush=True)`` sends it at once, in release order, instead.
-
-    With ``start=False`` no thread runs and the owner calls :meth:`pump` (for tests with
-    a fake clock, or a loop that already has a thread).
-    """
-
-    def __init__(
-        self,
-        send: Callable[[bytes], None],
-        clock: Callable[[], float] = time.monotonic,
-        *,
-        start: bool = True,
-        name: str = "delayline",
-    ) -> None:
-        self._send = send
-        self._clock = clock
-        self._heap: list[tuple[float, int, bytes]] = []
-        self._seq = itertools.count()
-        self._cond = threading.Condition()
-        self._closed = False
-        self.sent = 0
-        """Payloads handed to send (including ones whose send raised)."""
-        self.dropped = 0
-        """Payloads dropped: pending at close, or put after close."""
-        self.errors = 0
-        """Exceptions caught from send or the clock."""
-        self.last_error: Exception | None = None
-        self._thread: threading.Thread | None = None
-        if start:
-            self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-            self._thread.start()
-
-    @property
-    def pending(self) -> int:
-        """Payloads waiting for their release time."""
-        with self._cond:
-            return len(self._heap)
-
-    def put(self, payload: bytes, delay_s: float) -> None:
-        """Schedule ``payload`` for ``delay_s`` s from now (negative = now); dropped if closed."""
-        if not math.isfinite(delay_s):
-            raise ValueError(f"delay must be finite, got {delay_s}")
-        release = self._clock() + max(0.0, delay_s)
-        with self._cond:
-            if self._closed:
-                self.dropped += 1
-                return
-            heapq.heappush(self._heap, (release, next(self._seq), payload))
-            self._cond.notify()
-
-    def _take_due(self, now: float) -> list[bytes]:
-        """Pop every payload due at ``now``, in release order (caller holds the lock)."""
-        due = []
-        while self._heap and self._heap[0][0] <= now:
-            due.append(heapq.heappop(self._heap)[2])
-        return due
-
-    def _deliver(self, payloads: list[bytes]) -> None:
-        """Call send on each payload, counting rather than raising failures."""
-        for payload in payloads:
-            self.sent += 1
-            try:
-                self._send(payload)
-            except Exception as e:  # a bad peer must not kill the link
-                self.errors += 1
-                self.last_error = e
-
-    def pump(self, now: float | None = None) -> int:
-        """Send everything due at ``now`` (default: the clock); returns how many."""
-        with self._cond:
-            due = self._take_due(self._clock() if now is None else now)
-        self._deliver(due)
-        return len(due)
-
-    def _run(self) -> None:
-        """The thread: wait for the earliest deadline, send what is due, repeat until closed."""
-        while True:
-            try:
-                with self._cond:
-                    if self._closed:
-                        return
-                    if not self._heap:
-                        self._cond.wait()
-                        continue
-                    wait = self._heap[0][0] - self._clock()
-                    if wait > 0:
-                        self._cond.wait(min(wait, _MAX_WAIT_S))
-                        continue
-                    due = self._take_due(self._clock())
-                self._deliver(due)
-            except Exception as e:  # the clock failed: count it and retry later
-                self.errors += 1
-                self.last_error = e
-                time.sleep(_MAX_WAIT_S)
-
-    def close(self, flush: bool = False, timeout: float = 1.0) -> None:
-        """Stop the thread; drop (default) or send at once what is still pending."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout)
-        with self._cond:
-            rest = [heapq.heappop(self._heap)[2] for _ in range(len(self._heap))]
-        if flush:
-            self._deliver(rest)
-        else:
-            self.dropped += len(rest)
-
-    def __enter__(self) -> DelayLine:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -8,11 +8,12 @@ arrival stamps) include the impairment:
   usable from step ``s + d`` (``d`` whole steps, :meth:`Impairer.fate_steps`), or never
   if lost. The loop asks, once per step, what is due; the answer is a function of the
   seed and the message numbers only, so runs replay exactly.
-- :class:`WallLink`, under the realtime clock: each delivered copy is handed on after
-  its delay in wall time by a :class:`DelayLine`, on top of the real transport.
+- :class:`DueLine`, under the realtime clock: each delivered copy is due at its arrival
+  in the receiving process plus its delay in wall time, on top of the real transport,
+  and is taken by the receiver's loop on its own thread once due.
 - :class:`WallInput`, what a realtime loop reads: the fresh messages of its inbox, taken
-  straight from the inbox on the loop's thread when the link is perfect (no thread, no
-  lock), or through a pump thread and the link's :class:`WallLink` when it is impaired.
+  on the loop's thread, straight when the link is perfect, through the link's
+  :class:`DueLine` when it is impaired (no thread, no lock either way).
 - :class:`Freshness`: what a real controller does with what arrives -- a message older
   than the newest one already used (reordered) or the same again (duplicated) is
   counted and dropped, never used as fresh.
@@ -29,11 +30,11 @@ import itertools
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
-from forcerig.bus.impair import DelayLine, Impairer, LinkImpairment
+from forcerig.bus.impair import Impairer, LinkImpairment
 
 T = TypeVar("T")
 
@@ -120,45 +121,55 @@ class StepLink(Generic[T]):
         return len(self._heap)
 
 
-class WallLink(Generic[T]):
-    """Realtime receiving end: hands each copy of a message on after its delay.
+class DueLine(Generic[T]):
+    """Realtime receiving end of an impaired link, released on the receiver's own thread.
 
-    Without an impairer, ``offer`` calls ``deliver`` at once (no thread). Otherwise a
-    :class:`DelayLine` thread calls ``deliver(item, recv_ns)`` at the copy's release
-    time, with ``recv_ns`` the release instant (so the log's arrival stamps include the
-    impairment). Lost messages are counted in ``counters[f"{link}_lost"]``.
+    ``offer(index, item, arrived_ns)`` schedules each copy of message ``index`` by its fate
+    (:meth:`Impairer.fate`): due at its arrival in this process plus its delay, never
+    earlier; ``due(now_ns)`` pops what is due, as ``(item, due_ns)`` in due order, and
+    ``next_due_ns`` says when the next copy is. No thread of its own: the loop that reads
+    the link takes what is due when it looks (a paced loop at its step) or sleeps until
+    the next due time (a loop that waits for its input), so a copy is never handed over
+    between threads. The stamp of a copy is its due time, the instant the emulated network
+    delivers it to the process; how long it then waits for the loop is the loop's.
+    (A delay thread and a pump thread, each waking for every message and handing it on
+    under the GIL, made a set 2 ms ~2.4 ms.) Lost messages are counted in
+    ``counters[f"{link}_lost"]``, copies still in flight at :meth:`close` in
+    ``counters[f"{link}_in_flight_at_end"]``.
     """
 
-    def __init__(self, link: str, impairer: Impairer | None,
-                 deliver: Callable[[T, int], None], counters: Counter[str]) -> None:
+    def __init__(self, link: str, impairer: Impairer, counters: Counter[str]) -> None:
         self.link = link
         self.impairer = impairer
         self.counters = counters
-        self._deliver = deliver
-        self.line: DelayLine | None = None
-        if impairer is not None:
-            self.line = DelayLine(self._release, name=f"link-{link}")
+        self._heap: list[tuple[int, int, T]] = []
+        self._order = itertools.count()
 
-    def _release(self, item: object) -> None:
-        self._deliver(item, time.monotonic_ns())  # type: ignore[arg-type]
-
-    def offer(self, index: int, item: T, recv_ns: int) -> None:
-        """Pass message ``index`` on now, later, twice or never, by its fate."""
-        if self.impairer is None or self.line is None:
-            self._deliver(item, recv_ns)
-            return
+    def offer(self, index: int, item: T, arrived_ns: int) -> None:
+        """Schedule message ``index`` (arrived at ``arrived_ns``): now, later, twice or never."""
         fates = self.impairer.fate(index)
         if not fates:
             self.counters[f"{self.link}_lost"] += 1
         for d in fates:
-            self.line.put(item, d)  # type: ignore[arg-type]
+            heapq.heappush(self._heap, (arrived_ns + round(d * 1e9), next(self._order), item))
+
+    def due(self, now_ns: int) -> list[tuple[T, int]]:
+        """Every copy due by ``now_ns``, with its due time, earliest first."""
+        heap, out = self._heap, []
+        while heap and heap[0][0] <= now_ns:
+            due_ns, _, item = heapq.heappop(heap)
+            out.append((item, due_ns))
+        return out
+
+    @property
+    def next_due_ns(self) -> int | None:
+        """When the next copy is due (monotonic ns); None when none is in flight."""
+        return self._heap[0][0] if self._heap else None
 
     def close(self) -> None:
-        """Stop the delay thread; what is still in flight is dropped (and counted)."""
-        if self.line is not None:
-            self.line.close()
-            self.counters[f"{self.link}_in_flight_at_end"] += self.line.dropped
-            self.counters[f"{self.link}_deliver_errors"] += self.line.errors
+        """What is still in flight is dropped, as a network that goes down loses it."""
+        self.counters[f"{self.link}_in_flight_at_end"] += len(self._heap)
+        self._heap.clear()
 
 
 class WallInput(Generic[M]):
@@ -166,8 +177,10 @@ class WallInput(Generic[M]):
 
     ``take()`` returns (never blocking) and ``next()`` waits for (until ``timeout`` s or a
     stop) the fresh messages delivered since the last call, oldest first, each as
-    ``(message, recv_ns)``. A message older than the newest one delivered, or the same
-    again, is counted by ``fresh`` and never returned.
+    ``(message, recv_ns)``: its arrival in this process, or, on an impaired link, the time
+    the link's :class:`DueLine` made it due. A message older than the newest one
+    delivered, or the same again, is counted by ``fresh`` and never returned. All on the
+    loop's own thread.
     """
 
     def __init__(self, inbox: _Inbox[M], fresh: Freshness, link: str,
@@ -176,66 +189,61 @@ class WallInput(Generic[M]):
         self.inbox = inbox
         self.fresh = fresh
         self.stop = stop
-        self.link: WallLink[M] | None = None
+        self.line: DueLine[M] | None = None
         if impairer is not None:
-            self._cond = threading.Condition()
-            self._arrived: list[tuple[M, int]] = []
-            self.link = WallLink(link, impairer, self._deliver, counters)
-            self._pump = threading.Thread(target=self._run, name=f"pump-{link}", daemon=True)
-            self._pump.start()
+            self.line = DueLine(link, impairer, counters)
 
-    # -- impaired: inbox -> pump thread -> delay line -> here --------------------------
-    def _run(self) -> None:
-        assert self.link is not None
-        while not self.stop.is_set():
-            got = self.inbox.wait()
-            if got is not None:
-                self.link.offer(got[0].seq, got[0], got[1])
-        with self._cond:
-            self._cond.notify_all()
+    def _admit(self, got: Iterable[tuple[M, int]]) -> None:
+        assert self.line is not None
+        for msg, arrived in got:
+            self.line.offer(msg.seq, msg, arrived)
 
-    def _deliver(self, msg: M, recv_ns: int) -> None:
-        if self.fresh.accept(msg.seq):
-            with self._cond:
-                self._arrived.append((msg, recv_ns))
-                self._cond.notify_all()
-
-    def _swap(self) -> list[tuple[M, int]]:
-        with self._cond:
-            out, self._arrived = self._arrived, []
-        return out
+    def _released(self) -> list[tuple[M, int]]:
+        assert self.line is not None
+        return [m for m in self.line.due(time.monotonic_ns()) if self.fresh.accept(m[0].seq)]
 
     # -- what the loop calls -------------------------------------------------------------
     def take(self) -> list[tuple[M, int]]:
         """Fresh messages delivered since the last call (maybe none); never blocks."""
-        if self.link is not None:
-            return self._swap()
+        if self.line is not None:
+            self._admit(self.inbox.poll())
+            return self._released()
         return [m for m in self.inbox.poll() if self.fresh.accept(m[0].seq)]
 
     def next(self, timeout: float | None = None) -> list[tuple[M, int]]:
-        """Like :meth:`take`, but waits for at least one message (empty after a stop/timeout)."""
+        """Like :meth:`take`, but waits for at least one message (empty after a stop/timeout).
+
+        On an impaired link it sleeps until the next copy is due (or a message arrives,
+        which may be due sooner), so a copy is taken when it is due, not at a poll's tick.
+        """
         end = None if timeout is None else time.monotonic() + timeout
         while not self.stop.is_set():
             left = None if end is None else end - time.monotonic()
             if left is not None and left <= 0:
                 break
-            if self.link is not None:
-                with self._cond:
-                    if not self._arrived:
-                        self._cond.wait(0.1 if left is None else min(left, 0.1))
-                got = self._swap()
-            else:
-                first = self.inbox.wait(left)
-                got = [] if first is None else [first, *self.inbox.poll()]
-                got = [m for m in got if self.fresh.accept(m[0].seq)]
+            if self.line is not None:
+                got = self.take()
+                if got:
+                    return got
+                nxt = self.line.next_due_ns
+                wait = None if nxt is None else max(0.0, (nxt - time.monotonic_ns()) / 1e9)
+                if left is not None:
+                    wait = left if wait is None else min(wait, left)
+                first = self.inbox.wait(wait)
+                if first is not None:
+                    self._admit([first, *self.inbox.poll()])
+                continue
+            first = self.inbox.wait(left)
+            got = [] if first is None else [first, *self.inbox.poll()]
+            got = [m for m in got if self.fresh.accept(m[0].seq)]
             if got:
                 return got
         return []
 
     def close(self) -> None:
-        """Stop the delay line (what is in flight is dropped and counted)."""
-        if self.link is not None:
-            self.link.close()
+        """The link's end: what is in flight is dropped and counted."""
+        if self.line is not None:
+            self.line.close()
 
 
 @dataclass

@@ -6,18 +6,18 @@ orchestrator watches: it disappears by itself if the process dies), waits for th
 orchestrator's ``start`` (or starts at once when run alone), runs its loop until done
 or stopped, then publishes its counters and closes everything, whatever happened.
 
-The hot path runs no Python on Zenoh's threads: every input is an :class:`Inbox`, a
-subscription whose samples Zenoh queues in a channel of its own (``FifoChannel``) and
-which the loop takes at the point it needs them -- all at once (``poll``) or blocking
-until one arrives (``wait``, which releases the GIL). A Python callback per message on a
-Zenoh thread made every message fight the loop for the GIL. A blocked ``wait`` cannot be
-interrupted by a signal, so the body runs in a thread of its own while the main thread
-takes the signals, and a stop *wakes* the inboxes with an empty sample that only this
-session sees; a wait with a timeout is woken the same way by the runtime's alarm.
+Every input is an :class:`Inbox`: Zenoh's receiving thread runs one short Python callback
+per sample that stamps its arrival and queues it (a channel handler would run none, but
+cannot say when a message arrived, and a hop's latency must not include the wait for the
+loop's next step); the loop decodes what it takes, at the point it needs it -- all at once
+(``poll``) or blocking until one arrives (``wait``, which releases the GIL). A blocked
+``wait`` cannot be interrupted by a signal, so the body runs in a thread of its own while
+the main thread takes the signals, and a stop wakes the inboxes.
 """
 
 from __future__ import annotations
 
+import collections
 import cProfile
 import gc
 import json
@@ -46,8 +46,6 @@ M = TypeVar("M", bound=Message)
 
 #: Samples an inbox holds before Zenoh's thread waits for the loop (never reached: the
 #: loops take their inputs every step).
-INBOX_CAPACITY = 1 << 14
-ALARM_PERIOD = 0.02  # s: granularity of Inbox.wait timeouts (they guard against silence)
 PARENT_ENV = "FORCERIG_PARENT_PID"  # set by the orchestrator: the node dies with it
 ORCHESTRATOR = "orchestrator"  # its liveliness token: <prefix>/alive/orchestrator
 PR_SET_PDEATHSIG = 1  # prctl(2)
@@ -61,9 +59,13 @@ LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.p
 class Inbox(Generic[M]):
     """One input of a loop: messages of ``topic.type`` on ``<prefix>/<topic>``, taken by the loop.
 
-    Malformed payloads (not the type's JSON, or a field of the wrong type) are counted in
-    ``counters[f"malformed_{topic}"]`` and dropped. ``recv_ns`` of a message is the
-    monotonic time the loop took it.
+    Zenoh's receiving thread hands each sample to :meth:`_arrived`, which only stamps it
+    (``time.monotonic_ns()``: when it arrived in this process) and queues it; the loop
+    decodes it when it takes it (:meth:`poll`, :meth:`wait`). ``recv_ns`` of a message is
+    its arrival, so a hop's latency is the transport's alone, and the time it then waited
+    for the loop is the loop's (each node logs when it used a message). Malformed payloads
+    (not the type's JSON, or a field of the wrong type) are counted in
+    ``counters[f"malformed_{topic}"]`` and dropped.
     """
 
     def __init__(self, rt: NodeRuntime, topic: schema.Topic[M]) -> None:
@@ -71,13 +73,19 @@ class Inbox(Generic[M]):
         self.kind = topic.type
         self.key = schema.key(topic, rt.prefix)
         self._rt = rt
-        self._sub = rt.session.declare_subscriber(self.key,
-                                                  zenoh.handlers.FifoChannel(INBOX_CAPACITY))
-        self.deadline = 0.0  # monotonic s at which the alarm wakes a blocked wait; 0 = none
+        self._queue: collections.deque[tuple[bytes, int]] = collections.deque()
+        self._ready = threading.Event()  # set by an arrival while the loop sleeps in wait
+        self._sleeping = False
+        self._sub = rt.session.declare_subscriber(self.key, self._arrived)
 
-    def _decode(self, sample: zenoh.Sample) -> M | None:
-        payload = sample.payload.to_bytes()
-        if not payload:  # a wake-up from this session (stop or alarm)
+    def _arrived(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: stamp and queue (no decoding here: the loop does that)."""
+        self._queue.append((sample.payload.to_bytes(), time.monotonic_ns()))
+        if self._sleeping:
+            self._ready.set()
+
+    def _decode(self, payload: bytes) -> M | None:
+        if not payload:  # a wake-up from this session (stop)
             return None
         try:
             return self.kind.from_json(payload)
@@ -86,38 +94,41 @@ class Inbox(Generic[M]):
             return None
 
     def poll(self) -> Iterator[tuple[M, int]]:
-        """Every message that has arrived since the last call, oldest first; never blocks."""
-        while (sample := self._sub.try_recv()) is not None:
-            msg = self._decode(sample)
+        """Every message that has arrived since the last call, oldest first, with its
+        arrival time (monotonic ns); never blocks."""
+        queue = self._queue
+        while queue:
+            payload, arrived = queue.popleft()
+            msg = self._decode(payload)
             if msg is not None:
-                yield msg, time.monotonic_ns()
+                yield msg, arrived
 
     def wait(self, timeout: float | None = None) -> tuple[M, int] | None:
-        """The next message, blocking until it arrives; None once stopped or after ``timeout`` s.
-
-        The timeout is kept to ``ALARM_PERIOD``: it is a guard against silence, not a clock.
-        """
+        """The next message and its arrival time, blocking until it arrives; None once
+        stopped or after ``timeout`` s."""
         end = None if timeout is None else time.monotonic() + timeout
+        queue = self._queue
         while not self._rt.stop.is_set():
-            sample = self._sub.try_recv()
-            if sample is None:
-                if end is not None and time.monotonic() >= end:
-                    return None
-                self.deadline = end or 0.0
-                self._rt.waiting.add(self)
-                try:
-                    sample = self._sub.recv()
-                finally:
-                    self._rt.waiting.discard(self)
-                    self.deadline = 0.0
-            msg = self._decode(sample)
+            if not queue:
+                self._sleeping = True
+                if not queue:  # an arrival between the test and the flag set no event
+                    left = None if end is None else end - time.monotonic()
+                    if left is not None and left <= 0:
+                        self._sleeping = False
+                        return None
+                    self._ready.wait(left)
+                    self._ready.clear()
+                self._sleeping = False
+                continue
+            payload, arrived = queue.popleft()
+            msg = self._decode(payload)
             if msg is not None:
-                return msg, time.monotonic_ns()
+                return msg, arrived
         return None
 
     def wake(self) -> None:
-        """Wake a blocked :meth:`wait` (an empty sample only this session receives)."""
-        self._rt.session.put(self.key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        """Wake a blocked :meth:`wait` (it then sees the stop)."""
+        self._ready.set()
 
     def close(self) -> None:
         """Undeclare the subscription."""
@@ -139,7 +150,6 @@ class NodeRuntime:
         self._log: list[tuple[str, bytes]] = []
         self._log_at = 0.0
         self._inboxes: list[Inbox[Message]] = []
-        self.waiting: set[Inbox[Message]] = set()  # inboxes blocked in wait() right now
         self._token: zenoh.LivelinessToken | None = None
         self._closers: list[Callable[[], None]] = []
         self.step = -1  # for events: the node's idea of the current plant step
@@ -159,7 +169,7 @@ class NodeRuntime:
             history=True)
         self._control = self.inbox(schema.CONTROL)
         self._threads = [threading.Thread(target=fn, name=f"{name}-{fn.__name__}", daemon=True)
-                         for fn in (self._watch_control, self._alarm)]
+                         for fn in (self._watch_control,)]
         for t in self._threads:
             t.start()
 
@@ -202,15 +212,6 @@ class NodeRuntime:
                 self.started.set()
             elif got[0].cmd == "stop":
                 self.request_stop()
-
-    def _alarm(self) -> None:
-        """Wake the inboxes whose wait has timed out (every ALARM_PERIOD, 50 wake-ups/s)."""
-        while not self.stop.wait(ALARM_PERIOD):
-            now = time.monotonic()
-            for box in list(self.waiting):
-                if 0.0 < box.deadline <= now:
-                    box.deadline = 0.0
-                    box.wake()
 
     def wait_start(self, timeout: float | None = None) -> bool:
         """Block until the orchestrator says start (True) or we are stopped (False)."""

@@ -163,8 +163,13 @@ class JointState(Message, frozen=True):
     cmd_step: Annotated[int, doc(
         "step of the state the applied command answered; -1 = hold torque")]
     cmd_seq: Annotated[int, doc("seq of the applied command; -1 if none")]
-    cmd_recv_ns: Annotated[int, doc("plant monotonic time the applied command arrived; 0 if none")]
+    cmd_recv_ns: Annotated[int, doc(
+        "plant monotonic time the applied command arrived in the plant's process (after the "
+        "link's injected delay, if any), ns; 0 if none")]
     mode: Annotated[str, doc("'run' (commands applied) or 'hold' (watchdog: gravity + damping)")]
+    cmd_used_ns: Annotated[int, doc(
+        "plant monotonic time its loop first applied that command, ns; "
+        "cmd_used_ns - cmd_recv_ns is the time it waited for the step; 0 if none")] = 0
 
 
 class PlantTruth(Message, frozen=True):
@@ -196,10 +201,13 @@ class Command(Message, frozen=True):
     send_ns: Annotated[int, doc("sender monotonic time, ns")]
     tau: Annotated[list[float], doc("commanded joint torque, N m")]
     state_seq: Annotated[int, doc("seq of the JointState used")]
-    state_recv_ns: Annotated[int, doc("controller monotonic time that state arrived, ns")]
+    state_recv_ns: Annotated[int, doc(
+        "controller monotonic time that state arrived in its process (after the link's "
+        "injected delay, if any), ns")]
     ft_sample: Annotated[int, doc("sensor sample index used (unwrapped counter); -1 if none")]
     ft_recv_ns: Annotated[int, doc(
-        "controller monotonic time that F/T sample's last frame arrived")]
+        "controller monotonic time that F/T sample's last frame arrived (the kernel's stamp "
+        "of its socket, where the bus gives one), ns")]
     ft_stale: Annotated[bool, doc("the F/T reading used is older than expected")]
     err: Annotated[list[float], doc("the law's error vector (joint or task space), for plots")]
     status: Annotated[str, doc("'ok' or why a safe command was sent instead")]
@@ -207,6 +215,9 @@ class Command(Message, frozen=True):
         "controller tick: the newest plant step it had received when it computed this; = step "
         "unless the state link delays or loses states (lockstep: the plant waits for tick "
         "k - command_delay)")]
+    state_used_ns: Annotated[int, doc(
+        "controller monotonic time its loop took that state to answer it, ns (also when it "
+        "used the F/T sample); 0 if not said")] = 0
 
 
 class SensorSample(Message, frozen=True):
@@ -220,10 +231,13 @@ class SensorSample(Message, frozen=True):
         "monotonic time just before the sample's first CAN frame was sent, ns")]
     sample: Annotated[int, doc("unwrapped sample index (the CAN counter is this mod 256)")]
     truth_seq: Annotated[int, doc("seq of the PlantTruth sampled")]
-    truth_recv_ns: Annotated[int, doc("sensor monotonic time the PlantTruth arrived, ns")]
+    truth_recv_ns: Annotated[int, doc(
+        "sensor monotonic time the PlantTruth arrived in its process, ns")]
     counts: Annotated[list[int], doc("[Tx, Ty, Tz, Fx, Fy, Fz] in counts as sent")]
     status: Annotated[int, doc("status byte as sent (bit 0 saturation, bit 1 fault, bit 2 tared)")]
     wrench_S: Annotated[list[float], doc("the measured wrench as encoded, [N m; N]")]
+    truth_used_ns: Annotated[int, doc(
+        "sensor monotonic time its loop took that PlantTruth, ns; 0 if not said")] = 0
 
 
 class Event(Message, frozen=True):

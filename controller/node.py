@@ -16,7 +16,6 @@ and a state or reading older than one already used is counted and dropped.
 
 from __future__ import annotations
 
-import threading
 import time
 
 import can
@@ -26,10 +25,10 @@ from numpy.typing import NDArray
 from forcerig.bus.canbus import CanInput, Frame, deepen_receive_buffer, open_can
 from forcerig.bus.clock import steps_per
 from forcerig.bus.linkrx import (
+    DueLine,
     Freshness,
     ReceivingEnd,
     StepLink,
-    WallLink,
     make_impairer,
     receiving_end,
 )
@@ -90,12 +89,13 @@ class ControllerNode:
         self.can_link: StepLink[tuple[can.Message | Frame, int]] = StepLink(
             "can", can_imp, dt, rt.counters)
         self.assembler = FrameAssembler()
-        # realtime with an impaired CAN link: the delay line's thread feeds too
-        self._asm_lock = threading.Lock()
         self.data_frames = 0
-        self.can_wall: WallLink[tuple[can.Message | Frame, int]] = WallLink(
-            "can", None if lockstep else can_imp, self._feed, rt.counters)
-        rt.on_close(self.can_wall.close)
+        # realtime with an impaired CAN link: each frame due at its arrival + its delay,
+        # taken with the frames that arrive (take_can), on the loop's thread
+        self.can_wall: DueLine[tuple[can.Message | Frame, int]] | None = (
+            None if lockstep or can_imp is None else DueLine("can", can_imp, rt.counters))
+        if self.can_wall is not None:
+            rt.on_close(self.can_wall.close)
         self.bus = open_can(can_spec)
         rt.on_close(self.bus.shutdown)
         # realtime: the frames are taken on the loop's own thread, all at once each time a
@@ -112,10 +112,9 @@ class ControllerNode:
         rt.on_close(lambda: _report_bad_traffic(rt, self.assembler.counters, self.reported))
 
     # -- CAN ---------------------------------------------------------------------------
-    def _feed(self, frame: tuple[can.Message | Frame, int], _recv_ns: int = 0) -> None:
+    def _feed(self, frame: tuple[can.Message | Frame, int]) -> None:
         msg, recv_ns = frame
-        with self._asm_lock:
-            r = self.assembler.feed(msg, recv_ns)  # type: ignore[arg-type]
+        r = self.assembler.feed(msg, recv_ns)  # type: ignore[arg-type]
         if r is not None and self.ft_fresh.accept(r.sample):  # a reordered one is not fresh
             self.latest_ft = r
 
@@ -128,13 +127,19 @@ class ControllerNode:
         self.data_frames += 1
         if self.lockstep:
             self.can_link.offer(i, (i // 2) * self.decim + self.ft_offset, (msg, recv_ns))
+        elif self.can_wall is None:
+            self._feed((msg, recv_ns))
         else:
-            self.can_wall.offer(i, (msg, recv_ns), recv_ns)
+            self.can_wall.offer(i, msg, recv_ns)
 
     def take_can(self) -> None:
-        """Every frame that has arrived (realtime, on the loop's thread)."""
+        """Every frame that has arrived (realtime, on the loop's thread), and on an impaired
+        CAN link every one that is due (stamped with its due time)."""
         for got in self.can_in.drain_frames():
             self.on_frame(*got)
+        if self.can_wall is not None:
+            for frame in self.can_wall.due(time.monotonic_ns()):
+                self._feed(frame)
 
     def _frames_until(self, count: int, until: float) -> bool:
         """Read the bus until ``count`` F/T data frames have arrived; False on timeout."""
@@ -156,6 +161,7 @@ class ControllerNode:
     def answer(self, state: JointState, recv_ns: int, tick: int) -> bool:
         """The command for ``state`` (tick ``tick``), published; False once it was the
         run's last."""
+        used_ns = time.monotonic_ns()
         rt, scen, runner = self.rt, self.scen, self.runner
         ft = self.latest_ft
         rt.step = state.step
@@ -176,7 +182,8 @@ class ControllerNode:
             step=state.step, seq=rt.next_seq(COMMAND), send_ns=time.monotonic_ns(),
             tau=tau.tolist(), state_seq=state.seq, state_recv_ns=recv_ns,
             ft_sample=-1 if ft is None else ft.sample, ft_recv_ns=0 if ft is None else ft.recv_ns,
-            ft_stale=bool(stale), err=err.tolist(), status=status, tick=tick))
+            ft_stale=bool(stale), err=err.tolist(), status=status, tick=tick,
+            state_used_ns=used_ns))
         if tick // BAD_TRAFFIC_EVERY != self.report_block:  # realtime may skip the exact step
             self.report_block = tick // BAD_TRAFFIC_EVERY
             self.reported = _report_bad_traffic(rt, self.assembler.counters, self.reported)

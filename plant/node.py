@@ -182,7 +182,7 @@ class PlantNode:
         self.gate: Gate[Command] = Gate(scen.run.dt, scen.plant.watchdog,
                                         scen.plant.stale_command)
         self.tau_applied = np.zeros(6)
-        self.cmd_info = (-1, -1, 0)
+        self.cmd_info = (-1, -1, 0, 0)  # step, seq, arrived, first applied
         self.mode = "hold"
         self.held_for = HOLD_NONE  # why the arm was held at the previous step (plant.gate)
         self.delays: list[int] = []
@@ -213,7 +213,7 @@ class PlantNode:
         rt.publish(STATE, JointState(
             step=k, t=t, seq=rt.next_seq(STATE), send_ns=now, q=q,
             dq=dq, tau=self.tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
-            cmd_recv_ns=cmd_info[2], mode=self.mode))
+            cmd_recv_ns=cmd_info[2], mode=self.mode, cmd_used_ns=cmd_info[3]))
         last = plant.last
         rt.publish(TRUTH, PlantTruth(
             step=k, t=t, seq=rt.next_seq(TRUTH), send_ns=now,
@@ -273,11 +273,12 @@ class PlantNode:
             self.held_for = self.held_for or HOLD_NONE
             tau = plant.hold_torque()
             new_mode = "hold"
-            self.cmd_info = (-1, -1, 0)
+            self.cmd_info = (-1, -1, 0, 0)
         else:
             new_mode = "run"
             assert cmd is not None
-            self.cmd_info = (cmd.step, cmd.seq, recv_ns)
+            if cmd.seq != self.cmd_info[1]:  # first applied now (the state says it once)
+                self.cmd_info = (cmd.step, cmd.seq, recv_ns, time.monotonic_ns())
         if new_mode == "run" and self.mode == "hold" and k > self.delay:
             rt.event("watchdog_clear", "commands arrive again")
         self.mode = new_mode

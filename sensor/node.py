@@ -83,6 +83,7 @@ class SensorNode:
     def sample(self, got: tuple[PlantTruth, int]) -> bool:
         """Take one truth from the transport (and, on a sample's step, measure and send);
         False once the run's last step is done."""
+        used_ns = time.monotonic_ns()
         rt = self.rt
         if self.lockstep:  # one truth per step from the transport; measure what the link has
             tick = got[0].step
@@ -95,10 +96,10 @@ class SensorNode:
             tick = truth.step
         rt.step = tick
         if tick % self.decim == 0:
-            self._measure(tick, truth, recv_ns)
+            self._measure(tick, truth, recv_ns, used_ns)
         return tick < self.n
 
-    def _measure(self, tick: int, truth: PlantTruth, recv_ns: int) -> None:
+    def _measure(self, tick: int, truth: PlantTruth, recv_ns: int, used_ns: int) -> None:
         rt, state = self.rt, self.state
         for code in self._commands():
             rt.counters[f"command_{code}"] += 1
@@ -127,7 +128,8 @@ class SensorNode:
         rt.publish(SAMPLE, SensorSample(
             step=tick, seq=rt.next_seq(SAMPLE), send_ns=sent_ns,
             sample=self.count, truth_seq=truth.seq, truth_recv_ns=recv_ns,
-            counts=counts.tolist(), status=int(status), wrench_S=w.tolist()), wire=False)
+            counts=counts.tolist(), status=int(status), wrench_S=w.tolist(),
+            truth_used_ns=used_ns), wire=False)
         if status & protocol.STATUS_SATURATED:
             rt.counters["saturated_samples"] += 1
         self.count += 1

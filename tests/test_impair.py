@@ -2,16 +2,14 @@
 
 Statistics run over 100k-200k messages with fixed seeds, so they are deterministic;
 each tolerance is still set from the estimator's standard error (about 5 SE) so that a
-change of seed would not break them. The DelayLine is checked with a fake clock (exact)
-and with its thread on the real clock (order and "never early" only, no timing bounds).
+change of seed would not break them. Where a delayed copy is released on the wall clock
+is ``bus.linkrx.DueLine``'s (tests/test_linkrx.py).
 """
 
 from __future__ import annotations
 
 import math
 import random
-import threading
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -21,7 +19,6 @@ from scipy.stats import norm
 from forcerig.bus.impair import (
     JITTER_DISTS,
     LINKS,
-    DelayLine,
     Impairer,
     LinkImpairment,
     _GilbertElliott,
@@ -408,100 +405,3 @@ def test_table_error_names_link_and_field():
     with pytest.raises(ConfigError) as e:
         impairments_from_table({"can": {"loss": 2}})
     assert e.value.key == "can.loss" and str(e.value).startswith("can.loss: ")
-
-
-# --------------------------------------------------------------------------- DelayLine
-
-
-class FakeClock:
-    """A clock the test moves by hand."""
-
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
-def test_delayline_fake_clock_releases_in_order_never_early():
-    clock = FakeClock()
-    out: list[tuple[float, bytes]] = []
-    line = DelayLine(lambda p: out.append((clock.t, p)), clock, start=False)
-    plan = [(b"a", 0.030), (b"b", 0.010), (b"c", 0.020), (b"d", 0.0), (b"e", 0.010)]
-    for payload, d in plan:
-        line.put(payload, d)
-    line.put(b"neg", -1.0)  # negative = now
-    assert line.pump() == 2 and [p for _, p in out] == [b"d", b"neg"]
-    clock.t += 0.0099
-    assert line.pump() == 0
-    clock.t += 0.0001
-    assert line.pump() == 2  # b then e: same release time, put order
-    clock.t += 1.0
-    line.pump()
-    assert [p for _, p in out] == [b"d", b"neg", b"b", b"e", b"c", b"a"]
-    release = {p: 100.0 + d for p, d in plan}
-    assert all(t >= release[p] for t, p in out if p in release)
-    assert line.pending == 0 and line.sent == 6
-
-
-def test_delayline_thread_real_clock_order_and_not_early():
-    got: list[tuple[float, bytes]] = []
-    done = threading.Event()
-    delays_s = [0.04, 0.01, 0.03, 0.0, 0.02, 0.01]
-
-    def send(p: bytes) -> None:
-        got.append((time.monotonic(), p))
-        if len(got) == len(delays_s):
-            done.set()
-
-    line = DelayLine(send)
-    try:
-        put_at = {}
-        for i, d in enumerate(delays_s):
-            put_at[i] = time.monotonic()
-            line.put(bytes([i]), d)
-        assert done.wait(5.0)
-    finally:
-        line.close()
-    order = [p[0] for _, p in got]
-    assert order == sorted(range(len(delays_s)), key=lambda i: (put_at[i] + delays_s[i], i))
-    for t, p in got:
-        assert t >= put_at[p[0]] + delays_s[p[0]]
-    assert line.errors == 0 and line.dropped == 0
-
-
-def test_delayline_close_drops_or_flushes_and_counts():
-    clock = FakeClock()
-    out: list[bytes] = []
-    line = DelayLine(out.append, clock)
-    line.put(b"x", 10.0)
-    line.put(b"y", 5.0)
-    line.close()
-    assert out == [] and line.dropped == 2
-    line.put(b"late", 0.0)
-    assert line.dropped == 3
-    flushing = DelayLine(out.append, clock)
-    flushing.put(b"x", 10.0)
-    flushing.put(b"y", 5.0)
-    flushing.close(flush=True)
-    assert out == [b"y", b"x"] and flushing.dropped == 0
-
-
-def test_delayline_counts_send_errors_and_keeps_going():
-    good: list[bytes] = []
-    done = threading.Event()
-
-    def send(p: bytes) -> None:
-        if p == b"bad":
-            raise OSError("peer gone")
-        good.append(p)
-        done.set()
-
-    line = DelayLine(send)
-    try:
-        line.put(b"bad", 0.0)
-        line.put(b"ok", 0.005)
-        assert done.wait(5.0)
-    finally:
-        line.close()
-    assert good == [b"ok"] and line.errors == 1 and isinstance(line.last_error, OSError)

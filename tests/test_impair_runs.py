@@ -103,8 +103,13 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
     plant = next(m["counters"] for m in log.get("stats") if m["node"] == "plant")
     if plant["clock_slips"] == 0:
         assert np.percentile(d, 5) >= 5
-    lat = analyse_log(log).latency["controller->plant (command)"]
+    a = analyse_log(log)
+    lat = a.latency["controller->plant (command)"]
     assert lat.p50_us is not None and lat.p50_us > 4000
+    # the delay is in the hop's flight (a copy arrives when it is due); the wait for the
+    # plant's step is apart, and no command is applied before it arrived
+    assert all(m["cmd_used_ns"] >= m["cmd_recv_ns"] for m in applied)
+    assert a.waiting["controller->plant (command)"].n > 100
 
 
 def _forcerig(args: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter
+from types import SimpleNamespace
+from typing import Any
 
 import pytest
 
 from forcerig.bus.impair import Impairer, LinkImpairment
-from forcerig.bus.linkrx import Freshness, StepLink, WallLink, make_impairer
+from forcerig.bus.linkrx import DueLine, Freshness, StepLink, WallInput, make_impairer
 
 DT = 1e-3
 
@@ -94,43 +96,67 @@ def test_step_link_reordered_messages_are_dropped_by_freshness() -> None:
     assert c["state_out_of_order"] > 100
 
 
-def test_wall_link_without_impairment_delivers_at_once_on_the_caller_thread() -> None:
-    got = []
-    link: WallLink[str] = WallLink("command", None, lambda m, r: got.append(
-        (m, r, threading.current_thread().name)), Counter())
-    link.offer(0, "a", 123)
-    assert got == [("a", 123, threading.current_thread().name)]
-    link.close()
-
-
-def test_wall_link_delays_in_wall_time_and_stamps_the_release() -> None:
-    got: list[tuple[int, int]] = []
+def test_due_line_makes_each_copy_due_at_its_arrival_plus_its_delay() -> None:
+    """Due times from the arrival stamp (not from when the loop looked), never early, in
+    due order, and what is in flight at the end is counted."""
     c: Counter[str] = Counter()
-    link: WallLink[int] = WallLink("command", Impairer(LinkImpairment(delay=0.03), 0,
-                                                       "command"), lambda m, r: got.append(
-                                                           (m, r)), c)
-    t0 = time.monotonic_ns()
-    link.offer(1, 7, t0)
-    time.sleep(0.01)
-    assert got == []
-    deadline = time.monotonic() + 2
-    while not got and time.monotonic() < deadline:
-        time.sleep(0.005)
-    assert got and got[0][0] == 7
-    assert got[0][1] - t0 >= 30e6  # released no earlier than its delay
-    link.offer(2, 8, time.monotonic_ns())
-    link.close()  # still in flight: dropped and counted
-    assert c["command_in_flight_at_end"] == 1
+    line: DueLine[int] = DueLine("command", Impairer(LinkImpairment(delay=0.002), 0,
+                                                     "command"), c)
+    line.offer(1, 7, 1_000_000)
+    line.offer(2, 8, 1_500_000)
+    assert line.next_due_ns == 3_000_000
+    assert line.due(2_999_999) == []
+    assert line.due(3_000_000) == [(7, 3_000_000)]  # stamped with its due time
+    assert line.due(10_000_000) == [(8, 3_500_000)]
+    line.offer(3, 9, 4_000_000)
+    line.close()
+    assert c["command_in_flight_at_end"] == 1 and line.next_due_ns is None
 
 
-def test_wall_link_loss_is_counted() -> None:
+def test_due_line_loss_and_duplicates_are_the_impairers() -> None:
     c: Counter[str] = Counter()
-    link: WallLink[int] = WallLink("can", Impairer(LinkImpairment(loss=1.0), 0, "can"),
-                                   lambda m, r: pytest.fail("delivered"), c)
+    lost: DueLine[int] = DueLine("can", Impairer(LinkImpairment(loss=1.0), 0, "can"), c)
     for i in range(10):
-        link.offer(i, i, 0)
-    link.close()
-    assert c["can_lost"] == 10
+        lost.offer(i, i, 0)
+    assert lost.due(10**12) == [] and c["can_lost"] == 10
+    twice: DueLine[int] = DueLine("state", Impairer(LinkImpairment(duplicate=1.0), 0,
+                                                    "state"), c)
+    twice.offer(1, 5, 0)
+    assert [m for m, _ in twice.due(10**12)] == [5, 5]
+
+
+class _Box:
+    """A fake inbox: what arrived (message, arrival ns), handed out as bus.node.Inbox does."""
+
+    def __init__(self) -> None:
+        self.queue: list[tuple[Any, int]] = []
+
+    def poll(self) -> Any:
+        out, self.queue = self.queue, []
+        return out
+
+    def wait(self, timeout: float | None = None) -> Any:
+        if not self.queue and timeout:
+            time.sleep(timeout)  # nothing more will come: the timeout is all there is
+        return self.queue.pop(0) if self.queue else None
+
+
+def test_a_waiting_loop_takes_an_impaired_message_when_it_is_due() -> None:
+    """WallInput.next on an impaired link sleeps until the copy is due and returns it with
+    its due time: a 20 ms delay from the message's arrival, on the loop's own thread."""
+    msg = SimpleNamespace(seq=1)
+    box = _Box()
+    c: Counter[str] = Counter()
+    wall = WallInput(box, Freshness("state", c), "state",
+                     Impairer(LinkImpairment(delay=0.02), 0, "state"), c, threading.Event())
+    arrived = time.monotonic_ns()
+    box.queue.append((msg, arrived))
+    got = wall.next(timeout=2.0)
+    woke = time.monotonic_ns()
+    assert got == [(msg, arrived + 20_000_000)]
+    assert woke >= arrived + 20_000_000  # never early
+    assert wall.next(timeout=0.01) == []
+    wall.close()
 
 
 def test_can_frame_bits_and_bus_load_match_the_textbook() -> None:

@@ -16,7 +16,8 @@ from forcerig.rig.metrics.logtable import Index, Table, TableBuilder
 def _state(k: int, **over: Any) -> dict[str, Any]:
     m = {"step": k, "t": k * 0.001, "seq": k, "send_ns": 10**15 + k, "q": [0.1 * k] * 6,
          "dq": [0.0] * 6, "tau": [1.5, -2.25, 0.0, 3.0, 1e-300, -0.0], "cmd_step": k - 2,
-         "cmd_seq": k - 2, "cmd_recv_ns": 0, "mode": "run" if k % 7 else "hold"}
+         "cmd_seq": k - 2, "cmd_recv_ns": 0, "mode": "run" if k % 7 else "hold",
+         "cmd_used_ns": 0}
     m.update(over)
     return m
 

@@ -85,7 +85,7 @@ def test_a_ping_pong_across_two_hosts_with_the_model_on_the_link(
     model = nt.run_condition("model", {"delay": 0.02, "loss": 0.05}, args,
                              tmp_path / "m.json", 1)
     back = [r for r in model["rtt_ms"] if r is not None]
-    # each way 20 ms (a DelayLine never releases early); the losses are the model's own
+    # each way 20 ms (a DueLine never releases early); the losses are the model's own
     assert min(back) >= 40.0 and len(back) == 40 - model["model_lost"] - _echo_lost(1, 40)
     assert math.isfinite(max(back))
 

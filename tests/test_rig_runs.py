@@ -24,7 +24,7 @@ from forcerig.rig.judging.verdict import analyse, analyse_log, format_analysis
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics import analysis
-from forcerig.rig.metrics.analysis import ANALYSED, read_log
+from forcerig.rig.metrics.analysis import ANALYSED, WAITED, read_log
 
 pytestmark = pytest.mark.slow
 
@@ -305,6 +305,11 @@ def test_realtime_log_holds_every_state_and_agrees_with_the_plant(
             assert got[node].startswith("fair"), got[node]
             assert (f"slice {values['sched_slice_us']:.0f} us" in got[node]) == (
                 values["sched_slice_us"] > 0)
+    # each hop in flight (sent -> arrived in the receiver) and waiting (-> used by its loop)
+    assert all(a.latency[h].n > 0 and a.waiting[h].n > 0 for h in WAITED), a.waiting
+    cmds, samples = read_log(out).get("controller/command"), read_log(out).get("sensor/sample")
+    assert all(c["state_used_ns"] >= c["state_recv_ns"] > 0 for c in cmds)
+    assert all(m["truth_used_ns"] >= m["truth_recv_ns"] > 0 for m in samples)
     ld = a.loop_delay  # the log's loop delays and the plant's own count agree
     plant = a.stats["plant"].counters
     assert ld.n == plant["commands_seen"] > 0

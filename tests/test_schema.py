@@ -61,7 +61,10 @@ def test_json_schema_is_flat_with_an_object_at_the_top() -> None:
     sc = JointState.json_schema()
     assert sc["type"] == "object" and "$ref" not in json.dumps(sc)
     assert sc["title"] == "forcerig.JointState"
-    assert set(sc["required"]) == set(sc["properties"]) >= {"q", "dq", "tau", "send_ns"}
+    # every field but the stamps added later (optional: a sender from outside written before
+    # them stays valid)
+    assert set(sc["required"]) == set(sc["properties"]) - {"cmd_used_ns"}
+    assert set(sc["required"]) >= {"q", "dq", "tau", "send_ns"}
     assert sc["properties"]["q"]["description"]
 
 

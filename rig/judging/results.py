@@ -84,7 +84,7 @@ class Analysis(msgspec.Struct, kw_only=True):
     read: int  # messages read
     counts: dict[str, int]  # messages per topic
     lost: dict[str, Losses]  # per sequenced topic
-    latency: dict[str, HopLatency]  # per hop of the loop
+    latency: dict[str, HopLatency]  # per hop of the loop, in flight: sent -> arrived
     loop_delay: LoopDelay
     links: LinkReport
     can_check: CanCheck
@@ -93,6 +93,8 @@ class Analysis(msgspec.Struct, kw_only=True):
     timing: str  # why a realtime run's timing was not met ("" = met, or lockstep)
     warnings: list[str]  # the nodes' warning and error events (the first 50)
     force: ForceMetrics | None = None  # with a contact surface
+    # per hop, arrived -> used by the receiver's loop (empty: a log that does not say)
+    waiting: dict[str, HopLatency] = msgspec.field(default_factory=dict)
     theory: Comparison = msgspec.field(default_factory=Comparison)
     latency_plot: str = ""  # the latency histogram written beside the log, if any
 

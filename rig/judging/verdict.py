@@ -115,6 +115,7 @@ def analyse_log(log: Log) -> Analysis:
         log_timing,
         loop_delay,
         steady_state,
+        waiting,
     )
 
     scen = log.scenario
@@ -127,7 +128,8 @@ def analyse_log(log: Log) -> Analysis:
         failure=log.metadata.get("failure", {}).get("reason", ""),
         damage=log.damage, read=log.read,
         counts={t: len(v) for t, v in sorted(log.topics.items())},
-        lost=log_losses(log), latency=latency(log), loop_delay=loop_delay(log, nominal),
+        lost=log_losses(log), latency=latency(log), waiting=waiting(log),
+        loop_delay=loop_delay(log, nominal),
         links=links(log), can_check=can_check(log), steady_state=ss, stats=log.stats(),
         timing=log_timing(log),  # "" = met (or lockstep): the run measured the law
         warnings=[f"{e.node}@{e.step}: {e.kind}: {e.detail}" for e in log.events()
@@ -164,11 +166,16 @@ def format_analysis(res: Analysis) -> str:
         f"; held against the senders' counts except {', '.join(unknown)} (no final stats: "
         "only gaps are seen)" if unknown else "; held against the senders' counts"
         if res.lost else ""))
-    lines.append("  latency per hop (p50 / p99 / max, us):")
+    lines.append("  latency per hop, p50 / p99 / max, us -- in flight: sent -> arrived in "
+                 "the receiving process; waiting: arrived -> used by its loop:")
     for hop, h in res.latency.items():
         if h.n:
+            w = res.waiting.get(hop)
             lines.append(f"    {hop:55s} {h.p50_us:8.0f} {h.p99_us:8.0f} "
                          f"{h.max_us:8.0f}   (n={h.n})")
+            if w is not None and w.n:
+                lines.append(f"    {'  waiting for the loop':55s} {w.p50_us:8.0f} "
+                             f"{w.p99_us:8.0f} {w.max_us:8.0f}   (n={w.n})")
     if res.clock == "realtime":
         lines.append("  timing: " + (f"NOT MET ({res.timing}): the run measured this "
                                      "machine's timing, not the law" if res.timing

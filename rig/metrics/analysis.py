@@ -257,13 +257,13 @@ def _message_counts(path: Path) -> dict[int, int]:
 #: not kept.
 ANALYSED: dict[str, frozenset[str]] = {
     schema.STATE: frozenset({"step", "t", "seq", "send_ns", "q", "cmd_step", "cmd_seq",
-                             "cmd_recv_ns", "mode"}),
+                             "cmd_recv_ns", "cmd_used_ns", "mode"}),
     schema.TRUTH: frozenset({"step", "t", "seq", "send_ns", "tip_W", "f_contact_W",
                              "p_dist_W", "in_contact"}),
     schema.COMMAND: frozenset({"seq", "send_ns", "state_seq", "state_recv_ns", "ft_sample",
-                               "ft_recv_ns"}),
+                               "ft_recv_ns", "state_used_ns"}),
     schema.SAMPLE: frozenset({"step", "seq", "send_ns", "sample", "truth_seq",
-                              "truth_recv_ns"}),
+                              "truth_recv_ns", "truth_used_ns"}),
     "can": frozenset(),
     schema.WRENCH_VIZ: frozenset(),
     schema.LOOP_VIZ: frozenset(),
@@ -471,11 +471,60 @@ HOPS = ("plant->controller (state)", "controller->plant (command)", "plant->sens
         "sensor->controller (CAN)", "end to end (state sent -> its command at the plant)")
 
 
+#: The hops whose receiver says when its loop used what arrived (``*_used_ns``).
+WAITED = HOPS[:4]
+
+
 def latency(log: Log) -> dict[str, HopLatency]:
-    """Per-hop latency figures (p50/p99/max in us) from the send/receive stamps (a hop's
-    samples made, summed up and let go before the next one's)."""
+    """Per-hop latency in flight (p50/p99/max in us): sent -> arrived in the receiving
+    process (a hop's samples made, summed up and let go before the next one's)."""
     got = {hop: _pct(v) for hop, v in _hop_samples(log)}
     return {hop: got.get(hop, HopLatency(n=0)) for hop in HOPS}
+
+
+def waiting(log: Log) -> dict[str, HopLatency]:
+    """Per hop, how long what arrived waited for the receiver's loop to use it (p50/p99/
+    max in us): arrived -> used. n = 0 for a hop whose receiver did not say when it used
+    its messages (a log of an older rig, or a controller from outside that leaves
+    ``state_used_ns`` out)."""
+    got = {hop: _pct(v) for hop, v in _wait_samples(log)}
+    return {hop: got.get(hop, HopLatency(n=0)) for hop in WAITED}
+
+
+def _wait_samples(log: Log) -> Iterator[tuple[str, np.ndarray]]:
+    """(hop, used - arrived) of each hop whose receiver logs when it used a message."""
+    st, cm, sm = log.get(schema.STATE), log.get(schema.COMMAND), log.get(schema.SAMPLE)
+    i64 = np.int64
+
+    def said(used: np.ndarray, arrived: np.ndarray) -> np.ndarray:
+        ok = (used != 0) & (arrived != 0)
+        return used[ok] - arrived[ok]
+
+    def used_of(msgs: Any, name: str) -> np.ndarray:  # 0 where a log predates the field
+        try:
+            return column(msgs, name, i64)
+        except (KeyError, ValueError, TypeError):
+            return np.zeros(len(msgs), i64)
+
+    if cm:
+        used = used_of(cm, "state_used_ns")
+        yield "plant->controller (state)", said(used, column(cm, "state_recv_ns", i64))
+        # each F/T sample at the first command that used it
+        ft = column(cm, "ft_sample", i64)
+        first = np.zeros(len(ft), bool)
+        first[np.unique(ft, return_index=True)[1]] = True
+        first &= ft >= 0
+        yield "sensor->controller (CAN)", said(used[first], column(cm, "ft_recv_ns", i64)[first])
+    if st:
+        cmd_seq = column(st, "cmd_seq", i64)
+        first = np.zeros(len(cmd_seq), bool)
+        first[np.unique(cmd_seq, return_index=True)[1]] = True
+        first &= cmd_seq >= 0
+        yield "controller->plant (command)", said(used_of(st, "cmd_used_ns")[first],
+                                                  column(st, "cmd_recv_ns", i64)[first])
+    if sm:
+        yield "plant->sensor (truth)", said(used_of(sm, "truth_used_ns"),
+                                            column(sm, "truth_recv_ns", i64))
 
 
 def latency_samples(log: Log) -> dict[str, np.ndarray]:
