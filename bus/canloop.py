@@ -260,25 +260,45 @@ def unpack_frame(record: bytes, channel: str | None = None) -> can.Message:
     if kind is None or kind[0].size != len(record):
         raise ValueError(f"malformed loopback CAN record: header {record[:16].hex()}, "
                          f"{len(record)} bytes")
-    layout, extended, remote, error, special = kind
-    ts, aid, length, flags, _version, _reserved, data = layout.unpack(record)
+    ts, aid, length, flags, _version, _reserved, data = kind[0].unpack(record)
+    return _message_of(ts, aid, flags, length, data[:length], channel)
+
+
+def _message_of(ts: int, aid: int, flags: int, length: int, data: bytes,
+                channel: str | None) -> can.Message:
+    """The can.Message of a record's fields (``data``: the ``length`` bytes used)."""
+    remote = bool(flags & FLAG_REMOTE)
     msg = can.Message(
         timestamp=ts / 1e9,
         arbitration_id=aid,
-        is_extended_id=extended,
+        is_extended_id=bool(flags & FLAG_EXTENDED),
         is_remote_frame=remote,
-        is_error_frame=error,
+        is_error_frame=bool(flags & FLAG_ERROR),
         dlc=length,
-        data=None if remote else data[:length],
+        data=None if remote else data,
         channel=channel,
         check=False,
     )
-    if special:  # set after: the common classic frame pays nothing for them
+    if flags & (FLAG_FD | FLAG_ECHO):  # set after: the common classic frame pays nothing
         msg.is_fd = bool(flags & FLAG_FD)
         msg.bitrate_switch = bool(flags & FLAG_BRS)
         msg.error_state_indicator = bool(flags & FLAG_ESI)
         msg.is_rx = not flags & FLAG_ECHO
     return msg
+
+
+def _parse_datagram(dgram: bytes) -> list[tuple[int, int, int, int, bytes]] | None:
+    """The frames of one datagram as ``recv_records`` gives them, or None if any record is
+    malformed (a datagram is whole or nothing)."""
+    out, off, n = [], 0, len(dgram)
+    while off < n:
+        kind = _KINDS.get(dgram[off + 12 : off + 16])
+        if kind is None or off + kind[0].size > n:
+            return None
+        ts, aid, length, flags, _v, _r, data = kind[0].unpack_from(dgram, off)
+        out.append((ts, aid, flags, length, b"" if flags & FLAG_REMOTE else data[:length]))
+        off += kind[0].size
+    return out or None
 
 
 #: Bytes of records in one datagram at most (whole records only).
@@ -720,8 +740,9 @@ class LoopbackBus(can.BusABC):
         self._want = 0  # direct: how many members the list being read has
         self._hub_gone = ""
         self._in_list = False  # direct: the hub's last members' list holds this bus
-        # direct: each record in the receive buffer's arrival (the kernel's stamp of its
-        # datagram, monotonic ns), in the buffer's order
+        # direct: the frames received, parsed once (as recv_records gives them), and each
+        # one's arrival (the kernel's stamp of its datagram, monotonic ns)
+        self._frames: collections.deque[tuple[int, int, int, int, bytes]] = collections.deque()
         self._arrivals: collections.deque[int] = collections.deque()
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
         if direct:
@@ -823,8 +844,8 @@ class LoopbackBus(can.BusABC):
         self._send_datagram(b"".join(recs), echo)
 
     def _read_datagrams(self) -> int:
-        """Direct mode: every datagram waiting, its records into the receive buffer (a
-        malformed one counted and dropped); returns how many records came."""
+        """Direct mode: every datagram waiting, its frames parsed into ``_frames`` (a
+        malformed one counted and dropped); returns how many frames came."""
         udp = self._udp
         assert udp is not None
         n = 0
@@ -836,8 +857,8 @@ class LoopbackBus(can.BusABC):
                 return n
             except OSError as exc:
                 raise LoopbackBusError(f"loopback CAN bus {self._channel} closed: {exc}") from exc
-            recs = split_datagram(dgram)
-            if recs is None:
+            frames = _parse_datagram(dgram)
+            if frames is None:
                 self.bad_datagrams += 1
                 continue
             arrived = 0  # the kernel's stamp of the datagram, as monotonic ns
@@ -846,9 +867,9 @@ class LoopbackBus(can.BusABC):
                         len(data) >= _TIMESPEC.size:
                     sec, nsec = _TIMESPEC.unpack_from(data)
                     arrived = sec * 1_000_000_000 + nsec - wall_minus_mono
-            self._rbuf += dgram
-            self._arrivals.extend([arrived or time.monotonic_ns()] * len(recs))
-            n += len(recs)
+            self._frames.extend(frames)
+            self._arrivals.extend([arrived or time.monotonic_ns()] * len(frames))
+            n += len(frames)
 
     def fileno(self) -> int:
         """The socket frames arrive on (the hub's, or in direct mode this bus's UDP socket),
@@ -857,7 +878,7 @@ class LoopbackBus(can.BusABC):
 
     def buffered(self) -> bool:
         """Whether bytes of frames were read from the socket and not yet returned by recv."""
-        return bool(self._rbuf)
+        return bool(self._rbuf) or bool(self._frames)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame to the hub (all other clients get it), stamped now.
@@ -922,14 +943,19 @@ class LoopbackBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         rbuf = self._rbuf
         while True:
+            while self._frames:  # direct mode: parsed as they came
+                ts, aid, flags, length, data = self._frames.popleft()
+                self._arrivals.popleft()
+                if flags & FLAG_FD and not self._fd:
+                    self.fd_frames_skipped += 1
+                    continue
+                return _message_of(ts, aid, flags, length, data, self._channel), False
             if len(rbuf) >= _CLASSIC_SIZE:  # a header, and maybe a whole record
                 fd = rbuf[13] & FLAG_FD
                 size = _FD_SIZE if fd else _CLASSIC_SIZE
                 if len(rbuf) >= size:
                     rec = bytes(rbuf[:size])
                     del rbuf[:size]
-                    if self._arrivals:
-                        self._arrivals.popleft()
                     if fd and not self._fd:
                         self.fd_frames_skipped += 1
                         continue
@@ -993,7 +1019,19 @@ class LoopbackBus(can.BusABC):
                 if self._hub_gone:
                     raise LoopbackBusError(self._hub_gone)
                 self._read_datagrams()
-            while self._udp is None:
+                frames, arr = self._frames, self._arrivals
+                got: list[tuple[int, int, int, int, bytes]] = []
+                while frames and len(got) < limit:
+                    frame = frames.popleft()
+                    arrived = arr.popleft()
+                    if frame[2] & FLAG_FD and not self._fd:
+                        self.fd_frames_skipped += 1
+                        continue
+                    got.append(frame)
+                    if arrivals is not None:
+                        arrivals.append(arrived)
+                return got
+            while True:
                 try:
                     chunk = self._sock.recv(1 << 16)
                 except (BlockingIOError, InterruptedError):
@@ -1020,14 +1058,13 @@ class LoopbackBus(can.BusABC):
                     break
                 ts, aid, length, flags, _v, _r, data = kind[0].unpack_from(rbuf, off)
                 off += size
-                arrived = self._arrivals.popleft() if self._arrivals else 0
                 if flags & FLAG_FD and not self._fd:
                     self.fd_frames_skipped += 1
                     continue
                 out.append((ts, aid, flags, length,
                             b"" if flags & FLAG_REMOTE else data[:length]))
                 if arrivals is not None:
-                    arrivals.append(arrived)
+                    arrivals.append(0)  # the relayed stream does not say
             del rbuf[:off]
             return out
 
