@@ -213,8 +213,9 @@ class WallInput(Generic[M]):
     def next(self, timeout: float | None = None) -> list[tuple[M, int]]:
         """Like :meth:`take`, but waits for at least one message (empty after a stop/timeout).
 
-        On an impaired link it sleeps until the next copy is due (or a message arrives,
-        which may be due sooner), so a copy is taken when it is due, not at a poll's tick.
+        On an impaired link it sleeps until the next copy is due, so a copy is taken when it
+        is due, not at a poll's tick (a message that arrives meanwhile is due later, by the
+        link's delay, unless its jitter puts it before: then it is late by at most that).
         """
         end = None if timeout is None else time.monotonic() + timeout
         while not self.stop.is_set():
@@ -226,10 +227,12 @@ class WallInput(Generic[M]):
                 if got:
                     return got
                 nxt = self.line.next_due_ns
-                wait = None if nxt is None else max(0.0, (nxt - time.monotonic_ns()) / 1e9)
-                if left is not None:
-                    wait = left if wait is None else min(wait, left)
-                first = self.inbox.wait(wait)
+                if nxt is not None:  # sleep to the due time (what arrives meanwhile is
+                    # due later by the link's own delay, but for its jitter)
+                    due_in = max(0.0, (nxt - time.monotonic_ns()) / 1e9)
+                    time.sleep(due_in if left is None else min(due_in, left))
+                    continue
+                first = self.inbox.wait(left)
                 if first is not None:
                     self._admit([first, *self.inbox.poll()])
                 continue

@@ -6,18 +6,22 @@ orchestrator watches: it disappears by itself if the process dies), waits for th
 orchestrator's ``start`` (or starts at once when run alone), runs its loop until done
 or stopped, then publishes its counters and closes everything, whatever happened.
 
-Every input is an :class:`Inbox`: Zenoh's receiving thread runs one short Python callback
-per sample that stamps its arrival and queues it (a channel handler would run none, but
-cannot say when a message arrived, and a hop's latency must not include the wait for the
-loop's next step); the loop decodes what it takes, at the point it needs it -- all at once
-(``poll``) or blocking until one arrives (``wait``, which releases the GIL). A blocked
-``wait`` cannot be interrupted by a signal, so the body runs in a thread of its own while
-the main thread takes the signals, and a stop wakes the inboxes.
+The hot path runs no Python on Zenoh's threads: every input is an :class:`Inbox`, a
+subscription whose samples Zenoh queues in a channel of its own (``FifoChannel``) and
+which the loop takes at the point it needs them -- all at once (``poll``) or blocking
+until one arrives (``wait``, which releases the GIL). A Python callback per message on a
+Zenoh thread made every message fight the loop for the GIL (0.14-0.20 core of the demo,
+measured again 2026-12-24); the one input where the wait for the loop would hide in a
+hop's latency, the plant's commands (polled at its step), is stamped instead by Zenoh's
+own thread as it arrives (the plant's session timestamps what comes unstamped, and the
+rig's other sessions stamp nothing: no Python per message). A blocked ``wait`` cannot be
+interrupted by a signal, so the body runs in a thread of its own while the main thread
+takes the signals, and a stop *wakes* the inboxes with an empty sample that only this
+session sees; a wait with a timeout is woken the same way by the runtime's alarm.
 """
 
 from __future__ import annotations
 
-import collections
 import cProfile
 import gc
 import json
@@ -46,6 +50,10 @@ M = TypeVar("M", bound=Message)
 
 #: Samples an inbox holds before Zenoh's thread waits for the loop (never reached: the
 #: loops take their inputs every step).
+INBOX_CAPACITY = 1 << 14
+ALARM_PERIOD = 0.02  # s: granularity of Inbox.wait timeouts (they guard against silence)
+#: Samples an inbox holds before Zenoh's thread waits for the loop (never reached: the
+#: loops take their inputs every step).
 PARENT_ENV = "FORCERIG_PARENT_PID"  # set by the orchestrator: the node dies with it
 ORCHESTRATOR = "orchestrator"  # its liveliness token: <prefix>/alive/orchestrator
 PR_SET_PDEATHSIG = 1  # prctl(2)
@@ -59,33 +67,37 @@ LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.p
 class Inbox(Generic[M]):
     """One input of a loop: messages of ``topic.type`` on ``<prefix>/<topic>``, taken by the loop.
 
-    Zenoh's receiving thread hands each sample to :meth:`_arrived`, which only stamps it
-    (``time.monotonic_ns()``: when it arrived in this process) and queues it; the loop
-    decodes it when it takes it (:meth:`poll`, :meth:`wait`). ``recv_ns`` of a message is
-    its arrival, so a hop's latency is the transport's alone, and the time it then waited
-    for the loop is the loop's (each node logs when it used a message). Malformed payloads
-    (not the type's JSON, or a field of the wrong type) are counted in
-    ``counters[f"malformed_{topic}"]`` and dropped.
+    Malformed payloads (not the type's JSON, or a field of the wrong type) are counted in
+    ``counters[f"malformed_{topic}"]`` and dropped. ``recv_ns`` of a message is the
+    monotonic time the loop took it: for a loop that blocks waiting for its input, its
+    arrival up to the loop's own wake-up. A ``stamped`` inbox (of a session opened with
+    ``stamp_arrivals``) gives instead the time the sample arrived in this process, which
+    Zenoh's thread stamped (its timestamp, when it is this session's own: a sample that a
+    sender stamped is taken as above): for an input that a paced loop polls at its step.
     """
 
-    def __init__(self, rt: NodeRuntime, topic: schema.Topic[M]) -> None:
+    def __init__(self, rt: NodeRuntime, topic: schema.Topic[M], stamped: bool = False) -> None:
         self.topic = topic
         self.kind = topic.type
         self.key = schema.key(topic, rt.prefix)
         self._rt = rt
-        self._queue: collections.deque[tuple[bytes, int]] = collections.deque()
-        self._ready = threading.Event()  # set by an arrival while the loop sleeps in wait
-        self._sleeping = False
-        self._sub = rt.session.declare_subscriber(self.key, self._arrived)
+        self._own = str(rt.session.zid()) if stamped else ""  # whose stamps are arrivals
+        self._sub = rt.session.declare_subscriber(self.key,
+                                                  zenoh.handlers.FifoChannel(INBOX_CAPACITY))
 
-    def _arrived(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: stamp and queue (no decoding here: the loop does that)."""
-        self._queue.append((sample.payload.to_bytes(), time.monotonic_ns()))
-        if self._sleeping:
-            self._ready.set()
+    def _arrival(self, sample: zenoh.Sample) -> int:
+        """When ``sample`` arrived (monotonic ns): this session's stamp of it, else now."""
+        now = time.monotonic_ns()
+        ts = sample.timestamp if self._own else None
+        if ts is None or str(ts.get_id()) != self._own:
+            return now
+        arrived = ts.get_time_as_ntp64().as_nanos() - (time.time_ns() - now)  # wall -> ours
+        return arrived if 0 <= now - arrived < 10_000_000_000 else now
+        self.deadline = 0.0  # monotonic s at which the alarm wakes a blocked wait; 0 = none
 
-    def _decode(self, payload: bytes) -> M | None:
-        if not payload:  # a wake-up from this session (stop)
+    def _decode(self, sample: zenoh.Sample) -> M | None:
+        payload = sample.payload.to_bytes()
+        if not payload:  # a wake-up from this session (stop or alarm)
             return None
         try:
             return self.kind.from_json(payload)
@@ -94,41 +106,38 @@ class Inbox(Generic[M]):
             return None
 
     def poll(self) -> Iterator[tuple[M, int]]:
-        """Every message that has arrived since the last call, oldest first, with its
-        arrival time (monotonic ns); never blocks."""
-        queue = self._queue
-        while queue:
-            payload, arrived = queue.popleft()
-            msg = self._decode(payload)
+        """Every message that has arrived since the last call, oldest first; never blocks."""
+        while (sample := self._sub.try_recv()) is not None:
+            msg = self._decode(sample)
             if msg is not None:
-                yield msg, arrived
+                yield msg, self._arrival(sample)
 
     def wait(self, timeout: float | None = None) -> tuple[M, int] | None:
-        """The next message and its arrival time, blocking until it arrives; None once
-        stopped or after ``timeout`` s."""
+        """The next message, blocking until it arrives; None once stopped or after ``timeout`` s.
+
+        The timeout is kept to ``ALARM_PERIOD``: it is a guard against silence, not a clock.
+        """
         end = None if timeout is None else time.monotonic() + timeout
-        queue = self._queue
         while not self._rt.stop.is_set():
-            if not queue:
-                self._sleeping = True
-                if not queue:  # an arrival between the test and the flag set no event
-                    left = None if end is None else end - time.monotonic()
-                    if left is not None and left <= 0:
-                        self._sleeping = False
-                        return None
-                    self._ready.wait(left)
-                    self._ready.clear()
-                self._sleeping = False
-                continue
-            payload, arrived = queue.popleft()
-            msg = self._decode(payload)
+            sample = self._sub.try_recv()
+            if sample is None:
+                if end is not None and time.monotonic() >= end:
+                    return None
+                self.deadline = end or 0.0
+                self._rt.waiting.add(self)
+                try:
+                    sample = self._sub.recv()
+                finally:
+                    self._rt.waiting.discard(self)
+                    self.deadline = 0.0
+            msg = self._decode(sample)
             if msg is not None:
-                return msg, arrived
+                return msg, self._arrival(sample)
         return None
 
     def wake(self) -> None:
-        """Wake a blocked :meth:`wait` (it then sees the stop)."""
-        self._ready.set()
+        """Wake a blocked :meth:`wait` (an empty sample only this session receives)."""
+        self._rt.session.put(self.key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
 
     def close(self) -> None:
         """Undeclare the subscription."""
@@ -138,9 +147,11 @@ class Inbox(Generic[M]):
 class NodeRuntime:
     """Zenoh session, stop flag, inputs, publishers and counters of one process."""
 
-    def __init__(self, name: str, connect: str, prefix: str = schema.PREFIX) -> None:
+    def __init__(self, name: str, connect: str, prefix: str = schema.PREFIX,
+                 stamp_arrivals: bool = False) -> None:
         self.name = name
         self.prefix = prefix
+        self.stamp_arrivals = stamp_arrivals  # a stamped inbox gets each sample's arrival
         self.stop = threading.Event()
         self.started = threading.Event()
         self.counters: Counter[str] = Counter()
@@ -150,6 +161,7 @@ class NodeRuntime:
         self._log: list[tuple[str, bytes]] = []
         self._log_at = 0.0
         self._inboxes: list[Inbox[Message]] = []
+        self.waiting: set[Inbox[Message]] = set()  # inboxes blocked in wait() right now
         self._token: zenoh.LivelinessToken | None = None
         self._closers: list[Callable[[], None]] = []
         self.step = -1  # for events: the node's idea of the current plant step
@@ -161,7 +173,7 @@ class NodeRuntime:
         self._orchestrator_gone = False
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
-        self.session = open_session(connect)
+        self.session = open_session(connect, stamp_arrivals=stamp_arrivals)
         # a node on another host has no parent-death signal: the orchestrator's liveliness
         # token going away tells it the run is over (a callback: it fires twice a run)
         self._orchestrator = self.session.liveliness().declare_subscriber(
@@ -169,7 +181,7 @@ class NodeRuntime:
             history=True)
         self._control = self.inbox(schema.CONTROL)
         self._threads = [threading.Thread(target=fn, name=f"{name}-{fn.__name__}", daemon=True)
-                         for fn in (self._watch_control,)]
+                         for fn in (self._watch_control, self._alarm)]
         for t in self._threads:
             t.start()
 
@@ -212,6 +224,15 @@ class NodeRuntime:
                 self.started.set()
             elif got[0].cmd == "stop":
                 self.request_stop()
+
+    def _alarm(self) -> None:
+        """Wake the inboxes whose wait has timed out (every ALARM_PERIOD, 50 wake-ups/s)."""
+        while not self.stop.wait(ALARM_PERIOD):
+            now = time.monotonic()
+            for box in list(self.waiting):
+                if 0.0 < box.deadline <= now:
+                    box.deadline = 0.0
+                    box.wake()
 
     def wait_start(self, timeout: float | None = None) -> bool:
         """Block until the orchestrator says start (True) or we are stopped (False)."""
@@ -267,9 +288,11 @@ class NodeRuntime:
             batch, self._log = schema.pack_log(self._log), []
             self._publisher(f"{schema.LOG}/{self.name}").put(batch)
 
-    def inbox(self, topic: schema.Topic[M]) -> Inbox[M]:
-        """An input on ``topic``, of its messages' type, read by the loop (see :class:`Inbox`)."""
-        box: Inbox[M] = Inbox(self, topic)
+    def inbox(self, topic: schema.Topic[M], stamped: bool = False) -> Inbox[M]:
+        """An input on ``topic``, of its messages' type, read by the loop (see :class:`Inbox`;
+        ``stamped``: its messages' arrival in this process, where the runtime was made
+        with ``stamp_arrivals``)."""
+        box: Inbox[M] = Inbox(self, topic, stamped and self.stamp_arrivals)
         self._inboxes.append(box)  # type: ignore[arg-type]
         return box
 
@@ -506,6 +529,7 @@ def loop_scheduling(run: RunCfg, below: int = 0, paced: bool = False) -> tuple[i
 def run_node(
     name: str, connect: str, body: Callable[[NodeRuntime], int],
     scheduling: tuple[int, int] = (0, 0), prefix: str = schema.PREFIX,
+    stamp_arrivals: bool = False,
 ) -> int:
     """Run a node's body with a runtime; report a crash as an event; always close.
 
@@ -513,13 +537,14 @@ def run_node(
     slice, asked for before the session opens, so that Zenoh's own threads share what was
     granted (``bus.sched.best``); the node says what it got on its stdout and in a
     ``scheduling`` event, which the run's header and its log carry. ``prefix`` heads
-    every key of the rig the node belongs to (``--prefix``: rigs that share a router).
+    every key of the rig the node belongs to (``--prefix``: rigs that share a router);
+    ``stamp_arrivals``: its session stamps what arrives unstamped (:class:`Inbox`).
     """
     die_with_parent()
     signal.signal(signal.SIGALRM, signal.SIG_DFL)  # end_within: the kernel's own action
     zenoh.init_log_from_env_or("error")  # Zenoh's own errors into the node's log (RUST_LOG)
     granted = sched.best(*scheduling) if any(scheduling) else None
-    rt = NodeRuntime(name, connect, schema.check_prefix(prefix))
+    rt = NodeRuntime(name, connect, schema.check_prefix(prefix), stamp_arrivals)
     if granted is not None:
         print(f"[{name}] scheduling: {granted.text()}", flush=True)
         rt.scheduling = granted

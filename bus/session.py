@@ -154,19 +154,25 @@ def peer_listen_for(connect: str) -> str:
     return f"tcp/[{addr}]:0" if ":" in addr else f"tcp/{addr}:0"
 
 
-def open_session(connect: str, *, mode: str = "peer", listen: str = ""
-                 ) -> zenoh.Session:
+def open_session(connect: str, *, mode: str = "peer", listen: str = "",
+                 stamp_arrivals: bool = False) -> zenoh.Session:
     """Open a session to the rig's router at ``connect`` (``tcp/HOST:PORT``).
 
     ``mode="peer"`` (default) also listens on ``listen`` (by default
     ``peer_listen_for(connect)``) so that the other processes connect directly;
-    ``mode="client"`` sends everything through the router.
+    ``mode="client"`` sends everything through the router. ``stamp_arrivals``: Zenoh's
+    timestamping on, so that a sample that comes without a timestamp (the rig's other
+    sessions send none) is stamped by this session's clock as it arrives, in Zenoh's own
+    thread (``bus.node.Inbox(stamped=True)`` reads it); this session's own puts are then
+    stamped too, which its receivers ignore.
     """
     if mode == "peer" and not listen:
         listen = peer_listen_for(connect)
     try:
-        return zenoh.open(zenoh_config(mode, connect=[connect],
-                                       listen=[listen] if mode == "peer" else []))
+        cfg = zenoh_config(mode, connect=[connect], listen=[listen] if mode == "peer" else [])
+        if stamp_arrivals:
+            cfg.insert_json5("timestamping/enabled", "true")
+        return zenoh.open(cfg)
     except zenoh.ZError as exc:
         why = str(exc).split(" at /", 1)[0].rstrip()  # not the Rust source's path
         raise BusError(f"cannot open a Zenoh session to {connect}: {why}") from exc

@@ -170,7 +170,7 @@ class PlantNode:
         self.clock = make_clock(scen.run.clock, scen.run.dt)
         self.lockstep = not self.clock.realtime
         self.delay = scen.link.command_delay
-        self.cmds = rt.inbox(COMMAND)
+        self.cmds = rt.inbox(COMMAND, stamped=True)  # polled at the step: its arrival apart
         # lockstep: commands by the tick that computed them; the command of tick j is
         # usable from step j + delay + its network delay
         self.by_tick: ByStep[Command] = ByStep()
@@ -342,4 +342,5 @@ def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:
     ``prefix`` heads the keys of the rig it belongs to (``forcerig node --prefix``).
     """
     prio = loop_scheduling(scen.run, 0, paced=True)
-    return run_node("plant", connect, lambda rt: PlantNode(rt, scen).run(), prio, prefix)
+    return run_node("plant", connect, lambda rt: PlantNode(rt, scen).run(), prio, prefix,
+                    stamp_arrivals=True)
