@@ -88,7 +88,7 @@ class FakeRuntime:
             pack_log(self._log)
             self._log = []
 
-    def inbox(self, topic: Any) -> FakeInbox:
+    def inbox(self, topic: Any, stamped: bool = False) -> FakeInbox:
         """An input on ``topic`` (a ``bus.schema.Topic``: its name and its messages' type)."""
         box = FakeInbox(topic.type)
         self._routes.setdefault(str(topic), []).append(box)

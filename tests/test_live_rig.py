@@ -26,9 +26,10 @@ from forcerig.rig.recording import watch
 pytestmark = pytest.mark.slow
 
 CLI = [sys.executable, "-m", "forcerig.rig.cli"]
-DURATION = 4.0  # s of III-1 in lockstep: long enough to settle, so the verdict is judged,
-# and for the third rig refused meanwhile to start and be refused (a lockstep rig runs at
-# ~1000-1500 steps/s now: 1.5 s of it ended before the refused rig had started)
+DURATION = 10.0  # s of III-1 in lockstep: long enough to settle, so the verdict is judged,
+# and for the third rig refused meanwhile to start and be refused (a lockstep rig ran at
+# ~1000-1500 steps/s: 1.5 s of it ended before the refused rig had started; with the CAN
+# frames sent directly, not relayed, 4 s of it did too, once)
 STEPS = round(DURATION / 1e-3)
 
 
