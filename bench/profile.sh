@@ -63,7 +63,11 @@ PYEOF
             grep -q "bus.busproc" /proc/"$c"/cmdline 2>/dev/null && pid=$c
         done
     fi
-    "$SPY" record -p "$pid" -d $(( secs > 5 ? secs - 4 : 1 )) -r 250 -f raw \
+    # the bus process is idle but for the CAN hub's members' list (the rig's buses send
+    # each other their frames): its idle stacks too, or a short sample may hold none
+    idle=()
+    [ "$node" = bus ] && idle=(--idle)
+    "$SPY" record -p "$pid" -d $(( secs > 5 ? secs - 4 : 1 )) -r 250 -f raw "${idle[@]}" \
         -o "$out/profile-$node.txt" --nonblocking > /dev/null 2>&1
     echo "py-spy raw folded stacks of $node (pid $pid): $out/profile-$node.txt"
     ;;

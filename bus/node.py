@@ -22,6 +22,7 @@ session sees; a wait with a timeout is woken the same way by the runtime's alarm
 
 from __future__ import annotations
 
+import collections
 import cProfile
 import gc
 import json
@@ -138,6 +139,87 @@ class Inbox(Generic[M]):
     def wake(self) -> None:
         """Wake a blocked :meth:`wait` (an empty sample only this session receives)."""
         self._rt.session.put(self.key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def close(self) -> None:
+        """Undeclare the subscription."""
+        self._sub.undeclare()
+
+
+class CallbackInbox(Generic[M]):
+    """An :class:`Inbox` that stamps each arrival by a Python callback on Zenoh's thread: for
+    a link the run impairs, whose copies are due at their arrival plus their delay, when
+    the loop's session cannot stamp them itself (the plant's does: ``stamp_arrivals``).
+
+    Zenoh's receiving thread hands each sample to :meth:`_arrived`, which only stamps it
+    (``time.monotonic_ns()``: when it arrived in this process) and queues it; the loop
+    decodes it when it takes it (:meth:`poll`, :meth:`wait`). ``recv_ns`` of a message is
+    its arrival, so a hop's latency is the transport's alone, and the time it then waited
+    for the loop is the loop's. The callback takes the GIL from the loop per message (on
+    every input of the rig it cost 0.14-0.20 core of the demo), so only an impaired
+    link's input pays it. Malformed payloads are counted and dropped as :class:`Inbox` does.
+    """
+
+    def __init__(self, rt: NodeRuntime, topic: schema.Topic[M]) -> None:
+        self.topic = topic
+        self.kind = topic.type
+        self.key = schema.key(topic, rt.prefix)
+        self._rt = rt
+        self._queue: collections.deque[tuple[bytes, int]] = collections.deque()
+        self._ready = threading.Event()  # set by an arrival while the loop sleeps in wait
+        self._sleeping = False
+        self._sub = rt.session.declare_subscriber(self.key, self._arrived)
+
+    def _arrived(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: stamp and queue (no decoding here: the loop does that)."""
+        self._queue.append((sample.payload.to_bytes(), time.monotonic_ns()))
+        if self._sleeping:
+            self._ready.set()
+
+    def _decode(self, payload: bytes) -> M | None:
+        if not payload:  # a wake-up from this session (stop)
+            return None
+        try:
+            return self.kind.from_json(payload)
+        except ProtocolError:  # a bad payload must never kill the node
+            self._rt.counters[f"malformed_{self.topic}"] += 1
+            return None
+
+    def poll(self) -> Iterator[tuple[M, int]]:
+        """Every message that has arrived since the last call, oldest first, with its
+        arrival time (monotonic ns); never blocks."""
+        queue = self._queue
+        while queue:
+            payload, arrived = queue.popleft()
+            msg = self._decode(payload)
+            if msg is not None:
+                yield msg, arrived
+
+    def wait(self, timeout: float | None = None) -> tuple[M, int] | None:
+        """The next message and its arrival time, blocking until it arrives; None once
+        stopped or after ``timeout`` s."""
+        end = None if timeout is None else time.monotonic() + timeout
+        queue = self._queue
+        while not self._rt.stop.is_set():
+            if not queue:
+                self._sleeping = True
+                if not queue:  # an arrival between the test and the flag set no event
+                    left = None if end is None else end - time.monotonic()
+                    if left is not None and left <= 0:
+                        self._sleeping = False
+                        return None
+                    self._ready.wait(left)
+                    self._ready.clear()
+                self._sleeping = False
+                continue
+            payload, arrived = queue.popleft()
+            msg = self._decode(payload)
+            if msg is not None:
+                return msg, arrived
+        return None
+
+    def wake(self) -> None:
+        """Wake a blocked :meth:`wait` (it then sees the stop)."""
+        self._ready.set()
 
     def close(self) -> None:
         """Undeclare the subscription."""
@@ -290,9 +372,14 @@ class NodeRuntime:
 
     def inbox(self, topic: schema.Topic[M], stamped: bool = False) -> Inbox[M]:
         """An input on ``topic``, of its messages' type, read by the loop (see :class:`Inbox`;
-        ``stamped``: its messages' arrival in this process, where the runtime was made
-        with ``stamp_arrivals``)."""
-        box: Inbox[M] = Inbox(self, topic, stamped and self.stamp_arrivals)
+        ``stamped``: each message's arrival in this process, by the session's own
+        timestamps where the runtime was made with ``stamp_arrivals``, else by a
+        :class:`CallbackInbox`)."""
+        box: Inbox[M]
+        if stamped and not self.stamp_arrivals:
+            box = CallbackInbox(self, topic)  # type: ignore[assignment]
+        else:
+            box = Inbox(self, topic, stamped)
         self._inboxes.append(box)  # type: ignore[arg-type]
         return box
 

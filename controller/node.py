@@ -79,7 +79,8 @@ class ControllerNode:
         imps = scen.link.impairments
         can_imp = make_impairer(imps["can"], scen.run.seed, "can")
         self.ft_fresh = Freshness("ft", rt.counters)
-        self.state_in = rt.inbox(STATE)
+        # an impaired realtime link's copies are due at their arrival: stamp it
+        self.state_in = rt.inbox(STATE, stamped=not lockstep and not imps["state"].is_identity)
         self.states: ByStep[JointState] = ByStep()  # lockstep: every state, as it came
         self.state_end: ReceivingEnd[JointState] = receiving_end(
             "state", imps["state"], scen.run.seed, dt, lockstep, self.state_in, rt.counters,

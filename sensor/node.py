@@ -54,7 +54,9 @@ class SensorNode:
         self.decim = steps_per(scen.sensor.rate_hz, scen.run.dt)
         self.rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
         self.lockstep = scen.run.clock == "lockstep"
-        self.truths = rt.inbox(TRUTH)
+        # an impaired realtime link's copies are due at their arrival: stamp it
+        self.truths = rt.inbox(TRUTH, stamped=not self.lockstep
+                               and not scen.link.impairments["truth"].is_identity)
         self.end: ReceivingEnd[PlantTruth] = receiving_end(  # an older truth is never measured
             "truth", scen.link.impairments["truth"], scen.run.seed, scen.run.dt,
             self.lockstep, self.truths, rt.counters, rt.stop, reused="truth_reused")
