@@ -14,7 +14,9 @@ Zenoh thread made every message fight the loop for the GIL (0.14-0.20 core of th
 measured again 2026-12-24); the one input where the wait for the loop would hide in a
 hop's latency, the plant's commands (polled at its step), is stamped instead by Zenoh's
 own thread as it arrives (the plant's session timestamps what comes unstamped, and the
-rig's other sessions stamp nothing: no Python per message). A blocked ``wait`` cannot be
+rig's other sessions stamp nothing: no Python per message), and an input whose realtime
+link the run impairs is a :class:`CallbackInbox` (its copies are due at their arrival plus
+their delay: the arrival must be the sample's, not the loop's wake-up). A blocked ``wait`` cannot be
 interrupted by a signal, so the body runs in a thread of its own while the main thread
 takes the signals, and a stop *wakes* the inboxes with an empty sample that only this
 session sees; a wait with a timeout is woken the same way by the runtime's alarm.
