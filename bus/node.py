@@ -67,6 +67,18 @@ ORPHAN_EXIT = 5  # s an orphaned node (its orchestrator gone) has left to live, 
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 
+def _decoded(box: Inbox[M] | CallbackInbox[M], payload: bytes) -> M | None:
+    """An inbox's message from its payload; None for a wake-up (an empty sample from this
+    session) and for a malformed one, which is counted and dropped (never kills the node)."""
+    if not payload:
+        return None
+    try:
+        return box.kind.from_json(payload)
+    except ProtocolError:
+        box._rt.counters[f"malformed_{box.topic}"] += 1
+        return None
+
+
 class Inbox(Generic[M]):
     """One input of a loop: messages of ``topic.type`` on ``<prefix>/<topic>``, taken by the loop.
 
@@ -99,14 +111,7 @@ class Inbox(Generic[M]):
         self.deadline = 0.0  # monotonic s at which the alarm wakes a blocked wait; 0 = none
 
     def _decode(self, sample: zenoh.Sample) -> M | None:
-        payload = sample.payload.to_bytes()
-        if not payload:  # a wake-up from this session (stop or alarm)
-            return None
-        try:
-            return self.kind.from_json(payload)
-        except ProtocolError:  # a bad payload must never kill the node
-            self._rt.counters[f"malformed_{self.topic}"] += 1
-            return None
+        return _decoded(self, sample.payload.to_bytes())
 
     def poll(self) -> Iterator[tuple[M, int]]:
         """Every message that has arrived since the last call, oldest first; never blocks."""
@@ -178,13 +183,7 @@ class CallbackInbox(Generic[M]):
             self._ready.set()
 
     def _decode(self, payload: bytes) -> M | None:
-        if not payload:  # a wake-up from this session (stop)
-            return None
-        try:
-            return self.kind.from_json(payload)
-        except ProtocolError:  # a bad payload must never kill the node
-            self._rt.counters[f"malformed_{self.topic}"] += 1
-            return None
+        return _decoded(self, payload)
 
     def poll(self) -> Iterator[tuple[M, int]]:
         """Every message that has arrived since the last call, oldest first, with its
