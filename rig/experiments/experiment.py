@@ -136,7 +136,7 @@ def host_figures(res: Any) -> str:
             f"{res.rig_cores:.2f})")
 
 
-def timing_causes(res: Any, lockstep_cmd: str, indent: str = "   ") -> list[Any]:
+def timing_causes(res: Any, lockstep_cmd: str) -> list[Any]:
     """The measured causes of a realtime run's missed timing, with their remedies
     (``rig.launch.machine.causes`` of what the run's ``RunResult`` holds)."""
     from forcerig.bus.sched import Scheduling
