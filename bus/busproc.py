@@ -52,8 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--can-hub", action="store_true", help="also run the loopback CAN hub")
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = none)")
     p.add_argument("--nice", type=int, default=0,
-                   help="without SCHED_FIFO: the nice value to run at (off the loop: "
-                   "the realtime nodes first)")
+                   help="without SCHED_FIFO: off the loop, it gives way (this nice value, "
+                   "then SCHED_IDLE: bus.sched.give_way); 0: it does not")
     args = p.parse_args(argv)
     # before the router: its threads inherit it (no custom slice: it is off the loop's
     # critical path but for the CAN hub's relay; without SCHED_FIFO it gives way)

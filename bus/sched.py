@@ -20,16 +20,21 @@ Zenoh's threads share it.
 Which processes get a slice is measured, not guessed (``bus.node.loop_scheduling`` says
 how): the plant, which the wall clock paces, does; the sensor and the controller, which it
 wakes every step, do not (with theirs they preempted it right after it published), and
-neither does the recorder (with it on every process the loop got worse, not better). What is
-off the loop (the recorder, the bus process) and gets no SCHED_FIFO is instead given a
-higher nice value (:data:`OFF_LOOP_NICE`): any user may lower a task's own priority, and
-the fair scheduler then lets the loop's nodes run first when the two CPUs are contended.
-Where the kernel groups tasks by session (``CONFIG_SCHED_AUTOGROUP``, on here: every node
-runs in a session of its own), a nice value weighs only inside its session's group, so a
-process that leads its own session (the bus process) sets its group's nice too
-(``/proc/self/autogroup``); the recorder's threads share the orchestrator's session with
-the user's shell, whose group it leaves alone, so there their nice weighs only against
-the orchestrator's own thread.
+neither does the recorder (with it on every process the loop got worse, not better).
+
+What is off the loop (the recorder's threads, the bus process) and gets no SCHED_FIFO
+**gives way** (:func:`give_way`): a higher nice value (:data:`OFF_LOOP_NICE`), then the
+``SCHED_IDLE`` policy, which any user may take for their own threads (leaving it again is
+what is privileged). A task of SCHED_IDLE weighs 3 where a nice-0 task weighs 1024, and a
+normal task that wakes preempts it at once. Measured as a plain user (the demo, 10 runs
+each, steal 0.01%): with nice 10 alone, 3 of 10 demos kept their timing; with SCHED_IDLE, 8.
+
+Both weigh only inside the task's scheduling group. Where the kernel groups tasks by
+session (``CONFIG_SCHED_AUTOGROUP``), every session is a group as heavy as any other, so
+the orchestrator starts the rig's processes in its own session (in process groups of their
+own): the rig is then one group, in which the plant, the nodes and what gives way weigh as
+said. (In a session each, the recorder's group took the plant's CPU for 1-2.5 ms at a
+time, nice 10 or not: a kernel trace of sched_switch showed it.)
 """
 
 from __future__ import annotations
@@ -83,6 +88,7 @@ class Scheduling:
     why: str = ""
     timer_slack_ns: int = 0
     nice: int = 0
+    idle: bool = False  # SCHED_IDLE: what is off the loop gives way (:func:`give_way`)
 
     @property
     def realtime(self) -> bool:
@@ -91,10 +97,13 @@ class Scheduling:
 
     def text(self) -> str:
         """One line a run's header and its log carry: ``SCHED_FIFO 50``, ``fair, slice 100 us
-        (no realtime priority)``, ``fair (no realtime priority; ...)``."""
+        (no realtime priority)``, ``SCHED_IDLE, nice 10 (no realtime priority)``, ``fair
+        (no realtime priority; ...)``."""
         if self.realtime:
             return f"SCHED_FIFO {self.priority}"
-        head = f"fair, slice {self.slice_us} us" if self.slice_us else "fair"
+        head = "SCHED_IDLE" if self.idle else "fair"
+        if self.slice_us:
+            head += f", slice {self.slice_us} us"
         if self.nice:
             head += f", nice {self.nice}"
         return f"{head} ({self.why})" if self.why else head
@@ -108,10 +117,12 @@ class Scheduling:
             raise ValueError(f"not a scheduling: {text!r}")
         if m["fifo"]:
             return cls("fifo", int(m["fifo"]))
-        return cls("fair", 0, int(m["slice"] or 0), m["why"] or "", 0, int(m["nice"] or 0))
+        return cls("fair", 0, int(m["slice"] or 0), m["why"] or "", 0, int(m["nice"] or 0),
+                   m["policy"] == "SCHED_IDLE")
 
 
-_TEXT: Final = re.compile(r"SCHED_FIFO (?P<fifo>\d+)|fair(?:, slice (?P<slice>\d+) us)?"
+_TEXT: Final = re.compile(r"SCHED_FIFO (?P<fifo>\d+)|(?P<policy>fair|SCHED_IDLE)"
+                          r"(?:, slice (?P<slice>\d+) us)?"
                           r"(?:, nice (?P<nice>-?\d+))?(?: \((?P<why>.*)\))?")
 
 
@@ -179,25 +190,36 @@ def rtprio_limit() -> int:
 def best(priority: int, slice_us: int, nice: int = 0) -> Scheduling:
     """Take the best scheduling this thread may have: SCHED_FIFO at ``priority`` (0: not
     asked), else the fair scheduler with a ``slice_us`` slice (0: not asked), else the
-    default; at the fair scheduler, a ``nice`` value above this thread's own is taken too
-    (what is off the loop). Also sets a 1 us timer slack. Call it before the threads that
-    should share it are created."""
+    default; without SCHED_FIFO, a ``nice`` above 0 marks what is off the loop, which gives
+    way instead (:func:`give_way`: that nice, then SCHED_IDLE). Also sets a 1 us timer
+    slack. Call it before the threads that should share it are created."""
     slack = set_timer_slack()
     why = ""
     if priority > 0:
         why = _fifo(priority)
         if not why:
             return Scheduling("fifo", priority, 0, "", slack)
-    niced = lower_priority(0, nice) if nice > 0 else 0
-    if niced and os.getsid(0) == os.getpid():  # its session is its own: so is its group
-        _autogroup_nice(nice)
-    if slice_us > 0:
+    niced, idle = give_way(0, nice) if nice > 0 else (0, False)
+    if slice_us > 0 and not idle:
         got = set_slice(slice_us)
         if got:
             return Scheduling("fair", 0, got, why, slack, niced)
         why = "; ".join(w for w in (why, "this kernel has no custom slices (Linux < 6.12)")
                         if w)
-    return Scheduling("fair", 0, 0, why, slack, niced)
+    return Scheduling("fair", 0, 0, why, slack, niced, idle)
+
+
+def give_way(tid: int, nice: int = OFF_LOOP_NICE) -> tuple[int, bool]:
+    """Thread ``tid`` (0: this one), which is off the loop, gives way to the loop's: nice
+    ``nice`` (:func:`lower_priority`), then SCHED_IDLE. Returns (its nice now, whether it
+    is SCHED_IDLE). Unprivileged, and one way: an unprivileged thread cannot leave
+    SCHED_IDLE, so only threads that stay off the loop for good are given it."""
+    niced = lower_priority(tid, nice)
+    try:
+        os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        return niced, os.sched_getscheduler(tid) == os.SCHED_IDLE
+    except (OSError, AttributeError):  # not Linux, or a thread already gone
+        return niced, False
 
 
 def lower_priority(tid: int, nice: int) -> int:
@@ -211,15 +233,6 @@ def lower_priority(tid: int, nice: int) -> int:
         return os.getpriority(os.PRIO_PROCESS, tid)
     except OSError:
         return 0
-
-
-def _autogroup_nice(nice: int) -> None:
-    """This session's scheduling group (autogroup) at ``nice``, where the kernel has them."""
-    try:
-        with open("/proc/self/autogroup", "w") as f:
-            f.write(str(nice))
-    except OSError:
-        pass
 
 
 def drop_realtime() -> None:

@@ -67,13 +67,36 @@ def test_with_the_privilege_a_node_gets_sched_fifo() -> None:
 
 
 def test_what_is_off_the_loop_gives_way_without_realtime_priority() -> None:
-    """The recorder and the bus process, refused SCHED_FIFO, take a higher nice value
-    (any user may): a thread of their own, not the caller's."""
+    """The recorder and the bus process, refused SCHED_FIFO, take a higher nice value and
+    then SCHED_IDLE (any user may): a thread of their own, not the caller's."""
     code = BEST.replace("g = sched.best(50, 100)", "g = sched.best(50, 0, sched.OFF_LOOP_NICE)")
-    code = code.replace("sched.set_slice(100)", "os.getpriority(os.PRIO_PROCESS, 0)")
+    code = code.replace("sched.set_slice(100)",
+                        "[os.getpriority(os.PRIO_PROCESS, 0), os.sched_getscheduler(0)]")
     r = subprocess.run([sys.executable, "-c", AS_PLAIN_USER, "import os\n" + code],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    policy, _prio, slice_us, _why, text, nice_now = json.loads(r.stdout)
+    policy, _prio, slice_us, _why, text, (nice_now, policy_now) = json.loads(r.stdout)
     assert (policy, slice_us, nice_now) == ("fair", 0, sched.OFF_LOOP_NICE)
-    assert text == f"fair, nice {sched.OFF_LOOP_NICE} (no realtime priority)"
+    assert policy_now == os.SCHED_IDLE
+    assert text == f"SCHED_IDLE, nice {sched.OFF_LOOP_NICE} (no realtime priority)"
+    assert Scheduling.parse(text) == Scheduling("fair", 0, 0, "no realtime priority", 0,
+                                                sched.OFF_LOOP_NICE, True)
+
+
+def test_give_way_leaves_other_threads_as_they_were() -> None:
+    """give_way is per thread: the thread it names gives way, its caller does not."""
+    import threading
+
+    got: list[tuple[int, bool]] = []
+    tids: list[int] = []
+
+    def off_loop() -> None:
+        tids.append(threading.get_native_id())
+        got.append(sched.give_way(0))
+
+    before = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
+    t = threading.Thread(target=off_loop)
+    t.start()
+    t.join()
+    assert got == [(sched.OFF_LOOP_NICE, True)]
+    assert (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)) == before

@@ -27,7 +27,7 @@ LOCKSTEP = "forcerig demo --clock lockstep --set link.command_delay=2"
 def _result(steal: float, busy: float, rig: float) -> RunResult:
     return RunResult(Path("x.mcap"), True, "loopback", "tcp/127.0.0.1:1", 3.0,
                      scheduling={"plant": SLICE, "sensor": SLICE, "controller": SLICE,
-                                 "recorder": "fair, nice 10 (no realtime priority)"},
+                                 "recorder": "SCHED_IDLE, nice 10 (no realtime priority)"},
                      host=HostWindow(3.0, steal, busy, 2), rig_cores=rig)
 
 
@@ -91,7 +91,7 @@ def test_a_demo_without_realtime_priority_says_what_it_got_and_why_it_missed(
     head = re.search(r"\[rig\] scheduling: (.*)", out)
     assert head, out[-3000:]
     assert "plant: fair" in head[1] and "(no realtime priority)" in head[1]
-    assert "recorder: fair, nice 10" in head[1] and "SCHED_FIFO" not in head[1]
+    assert "recorder: SCHED_IDLE, nice 10" in head[1] and "SCHED_FIFO" not in head[1]
     missed = re.findall(r"timing not met in (\S+) ", out)
     assert r.returncode in (0, 1) and "Traceback" not in out, out[-3000:]
     assert (r.returncode == 1) >= bool(missed)  # a run that missed its timing is no pass

@@ -355,7 +355,7 @@ class RigProcess:
 #: The rig's processes as they ask (plant/node.py, sensor/node.py, controller/node.py:
 #: ``loop_scheduling(scen.run, BELOW[, paced=True])``; rig/launch/orchestrator.py: the
 #: bus process at base - 2 and the recorder at base - RECORDER_BELOW, no slice; without
-#: SCHED_FIFO both at nice ``bus.sched.OFF_LOOP_NICE``).
+#: SCHED_FIFO both give way: ``bus.sched.give_way``).
 #: tests/test_machine.py holds this table to those sources.
 RIG_PROCESSES: Final = (RigProcess("plant", 0, True, True), RigProcess("sensor", 5, True),
                         RigProcess("controller", 5, True), RigProcess("bus", 2, False),
@@ -615,7 +615,7 @@ def format_report(r: Report) -> str:
         prio, sl = r.asks[name]
         asked = f"asks SCHED_FIFO {prio}" + (
             f", else a {sl} us slice" if sl else "" if name in LOOP_NODES
-            else f", else gives way (nice {_sched().OFF_LOOP_NICE})")
+            else f", else gives way (nice {_sched().OFF_LOOP_NICE}, then SCHED_IDLE)")
         lines.append(f"  {name + ':':12s}{s.text():{width}s}  ({asked})")
     if r.window is None:
         lines.append("host: not sampled")
