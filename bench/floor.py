@@ -37,7 +37,7 @@ within 1.25x of it. Per step, on top of the messages:
   since the last batch, concatenated (the rig's batches, ``bus.schema.pack_log``, add a
   small header a record); the recorder subscribes only to ``<prefix>/log/*`` and
   ``<prefix>/can/*`` (and the one ``quit``), as the rig's recorder takes log batches and
-  CAN frames rather than every key, and drains them every 20 ms at normal priority, as
+  CAN frames rather than every key, and drains them every 4 ms at normal priority, as
   the rig's does.
 
 The JSON then says ``"work": true``.
@@ -76,7 +76,7 @@ STATE_W = struct.Struct("<q12d")  # step, q, dq
 SIX_W = struct.Struct("<q6d")  # step, six numbers: the truth's (gravity load), the command's tau
 CAN_A, CAN_B = struct.Struct("<4h"), struct.Struct("<2hBB")  # Fx Tx Fy Ty | Fz Tz status n
 LOG_FLUSH = 0.01  # s between a node's log batches (bus.node.LOG_FLUSH)
-DRAIN_PERIOD = 0.02  # s between the recorder's drains (rig.launch.orchestrator.DRAIN_PERIOD)
+DRAIN_PERIOD = 0.004  # s between the recorder's drains (rig.launch.orchestrator.DRAIN_PERIOD)
 COUNTS = 100.0  # counts per N (and per N m) of the sensor's quantisation
 NOISE = 0.05  # the sensor's noise, std, N (N m)
 _RUNS = itertools.count()
@@ -368,7 +368,7 @@ def _controller_work(s: zenoh.Session, a: argparse.Namespace, state: zenoh.Subsc
 def _recorder(s: zenoh.Session, a: argparse.Namespace) -> dict[str, Any]:
     """Receive everything under the prefix, count messages and bytes; stop on ``/quit``.
 
-    --work: only the log batches and the CAN frames (and the quit), drained every 20 ms.
+    --work: only the log batches and the CAN frames (and the quit), drained every DRAIN_PERIOD.
     """
     if a.work:
         subs = [s.declare_subscriber(f"{a.prefix}/{k}", zenoh.handlers.RingChannel(4096))

@@ -81,7 +81,11 @@ HOST_SAMPLE_PERIOD = 0.5  # s between looks at the machine during a realtime run
 #: What the recorder subscribes to (the per-step topics arrive in the log batches).
 RECORDED = (f"{schema.LOG}/*", f"{schema.EVENT}/*", schema.STATS, schema.CONTROL)
 BUS_EXIT_GRACE = 1.0  # s a bus process whose CAN hub hung up on the recorder may take to exit
-DRAIN_PERIOD = 0.02  # s between the recorder's drains of what has queued
+#: s between the recorder's drains of what has queued. Short, so that each drain's Python
+#: is short: a drain of 20 ms of the rig's traffic took ~1-2 ms of CPU in one piece, and a
+#: kernel trace (sched_switch) of a plain user's run showed the plant, preempted at a
+#: publish, waiting behind it that long for its CPU while the other CPU stayed idle.
+DRAIN_PERIOD = 0.004
 #: Zenoh samples each recorded key may hold for the recorder (a log batch is ~5 KB): a
 #: recorder that falls behind drops the oldest, and counts them from the senders' seq.
 RECORDER_QUEUE = 4096
@@ -335,9 +339,15 @@ class Orchestrator:
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
         if self.net is not None:
             cmd = self.net.command(NODE_HOST[name], cmd)  # nsenter: it runs on its host
+        # a process group of its own (the terminal's Ctrl-C is not its: the orchestrator
+        # stops it, in order) but this session: the kernel's autogroup puts a session's
+        # processes into one scheduling group, so the rig's processes and threads weigh
+        # against each other as their priorities say (a node's slice, the recorder's
+        # SCHED_IDLE). In sessions of their own, each was a group as heavy as any other,
+        # and what is off the loop took the plant's CPU for ms at a time (bus.sched).
         self.children[name] = subprocess.Popen(
             cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, env=env,
+            process_group=0, env=env,
         )
         out.close()
 
@@ -406,11 +416,12 @@ class Orchestrator:
             sched.drop_realtime()
             self._rt = False
         else:  # no SCHED_FIFO: what the window made (Zenoh's threads, ours) gives way
-            niced = [sched.lower_priority(int(tid), sched.OFF_LOOP_NICE)
-                     for tid in set(os.listdir("/proc/self/task")) - self._tids]
-            if niced and self._recorder_sched is not None:
+            gave = [sched.give_way(int(tid))
+                    for tid in set(os.listdir("/proc/self/task")) - self._tids]
+            if gave and self._recorder_sched is not None:
                 self.scheduling["recorder"] = dataclasses.replace(
-                    self._recorder_sched, nice=min(niced)).text()
+                    self._recorder_sched, nice=min(n for n, _ in gave),
+                    idle=all(i for _, i in gave)).text()
         return ""
 
     def _start_bus(self, can_hub: bool) -> tuple[str, str | None]:
@@ -450,7 +461,7 @@ class Orchestrator:
         """Start one bus process; the addresses it says (ZENOH, CANHUB), and a thread that
         follows its CAN hub's client count."""
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                start_new_session=True)
+                                process_group=0)  # as the nodes (_spawn): the rig's group
         assert proc.stdout is not None
         said: dict[str, str] = {}
         for _ in range(int(can_hub) + int(zenoh_)):

@@ -81,10 +81,17 @@ class _Channel:
         self.viz = ""  # the topic under the prefix, when Foxglove's view draws from it
 
 
+#: Bytes of messages per MCAP chunk. Each chunk is compressed (zstd) in one call on the
+#: recording thread: ~1 ms for 256 KB on this kind of vCPU (2 ms after a sleep), which
+#: the rig's ~2 MB/s filled 8 times a second, each a burst the plant could wait behind;
+#: a quarter of that is a quarter of the burst, for the same CPU.
+CHUNK_SIZE = 64 * 1024
+
+
 class Recorder:
     """An MCAP writer fed from any thread."""
 
-    def __init__(self, path: Path, prefix: str = schema.PREFIX, chunk_size: int = 256 * 1024,
+    def __init__(self, path: Path, prefix: str = schema.PREFIX, chunk_size: int = CHUNK_SIZE,
                  flush_period: float = FLUSH_PERIOD, *,
                  clock: Literal["realtime", "lockstep"] = "realtime", dt: float = 1e-3,
                  viz: Viz | None = None, live: LiveSink | None = None):
