@@ -35,9 +35,10 @@ from forcerig.bus.linkrx import (
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
 from forcerig.bus.schema import COMMAND, PREFIX, STATE, Command, JointState
-from forcerig.controller.config import ControllerSetup
+from forcerig.controller.config import PAPER_LAWS, ControllerSetup
 from forcerig.controller.runner import LawRunner
 from forcerig.errors import LAW_EXIT, LawError
+from forcerig.sensor import protocol
 from forcerig.sensor.protocol import FT_DATA_A_ID, FT_DATA_B_ID, FrameAssembler, FTReading
 
 Vec = NDArray[np.float64]
@@ -45,6 +46,7 @@ Vec = NDArray[np.float64]
 
 BAD_TRAFFIC_EVERY = 100  # steps between checks of the CAN error counters
 GOOD_COUNTERS = ("frames", "samples", "commands_seen")
+WARM_STEPS = 3  # answers a realtime controller computes on a spare before the run
 
 
 def _report_bad_traffic(
@@ -196,9 +198,40 @@ class ControllerNode:
             self.states.put(got[0].step, *got)
         return got is not None
 
+    def warm(self) -> None:
+        """Run an answer's code before the run, on a law runner and a frame assembler of
+        their own (the run's are not touched; the arm model, a function of q alone, is
+        shared): a process's first calls cost what no later one does, and at the run's
+        start every node makes them at once (see ``PlantNode.warm``). A law of the
+        scenario's own package is not built twice (its constructor is its own business):
+        the model and the F/T path are warmed for it, not its step."""
+        scen = self.scen
+        q = np.asarray(scen.controller.q_d, dtype=float)
+        q.setflags(write=False)
+        dq = np.zeros(len(q))
+        assembler = FrameAssembler()
+        for counter in range(2):
+            for frame in protocol.encode_sample([0] * 6, 0, counter):
+                assembler.feed(frame, 0)
+        if scen.controller.law not in PAPER_LAWS:
+            self.runner.model.update(q)
+            return
+        spare = LawRunner(scen, self.runner.model)
+        try:
+            for step in range(WARM_STEPS):
+                spare.update_ft(q, np.zeros(6))
+                out = spare.step(q, dq, step)
+                Command(step=step, seq=0, send_ns=0, tau=out.tau.tolist(), state_seq=0,
+                        state_recv_ns=0, ft_sample=-1, ft_recv_ns=0, ft_stale=False,
+                        err=out.err.tolist(), status=out.status, tick=step).to_json()
+        except LawError:
+            pass  # at a made-up state: the run's own steps say what the law does with theirs
+
     def run(self) -> int:
         """Say ready, wait for the start, answer states until the run ends; the exit code."""
         rt, scen = self.rt, self.scen
+        if not self.lockstep:
+            self.warm()
         rt.ready(publishes=(COMMAND,))
         if not rt.wait_start():
             return 0

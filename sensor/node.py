@@ -136,9 +136,23 @@ class SensorNode:
             rt.counters["saturated_samples"] += 1
         self.count += 1
 
+    def warm(self) -> None:
+        """Run a sample's code before the run, on a state, noise and counter of its own
+        (the run's are not touched): a process's first calls cost what no later one does,
+        and at the run's start every node makes them at once (see ``PlantNode.warm``)."""
+        noise = np.random.default_rng(0).standard_normal(6)
+        for counter in range(2):
+            _, counts, status, w = measure(SensorState(), np.zeros(6), noise, self.params)
+            protocol.encode_sample(counts, status, counter)
+            SensorSample(step=0, seq=0, send_ns=0, sample=counter, truth_seq=0,
+                         truth_recv_ns=0, counts=counts.tolist(), status=int(status),
+                         wrench_S=w.tolist()).to_json()
+
     def run(self) -> int:
         """Say ready, wait for the start, take truths until the run ends; the exit code."""
         rt = self.rt
+        if not self.lockstep:
+            self.warm()
         rt.ready()
         if not rt.wait_start():
             return 0
