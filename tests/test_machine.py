@@ -253,6 +253,11 @@ def test_format_causes_one_line_each_with_figure_and_remedy() -> None:
 def test_verdict_levels() -> None:
     assert machine.verdict(FIFO, []) == "realtime: good (SCHED_FIFO)"
     assert machine.verdict(SLICED, []) == "realtime: usable without priority (custom slices)"
+    # what the rig asks for, as a plain user gets it: the slice for the paced plant alone
+    rig = {n: Scheduling("fair", 0, 100 if n in machine.PACED_NODES else 0,
+                         "no realtime priority", 0, 0 if n in machine.LOOP_NODES else 10,
+                         n not in machine.LOOP_NODES) for n in FIFO}
+    assert machine.verdict(rig, []) == "realtime: usable without priority (custom slices)"
     plain = {n: Scheduling("fair", 0, 0, "no") for n in FIFO}
     assert machine.verdict(plain, []).startswith("realtime: poor")
     steal = machine.causes(FIFO, HostWindow(1.0, 0.1, 0.1, 2), 0.0, LOCKSTEP, account=PLAIN)

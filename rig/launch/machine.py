@@ -362,6 +362,8 @@ RIG_PROCESSES: Final = (RigProcess("plant", 0, True, True), RigProcess("sensor",
                         RigProcess("recorder", 3, False))
 #: The nodes on the control loop: one of them without SCHED_FIFO is a cause.
 LOOP_NODES: Final = tuple(p.name for p in RIG_PROCESSES if p.loop)
+#: The node the wall clock paces: without SCHED_FIFO, the one that takes a custom slice.
+PACED_NODES: Final = tuple(p.name for p in RIG_PROCESSES if p.paced)
 #: run.rt_priority's and run.rt_slice_us's defaults (bus/config.py RunCfg).
 DEFAULT_RT_PRIORITY: Final = 50
 DEFAULT_SLICE_US: Final = 100
@@ -479,9 +481,10 @@ def format_causes(found: list[Cause], indent: str = "  ") -> str:
 def verdict(scheduling: Mapping[str, Scheduling], found: list[Cause]) -> str:
     """One line: how well a realtime run will keep time here, and what is in the way."""
     loop = [s for n, s in scheduling.items() if n in LOOP_NODES]
+    paced = [s for n, s in scheduling.items() if n in PACED_NODES]  # the slice's, by design
     if loop and all(s.realtime for s in loop):
         head = "good (SCHED_FIFO)"
-    elif loop and all(s.realtime or s.slice_us for s in loop):
+    elif loop and paced and all(s.realtime or s.slice_us for s in paced):
         head = "usable without priority (custom slices)"
     else:
         head = ("poor (neither SCHED_FIFO nor a custom slice: the default slice is longer "
