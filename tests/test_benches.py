@@ -270,3 +270,27 @@ def test_steps_times_each_node_alone(no_leftovers: None) -> None:
             *(rf"^{node}\s+{NUM}\s+{NUM}\s+{NUM}\s+{NUM}$"
               for node in ("plant", "sensor", "controller")),
             rf"^all\s+{NUM}\s+{NUM}$")
+
+
+def test_schedtrace_says_who_had_the_cpus_while_the_plant_waited(
+        tmp_path: Path, no_leftovers: None) -> None:
+    """As root it traces a short realtime run and reports the plant's waits; tracefs is
+    left as it was (tracing off). Elsewhere it names what it lacks and exits 2."""
+    if os.geteuid() != 0:
+        said = bench("schedtrace.py", "--", "run", "III-1", ok=(2,))
+        figures(said, r"^bench/schedtrace.py: cannot trace here: needs root")
+        pytest.skip("bench/schedtrace.py needs root")
+    said = bench("schedtrace.py", "--json", "--min-wait-us", "0", "--top", "2", "--out",
+                 str(tmp_path / "run.mcap"), "--", "run", "III-1", "--clock", "realtime",
+                 "--set", "run.duration=1", "--no-progress", ok=(0, 2))
+    if "cannot trace here" in said:
+        pytest.skip(said.strip().splitlines()[-1])
+    rep = json.loads([ln for ln in said.splitlines() if ln.startswith('{"')][-1])
+    assert rep["exit_code"] in (0, 1), said[-3000:]  # the traced run's verdict: 1 s of III-1
+    (run,) = rep["runs"]
+    assert run["waits"] > 500 and run["p50_us"] <= run["p99_us"] <= run["max_us"]
+    assert len(run["longest"]) == 2 and all(w["ran"] for w in run["longest"])
+    for d in (Path("/sys/kernel/tracing"), Path("/sys/kernel/debug/tracing")):
+        if (d / "tracing_on").exists():
+            assert (d / "tracing_on").read_text().strip() == "0"
+            assert (d / "events/sched/sched_switch/enable").read_text().strip() == "0"
