@@ -46,7 +46,6 @@ from forcerig.rig.launch.pool import stop_all
 TRACEFS = (Path("/sys/kernel/tracing"), Path("/sys/kernel/debug/tracing"))
 EVENTS = ("sched/sched_switch", "sched/sched_waking")
 BUFFER_KB = 98304  # per CPU: a 16 s demo writes ~13 MB a CPU
-ROLES = ("plant", "sensor", "controller")
 _LINE = re.compile(r"^\s*(?P<comm>.+?)-(?P<tid>\d+)\s+\(\s*(?P<tgid>\d+|-+)\)\s+\[(?P<cpu>\d+)\]"
                    r"\s+\S+\s+(?P<t>[\d.]+): (?P<ev>sched_switch|sched_waking): (?P<rest>.*)$")
 _SWITCH = re.compile(r"prev_comm=(?P<pc>.*?) prev_pid=(?P<pp>\d+) .*?prev_state=(?P<ps>\S+)"

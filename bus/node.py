@@ -182,16 +182,13 @@ class CallbackInbox(Generic[M]):
         if self._sleeping:
             self._ready.set()
 
-    def _decode(self, payload: bytes) -> M | None:
-        return _decoded(self, payload)
-
     def poll(self) -> Iterator[tuple[M, int]]:
         """Every message that has arrived since the last call, oldest first, with its
         arrival time (monotonic ns); never blocks."""
         queue = self._queue
         while queue:
             payload, arrived = queue.popleft()
-            msg = self._decode(payload)
+            msg = _decoded(self, payload)
             if msg is not None:
                 yield msg, arrived
 
@@ -213,7 +210,7 @@ class CallbackInbox(Generic[M]):
                 self._sleeping = False
                 continue
             payload, arrived = queue.popleft()
-            msg = self._decode(payload)
+            msg = _decoded(self, payload)
             if msg is not None:
                 return msg, arrived
         return None

@@ -378,11 +378,13 @@ def warm() -> None:
 
     A node calls it before it says it is ready: made on first use, they cost the run's
     first steps a millisecond each (the plant's decode of its first command made its step
-    1 ~1.3 ms late), at the moment every node starts at once.
+    1 ~1.3 ms late), at the moment every node starts at once. It also encodes one message:
+    the encoder's own first use (~20-30 us, measured), which every type shares.
     """
     for cls in BY_TYPE.values():
         if cls not in _DECODERS:
             _DECODERS[cls] = msgspec.json.Decoder(cls)
+    RunControl(cmd="warm", send_ns=0).to_json()
 
 
 @functools.cache

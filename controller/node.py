@@ -220,10 +220,7 @@ class ControllerNode:
         try:
             for step in range(WARM_STEPS):
                 spare.update_ft(q, np.zeros(6))
-                out = spare.step(q, dq, step)
-                Command(step=step, seq=0, send_ns=0, tau=out.tau.tolist(), state_seq=0,
-                        state_recv_ns=0, ft_sample=-1, ft_recv_ns=0, ft_stale=False,
-                        err=out.err.tolist(), status=out.status, tick=step).to_json()
+                spare.step(q, dq, step)
         except LawError:
             pass  # at a made-up state: the run's own steps say what the law does with theirs
 

@@ -293,25 +293,19 @@ class PlantNode:
     def warm(self) -> None:
         """Run a step's code before the run, on a plant of its own that is then thrown away.
 
-        The first step of a process costs what no later one does (DART's, numpy's and the
-        messages' first calls): measured in realtime runs, the plant's step 0 took
-        0.8-1.9 ms of CPU against ~0.2 for the next, its world step alone 0.45-0.86 ms
-        against 0.06, so step 1 woke a period late (an overrun) in about one variant in
-        ten. What the spare warms is the process's, not the plant's: a second world's
-        first step costs what a warm one does. The run's plant is not touched.
+        The first step of a process costs what no later one does (DART's and numpy's
+        first calls): measured in realtime runs, the plant's step 0 took 0.8-1.9 ms of CPU
+        against ~0.2 for the next, its world step alone 0.45-0.86 ms against 0.06, so step
+        1 woke a period late (an overrun) in about one variant in ten. What the spare warms
+        is the process's, not the plant's: a second world's first step costs what a warm
+        one does. The run's plant is not touched. (The messages' encoder is warmed with the
+        rest of the schema at ready: ``bus.schema.warm``.)
         """
         spare = Plant(self.scen)
         for k in range(WARM_STEPS):
-            tau, _ = spare.check_torque(spare.hold_torque().tolist())
-            spare.step(spare.hold_torque() if tau is None else tau, k * self.scen.run.dt)
-        last = spare.last
-        JointState(step=0, t=0.0, seq=0, send_ns=0, q=spare.skel.getPositions().tolist(),
-                   dq=spare.skel.getVelocities().tolist(), tau=self.tau_applied.tolist(),
-                   cmd_step=-1, cmd_seq=-1, cmd_recv_ns=0, mode="hold").to_json()
-        PlantTruth(step=0, t=0.0, seq=0, send_ns=0, wrench_S=last.wrench_S.tolist(),
-                   tip_W=last.tip_W.tolist(), f_contact_W=last.f_contact_W.tolist(),
-                   f_dist_W=last.f_dist_W.tolist(), p_dist_W=last.p_dist_W.tolist(),
-                   in_contact=bool(last.in_contact), env_x=spare.env.displacement()).to_json()
+            hold = spare.hold_torque()
+            tau, _ = spare.check_torque(hold.tolist())
+            spare.step(hold if tau is None else tau, k * self.scen.run.dt)
 
     def run(self) -> int:
         """Say ready, wait for the start, step until the run ends; the node's exit code."""

@@ -142,11 +142,8 @@ class SensorNode:
         and at the run's start every node makes them at once (see ``PlantNode.warm``)."""
         noise = np.random.default_rng(0).standard_normal(6)
         for counter in range(2):
-            _, counts, status, w = measure(SensorState(), np.zeros(6), noise, self.params)
+            _, counts, status, _ = measure(SensorState(), np.zeros(6), noise, self.params)
             protocol.encode_sample(counts, status, counter)
-            SensorSample(step=0, seq=0, send_ns=0, sample=counter, truth_seq=0,
-                         truth_recv_ns=0, counts=counts.tolist(), status=int(status),
-                         wrench_S=w.tolist()).to_json()
 
     def run(self) -> int:
         """Say ready, wait for the start, take truths until the run ends; the exit code."""
