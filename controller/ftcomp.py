@@ -14,12 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.controller.laws import cross3
-
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]
 
 G_W = np.array([0.0, 0.0, -9.81])
+_G_W = tuple(G_W.tolist())
 
 
 @dataclass(frozen=True)
@@ -32,18 +31,28 @@ class ToolLoad:
 
 def weight_wrench_S(tool: ToolLoad, R_W_S: Mat) -> Vec:
     """The wrench of the tool's weight on the flange, about the sensor, in S."""
-    f_S = R_W_S.T @ (tool.mass * G_W)
-    return np.concatenate([cross3(tool.com_S, f_S), f_S])
+    return np.array(_weight_S(tool, R_W_S))
+
+
+def _weight_S(tool: ToolLoad, R_W_S: Mat) -> list[float]:
+    # plain floats, as in the functions below: on 3-vectors numpy's calls were most of the
+    # cost (the F/T update took ~27 us a reading, ~6 in floats). f_S = R^T (m g_W)
+    g0, g1, g2 = (tool.mass * g for g in _G_W)
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R_W_S.tolist()
+    f0, f1, f2 = a0 * g0 + b0 * g1 + c0 * g2, a1 * g0 + b1 * g1 + c1 * g2, \
+        a2 * g0 + b2 * g1 + c2 * g2
+    c0, c1, c2 = tool.com_S.tolist()
+    return [c1 * f2 - c2 * f1, c2 * f0 - c0 * f2, c0 * f1 - c1 * f0, f0, f1, f2]
 
 
 def tare_offset(reading_S: Vec, tool: ToolLoad, R_W_S: Mat) -> Vec:
     """The offset to subtract: the reading at rest in free space minus the tool's weight."""
-    return reading_S - weight_wrench_S(tool, R_W_S)
+    return reading_S - np.array(_weight_S(tool, R_W_S))
 
 
 def external_wrench_S(reading_S: Vec, offset_S: Vec, tool: ToolLoad, R_W_S: Mat) -> Vec:
     """The external wrench on the tool, about the sensor, in S (reading - offset - weight)."""
-    return reading_S - offset_S - weight_wrench_S(tool, R_W_S)
+    return reading_S - offset_S - np.array(_weight_S(tool, R_W_S))
 
 
 def arm_force_at_tip_W(ext_S: Vec, R_W_S: Mat, r_S_tip_S: Vec) -> Vec:
@@ -52,6 +61,12 @@ def arm_force_at_tip_W(ext_S: Vec, R_W_S: Mat, r_S_tip_S: Vec) -> Vec:
     The external wrench on the tool about the sensor is moved to the tip and negated
     (action and reaction): f = -(F_ext).
     """
-    F_S = ext_S[3:]
-    tau_tip_S = ext_S[:3] - cross3(r_S_tip_S, F_S)
-    return -np.concatenate([R_W_S @ tau_tip_S, R_W_S @ F_S])
+    m0, m1, m2, f0, f1, f2 = ext_S.tolist()
+    r0, r1, r2 = r_S_tip_S.tolist()
+    t0 = m0 - (r1 * f2 - r2 * f1)  # torque about the tip, S
+    t1 = m1 - (r2 * f0 - r0 * f2)
+    t2 = m2 - (r0 * f1 - r1 * f0)
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R_W_S.tolist()
+    return np.array([-(a0 * t0 + a1 * t1 + a2 * t2), -(b0 * t0 + b1 * t1 + b2 * t2),
+                     -(c0 * t0 + c1 * t1 + c2 * t2), -(a0 * f0 + a1 * f1 + a2 * f2),
+                     -(b0 * f0 + b1 * f1 + b2 * f2), -(c0 * f0 + c1 * f1 + c2 * f2)])

@@ -12,6 +12,7 @@ exerts on the environment, so an external force F on the arm is f = -F.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,17 +94,28 @@ def rotation_error(R: NDArray[np.float64], R_d: NDArray[np.float64]) -> Vec:
 
     It is zero iff R = R_d and, to first order, its rate is the angular velocity, so
     it pairs with the angular rows of the geometric Jacobian.
+
+    In plain floats: the numpy form (a 3x3 product, a trace, a norm, an arctan2) cost
+    ~24 us a call against ~4, and every task-space law calls it once a step.
     """
-    E = R @ R_d.T
-    c = (np.trace(E) - 1.0) / 2.0  # cos(angle)
-    w = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / 2.0
-    s = float(np.linalg.norm(w))  # sin(angle)
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R.tolist()
+    (d0, d1, d2), (e0, e1, e2), (f0, f1, f2) = R_d.tolist()
+    # E = R R_d^T: E_ij = (row i of R) . (row j of R_d)
+    e00 = a0 * d0 + a1 * d1 + a2 * d2
+    e11 = b0 * e0 + b1 * e1 + b2 * e2
+    e22 = c0 * f0 + c1 * f1 + c2 * f2
+    c = (e00 + e11 + e22 - 1.0) / 2.0  # cos(angle)
+    wx = ((c0 * e0 + c1 * e1 + c2 * e2) - (b0 * f0 + b1 * f1 + b2 * f2)) / 2.0  # E21 - E12
+    wy = ((a0 * f0 + a1 * f1 + a2 * f2) - (c0 * d0 + c1 * d1 + c2 * d2)) / 2.0  # E02 - E20
+    wz = ((b0 * d0 + b1 * d1 + b2 * d2) - (a0 * e0 + a1 * e1 + a2 * e2)) / 2.0  # E10 - E01
+    s = math.sqrt(wx * wx + wy * wy + wz * wz)  # sin(angle)
     if s < 1e-12 and c < 0:
-        return _axis_pi(E)
+        return _axis_pi(R @ R_d.T)
     if s < 1e-300:
         return np.zeros(3)
     # atan2 keeps full precision for small angles, where arccos(c) loses it
-    return w / s * float(np.arctan2(s, c))
+    k = math.atan2(s, c) / s
+    return np.array([wx * k, wy * k, wz * k])
 
 
 def _axis_pi(E: NDArray[np.float64]) -> Vec:

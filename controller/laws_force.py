@@ -153,10 +153,10 @@ def select(F_pos: Vec, n: Vec, F_E: float) -> Vec:
     The selection of (5.12): the columns of E span the complement of n (unitless, in
     the world frame at the tip), so F = E E^T F_pos + n F_E on the linear part.
     """
-    out = F_pos.copy()
-    lin = out[3:]
-    out[3:] = lin - n * float(n @ lin) + n * F_E
-    return out
+    t0, t1, t2, f0, f1, f2 = F_pos.tolist()  # plain floats: numpy's calls on 3-vectors
+    n0, n1, n2 = n.tolist()                   # cost ~11 us here against ~3
+    d = F_E - (n0 * f0 + n1 * f1 + n2 * f2)
+    return np.array([t0, t1, t2, f0 + n0 * d, f1 + n1 * d, f2 + n2 * d])
 
 
 @dataclass(frozen=True)

@@ -106,6 +106,37 @@ def test_ft_compensation_leaves_the_external_force() -> None:
     assert np.allclose(f[:3], 0)  # a pure force at the tip has no torque about it
 
 
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    Q, R = np.linalg.qr(rng.standard_normal((3, 3)))
+    Q = Q * np.sign(np.diag(R))
+    return Q if np.linalg.det(Q) > 0 else -Q
+
+
+def test_the_plain_float_forms_are_their_matrix_formulas_on_random_inputs() -> None:
+    """select, the tool's weight and the wrench at the tip are written in plain floats for
+    speed: each equals its formula in matrices, to rounding, on random inputs."""
+    rng = np.random.default_rng(31)
+    for _ in range(200):
+        R = _random_rotation(rng)
+        tool = ftcomp.ToolLoad(float(rng.uniform(0, 3)), rng.standard_normal(3) * 0.1)
+        f_S = R.T @ (tool.mass * ftcomp.G_W)
+        np.testing.assert_allclose(ftcomp.weight_wrench_S(tool, R),
+                                   np.concatenate([np.cross(tool.com_S, f_S), f_S]),
+                                   rtol=0, atol=1e-12)
+        ext, r = rng.standard_normal(6) * 10, rng.standard_normal(3) * 0.2
+        torque_tip = ext[:3] - np.cross(r, ext[3:])
+        np.testing.assert_allclose(ftcomp.arm_force_at_tip_W(ext, R, r),
+                                   -np.concatenate([R @ torque_tip, R @ ext[3:]]),
+                                   rtol=0, atol=1e-12)
+        n = rng.standard_normal(3)
+        n /= np.linalg.norm(n)
+        F, F_E = rng.standard_normal(6) * 10, float(rng.standard_normal() * 10)
+        E_Et = np.eye(3) - np.outer(n, n)  # (5.12): the complement of n
+        np.testing.assert_allclose(laws_force.select(F, n, F_E),
+                                   np.concatenate([F[:3], E_Et @ F[3:] + n * F_E]),
+                                   rtol=0, atol=1e-12)
+
+
 def _log(forces: list[float], contact: list[bool], events: list[dict] | None = None) -> Log:
     truths = [{"t": i * DT, "f_contact_W": [0, 0, f], "in_contact": c,
                "tip_W": [0, 0, 0], "p_dist_W": [0, 0, 0]} for i, (f, c) in
