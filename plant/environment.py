@@ -9,7 +9,8 @@ DART's, between the tool-tip sphere and the box, so it is unilateral and can bre
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import dartpy as dart
 import numpy as np
@@ -38,6 +39,7 @@ class Environment:
     skeleton: dart.dynamics.Skeleton | None = None
     joint: dart.dynamics.Joint | None = None
     body: dart.dynamics.BodyNode | None = None
+    _tool_objects: dict[Any, bool] = field(default_factory=dict, repr=False)
 
     @property
     def kind(self) -> str:
@@ -66,18 +68,35 @@ class Environment:
         contacts = world.getLastCollisionResult().getContacts()
         if not contacts:
             return False, np.zeros(3)
-        total = np.zeros(3)
+        fx = fy = fz = 0.0
         touching = False
+        on_tool = self._on_tool
         for c in contacts:
             # Contact.force is the force on collisionObject1 (tests/test_plant_env.py); which is 1
             # is not fixed, so look at the body each shape hangs on
-            if _body_of(c.collisionObject1) == tool:
-                total += np.asarray(c.force)
+            o1 = c.collisionObject1
+            sign = 0.0
+            if on_tool(o1, tool):
+                sign = 1.0
+            elif on_tool(c.collisionObject2, tool):
+                sign = -1.0
+            if sign:
+                x, y, z = c.force.tolist()
+                fx, fy, fz = fx + sign * x, fy + sign * y, fz + sign * z
                 touching = True
-            elif _body_of(c.collisionObject2) == tool:
-                total -= np.asarray(c.force)
-                touching = True
-        return touching, total
+        return touching, np.array([fx, fy, fz])
+
+    def _on_tool(self, obj: dart.collision.CollisionObject, tool: dart.dynamics.BodyNode) -> bool:
+        """Whether a collision object's shape hangs on ``tool``, remembered per object: the
+        world's collision objects live as long as the world, and dartpy hands back the same
+        Python object for each (the lookup through its shape frame was a third of the
+        contact query's cost, every step in contact)."""
+        known = self._tool_objects.get(obj)
+        if known is None:
+            if len(self._tool_objects) > 64:  # should objects ever be new ones, stay small
+                self._tool_objects.clear()
+            known = self._tool_objects[obj] = _body_of(obj) == tool
+        return known
 
 
 def _body_of(obj: dart.collision.CollisionObject) -> dart.dynamics.BodyNode | None:
