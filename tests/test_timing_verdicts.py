@@ -4,6 +4,7 @@ whose plant did not keep its period says TIMING NOT MET instead of a verdict, in
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -29,7 +30,31 @@ def test_overruns_slips_and_holds_are_each_named() -> None:
     why = realtime_timing("realtime", {"overruns": 12, "clock_slips": 4, "watchdog_trips": 1,
                                        "commands_stale": 1}, 3000)
     assert why == ["12 overruns in 3000 steps (> 0.1%), 4 of them clock slips",
-                   "the watchdog held the arm 2 time(s)"]
+                   "the watchdog held the arm 1 time(s), 1 step(s) of them on stale commands"]
+
+
+def test_the_arm_held_is_counted_in_spells_not_in_steps() -> None:
+    """A stale spell of 40 steps, then a silence the watchdog catches: the arm was held
+    twice (the plant's gate counts a spell as it starts, and every stale step apart)."""
+    from collections import Counter
+
+    from forcerig.plant.gate import HOLD_NONE, Gate
+
+    @dataclass(frozen=True)
+    class Cmd:
+        step: int
+
+    gate: Gate[Cmd] = Gate(dt=0.001, watchdog_s=0.05, stale_s=0.01)
+    counters: Counter[str] = Counter()
+    held, ms = HOLD_NONE, 1_000_000
+    for k in range(100):  # a command of step 0 applied, then stale from step 11 to 50
+        cmd = Cmd(0 if k <= 50 else k - 1)
+        _, held, _ = gate.admit(k, k * ms, cmd, k * ms, held, counters)
+    for k in range(100, 200):  # then nothing arrives after 99 ms: the watchdog holds
+        _, held, _ = gate.admit(k, k * ms, Cmd(k - 1), 99 * ms, held, counters)
+    assert counters["commands_stale"] == 40
+    why = realtime_timing("realtime", dict(counters), 200)
+    assert why == ["the watchdog held the arm 2 time(s), 40 step(s) of them on stale commands"]
 
 
 def _report(timing: str) -> Report:

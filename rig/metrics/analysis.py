@@ -780,9 +780,14 @@ def realtime_timing(clock: str, plant: dict[str, int], steps: int) -> list[str]:
         slips = int(plant.get("clock_slips", 0))
         why.append(f"{over} overruns in {steps} steps (> {MAX_OVERRUN_FRACTION:.1%})"
                    + (f", {slips} of them clock slips" if slips else ""))
-    held = int(plant.get("watchdog_trips", 0)) + int(plant.get("commands_stale", 0))
-    if held:
-        why.append(f"the watchdog held the arm {held} time(s)")
+    # the plant counts a spell of holding in watchdog_trips when it starts or its reason
+    # changes (plant.gate), and every step on a stale command in commands_stale: the spells
+    # are the times the arm was held, the steps how long
+    spells = int(plant.get("watchdog_trips", 0))
+    stale = int(plant.get("commands_stale", 0))
+    if spells or stale:
+        why.append(f"the watchdog held the arm {max(spells, 1)} time(s)"
+                   + (f", {stale} step(s) of them on stale commands" if stale else ""))
     return why
 
 
