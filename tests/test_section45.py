@@ -64,6 +64,13 @@ def test_iv_6_force_compensation(out: Path, no_leftovers: None) -> None:
 def test_v_1_joint_pd_in_contact(out: Path, no_leftovers: None) -> None:
     report = run_row("V-1", out)
     assert report.ok, report.text()
+    # the steady contact force of (5.4), read straight from the plant's truth
+    s = scenario.load("V-1")
+    f = np.asarray([m["f_contact_W"] for m in read_log(out).get("plant/truth")])
+    f_end = float(np.linalg.norm(f[int(len(f) * (1 - s.run.settle)):].mean(axis=0)))
+    check = next(c for c in report.all_checks() if "contact force" in c.quantity)
+    assert f_end == pytest.approx(check.predicted, rel=0.02)
+    assert f_end > 1.0  # the arm really pushes on the surface
 
 
 def test_v_2_min_d_des_by_bisection_within_20_percent(out: Path, no_leftovers: None) -> None:

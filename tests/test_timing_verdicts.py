@@ -101,8 +101,27 @@ def test_a_report_whose_run_did_not_keep_time_is_not_a_verdict(monkeypatch) -> N
 def test_the_paper_table_says_timing_not_met_rather_than_disagrees() -> None:
     rows = [{"id": "III-1", "ok": False, "timing": {"base": "9 overruns in 3000 steps"},
              "row_checks": [], "checks": []},
-            {"id": "III-2", "ok": False, "timing": {}, "row_checks": [], "checks": []}]
+            {"id": "III-2", "ok": False, "timing": {}, "row_checks": [], "judged": True,
+             "checks": [{"quantity": "q", "predicted": 1, "measured": 2, "error": 1,
+                         "tol": 0.1, "unit": "rad", "verdict": "DISAGREES"}]}]
     lines = paper.table(rows).splitlines()
     assert lines[2].endswith("| TIMING NOT MET") and lines[3].endswith("| DISAGREES")
     md = paper.markdown(rows, Path("."))
     assert "**TIMING NOT MET** (base: 9 overruns in 3000 steps)" in md
+
+
+def test_a_report_with_no_check_is_not_judged_and_fails(monkeypatch) -> None:
+    """``all()`` of no checks is True: a row whose runs yield no check would pass for one
+    that agrees. It says NOT JUDGED instead, and is not ok (so the command exits 1)."""
+    import forcerig.rig.launch.orchestrator as orch
+
+    monkeypatch.setattr(orch, "result_summary", lambda r: "ok")
+    rep = _report("")
+    rep.analyses["base"].theory.checks.clear()
+    assert not rep.judged and not rep.ok
+    assert rep.text().splitlines()[-1].startswith("verdict: NOT JUDGED (no check was made")
+    d = rep.to_dict()
+    assert not d["ok"] and not d["judged"]
+    line = paper.table([d]).splitlines()[2]
+    assert line.endswith("| NOT JUDGED")
+    assert "**NOT JUDGED**" in paper.markdown([d], Path("."))

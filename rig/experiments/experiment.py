@@ -35,6 +35,10 @@ def predict_scenario(scen: Scenario) -> dict[str, dict[str, Any]]:
     return {name: predict(scen_mod.variant(scen, name)) for name in scen.variants}
 
 
+#: The verdict of a report whose runs were held against no prediction at all.
+NO_CHECK = "NOT JUDGED (no check was made: nothing in the runs was held against a prediction)"
+
+
 @dataclass
 class Report:
     """The outcome of ``forcerig run``: per variant, its checks, and the row's claim."""
@@ -53,11 +57,19 @@ class Report:
         return {n: a.timing for n, a in self.analyses.items() if a.timing}
 
     @property
+    def judged(self) -> bool:
+        """At least one check held a run against a prediction. A report without any has
+        measured nothing against the paper: it must not pass for one that agrees."""
+        return bool(self.all_checks())
+
+    @property
     def ok(self) -> bool:
-        """Every run finished, kept its timing, and every check agrees."""
+        """Every run finished and kept its timing, at least one check was made, and every
+        check agrees."""
+        checks = self.all_checks()
         return all(r.ok for r in self.runs.values()) and not any(
-            b.failure for b in self.bisections.values()) and not self.timing and all(
-            c.agrees for c in self.all_checks())
+            b.failure for b in self.bisections.values()) and not self.timing and bool(
+            checks) and all(c.agrees for c in checks)
 
     def all_checks(self) -> list[Check]:
         """Per-variant checks followed by the row's claim checks."""
@@ -98,12 +110,13 @@ class Report:
                                     f"TIMING NOT MET in {', '.join(self.timing)}: those runs "
                                     "measured this machine's timing, not the law; the claim "
                                     "was neither reproduced nor refuted" if self.timing else
-                                    "NOT REPRODUCED"))
+                                    NO_CHECK if not self.judged else "NOT REPRODUCED"))
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""
-        return {"id": self.scen.run.id, "ok": self.ok, "title": self.scen.run.title,
+        return {"id": self.scen.run.id, "ok": self.ok, "judged": self.judged,
+                "title": self.scen.run.title,
                 "claim": self.scen.run.claim, "plot": str(self.plot) if self.plot else "",
                 "bisections": {k: b.to_dict() for k, b in self.bisections.items()},
                 "runs": {n: {"ok": r.ok, "failure": r.failure, "out": str(r.out)}

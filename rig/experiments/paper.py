@@ -46,8 +46,7 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
 
     def done(row: str, res: dict[str, Any]) -> None:
         res.setdefault("id", row)
-        bar.set_postfix_str(f"{row}: " + ("TIMING NOT MET" if res.get("timing") else
-                                          "agrees" if res.get("ok") else "DISAGREES"))
+        bar.set_postfix_str(f"{row}: {_verdict(res)}")
         bar.update(1)
 
     try:
@@ -92,17 +91,27 @@ def table(results: list[dict[str, Any]]) -> str:
         c = _key_check(r)
         pred = "" if c is None else str(c["predicted"])
         meas = r.get("error", "") if c is None else str(c["measured"])
-        verdict = ("TIMING NOT MET" if r.get("timing") else
-                   "agrees" if r.get("ok") else "DISAGREES")
+        verdict = _verdict(r)
         lines.append(f"{r['id']:6s} | {_claim(r['id'])[:48]:48s} | {pred[:26]:26s} | "
                      f"{meas[:26]:26s} | {verdict}")
     return "\n".join(lines)
 
 
+def _verdict(r: dict[str, Any]) -> str:
+    """A row's word in the table: a row whose runs yielded no check is not judged, and
+    fails (``judged`` is absent from the results of an older rig: then by its checks)."""
+    if r.get("timing"):
+        return "TIMING NOT MET"
+    if not r.get("judged", bool(r.get("checks"))) and not r.get("error"):
+        return "NOT JUDGED"
+    return "agrees" if r.get("ok") else "DISAGREES"
+
+
 def _verdict_md(r: dict[str, Any]) -> str:
     if r.get("timing"):
         return "**TIMING NOT MET** (" + "; ".join(f"{k}: {v}" for k, v in r["timing"].items()) + ")"
-    return "agrees" if r.get("ok") else "**DISAGREES**"
+    word = _verdict(r)
+    return word if word == "agrees" else f"**{word}**"
 
 
 def markdown(results: list[dict[str, Any]], outdir: Path) -> str:
