@@ -218,10 +218,11 @@ def normal_force(law: str, st: ForceState, f_E: float, x_E: float, v_E: float, g
                  dt: float) -> tuple[ForceState, float]:
     """The force commanded along n by the law named ``law``: (5.13), (5.20) or (5.22).
 
-    The one place a force law is chosen: the controller runs it every sample, and both
-    theories (``controller/theory_force.py``, the 1-D loop; ``rig/judging/contact_theory.py``, the
-    whole arm) build their sampled-data models by calling it, so that they predict the
-    law the rig runs.
+    The one place the controller chooses a force law, every sample. The theories
+    (``controller/theory_force.py``, the 1-D loop; ``rig/judging/contact_theory.py``, the
+    whole arm) do not call it: they write the paper's equations themselves
+    (``theory_force.paper_force``), and a test holds this law to them on random inputs,
+    so that a wrong law here is a measurement that disagrees with its prediction.
     """
     if law == "force_impedance":
         return impedance_force(st, f_E, x_E, v_E, g, dt)

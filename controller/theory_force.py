@@ -320,16 +320,46 @@ def _has_memory(gains: Gains) -> bool:
     return not isinstance(gains, DirectGains)
 
 
-def _as_law(gains: Gains, c: float) -> tuple[str, laws_force.ForceGains, laws_force.ForceState]:
-    """The runtime law's name, gains and memory (``c``) for a theory's gains object."""
+def paper_force(law: str, memory: float, f_E: float, x_E: float, v_E: float,
+                g: laws_force.ForceGains, dt: float) -> tuple[float, float]:
+    """The force commanded along n, as the paper writes each law, sampled every ``dt``:
+    ``(memory after the sample, F_E)``; ``memory`` is x_E_des for (5.13), the integral
+    for (5.22) and unused for (5.20).
+
+    Written here from the paper, not taken from the controller's code: the predictions
+    are then the paper's, and a wrong law in the controller shows as a measurement that
+    disagrees instead of moving its own prediction along
+    (``tests/test_theory_force.py`` holds the two against each other on random inputs).
+    The sampling is the rig's: the desired position or the integral is advanced by one
+    forward-Euler step on the sample's f_E, then used.
+
+    - (5.8) with M_des = 0: D_des v_E_des = -(f_E - f_E_des); (5.13) first line:
+      F_E = -K_p (x_E - x_E_des) - K_v v_E;
+    - (5.20): F_E = K_F (f_E - f_E_des) + f_E_des;
+    - (5.22): F_E = f_E_des - K_F int (f_E - f_E_des) dt.
+    """
+    if law == "force_impedance":
+        if g.d_des <= 0:  # (5.8) divides by it
+            raise ConfigError("impedance force control needs D_des > 0", key="controller.d_des")
+        x_des = memory - dt * (f_E - g.f_des) / g.d_des  # x_des += dt v_E_des, by (5.8)
+        return x_des, -g.kp * (x_E - x_des) - g.kv * v_E
+    if law == "force_direct":
+        return memory, g.k_f * (f_E - g.f_des) + g.f_des
+    if law == "force_integral":
+        integral = memory + dt * (f_E - g.f_des)
+        return integral, g.f_des - g.k_f * integral
+    raise ValueError(f"{law!r} is not one of the paper's force laws "
+                     f"({', '.join(laws_force.NORMAL_FORCE_LAWS)})")
+
+
+def _as_law(gains: Gains) -> tuple[str, laws_force.ForceGains]:
+    """The law's name and gains for a theory's gains object."""
     if isinstance(gains, ImpedanceGains):
         return ("force_impedance",
-                laws_force.ForceGains(0.0, d_des=gains.D_des, kp=gains.Kp, kv=gains.Kv),
-                laws_force.ForceState(x_des=c))
+                laws_force.ForceGains(0.0, d_des=gains.D_des, kp=gains.Kp, kv=gains.Kv))
     if isinstance(gains, IntegralGains):
-        return ("force_integral", laws_force.ForceGains(0.0, k_f=gains.K_F),
-                laws_force.ForceState(integral=c))
-    return "force_direct", laws_force.ForceGains(0.0, k_f=gains.K_F), laws_force.ForceState()
+        return "force_integral", laws_force.ForceGains(0.0, k_f=gains.K_F)
+    return "force_direct", laws_force.ForceGains(0.0, k_f=gains.K_F)
 
 
 def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:
@@ -350,11 +380,10 @@ def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:
         c = z[i]
         i += 1
     queue = list(z[i:i + delay])
-    # the controller at state k, on f_k, x_k, v_k: the law the rig runs (deviations from
-    # the equilibrium, so f_des = 0; every law is affine, so this is exact)
-    law, g, st = _as_law(gains, c)
-    st, F = laws_force.normal_force(law, st, f, x, v, g, dt)
-    c = st.x_des if law == "force_impedance" else st.integral
+    # the controller at state k, on f_k, x_k, v_k: the paper's law (deviations from the
+    # equilibrium, so f_des = 0; every law is affine, so this is exact)
+    law, g = _as_law(gains)
+    c, F = paper_force(law, c, f, x, v, g, dt)
     queue.append(F)
     u = queue.pop(0)  # applied over step k -> k+1 (zero-order hold)
     # the plant: DART's semi-implicit Euler, spring and damper from the step's start

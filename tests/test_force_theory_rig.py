@@ -71,10 +71,11 @@ def test_contact_pd_steady_state_balances_5_5() -> None:
 @pytest.mark.parametrize("row, variant, law", [("V-5", "kf_0.5", "direct_force"),
                                                ("V-6", "stiff_small_kf", "integral_force"),
                                                ("V-2", None, "impedance_force")])
-def test_a_change_to_a_law_changes_both_theories(row: str, variant: str | None, law: str,
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
-    # the theories call the law the controller runs (laws_force.normal_force): a law that
-    # pushes twice as hard must change the 1-D and the whole-arm predictions
+def test_a_wrong_law_in_the_controller_leaves_both_theories_the_papers(
+        row: str, variant: str | None, law: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the theories write the paper's laws themselves (theory_force.paper_force): a
+    # controller's law that pushes twice as hard must not move the 1-D or the whole-arm
+    # prediction with it (then its measurement disagrees), and the paper's own law does
     from forcerig.controller import laws_force
 
     s = scenario.load(row)
@@ -86,14 +87,20 @@ def test_a_change_to_a_law_changes_both_theories(row: str, variant: str | None, 
         return (np.sort_complex(tf.sampled_poles(loop, g, s.run.dt)),
                 np.sort_complex(np.linalg.eigvals(_arm_step_matrix(s))))
 
+    def doubling(real):  # type: ignore[no-untyped-def]
+        def doubled(*args, **kw):  # type: ignore[no-untyped-def]
+            out = real(*args, **kw)
+            return (out[0], 2.0 * out[1]) if isinstance(out, tuple) else 2.0 * out
+        return doubled
+
     before = predicted()
-    real = getattr(laws_force, law)
-
-    def doubled(*args, **kw):  # type: ignore[no-untyped-def]
-        out = real(*args, **kw)
-        return (out[0], 2.0 * out[1]) if isinstance(out, tuple) else 2.0 * out
-
-    monkeypatch.setattr(laws_force, law, doubled)
+    with monkeypatch.context() as m:
+        m.setattr(laws_force, law, doubling(getattr(laws_force, law)))
+        m.setattr(laws_force, "normal_force", doubling(laws_force.normal_force))
+        unmoved = predicted()
+    np.testing.assert_array_equal(unmoved[0], before[0])
+    np.testing.assert_array_equal(unmoved[1], before[1])
+    monkeypatch.setattr(tf, "paper_force", doubling(tf.paper_force))
     after = predicted()
     assert not np.allclose(after[0], before[0], rtol=1e-6)
     assert not np.allclose(after[1], before[1], rtol=1e-6)

@@ -177,10 +177,8 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
         queue = [z[14 + 6 * j: 20 + 6 * j] for j in range(d)]
         x_n, v_n = float(Jn @ dq), float(Jn @ v)
         F_pos = -kp * (J @ dq) - kv * (J @ v)
-        # the force law along n as the controller runs it (deviations: f_des = 0)
-        st, F_E = laws_force.normal_force(
-            law, laws_force.ForceState(x_des=cst, integral=cst), f, x_n, v_n, g_n, dt)
-        cst_new = {"force_impedance": st.x_des, "force_integral": st.integral}.get(law, cst)
+        # the force law along n as the paper writes it (deviations: f_des = 0)
+        cst_new, F_E = tf.paper_force(law, cst, f, x_n, v_n, g_n, dt)
         F = F_pos.copy()
         F[3:] = P @ F_pos[3:] + n * F_E
         tau = J.T @ F
