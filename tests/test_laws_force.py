@@ -170,6 +170,46 @@ def test_force_metrics_classes() -> None:
     assert m.cls == "diverging" and m.stopped_by_limit
 
 
+def test_bounces_at_the_impact_alone_are_not_bouncing() -> None:
+    """Three losses within 60 ms of the first contact, then a steady 10 N: the impact
+    bounced, the loop did not. Bouncing is contact that still breaks in the settle
+    window (V-4's 'persistently')."""
+    n = 2000
+    contact = [False] * 100 + [True] * n
+    for start in (120, 140, 160):  # three short lift-offs right after the impact
+        for i in range(start, start + 5):
+            contact[i] = False
+    force = [10.0 if c else 0.0 for c in contact]
+    m = force_metrics(_log(force, contact), SCEN)
+    assert m.contact_losses == 3 and m.contact_losses_window == 0
+    assert m.cls == "converged"
+
+
+def test_the_impacts_peak_is_not_a_growth() -> None:
+    """A 60 N impact dying out within 0.1 s, then 10 N held: converged, not diverging
+    (the growth test starts after the contact transient); a force error that doubles
+    after it is diverging."""
+    n = 3000
+    t = np.arange(n) * DT
+    impact = 10 + 50 * np.exp(-t / 0.02)
+    m = force_metrics(_log(list(impact), [True] * n), SCEN)
+    assert m.cls == "converged"
+    growing = 10 + 0.5 * np.exp(t / 0.6) * np.sin(2 * np.pi * 5 * t)
+    m = force_metrics(_log(list(growing), [True] * n), SCEN)
+    assert m.cls == "diverging"
+
+
+@pytest.mark.parametrize("got, unstable", [("diverging", True), ("bouncing", True),
+                                           ("oscillating", False), ("held", False),
+                                           ("no data", False), ("converged", False)])
+def test_only_a_growth_or_persistent_bouncing_bears_out_an_unstable_claim(got: str,
+                                                                          unstable: bool) -> None:
+    from forcerig.rig.judging.claims import class_agrees
+
+    assert class_agrees("unstable", got) is unstable
+    assert class_agrees("converged", got) is (got == "converged")
+
+
 def test_a_tracker_that_cannot_be_stable_is_refused_before_the_run(tmp_path: Path) -> None:
     import subprocess
     import sys

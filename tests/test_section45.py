@@ -92,7 +92,7 @@ def test_v_3_stiff_against_soft_surface(out: Path, no_leftovers: None) -> None:
 def test_v_4_bouncing_below_the_bound(out: Path, no_leftovers: None) -> None:
     report = run_row("V-4", out)
     fm = force_metrics(read_log(out), scenario.load("V-4"))
-    assert fm.contact_losses >= 3
+    assert fm.contact_losses >= 3 and fm.contact_losses_window >= 1  # to the end, not at impact
     assert report.ok, report.text()
 
 
@@ -103,7 +103,7 @@ def test_v_5_direct_force_feedback_with_one_sample_delay(out: Path, no_leftovers
     high = force_metrics(read_log(out.with_name("run.kf_1.5.mcap")), s)
     assert low.cls == "converged"
     assert low.mean_force_window == pytest.approx(10.0, rel=0.05)
-    assert high.cls in ("diverging", "bouncing")  # the force runs away
+    assert high.cls == "diverging"  # the force runs away (the plant stops it at a limit)
     assert np.isfinite(high.max_force)  # stopped by the plant's limits, never NaN
     assert report.ok, report.text()
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from forcerig.bus import schema
 from forcerig.rig import scenario as scen_mod
+from forcerig.rig.judging.claims import class_agrees
 from forcerig.rig.metrics.analysis import (
     force_metrics,
     loop_delays,
@@ -142,7 +143,7 @@ def judge(v: Scenario, path: Path) -> DemoRow:
         measured=measured, mean_force=fm.mean_force_window, paper=paper,
         sampled="converged" if pred["stable (sampled-data)"] else "unstable",
         radius=float(pred["spectral radius (sampled)"]),
-        ok=(measured == "converged") == (paper == "converged"), log=path,
+        ok=class_agrees(paper, measured), log=path,
         timing=timing_envelope(v, plant.counters if plant else {}, steps, d, verdict_at))
 
 

@@ -224,7 +224,7 @@ def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
     fm = force_metrics(log, scen)
     expect = "converged" if pred.get("stable (sampled-data)") else "unstable"
     got = fm.cls
-    ok = (got == "converged") == (expect == "converged")
+    ok = class_agrees(expect, got)
     checks = [verdict(f"force loop (sampled-data theory: {expect})", expect,
                       f"{got} (f {fm.mean_force_window:.3g} N, swing "
                       f"{fm.swing_window:.3g} N, {fm.contact_losses} contact "
@@ -253,8 +253,21 @@ def force_laws_across(scen: Scenario, results: dict[str, Analysis]) -> list[Chec
             what = f"K_F = {k_f:g}: {want}"
         else:
             continue
-        out.append(verdict(what, want, cls, (cls == "converged") == (want == "converged")))
+        out.append(verdict(what, want, cls, class_agrees(want, cls)))
     return out
+
+
+def class_agrees(expect: str, got: str) -> bool:
+    """Whether a measured force class bears out ``expect`` ("converged" or "unstable").
+
+    "converged" needs exactly that; "unstable" needs evidence of it (:data:`~forcerig.rig.
+    metrics.analysis.UNSTABLE_CLASSES`: a growth after the contact transient, or contact
+    that keeps breaking), so that an oscillation dying out, an arm the plant held, or
+    bounces at the impact alone do not pass for an unstable loop.
+    """
+    from forcerig.rig.metrics.analysis import UNSTABLE_CLASSES
+
+    return got == "converged" if expect == "converged" else got in UNSTABLE_CLASSES
 
 
 def bouncing_across(scen: Scenario, results: dict[str, Analysis]) -> list[Check]:
@@ -263,8 +276,9 @@ def bouncing_across(scen: Scenario, results: dict[str, Analysis]) -> list[Check]
     for res in results.values():
         fm = res.theory.prediction["measured"]
         out.append(verdict("bouncing: contact breaks and remakes persistently",
-                           ">= 3 contact losses", f"{fm.contact_losses} ({fm.cls})",
-                           fm.contact_losses >= 3))
+                           ">= 3 contact losses, still in the settle window",
+                           f"{fm.contact_losses}, {fm.contact_losses_window} in the window "
+                           f"({fm.cls})", fm.cls == "bouncing"))
     return out
 
 

@@ -836,6 +836,10 @@ def merge_solver_gaps(f: np.ndarray, contact: np.ndarray) -> tuple[np.ndarray, n
 
 
 HELD_MAX = 0.05  # share of the settle window the arm may be held and a run still be judged
+#: After the first contact, how long the impact's transient is left out of the growth test.
+CONTACT_TRANSIENT_S = 0.3
+#: The force classes that show an unstable loop: a growth, or contact that keeps breaking.
+UNSTABLE_CLASSES = frozenset({"diverging", "bouncing"})
 
 
 def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
@@ -844,12 +848,16 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
 
     The force is the one the arm exerts on the surface along -normal (truth from the
     plant), with DART's one-step contact gaps merged (:func:`merge_solver_gaps`).
-    Classification, in order: ``diverging`` (the plant stopped at a limit, or
-    the force envelope grows), ``held`` (over more than :data:`HELD_MAX` of the settle
-    window the plant held the arm instead of applying a command: refused, stale or
-    missing commands), ``bouncing`` (contact broke and was made again at least
-    three times after the first contact), ``oscillating`` (the force still swings by
-    more than 10% of f_des over the settle window, 5-95 percentile range), else ``converged``.
+    Classification, in order: ``diverging`` (the plant stopped at a limit, or the force
+    error's envelope grows after the contact transient: its second half more than twice
+    its first, :data:`CONTACT_TRANSIENT_S` after the first contact), ``held`` (over more
+    than :data:`HELD_MAX` of the settle window the plant held the arm instead of applying
+    a command: refused, stale or missing commands), ``bouncing`` (contact broke and was
+    made again at least three times after the first contact, and still breaks in the
+    settle window: persistently, not only at the impact), ``oscillating`` (the force
+    still swings by more than 10% of f_des over the settle window, 5-95 percentile
+    range), else ``converged``. Only ``diverging`` and ``bouncing`` are evidence of an
+    unstable loop (:data:`UNSTABLE_CLASSES`); ``converged`` of a stable one.
     """
     truths = log.get(schema.TRUTH)
     if not truths:
@@ -862,21 +870,27 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     f, contact, gaps = merge_solver_gaps(f, contact)
     first = int(np.argmax(contact)) if contact.any() else len(contact)
     after = contact[first:]
-    losses = int(np.sum(after[:-1] & ~after[1:])) if after.size > 1 else 0
+    lost_at = np.flatnonzero(after[:-1] & ~after[1:]) + first if after.size > 1 else \
+        np.zeros(0, np.int64)
+    losses = int(lost_at.size)
     limit = log.events("limit_stop")
     n0 = int(len(f) * (1 - scen.run.settle))
+    losses_window = int(np.count_nonzero(lost_at >= n0))
     win = f[n0:]
     target = scen.controller.f_des if f_des is None else f_des
     # sustained swing: the 5-95 percentile range, so that one short transient (the
     # loop's answer to a timing hiccup, ~10 ms of a 0.9 s window) is not an oscillation
     swing = float(np.percentile(win, 95) - np.percentile(win, 5)) if win.size else math.inf
-    # the force envelope in the first and second halves after contact
+    # the force envelope in the first and second halves after the contact transient (the
+    # impact's own peak is not a growth)
     tail = np.abs(f[first:] - target)
-    half = tail.size // 2
-    grows = half > 10 and float(tail[half:].max()) > 2.0 * float(tail[:half].max()) + 1.0
+    grown = tail[int(CONTACT_TRANSIENT_S / scen.run.dt):]
+    half = grown.size // 2
+    grows = half > 10 and float(grown[half:].max()) > 2.0 * float(grown[:half].max()) + 1.0
     out = ForceMetrics(
         cls="", f_des=target, first_contact_s=float(t[first]) if first < len(t) else None,
-        contact_losses=losses, solver_gaps_merged=gaps, max_force=float(f.max()),
+        contact_losses=losses, contact_losses_window=losses_window,
+        solver_gaps_merged=gaps, max_force=float(f.max()),
         mean_force_window=float(win.mean()) if win.size else None,
         error_window=float(abs(win.mean() - target)) if win.size else None,
         swing_window=swing,
@@ -892,7 +906,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
         cls = "diverging"
     elif held is not None and held > HELD_MAX:
         cls = "held"
-    elif losses >= 3:
+    elif losses >= 3 and losses_window:
         cls = "bouncing"
     elif swing > 0.1 * max(abs(target), 1.0):
         cls = "oscillating"
@@ -901,7 +915,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     out.cls = cls
     # the trend of the force error's envelope after contact, 1/s (< 0: dying out):
     # near a stability boundary an oscillation decays too slowly to have settled
-    out.envelope_rate_per_s = _envelope_rate(tail, scen.run.dt)
+    out.envelope_rate_per_s = _envelope_rate(tail, scen.run.dt, skip_s=CONTACT_TRANSIENT_S)
     if win.size > 16 and cls in ("oscillating", "bouncing"):
         spec = np.abs(np.fft.rfft(win - win.mean()))
         freqs = np.fft.rfftfreq(win.size, scen.run.dt)

@@ -101,6 +101,7 @@ class ForceMetrics(Figures):
     f_des: float | None = None  # the force the figures are held against, N
     first_contact_s: float | None = None
     contact_losses: int = 0  # contact broken after the first contact
+    contact_losses_window: int = 0  # of them, in the settle window (persistent bouncing)
     solver_gaps_merged: int = 0  # DART's one-step contact gaps merged
     max_force: float | None = None
     mean_force_window: float | None = None  # over the settle window, N
