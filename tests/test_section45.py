@@ -32,6 +32,27 @@ def tip_shift(path: Path, settle: float) -> np.ndarray:
     return tip[int(len(tip) * (1 - settle)):].mean(axis=0) - tip[0]
 
 
+def bracket_swings(out: Path, report, name: str, scen) -> tuple[float, float]:
+    """The force's swing (5-95 percentile range over the settle window, N, read straight
+    from the plant's truth) in the logs of a bisection's final bracket: (its stable end,
+    its unstable end). A run stopped at a limit swings over what it recorded."""
+    b = report.bisections[name]
+    stable_value = b.hi if b.stable_above else b.lo
+    unstable_value = b.lo if b.stable_above else b.hi
+    normal = np.asarray(scen.environment.normal, dtype=float)
+
+    def swing(value: float) -> float:
+        i = next(i for i, (v, _) in enumerate(b.probes) if v == value)
+        tag = f".{b.variant}" if b.variant else ""
+        truths = read_log(out.with_name(f"{out.stem}.bisect{tag}.{i}{out.suffix}")).get(
+            "plant/truth")
+        f = np.asarray([m["f_contact_W"] for m in truths]) @ normal
+        win = f[int(len(f) * (1 - scen.run.settle)):]
+        return float(np.percentile(win, 95) - np.percentile(win, 5))
+
+    return swing(stable_value), swing(unstable_value)
+
+
 @pytest.mark.parametrize("row", ["IV-1", "IV-2", "IV-3", "IV-5"])
 def test_impedance_rows(row: str, out: Path, no_leftovers: None) -> None:
     report = run_row(row, out)
@@ -79,6 +100,8 @@ def test_v_2_min_d_des_by_bisection_within_20_percent(out: Path, no_leftovers: N
     assert not b.failure
     pred = next(c for c in report.row if "smallest stable D_des" in c.quantity)
     assert abs(b.threshold - pred.predicted) <= 0.2 * pred.predicted
+    stable, unstable = bracket_swings(out, report, "base", scenario.load("V-2"))
+    assert unstable > 2 * stable  # the raw force: the unstable end swings, the stable does not
     assert report.ok, report.text()
 
 
@@ -86,6 +109,10 @@ def test_v_3_stiff_against_soft_surface(out: Path, no_leftovers: None) -> None:
     report = run_row("V-3", out)
     ratio = report.bisections["blackboard"].threshold / report.bisections["cardboard"].threshold
     assert 10 ** 0.5 <= ratio <= 10 ** 1.5  # "about an order of magnitude"
+    s = scenario.load("V-3")
+    for name in ("blackboard", "cardboard"):
+        stable, unstable = bracket_swings(out, report, name, scenario.variant(s, name))
+        assert unstable > 2 * stable, name
     assert report.ok, report.text()
 
 
@@ -113,6 +140,10 @@ def test_v_6_integral_force_feedback(out: Path, no_leftovers: None) -> None:
     b = report.bisections["stiff_small_kf"]
     pred = next(c for c in report.row if "largest stable K_F" in c.quantity)
     assert abs(b.threshold - pred.predicted) <= 0.2 * pred.predicted
+    s = scenario.load("V-6")
+    stable, unstable = bracket_swings(out, report, "stiff_small_kf",
+                                      scenario.variant(s, "stiff_small_kf"))
+    assert unstable > 2 * stable
     assert report.ok, report.text()
 
 
