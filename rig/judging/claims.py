@@ -388,7 +388,8 @@ def m_law_measured(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
         f, sw = (math.nan if x is None else x for x in (fm.mean_force_window, fm.swing_window))
         what = f"{fm.cls} (f {f:.3g} N, swing {sw:.3g} N)"
         checks = [verdict(f"force loop holds f_des ({said})", "converged" if expect
-                          else "not converged", what, stable == expect)]
+                          else "unstable", what,
+                          class_agrees("converged" if expect else "unstable", fm.cls))]
         if stable:
             checks.append(check("steady force f -> f_des, N", scen.controller.f_des,
                                 round(fm.mean_force_window, 4),
