@@ -65,11 +65,13 @@ def _children(root: int) -> list[int]:
     return out
 
 
-def _role(cmd: str) -> str:
+def _role(cmd: str, orchestrator: str = "recorder") -> str:
+    """A rig process's role from its command line; the orchestrator's is ``orchestrator``
+    (by default "recorder": its CPU is mostly the recorder's)."""
     for name in ("plant", "sensor", "controller"):
         if f"node {name}" in cmd:
             return name
-    return "bus" if "forcerig.bus.busproc" in cmd else "recorder"  # the orchestrator records
+    return "bus" if "forcerig.bus.busproc" in cmd else orchestrator
 
 
 def _cpu(root: int) -> dict[str, float]:

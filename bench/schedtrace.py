@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from realtime import ROOT, as_plain_user
+from realtime import ROOT, _role, as_plain_user
 
 from forcerig.rig.launch.pool import stop_all
 
@@ -174,12 +174,7 @@ class Trace:
 
 def roles_of(pids: dict[int, str], tr: Trace) -> dict[int, str]:
     """Every traced thread of the run's processes, named ``role:thread``."""
-    role = {}
-    for pid, cmd in pids.items():
-        words = cmd.split()
-        r = words[words.index("node") + 1] if "node" in words else (
-            "bus" if "forcerig.bus.busproc" in cmd else "orchestrator")
-        role[pid] = r
+    role = {pid: _role(cmd, "orchestrator") for pid, cmd in pids.items()}
     return {tid: f"{role[g]}:{tr.comm.get(tid, '?')}" for tid, g in tr.tgid.items()
             if g in role}
 
@@ -189,7 +184,7 @@ def loop_threads(pids: dict[int, str], tr: Trace, role: str) -> list[int]:
     busy: Counter[int] = Counter(nxt for _t, _c, _p, _s, nxt in tr.switches)
     out = []
     for pid, cmd in pids.items():
-        if f"node {role} " not in cmd + " ":
+        if _role(cmd) != role:
             continue
         mine = [t for t, g in tr.tgid.items() if g == pid and tr.comm.get(t) == "python"]
         if mine:

@@ -30,29 +30,28 @@ class ToolLoad:
 
 
 def weight_wrench_S(tool: ToolLoad, R_W_S: Mat) -> Vec:
-    """The wrench of the tool's weight on the flange, about the sensor, in S."""
-    return np.array(_weight_S(tool, R_W_S))
+    """The wrench of the tool's weight on the flange, about the sensor, in S.
 
-
-def _weight_S(tool: ToolLoad, R_W_S: Mat) -> list[float]:
-    # plain floats, as in the functions below: on 3-vectors numpy's calls were most of the
-    # cost (the F/T update took ~27 us a reading, ~6 in floats). f_S = R^T (m g_W)
-    g0, g1, g2 = (tool.mass * g for g in _G_W)
+    In plain floats, as :func:`arm_force_at_tip_W`: on 3-vectors numpy's calls were most
+    of the cost (the F/T update took ~27 us a reading, ~6 in floats). f_S = R^T (m g_W).
+    """
+    m = tool.mass
+    g0, g1, g2 = m * _G_W[0], m * _G_W[1], m * _G_W[2]
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R_W_S.tolist()
     f0, f1, f2 = a0 * g0 + b0 * g1 + c0 * g2, a1 * g0 + b1 * g1 + c1 * g2, \
         a2 * g0 + b2 * g1 + c2 * g2
     c0, c1, c2 = tool.com_S.tolist()
-    return [c1 * f2 - c2 * f1, c2 * f0 - c0 * f2, c0 * f1 - c1 * f0, f0, f1, f2]
+    return np.array([c1 * f2 - c2 * f1, c2 * f0 - c0 * f2, c0 * f1 - c1 * f0, f0, f1, f2])
 
 
 def tare_offset(reading_S: Vec, tool: ToolLoad, R_W_S: Mat) -> Vec:
     """The offset to subtract: the reading at rest in free space minus the tool's weight."""
-    return reading_S - np.array(_weight_S(tool, R_W_S))
+    return reading_S - weight_wrench_S(tool, R_W_S)
 
 
 def external_wrench_S(reading_S: Vec, offset_S: Vec, tool: ToolLoad, R_W_S: Mat) -> Vec:
     """The external wrench on the tool, about the sensor, in S (reading - offset - weight)."""
-    return reading_S - offset_S - np.array(_weight_S(tool, R_W_S))
+    return reading_S - offset_S - weight_wrench_S(tool, R_W_S)
 
 
 def arm_force_at_tip_W(ext_S: Vec, R_W_S: Mat, r_S_tip_S: Vec) -> Vec:

@@ -74,9 +74,8 @@ class Environment:
         for c in contacts:
             # Contact.force is the force on collisionObject1 (tests/test_plant_env.py); which is 1
             # is not fixed, so look at the body each shape hangs on
-            o1 = c.collisionObject1
             sign = 0.0
-            if on_tool(o1, tool):
+            if on_tool(c.collisionObject1, tool):
                 sign = 1.0
             elif on_tool(c.collisionObject2, tool):
                 sign = -1.0
@@ -87,15 +86,16 @@ class Environment:
         return touching, np.array([fx, fy, fz])
 
     def _on_tool(self, obj: dart.collision.CollisionObject, tool: dart.dynamics.BodyNode) -> bool:
-        """Whether a collision object's shape hangs on ``tool``, remembered per object: the
+        """Whether a collision object's shape hangs on ``tool``, remembered per pair: the
         world's collision objects live as long as the world, and dartpy hands back the same
         Python object for each (the lookup through its shape frame was a third of the
         contact query's cost, every step in contact)."""
-        known = self._tool_objects.get(obj)
+        key = (obj, tool)
+        known = self._tool_objects.get(key)
         if known is None:
             if len(self._tool_objects) > 64:  # should objects ever be new ones, stay small
                 self._tool_objects.clear()
-            known = self._tool_objects[obj] = _body_of(obj) == tool
+            known = self._tool_objects[key] = _body_of(obj) == tool
         return known
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from forcerig.controller import ftcomp, laws_force
 from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
@@ -106,18 +107,12 @@ def test_ft_compensation_leaves_the_external_force() -> None:
     assert np.allclose(f[:3], 0)  # a pure force at the tip has no torque about it
 
 
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    Q, R = np.linalg.qr(rng.standard_normal((3, 3)))
-    Q = Q * np.sign(np.diag(R))
-    return Q if np.linalg.det(Q) > 0 else -Q
-
-
 def test_the_plain_float_forms_are_their_matrix_formulas_on_random_inputs() -> None:
     """select, the tool's weight and the wrench at the tip are written in plain floats for
     speed: each equals its formula in matrices, to rounding, on random inputs."""
     rng = np.random.default_rng(31)
     for _ in range(200):
-        R = _random_rotation(rng)
+        R = Rotation.random(random_state=rng).as_matrix()
         tool = ftcomp.ToolLoad(float(rng.uniform(0, 3)), rng.standard_normal(3) * 0.1)
         f_S = R.T @ (tool.mass * ftcomp.G_W)
         np.testing.assert_allclose(ftcomp.weight_wrench_S(tool, R),

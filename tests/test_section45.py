@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from forcerig.rig import scenario
+from forcerig.rig.experiments.bisect import probe_log
 from forcerig.rig.experiments.experiment import run_scenario
 from forcerig.rig.metrics.analysis import force_metrics, read_log
 
@@ -43,9 +44,7 @@ def bracket_swings(out: Path, report, name: str, scen) -> tuple[float, float]:
 
     def swing(value: float) -> float:
         i = next(i for i, (v, _) in enumerate(b.probes) if v == value)
-        tag = f".{b.variant}" if b.variant else ""
-        truths = read_log(out.with_name(f"{out.stem}.bisect{tag}.{i}{out.suffix}")).get(
-            "plant/truth")
+        truths = read_log(probe_log(out, b.variant, i)).get("plant/truth")
         f = np.asarray([m["f_contact_W"] for m in truths]) @ normal
         win = f[int(len(f) * (1 - scen.run.settle)):]
         return float(np.percentile(win, 95) - np.percentile(win, 5))

@@ -65,6 +65,12 @@ class Bisection:
                 "bracket": [self.lo, self.hi], "probes": self.probes, "failure": self.failure}
 
 
+def probe_log(out: Path, variant: str, index: int) -> Path:
+    """Where the log of a bisection's probe number ``index`` goes, beside ``out``."""
+    return out.with_name(f"{out.stem}.bisect{'.' + variant if variant else ''}"
+                         f".{index}{out.suffix}")
+
+
 def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = None, *,
            progress: Callable[[str], None] | None = None,
            live: LiveSink | None = None) -> Bisection:
@@ -80,8 +86,7 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
 
     def probe(value: float) -> bool | None:
         s = scen_mod.with_overrides(base, {b.key: value}, "bisect")
-        path = out.with_name(f"{out.stem}.bisect{'.' + variant if variant else ''}"
-                             f".{len(res.probes)}{out.suffix}")
+        path = probe_log(out, variant, len(res.probes))
         r = Orchestrator(s, path, setup, progress=False, live=live).run()
         if not r.ok:
             res.failure = r.failure

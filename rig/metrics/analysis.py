@@ -870,8 +870,7 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     f, contact, gaps = merge_solver_gaps(f, contact)
     first = int(np.argmax(contact)) if contact.any() else len(contact)
     after = contact[first:]
-    lost_at = np.flatnonzero(after[:-1] & ~after[1:]) + first if after.size > 1 else \
-        np.zeros(0, np.int64)
+    lost_at = np.flatnonzero(after[:-1] & ~after[1:]) + first  # empty for < 2 samples
     losses = int(lost_at.size)
     limit = log.events("limit_stop")
     n0 = int(len(f) * (1 - scen.run.settle))
