@@ -12,6 +12,11 @@ are bit for bit the same and, where not, the largest difference in q, dq and tau
 
     .venv/bin/python bench/lockstep_hash.py --out runs/hash-new.json [ROW ...]
     .venv/bin/python bench/lockstep_hash.py --compare runs/hash-old.json runs/hash-new.json
+    .venv/bin/python bench/lockstep_hash.py --transport inproc --out runs/hash-inproc.json
+
+The CAN frames' topic (``can/<bus>``) and their ``channel`` field name the bus that carried
+them: they are fingerprinted as ``can``, without it (a run on vcan, on the loopback hub or
+on the inproc transport records the same frames).
 
 ``--set SECTION.KEY=VALUE`` is handed to each run (``--set run.duration=0.5``: short runs,
 to be compared only with fingerprints made with the same overrides).
@@ -66,6 +71,9 @@ def fingerprint(path: Path) -> dict[str, Any]:
                 msg = dec.decode(message.data)
             except msgspec.DecodeError:
                 msg = json.loads(message.data)
+            if topic.startswith("can/"):  # the bus's name is not a value of the run
+                topic = "can"
+                msg.pop("channel", None)
             h = hashes.setdefault(topic, [hashlib.sha256(), 0])
             h[0].update(json.dumps(_strip(msg), sort_keys=True).encode())
             h[1] += 1
@@ -77,7 +85,8 @@ def fingerprint(path: Path) -> dict[str, Any]:
             "trajectories": traj}
 
 
-def run_rows(rows: list[str], out: Path, sets: tuple[str, ...] = ()) -> None:
+def run_rows(rows: list[str], out: Path, sets: tuple[str, ...] = (),
+             transport: str = "zenoh") -> None:
     from forcerig.rig.judging.rows import paper_rows
 
     known = paper_rows()
@@ -89,6 +98,7 @@ def run_rows(rows: list[str], out: Path, sets: tuple[str, ...] = ()) -> None:
             log = Path(tmp) / f"{row}.mcap"
             p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run",
                                 str(known[row].path), "--clock", "lockstep", "--no-progress",
+                                "--transport", transport,
                                 "--set", "bisect.key=", *(w for kv in sets for w in
                                                           ("--set", kv)),
                                 "--out", str(log)], cwd=ROOT,
@@ -142,10 +152,14 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    dest="sets", help="passed to each forcerig run (repeatable), e.g. "
                    "run.duration=0.5 for short runs (compare only files made alike)")
+    p.add_argument("--transport", choices=("zenoh", "inproc"), default="zenoh",
+                   help="what carries the runs' messages (default zenoh: the rig); the "
+                   "fingerprints of both, compared, show the inproc transport records what "
+                   "the rig records")
     args = p.parse_args()
     if args.compare:
         return compare(Path(args.compare[0]), Path(args.compare[1]))
-    run_rows(args.rows, Path(args.out), tuple(args.sets))
+    run_rows(args.rows, Path(args.out), tuple(args.sets), args.transport)
     return 0
 
 

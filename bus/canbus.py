@@ -38,6 +38,8 @@ BACKENDS: Final[dict[str, tuple[str, str]]] = {
     "socketcan": ("can.interfaces.socketcan", "SocketcanBus"),
     "loopback": ("forcerig.bus.canloop", "LoopbackBus"),
     "virtual": ("can.interfaces.virtual", "VirtualBus"),
+    # the inproc transport's own bus (bus.inproc): not a user's choice (resolve_can_spec)
+    "inproc": ("forcerig.bus.inproc", "InprocCanBus"),
 }
 
 ALLOWED_FORMS: Final = "'auto', 'socketcan:IFACE', 'loopback:127.0.0.1:PORT', 'virtual:NAME'"
@@ -103,8 +105,10 @@ def resolve_can_spec(spec: str, hub_address: str | None) -> str:
         if not hub_address:
             raise _bad(s, "bare 'loopback' needs the rig's hub address")
         return _check_loopback(s, hub_address)
-    if not sep or kind not in BACKENDS:
-        raise _bad(s, f"unknown kind {kind!r}")
+    if not sep or kind not in BACKENDS or kind == "inproc":
+        raise _bad(s, f"unknown kind {kind!r}" + (" (inproc is the bus of --transport "
+                                                   "inproc, in its one process)"
+                                                   if kind == "inproc" else ""))
     if kind == "socketcan":
         if not _IFACE_RE.match(channel):
             raise _bad(s, "IFACE must be an interface name of 1-15 characters")

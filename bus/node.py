@@ -37,7 +37,7 @@ import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator
 from types import FrameType
-from typing import TYPE_CHECKING, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import zenoh
 
@@ -67,7 +67,7 @@ ORPHAN_EXIT = 5  # s an orphaned node (its orchestrator gone) has left to live, 
 LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
 
 
-def _decoded(box: Inbox[M] | CallbackInbox[M], payload: bytes) -> M | None:
+def decoded(box: Any, payload: bytes) -> M | None:
     """An inbox's message from its payload; None for a wake-up (an empty sample from this
     session) and for a malformed one, which is counted and dropped (never kills the node)."""
     if not payload:
@@ -111,7 +111,7 @@ class Inbox(Generic[M]):
         self.deadline = 0.0  # monotonic s at which the alarm wakes a blocked wait; 0 = none
 
     def _decode(self, sample: zenoh.Sample) -> M | None:
-        return _decoded(self, sample.payload.to_bytes())
+        return decoded(self, sample.payload.to_bytes())
 
     def poll(self) -> Iterator[tuple[M, int]]:
         """Every message that has arrived since the last call, oldest first; never blocks."""
@@ -188,7 +188,7 @@ class CallbackInbox(Generic[M]):
         queue = self._queue
         while queue:
             payload, arrived = queue.popleft()
-            msg = _decoded(self, payload)
+            msg = decoded(self, payload)
             if msg is not None:
                 yield msg, arrived
 
@@ -210,7 +210,7 @@ class CallbackInbox(Generic[M]):
                 self._sleeping = False
                 continue
             payload, arrived = queue.popleft()
-            msg = _decoded(self, payload)
+            msg = decoded(self, payload)
             if msg is not None:
                 return msg, arrived
         return None
@@ -224,31 +224,96 @@ class CallbackInbox(Generic[M]):
         self._sub.undeclare()
 
 
-class NodeRuntime:
-    """Zenoh session, stop flag, inputs, publishers and counters of one process."""
+class Runtime:
+    """What a node's loop uses of its runtime, whatever carries its messages.
 
-    def __init__(self, name: str, connect: str, prefix: str = schema.PREFIX,
-                 stamp_arrivals: bool = False) -> None:
+    The counters, the sequence numbers, the events, the clean-ups and the final Stats are
+    the same for a node in a process of its own (:class:`NodeRuntime`, over Zenoh) and for
+    one stepped in the orchestrator's process (``bus.inproc.InprocRuntime``): a subclass
+    supplies :meth:`publish` and :meth:`inbox`.
+    """
+
+    def __init__(self, name: str, prefix: str = schema.PREFIX) -> None:
         self.name = name
         self.prefix = prefix
-        self.stamp_arrivals = stamp_arrivals  # a stamped inbox gets each sample's arrival
         self.stop = threading.Event()
         self.started = threading.Event()
         self.counters: Counter[str] = Counter()
         self.values: dict[str, float] = {}
         self._seq: Counter[str] = Counter()
+        self._closers: list[Callable[[], None]] = []
+        self.step = -1  # for events: the node's idea of the current plant step
+        self.signalled = 0  # the signal that stopped the node, 0 = none
+        self.orphaned = False  # the orchestrator's token went away: it is gone
+        self.scheduling: sched.Scheduling | None = None  # what run_node was granted
+
+    def next_seq(self, topic: str) -> int:
+        """The next sequence number of this node on ``topic`` (0, 1, 2, ...)."""
+        s = self._seq[topic]
+        self._seq[topic] = s + 1
+        return s
+
+    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> None:
+        """Send ``msg`` on ``topic`` (``wire=False``: to the log only)."""
+        raise NotImplementedError
+
+    def event(self, kind: str, detail: str = "", severity: str = "info") -> None:
+        """Publish an Event (and print warnings/errors to stderr)."""
+        self.counters[f"event_{kind}"] += 1
+        if severity != "info":
+            self.say(f"[{self.name}] {severity}: {kind}: {detail}")
+        self.publish(
+            schema.EVENT.of(self.name),
+            Event(
+                node=self.name,
+                kind=kind,
+                step=self.step,
+                send_ns=time.monotonic_ns(),
+                severity=severity,
+                detail=detail,
+            ),
+        )
+
+    def say(self, text: str) -> None:
+        """A line of the node's output (a process's stdout: the run's log of the node)."""
+        print(text, flush=True)
+
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Register a clean-up to run at close (CAN bus shutdown, log flush...)."""
+        self._closers.append(fn)
+
+    def run_closers(self) -> None:
+        """The clean-ups registered, last first; one that fails does not stop the rest."""
+        for fn in reversed(self._closers):
+            try:
+                fn()
+            except Exception:
+                traceback.print_exc()
+
+    def final_stats(self) -> Stats:
+        """The node's Stats at its end: its counters, with what it sent per logged topic
+        (its seq counters, which the analysis holds against the log), and its figures."""
+        for t in schema.LOGGED:
+            if self._seq[t]:
+                self.counters[schema.sent_counter(t)] = self._seq[t]
+        return Stats(node=self.name, send_ns=time.monotonic_ns(),
+                     counters=dict(self.counters), values=self.values)
+
+
+class NodeRuntime(Runtime):
+    """Zenoh session, stop flag, inputs, publishers and counters of one process."""
+
+    def __init__(self, name: str, connect: str, prefix: str = schema.PREFIX,
+                 stamp_arrivals: bool = False) -> None:
+        super().__init__(name, prefix)
+        self.stamp_arrivals = stamp_arrivals  # a stamped inbox gets each sample's arrival
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._log: list[tuple[str, bytes]] = []
         self._log_at = 0.0
         self._inboxes: list[Inbox[Message]] = []
         self.waiting: set[Inbox[Message]] = set()  # inboxes blocked in wait() right now
         self._token: zenoh.LivelinessToken | None = None
-        self._closers: list[Callable[[], None]] = []
-        self.step = -1  # for events: the node's idea of the current plant step
-        self.signalled = 0  # the signal that stopped the node, 0 = none
         self._gc_ready: dict[str, int] = {}  # gc_counts() when the node said it was ready
-        self.orphaned = False  # the orchestrator's token went away: it is gone
-        self.scheduling: sched.Scheduling | None = None  # what run_node was granted
         self._orchestrator_seen = False
         self._orchestrator_gone = False
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -326,11 +391,6 @@ class NodeRuntime:
         return not self.stop.is_set()
 
     # -- publish / subscribe -------------------------------------------------------
-    def next_seq(self, topic: str) -> int:
-        """The next sequence number of this node on ``topic`` (0, 1, 2, ...)."""
-        s = self._seq[topic]
-        self._seq[topic] = s + 1
-        return s
 
     def _publisher(self, topic: str) -> zenoh.Publisher:
         pub = self._pubs.get(topic)
@@ -381,23 +441,6 @@ class NodeRuntime:
         self._inboxes.append(box)  # type: ignore[arg-type]
         return box
 
-    def event(self, kind: str, detail: str = "", severity: str = "info") -> None:
-        """Publish an Event (and print warnings/errors to stderr)."""
-        self.counters[f"event_{kind}"] += 1
-        if severity != "info":
-            print(f"[{self.name}] {severity}: {kind}: {detail}", flush=True)
-        self.publish(
-            schema.EVENT.of(self.name),
-            Event(
-                node=self.name,
-                kind=kind,
-                step=self.step,
-                send_ns=time.monotonic_ns(),
-                severity=severity,
-                detail=detail,
-            ),
-        )
-
     def ready(self, peers: int = 3, timeout: float = 3.0,
               publishes: tuple[str, ...] = ()) -> None:
         """Declare readiness (liveliness token); the orchestrator then sends start.
@@ -423,10 +466,6 @@ class NodeRuntime:
         )
         print(f"[{self.name}] ready", flush=True)
 
-    def on_close(self, fn: Callable[[], None]) -> None:
-        """Register a clean-up to run at close (CAN bus shutdown, log flush...)."""
-        self._closers.append(fn)
-
     def close(self) -> None:
         """Run clean-ups, publish counters, undeclare everything, close the session.
 
@@ -435,11 +474,7 @@ class NodeRuntime:
         orchestrator waits on the dead link (10-14 s measured, ``--hosts netns``);
         ``run_node`` then leaves the session to the kernel.
         """
-        for fn in reversed(self._closers):
-            try:
-                fn()
-            except Exception:
-                traceback.print_exc()
+        self.run_closers()
         if self.orchestrator_lost():
             self.stop.set()
             return
@@ -447,21 +482,10 @@ class NodeRuntime:
         for k, v in gc_counts().items():
             if (ran := v - self._gc_ready.get(k, v)) > 0:
                 self.counters[k] = ran
-        # what this node sent per logged topic (its seq counters), held against the log
-        for t in schema.LOGGED:
-            if self._seq[t]:
-                self.counters[schema.sent_counter(t)] = self._seq[t]
+        stats = self.final_stats()
         try:
             self.flush_log()
-            self.publish(
-                schema.STATS,
-                Stats(
-                    node=self.name,
-                    send_ns=time.monotonic_ns(),
-                    counters=dict(self.counters),
-                    values=self.values,
-                ),
-            )
+            self.publish(schema.STATS, stats)
         except Exception:
             traceback.print_exc()
         self._wait_recorded()
@@ -611,6 +635,31 @@ def loop_scheduling(run: RunCfg, below: int = 0, paced: bool = False) -> tuple[i
     return prio, run.rt_slice_us if run.clock == "realtime" and paced else 0
 
 
+def body_ended(rt: Runtime, body_code: int) -> int:
+    """A node's body returned ``body_code``: its exit code (:func:`exit_code`), said in
+    an event (``done``, or ``stopped`` and why)."""
+    code = exit_code(body_code, rt.signalled, rt.orphaned)
+    if code == 0:
+        rt.event("done", "finished normally")
+    elif rt.signalled:
+        rt.event("stopped", f"stopped by {signal.Signals(rt.signalled).name} before "
+                 "the run's end", "warning")
+    elif rt.orphaned:
+        rt.event("stopped", "the orchestrator went away before the run's end", "warning")
+        rt.say(f"[{rt.name}] the orchestrator went away: stopping")
+    return code
+
+
+def body_crashed(rt: Runtime, exc: BaseException) -> int:
+    """A node's body raised ``exc``: its traceback printed, an ``error`` event; exit 1."""
+    rt.say("".join(traceback.format_exception(exc)).rstrip())
+    try:
+        rt.event("error", f"{type(exc).__name__}: {exc}", "error")
+    except Exception:
+        pass
+    return 1
+
+
 def run_node(
     name: str, connect: str, body: Callable[[NodeRuntime], int],
     scheduling: tuple[int, int] = (0, 0), prefix: str = schema.PREFIX,
@@ -643,23 +692,9 @@ def run_node(
         try:
             if prof is not None:
                 prof.enable()
-            code[0] = exit_code(body(rt), rt.signalled, rt.orphaned)
-            if code[0] == 0:
-                rt.event("done", "finished normally")
-            elif rt.signalled:
-                rt.event("stopped", f"stopped by {signal.Signals(rt.signalled).name} before "
-                         "the run's end", "warning")
-            elif rt.orphaned:
-                rt.event("stopped", "the orchestrator went away before the run's end",
-                         "warning")
-                print(f"[{name}] the orchestrator went away: stopping", flush=True)
+            code[0] = body_ended(rt, body(rt))
         except Exception as exc:
-            traceback.print_exc()
-            try:
-                rt.event("error", f"{type(exc).__name__}: {exc}", "error")
-            except Exception:
-                pass
-            code[0] = 1
+            code[0] = body_crashed(rt, exc)
         finally:
             if prof is not None and prof_dir:
                 prof.disable()

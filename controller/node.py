@@ -33,7 +33,7 @@ from forcerig.bus.linkrx import (
     receiving_end,
 )
 from forcerig.bus.mailbox import ByStep
-from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
+from forcerig.bus.node import NodeRuntime, Runtime, loop_scheduling, run_node
 from forcerig.bus.schema import COMMAND, PREFIX, STATE, Command, JointState
 from forcerig.controller.config import PAPER_LAWS, ControllerSetup
 from forcerig.controller.runner import LawRunner
@@ -224,6 +224,32 @@ class ControllerNode:
         except LawError:
             pass  # at a made-up state: the run's own steps say what the law does with theirs
 
+    def lockstep_input(self, k: int, timeout: float) -> tuple[JointState, int] | None:
+        """Tick ``k``'s inputs under lockstep: state ``k`` from the transport (waited for up
+        to ``timeout`` s) and the state the state link has delivered by then, with the F/T
+        frames of the sample due at tick ``k`` and what the CAN link has delivered; the
+        state to answer and its arrival, None when state ``k`` did not come."""
+        rt, end = self.rt, self.state_end
+        got = self.states.wait_for(k, self._fetch_state, time.monotonic() + timeout)
+        if got is None:
+            if not rt.stop.is_set():
+                rt.event("timeout", f"no state {k} within {timeout:g} s", "warn")
+            return None
+        end.offer(got, got[0].step)
+        end.hold(k)
+        assert end.held is not None  # message 0 is never impaired
+        # the F/T frames of the sample due at tick k (ft_delay samples older), then
+        # whatever the CAN link has delivered by now
+        ft_step = k - self.ft_offset
+        if ft_step >= 0:
+            s_need = ft_step // self.decim
+            if not self._frames_until(2 * s_need + 2, time.monotonic() + timeout) \
+                    and not rt.stop.is_set():
+                rt.counters["ft_missing"] += 1
+            for fr in self.can_link.due(k):
+                self._feed(fr)
+        return end.held
+
     def run(self) -> int:
         """Say ready, wait for the start, answer states until the run ends; the exit code."""
         rt, scen = self.rt, self.scen
@@ -238,25 +264,10 @@ class ControllerNode:
         while not rt.stop.is_set():
             tick = k
             if self.lockstep:
-                got = self.states.wait_for(k, self._fetch_state, time.monotonic() + timeout)
-                if got is None:
-                    if not rt.stop.is_set():
-                        rt.event("timeout", f"no state {k} within {timeout:g} s", "warn")
+                held = self.lockstep_input(k, timeout)
+                if held is None:
                     continue
-                end.offer(got, got[0].step)
-                end.hold(k)
-                assert end.held is not None  # message 0 is never impaired
-                state, recv_ns = end.held
-                # the F/T frames of the sample due at tick k (ft_delay samples older), then
-                # whatever the CAN link has delivered by now
-                ft_step = k - self.ft_offset
-                if ft_step >= 0:
-                    s_need = ft_step // self.decim
-                    if not self._frames_until(2 * s_need + 2, time.monotonic() + timeout) \
-                            and not rt.stop.is_set():
-                        rt.counters["ft_missing"] += 1
-                    for fr in self.can_link.due(k):
-                        self._feed(fr)
+                state, recv_ns = held
             else:
                 assert end.wall is not None
                 fresh = end.wall.next()
@@ -278,9 +289,15 @@ def _body(rt: NodeRuntime, scen: ControllerSetup, can_spec: str) -> int:
     try:
         return ControllerNode(rt, scen, can_spec).run()
     except LawError as exc:
-        print(f"[controller] {exc}", flush=True)
-        rt.event("law_error", exc.detail, "error")
-        return LAW_EXIT
+        return law_failed(rt, exc)
+
+
+def law_failed(rt: Runtime, exc: LawError) -> int:
+    """The law failed its contract: said on the output and in a ``law_error`` event (the
+    orchestrator reports it); the node's exit code, :data:`LAW_EXIT`."""
+    rt.say(f"[controller] {exc}")
+    rt.event("law_error", exc.detail, "error")
+    return LAW_EXIT
 
 
 def main(scen: ControllerSetup, connect: str, can_spec: str, prefix: str = PREFIX) -> int:

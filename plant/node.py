@@ -202,6 +202,12 @@ class PlantNode:
     def step(self, k: int) -> bool:
         """Plant step ``k``; False when the run ends here (its last step, a stop, a limit,
         or a state gone non-finite: then ``diverged`` is set and the node exits 1)."""
+        return self.begin(k) and self.advance(k)
+
+    def begin(self, k: int) -> bool:
+        """Step ``k``'s first half: check the state, publish it and the truth; False when
+        the run ends here (see :meth:`step`). The inproc driver (``rig.launch.inproc``)
+        lets the sensor and the controller answer before :meth:`advance`."""
         rt, plant, scen = self.rt, self.plant, self.scen
         rt.step = k
         t = k * scen.run.dt
@@ -230,9 +236,13 @@ class PlantNode:
             rt.counters["limit_stops"] += 1
             rt.event("limit_stop", f"{limit} at step {k}: run stopped as unstable", "warn")
             return False
-        if k >= self.n or rt.stop.is_set():
-            return False
-        # -- the command for this step ---------------------------------------------
+        return not (k >= self.n or rt.stop.is_set())
+
+    def advance(self, k: int) -> bool:
+        """Step ``k``'s second half: take the command for it, gate and check it, step the
+        world; True."""
+        rt, plant, scen = self.rt, self.plant, self.scen
+        t = k * scen.run.dt
         cmd: Command | None = None
         recv_ns = 0
         end = self.end
@@ -336,6 +346,11 @@ class PlantNode:
             k += 1
             if k % 1000 == 0:
                 rt.values["sim_time"] = k * self.scen.run.dt
+        return self.finish(k)
+
+    def finish(self, k: int) -> int:
+        """The run ended at step ``k``: its figures into the node's Stats; the exit code
+        (1 if the state went non-finite)."""
         if self.diverged:
             return 1
         self._report(k)

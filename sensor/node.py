@@ -166,8 +166,12 @@ class SensorNode:
                     continue
             if not self.sample(pending.pop(0)):
                 break
-        rt.values["samples"] = float(self.count)
-        rt.counters["can_errors"] += self.can_in.errors
+        return self.finish()
+
+    def finish(self) -> int:
+        """The run's figures into the node's Stats; the exit code."""
+        self.rt.values["samples"] = float(self.count)
+        self.rt.counters["can_errors"] += self.can_in.errors
         return 0
 
 

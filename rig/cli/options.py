@@ -165,7 +165,8 @@ def run_setup(args: argparse.Namespace) -> Setup:
                  port=args.port, can=args.can, external=tuple(getattr(args, "external", None)
                                                               or ()),
                  hosts=args.hosts or "", router_host=args.router_host, netem=netem,
-                 hosts_attach=attach)
+                 hosts_attach=attach, transport=transport_of(args),
+                 probes=getattr(args, "transport", None) or "inproc")
 
 
 def elsewhere(args: argparse.Namespace, setup: Setup) -> int | None:
@@ -228,6 +229,23 @@ def cluster_options(sp: argparse.ArgumentParser, what: str) -> None:
                     "workers need forcerig, and --out on a path they reach)")
     sp.add_argument("--allow-remote-scheduler", action="store_true",
                     help="allow a --scheduler that is not on loopback")
+
+
+def transport_arg(sp: argparse.ArgumentParser, default: str, probes: bool = False) -> None:
+    """``--transport``: what carries the nodes' messages (``rig.launch.setup.Setup``);
+    ``probes``: the command's bisections take it too, and by default inproc."""
+    sp.add_argument("--transport", choices=("zenoh", "inproc"), default=None,
+                    help="zenoh: a process per node over Zenoh and CAN (the rig); inproc: a "
+                    "lockstep run's nodes stepped in one process, the same code, the same "
+                    f"values bit for bit, several times faster (default {default}"
+                    + ("; a bisection's probes inproc unless --transport zenoh is given"
+                       if probes else "") + ")")
+    sp.set_defaults(transport_default=default)
+
+
+def transport_of(args: argparse.Namespace) -> str:
+    """The transport a command's runs take: ``--transport``, else the command's default."""
+    return args.transport or getattr(args, "transport_default", "zenoh")
 
 
 def zenoh_args(sp: argparse.ArgumentParser) -> None:

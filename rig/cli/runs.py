@@ -27,6 +27,7 @@ def add_run(sub: Any) -> None:
     r.add_argument("--external", action="append", choices=("plant", "sensor", "controller"),
                    help="do not spawn this node: wait for one started elsewhere")
     opt.zenoh_args(r)
+    opt.transport_arg(r, "zenoh", probes=True)
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(fn=cmd_run)
 

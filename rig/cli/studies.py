@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -54,8 +55,20 @@ def add_sweep(sub: Any) -> None:
     sw.add_argument("--fresh", action="store_true", help="run every point again, even those "
                     "an earlier start in --out kept")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    opt.transport_arg(sw, "inproc")
     opt.cluster_options(sw, "points")
     sw.set_defaults(fn=cmd_sweep)
+
+
+def say_transport(transport: str, what: str) -> None:
+    """The one line a study prints about the transport its runs take."""
+    if transport == "inproc":
+        print(f"[rig] transport: inproc (each {what}'s nodes stepped in one process, bit for "
+              "bit what the distributed rig records; --transport zenoh runs them on the rig)",
+              file=sys.stderr, flush=True)
+    else:
+        print(f"[rig] transport: zenoh (each {what} on the distributed rig)", file=sys.stderr,
+              flush=True)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -91,9 +104,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise RigError("each --vary must name another key")
     scheduler = opt.cluster_args(args)
     out = Path(args.out or f"runs/sweep-{scen.run.id}")
+    say_transport(opt.transport_of(args), "point")
     sw = run_sweep(scen, axes, out, workers=args.workers, progress=not args.no_progress,
                    cluster=args.cluster, scheduler=scheduler,
-                   allow_remote=args.allow_remote_scheduler, fresh=args.fresh)
+                   allow_remote=args.allow_remote_scheduler, fresh=args.fresh,
+                   transport=opt.transport_of(args))
     csv_path = write_csv(sw, out / "sweep.csv")
     parquet = write_parquet(sw, out / "sweep.parquet")
     write_json(sw, out / "sweep.json")
@@ -125,6 +140,7 @@ def add_paper(sub: Any) -> None:
     pp.add_argument("--out", default="runs/paper", help="folder for logs, plots and report.md")
     pp.add_argument("--workers", type=int, default=2, help="rows run at the same time")
     pp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    opt.transport_arg(pp, "zenoh", probes=True)
     opt.cluster_options(pp, "rows")
     pp.set_defaults(fn=cmd_paper)
 
@@ -147,7 +163,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     results = run_paper(rows, outdir, workers=args.workers, progress=not args.no_progress,
                         cluster=args.cluster, scheduler=scheduler,
-                        allow_remote=args.allow_remote_scheduler)
+                        allow_remote=args.allow_remote_scheduler, transport=args.transport)
     print(table(results))
     report = outdir / "report.md"
     report.write_text(markdown(results, outdir))

@@ -75,11 +75,14 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
            progress: Callable[[str], None] | None = None,
            live: LiveSink | None = None) -> Bisection:
     """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs (each set up
-    by ``setup``, its records also to ``live``)."""
-    from forcerig.rig.launch.orchestrator import Orchestrator
+    by ``setup``'s probes: by default inproc, ``rig.launch.setup.probe_setup``; their
+    records also to ``live``)."""
+    from forcerig.rig.launch.inproc import launch
+    from forcerig.rig.launch.setup import probe_setup
     from forcerig.rig.metrics.analysis import ANALYSED, force_metrics, read_log
 
     b = scen.bisect
+    setup = probe_setup(setup, scen.run.clock)
     base = scen_mod.variant(scen, variant) if variant else scen
     res = Bisection(b.key, variant, b.key in STABLE_ABOVE)
     stable_end, unstable_end = (b.hi, b.lo) if res.stable_above else (b.lo, b.hi)
@@ -87,7 +90,7 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
     def probe(value: float) -> bool | None:
         s = scen_mod.with_overrides(base, {b.key: value}, "bisect")
         path = probe_log(out, variant, len(res.probes))
-        r = Orchestrator(s, path, setup, progress=False, live=live).run()
+        r = launch(s, path, setup, progress=False, live=live)
         if not r.ok:
             res.failure = r.failure
             return None

@@ -197,7 +197,7 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
     ``live``: a live viewer every run's records go to as well.
     """
     from forcerig.rig.judging.verdict import analyse_log
-    from forcerig.rig.launch.orchestrator import Orchestrator
+    from forcerig.rig.launch.inproc import launch
     from forcerig.rig.metrics.analysis import ANALYSED, read_log
 
     names = list(scen.variants) or ["base"]
@@ -208,7 +208,7 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
     for name in names:
         v = scen if name == "base" else scen_mod.variant(scen, name)
         path = out if name == "base" else out.with_name(f"{out.stem}.{name}{out.suffix}")
-        res = Orchestrator(v, path, setup, progress=progress, live=live).run()
+        res = launch(v, path, setup, progress=progress, live=live)
         report.runs[name] = res
         if res.law_error:  # the user's law failed its contract: a bad scenario, exit 2
             raise LawError(f"{res.law_error} (the run stopped; its log: {path})",
@@ -231,6 +231,15 @@ def run_scenario(scen: Scenario, out: Path, setup: Setup | None = None, *,
 
             targets = ([scen.bisect.variant] if scen.bisect.variant
                        else list(scen.variants) or [""])
+            if progress:
+                from forcerig.rig.launch.setup import probe_setup
+
+                print("[bisect] probes on the "
+                      + ("inproc transport (each one's nodes stepped in one process, bit for "
+                         "bit what the rig records; --transport zenoh runs them on the rig)"
+                         if probe_setup(setup, scen.run.clock).transport == "inproc"
+                         else "distributed rig"),
+                      flush=True)
             for v in targets:
                 say = (lambda msg, v=v: print(f"[bisect {v or 'base'}] {msg}", flush=True)) \
                     if progress else None

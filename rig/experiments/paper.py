@@ -28,9 +28,12 @@ def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = True,
-              cluster: str = "local", scheduler: str = "", allow_remote: bool = False
-              ) -> list[dict[str, Any]]:
+              cluster: str = "local", scheduler: str = "", allow_remote: bool = False,
+              transport: str | None = None) -> list[dict[str, Any]]:
     """Run the rows (``workers`` at a time); always stops every child on the way out.
+
+    ``transport``: what carries every run of a row, its bisections' probes included
+    (``forcerig run --transport``); None: the rows on the rig, the probes inproc.
 
     ``cluster``, ``scheduler``: the engine (:func:`rig.cluster.run_jobs`), a child
     process per row on this machine or a task per row on a Dask cluster.
@@ -41,7 +44,8 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
     outdir.mkdir(parents=True, exist_ok=True)
     known = paper_rows()
     jobs = {r: [sys.executable, "-m", "forcerig.rig.cli", "run", str(known[r].path), "--json",
-                "--no-progress", "--out", str(outdir / f"{r}.mcap")] for r in rows}
+                "--no-progress", "--out", str(outdir / f"{r}.mcap"),
+                *(("--transport", transport) if transport else ())] for r in rows}
     bar = tqdm(total=len(rows), unit="row", disable=not progress, desc="paper")
 
     def done(row: str, res: dict[str, Any]) -> None:

@@ -187,13 +187,14 @@ def predicted(s: Scenario) -> dict[str, Any]:
 
 
 # -- one point, in a child process ---------------------------------------------------
-def run_point(s: Scenario, out: Path) -> dict[str, Any]:
-    """Run one point (lockstep) and classify it from its log."""
+def run_point(s: Scenario, out: Path, transport: str = "inproc") -> dict[str, Any]:
+    """Run one point (lockstep, on ``transport``) and classify it from its log."""
     from forcerig.rig.experiments.bisect import stability
-    from forcerig.rig.launch.orchestrator import Orchestrator
+    from forcerig.rig.launch.inproc import launch
+    from forcerig.rig.launch.setup import Setup
     from forcerig.rig.metrics.analysis import ANALYSED, force_metrics, read_log
 
-    r = Orchestrator(s, out, progress=False).run()
+    r = launch(s, out, Setup(transport=transport), progress=False)
     if not r.ok:
         return {"ok": False, "error": r.failure, "log": str(out)}
     fm = force_metrics(read_log(out, ANALYSED), s)
@@ -204,12 +205,12 @@ def run_point(s: Scenario, out: Path) -> dict[str, Any]:
 
 
 def _point_main(argv: list[str]) -> int:
-    """``python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap``: one point,
-    JSON on stdout."""
-    cfg, out = Path(argv[0]), Path(argv[1])
+    """``python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap TRANSPORT``:
+    one point, JSON on stdout."""
+    cfg, out, transport = Path(argv[0]), Path(argv[1]), argv[2]
     s = scen_mod.from_json(cfg.read_text())
     try:
-        res = run_point(s, out)
+        res = run_point(s, out, transport)
     except RigError as e:
         res = {"ok": False, "error": str(e), "log": str(out)}
     print(json.dumps(res))
@@ -307,8 +308,11 @@ class Sweep:
 
 def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 2,
               progress: bool = True, cluster: str = "local", scheduler: str = "",
-              allow_remote: bool = False, fresh: bool = False) -> Sweep:
-    """Run every point of the grid (lockstep), ``workers`` at a time.
+              allow_remote: bool = False, fresh: bool = False,
+              transport: str = "inproc") -> Sweep:
+    """Run every point of the grid (lockstep, on ``transport``: by default inproc, each
+    point's nodes stepped in one process, bit for bit what the rig records), ``workers``
+    at a time.
 
     ``cluster``, ``scheduler``: the engine (:func:`rig.cluster.run_jobs`), a child
     process per point on this machine or a task per point on a Dask cluster; on Dask the
@@ -345,7 +349,7 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
         cfg = tmp / f"{name}.json"
         cfg.write_text(s.to_json())
         jobs[name] = [sys.executable, "-m", "forcerig.rig.experiments.sweep", "point", str(cfg),
-                      str(outdir / f"{base.run.id}.{name}.mcap")]
+                      str(outdir / f"{base.run.id}.{name}.mcap"), transport]
     by_name = {p["name"]: p for p in sw.points}
     bar = tqdm(total=len(sw.points), initial=sw.resumed, unit="run",
                desc=f"sweep {base.run.id}", disable=not progress)
@@ -592,11 +596,11 @@ def main(argv: list[str] | None = None) -> int:
     child)."""
     args = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C stops the point cleanly
-    if len(args) == 3 and args[0] == "point":
+    if len(args) == 4 and args[0] == "point":
         return _point_main(args[1:])
     argparse.ArgumentParser(prog="python -m forcerig.rig.experiments.sweep").error(
         "usage: python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap "
-        "(use forcerig sweep)")
+        "zenoh|inproc (use forcerig sweep)")
     return 2
 
 

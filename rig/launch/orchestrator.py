@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO, TypeVar
+from typing import Any, TextIO, TypeVar
 
 import can
 import zenoh
@@ -122,12 +122,12 @@ class RunResult:
     rig_cores: float | None = None
 
 
-class _TerminatedError(Exception):
+class TerminatedError(Exception):
     """SIGTERM to the orchestrator."""
 
 
 def _raise_terminated(_signum: int, _frame: object) -> None:
-    raise _TerminatedError()
+    raise TerminatedError()
 
 
 def _note_signal(signum: int, _frame: object) -> None:
@@ -136,7 +136,7 @@ def _note_signal(signum: int, _frame: object) -> None:
 
 
 @contextlib.contextmanager
-def _run_signals() -> Iterator[Callable[[], None]]:
+def run_signals() -> Iterator[Callable[[], None]]:
     """SIGTERM raises (as Ctrl-C does) while a run is set up and runs; the block gets a
     ``shield`` to call when its clean-up begins, from which on both signals are only noted.
     The handlers before are back after the block. Off the main thread: nothing to do."""
@@ -207,7 +207,7 @@ def _tail(path: Path, n: int = 6) -> str:
     return "\n".join("    " + ln for ln in lines[-n:])
 
 
-class _CanRecording:
+class CanRecording:
     """The recorder's own connection to the CAN bus, read in bulk by the recording thread.
 
     The loopback hub's records are taken as they are (``LoopbackBus.recv_records``: no
@@ -215,10 +215,12 @@ class _CanRecording:
     cost); another bus goes through python-can.
     """
 
-    def __init__(self, bus: can.BusABC, spec: str) -> None:
+    def __init__(self, bus: can.BusABC, spec: str, name: str = "") -> None:
+        """``name``: the bus's name in the log (its channel ``can/<name>``; default the
+        spec's, ``loopback`` for the rig's hub)."""
         self.bus = bus
         self.spec = spec
-        self.name = spec.split(":", 1)[0] if spec.startswith("loopback") else spec
+        self.name = name or (spec.split(":", 1)[0] if spec.startswith("loopback") else spec)
         self._raw = getattr(bus, "recv_records", None)
         self._frames = CanInput(bus)
 
@@ -244,6 +246,44 @@ class _CanRecording:
         """Leave the bus."""
         with contextlib.suppress(Exception):
             self.bus.shutdown()
+
+
+def new_recorder(scen: Scenario, out: Path, prefix: str, live: LiveSink | None
+                 ) -> tuple[Recorder, Viz | None]:
+    """A run's recorder: its time base from the scenario's clock, Foxglove's view of the
+    arm, the live server if asked for, and the URDF and the DBC in the file; with the view
+    to add to the finished log (realtime, not watched live: drawing the arm during the run
+    would take CPU from the loops), else None."""
+    run = scen.run
+    viz = Viz.for_scenario(scen, URDF_PATH, prefix, run.viz_rate) if run.viz_rate else None
+    after = viz if run.clock == "realtime" and live is None else None
+    rec = Recorder(out, prefix, clock=run.clock, dt=run.dt, viz=None if after else viz,
+                   live=live)
+    rec.attach("puma560.urdf", "application/xml", URDF_PATH.read_bytes())
+    rec.attach(DBC_RESOURCE, "text/x-dbc", DBC_PATH.read_bytes())
+    return rec, after
+
+
+def write_metadata(recorder: Recorder, scen: Scenario, *, can: str, prefix: str,
+                   transport: str = "zenoh", zenoh: str = "", router: str = "spawned",
+                   listen: tuple[str, ...] = (), topology: dict[str, Any] | None = None
+                   ) -> None:
+    """A run's records: its scenario and set-up (the transport that carried its messages:
+    ``zenoh``, or ``inproc`` for a lockstep run stepped in one process), its hosts, its
+    links' impairments."""
+    recorder.metadata("forcerig", {
+        "scenario": scen.to_dict(), "seed": str(scen.run.seed),
+        "clock": scen.run.clock, "transport": transport, "can": can, "zenoh": zenoh,
+        "prefix": prefix, "router": router, "listen": json.dumps(list(listen)),
+        "source": scen.source, "started_unix_ns": str(time.time_ns()),
+    })
+    recorder.metadata("hosts", {"topology": json.dumps(topology or {"kind": "loopback"})})
+    # what the network does to each link, resolved, and the seed that replays it
+    recorder.metadata("impairments", {
+        "seed": str(scen.run.seed),
+        **{link: json.dumps(dataclasses.asdict(imp))
+           for link, imp in scen.link.impairments.items()},
+    })
 
 
 class Orchestrator:
@@ -293,7 +333,7 @@ class Orchestrator:
         self._stop_recording = threading.Event()
         self.recording_error = ""  # a recorder thread that lost its input during the run
         self._threads: list[threading.Thread] = []
-        self._can_recording: _CanRecording | None = None  # the recorder's CAN bus
+        self._can_recording: CanRecording | None = None  # the recorder's CAN bus
         self._rt = False  # this thread holds the recorder's SCHED_FIFO priority
         # what each process of the run was granted (bus.sched), as it says: the recorder's
         # here, the bus process's on its stdout, the nodes' in their scheduling events
@@ -557,7 +597,7 @@ class Orchestrator:
         stays in the namespace it was made in, whichever thread then reads it).
         """
         bus = self._on_host("controller", lambda: open_can(spec)) if self.net else open_can(spec)
-        self._can_recording = _CanRecording(bus, spec)
+        self._can_recording = CanRecording(bus, spec)
 
     def _on_host(self, host: str, fn: Callable[[], T]) -> T:
         """``fn()`` called from a thread of its own on ``host`` (``rig.hosts``): the
@@ -632,18 +672,9 @@ class Orchestrator:
             return None
 
     def _new_recorder(self, prefix: str) -> Recorder:
-        """The run's recorder: its time base from the scenario's clock, Foxglove's view of
-        the arm, the live server if asked for, and the URDF and the DBC in the file."""
-        run = self.scen.run
-        viz = Viz.for_scenario(self.scen, URDF_PATH, prefix, run.viz_rate) if run.viz_rate \
-            else None
-        # in realtime, drawing the arm during the run would take CPU from the loops: the
-        # view is added to the finished log after it (add_view), unless it is watched live
-        self._view_after = viz if run.clock == "realtime" and self.live is None else None
-        rec = Recorder(self.out, prefix, clock=run.clock, dt=run.dt,
-                       viz=None if self._view_after else viz, live=self.live)
-        rec.attach("puma560.urdf", "application/xml", URDF_PATH.read_bytes())
-        rec.attach(DBC_RESOURCE, "text/x-dbc", DBC_PATH.read_bytes())
+        """The run's recorder (:func:`new_recorder`); in realtime, Foxglove's view waits for
+        the end of the run, unless it is watched live."""
+        rec, self._view_after = new_recorder(self.scen, self.out, prefix, self.live)
         return rec
 
     def run(self) -> RunResult:
@@ -659,13 +690,13 @@ class Orchestrator:
         t0 = time.monotonic()
         self.failure = ""
         recorder = self._new_recorder(self.prefix)
-        with _run_signals() as shield:
+        with run_signals() as shield:
             stack = contextlib.ExitStack()
             try:
                 self._set_up_and_run(stack, recorder)
             except KeyboardInterrupt:
                 self._fail("interrupted (Ctrl-C)")
-            except _TerminatedError:
+            except TerminatedError:
                 self._fail("terminated (SIGTERM)")
             except (RigError, OSError) as exc:
                 self._fail(f"{type(exc).__name__}: {exc}")
@@ -836,22 +867,11 @@ class Orchestrator:
                          f"{exc}); the log is as recorded")
 
     def _write_metadata(self, recorder: Recorder, spec: str, endpoint: str) -> None:
-        """The run's records: its scenario and set-up, its hosts, its links' impairments."""
-        recorder.metadata("forcerig", {
-            "scenario": self.scen.to_dict(), "seed": str(self.scen.run.seed),
-            "clock": self.scen.run.clock, "can": spec, "zenoh": endpoint,
-            "prefix": self.prefix, "router": "external" if self.setup.router else "spawned",
-            "listen": json.dumps(list(self.setup.listen)),
-            "source": self.scen.source, "started_unix_ns": str(time.time_ns()),
-        })
-        recorder.metadata("hosts", {"topology": json.dumps(
-            self.net.topology() if self.net else {"kind": "loopback"})})
-        # what the network does to each link, resolved, and the seed that replays it
-        recorder.metadata("impairments", {
-            "seed": str(self.scen.run.seed),
-            **{link: json.dumps(dataclasses.asdict(imp))
-               for link, imp in self.scen.link.impairments.items()},
-        })
+        """The run's records (:func:`write_metadata`), with its router and its hosts."""
+        write_metadata(recorder, self.scen, can=spec, prefix=self.prefix, zenoh=endpoint,
+                       router="external" if self.setup.router else "spawned",
+                       listen=self.setup.listen,
+                       topology=self.net.topology() if self.net else {"kind": "loopback"})
 
     def _say_scheduling(self, recorder: Recorder) -> None:
         """The run's header line and the log's ``scheduling`` record: what each process

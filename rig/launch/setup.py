@@ -21,6 +21,8 @@ from forcerig.rig.launch.hosts import Netem, check_router_host
 
 #: the nodes a run may leave to be started elsewhere (``Setup.external``)
 NODES = ("plant", "sensor", "controller")
+#: what may carry a run's messages (``Setup.transport``)
+TRANSPORTS = ("zenoh", "inproc")
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,13 @@ class Setup:
     #: the hosts were made by the process that started this one on one of them
     #: (``rig.launch.hosts.run_on_host``): this run uses them as they are
     hosts_attach: str = ""
+    #: what carries the nodes' messages: ``zenoh`` (the rig: a process per node) or
+    #: ``inproc`` (lockstep only: the nodes stepped in one process, ``rig.launch.inproc``)
+    transport: str = "zenoh"
+    #: what carries a bisection's probes: by default ``inproc`` (each probe is a lockstep
+    #: run, and inproc records what the rig records, bit for bit), whatever the row's own
+    #: runs take; ``zenoh`` runs them on the rig with this set-up
+    probes: str = "inproc"
 
     def __post_init__(self) -> None:
         """Refuse what cannot go together, before anything starts."""
@@ -73,6 +82,19 @@ class Setup:
             raise ConfigError(f"option.hosts netns makes the run's own network, so {other} "
                               "(which joins hosts of your own) does not apply; see "
                               "docs/hosts.md's two-machine recipe for that")
+        for name, value in (("transport", self.transport), ("probes", self.probes)):
+            if value not in TRANSPORTS:
+                raise ConfigError(f"option.{name} {value!r}: allowed: {', '.join(TRANSPORTS)}")
+        if self.transport == "inproc":
+            given = [name for name, on in (
+                ("option.router", self.router), ("option.listen", self.listen),
+                ("option.port", self.port), ("option.can", self.can),
+                ("option.external", self.external), ("option.hosts", self.hosts))
+                if on]
+            if given:
+                raise ConfigError(f"{given[0]}: the inproc transport steps the three nodes "
+                                  "in one process, with no router, no network and no CAN "
+                                  "bus of the machine's: only with option.transport zenoh")
         check_router_host(self.router_host)
         if self.netem and not self.hosts:
             raise ConfigError("option.netem: the kernel's netem goes on the links between "
@@ -82,3 +104,13 @@ class Setup:
     def replace(self, **changes: Any) -> Setup:
         """A copy with ``changes`` (checked again)."""
         return dataclasses.replace(self, **changes)
+
+
+def probe_setup(setup: Setup | None, clock: str = "lockstep") -> Setup:
+    """The set-up of a bisection's probes on ``clock``: ``setup`` itself when they run on
+    the rig (``probes = "zenoh"``, or a realtime bisection: realtime is the rig's), else
+    the inproc transport under the same key prefix."""
+    setup = setup or Setup()
+    if setup.probes == "zenoh" or clock != "lockstep":
+        return setup
+    return Setup(prefix=setup.prefix, transport="inproc", probes="inproc")
