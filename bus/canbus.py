@@ -106,8 +106,8 @@ def resolve_can_spec(spec: str, hub_address: str | None) -> str:
             raise _bad(s, "bare 'loopback' needs the rig's hub address")
         return _check_loopback(s, hub_address)
     if not sep or kind not in BACKENDS or kind == "inproc":
-        raise _bad(s, f"unknown kind {kind!r}" + (" (inproc is the bus of --transport "
-                                                   "inproc, in its one process)"
+        raise _bad(s, f"unknown kind {kind!r}" + (" (inproc is the bus of the inproc "
+                                                   "transport, in its one process)"
                                                    if kind == "inproc" else ""))
     if kind == "socketcan":
         if not _IFACE_RE.match(channel):

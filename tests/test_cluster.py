@@ -276,9 +276,11 @@ def test_ctrl_c_of_a_dask_sweep_leaves_nothing_running(
         tmp_path: Path, no_leftovers: None, family: Callable[[int | None], dict[int, str]]
         ) -> None:
     # started in a session of its own: the Ctrl-C goes to its whole group, as a terminal's
+    # on the rig (--transport zenoh): a worker's child with a rig of its own below it
     p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", *GRID[:-3], "--set",
                           "run.duration=30", "--out", str(tmp_path / "sw"), "--cluster", "dask",
-                          "--no-progress"], cwd=tmp_path, stdout=subprocess.PIPE,
+                          "--no-progress", "--transport", "zenoh"], cwd=tmp_path,
+                         stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 120

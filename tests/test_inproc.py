@@ -136,7 +136,7 @@ def test_the_inproc_can_bus_hands_frames_to_the_others_and_is_not_a_user_s_spec(
         for bus in (a, b, c):
             bus.shutdown()
     assert "t1" not in InprocCanBus._channels
-    with pytest.raises(ConfigError, match="inproc is the bus of --transport inproc"):
+    with pytest.raises(ConfigError, match="inproc is the bus of the inproc transport"):
         resolve_can_spec("inproc:x", None)
     with pytest.raises(can.CanOperationError):
         a.send(msg)

@@ -245,7 +245,7 @@ def transport_arg(sp: argparse.ArgumentParser, default: str, probes: bool = Fals
 
 def transport_of(args: argparse.Namespace) -> str:
     """The transport a command's runs take: ``--transport``, else the command's default."""
-    return args.transport or getattr(args, "transport_default", "zenoh")
+    return getattr(args, "transport", None) or getattr(args, "transport_default", "zenoh")
 
 
 def zenoh_args(sp: argparse.ArgumentParser) -> None:

@@ -63,6 +63,7 @@ def add_demo(sub: Any) -> None:
     opt.scenario_args(dm, default="demo")
     dm.add_argument("--out", default="runs/demo", help="folder for the logs and the plot")
     opt.zenoh_args(dm)
+    opt.transport_arg(dm, "zenoh")
     dm.add_argument("--no-progress", action="store_true", help="no progress bar")
     dm.set_defaults(fn=cmd_demo)
 
