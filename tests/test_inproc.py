@@ -86,6 +86,41 @@ def test_inproc_records_what_the_rig_records_bit_for_bit(
     assert all(counters.get(c, 0) > 0 for c in acted), counters
 
 
+def _first_variant(row: str, duration: float) -> scen_mod.Scenario:
+    from forcerig.rig.judging.rows import paper_rows
+
+    scen = scen_mod.load(str(paper_rows()[row].path),
+                         {"run.clock": "lockstep", "run.duration": duration, "bisect.key": ""})
+    return scen_mod.variant(scen, next(iter(scen.variants))) if scen.variants else scen
+
+
+def _row_ids() -> list[str]:
+    from forcerig.rig.judging.rows import paper_rows
+
+    return list(paper_rows())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("row", _row_ids())
+def test_every_paper_row_runs_on_the_rig_as_inproc_runs_it(tmp_path: Path, row: str,
+                                                          no_leftovers: None) -> None:
+    """Each row's physics is judged inproc (tests/test_section3.py, test_section45.py);
+    here each row runs on the rig too -- its first variant, briefly -- and records what
+    the inproc transport records, bit for bit."""
+    from forcerig.rig.launch.inproc import launch
+
+    bench = _hash_bench()
+    scen = _first_variant(row, 0.3)
+    prints = {}
+    for transport in ("zenoh", "inproc"):
+        out = tmp_path / f"{transport}.mcap"
+        res = launch(scen, out, Setup(transport=transport), progress=False)
+        assert res.ok, res.failure
+        prints[transport] = bench.fingerprint(out)["topics"]
+    assert prints["zenoh"] == prints["inproc"]
+    assert prints["zenoh"]["forcerig/plant/state"]["n"] == 301
+
+
 def test_a_realtime_run_inproc_is_refused_with_exit_2() -> None:
     p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "run", "III-1", "--clock",
                         "realtime", "--transport", "inproc", "--no-progress"],

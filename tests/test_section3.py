@@ -1,8 +1,10 @@
-"""Section III reproduced by the real processes (lockstep): rows III-1 to III-5.
+"""Section III reproduced (lockstep): rows III-1 to III-5.
 
-Each test runs the rig end to end (bus process, plant, sensor, controller), then
-reads the raw MCAP log itself and holds it against the theory -- the same figures
-``forcerig run`` prints, computed here independently of its report code.
+Each test runs the row's plant, sensor and controller on the inproc transport (the
+nodes' own code stepped in one process, bit for bit what the rig records: every row is
+run on the rig too, by ``tests/test_inproc.py``), then reads the raw MCAP log itself and
+holds it against the theory -- the same figures ``forcerig run`` prints, computed here
+independently of its report code.
 """
 
 from __future__ import annotations
@@ -16,9 +18,11 @@ from forcerig.controller import theory
 from forcerig.controller.runner import controller_model
 from forcerig.rig import scenario
 from forcerig.rig.experiments.experiment import run_scenario
+from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import read_log
 
 pytestmark = pytest.mark.slow
+INPROC = Setup(transport="inproc")
 
 
 def tail(path: Path, topic: str, name: str, settle: float) -> np.ndarray:
@@ -34,7 +38,7 @@ def steady_q(path: Path, settle: float) -> np.ndarray:
 
 def test_iii_1_joint_pd_settles_at_theta_ss_of_3_5(out: Path, no_leftovers: None) -> None:
     s = scenario.load("III-1")
-    report = run_scenario(s, out, progress=False)
+    report = run_scenario(s, out, INPROC, progress=False)
     assert report.runs["base"].ok, report.runs["base"].failure
     model = controller_model(s)
     c = s.controller
@@ -50,7 +54,7 @@ def test_iii_1_joint_pd_settles_at_theta_ss_of_3_5(out: Path, no_leftovers: None
 def test_iii_2_task_pd_error_is_kp_inverse_f_in_two_configurations(
         out: Path, no_leftovers: None) -> None:
     s = scenario.load("III-2")
-    report = run_scenario(s, out, progress=False)
+    report = run_scenario(s, out, INPROC, progress=False)
     F = np.asarray(s.disturbance.force)
     kp_lin = np.asarray(s.controller.kp_task)[3:]
     for name in s.variants:
@@ -65,7 +69,7 @@ def test_iii_2_task_pd_error_is_kp_inverse_f_in_two_configurations(
 
 def test_iii_3_error_scales_as_inverse_kp(out: Path, no_leftovers: None) -> None:
     s = scenario.load("III-3")
-    report = run_scenario(s, out, progress=False)
+    report = run_scenario(s, out, INPROC, progress=False)
     errs = {}
     for name in s.variants:
         v = scenario.variant(s, name)
@@ -79,7 +83,7 @@ def test_iii_3_error_scales_as_inverse_kp(out: Path, no_leftovers: None) -> None
 def test_iii_4_bounded_force_gives_proportional_ultimate_bound(
         out: Path, no_leftovers: None) -> None:
     s = scenario.load("III-4")
-    report = run_scenario(s, out, progress=False)
+    report = run_scenario(s, out, INPROC, progress=False)
     bounds = {}
     for name in s.variants:
         p = tail(out.with_name(f"run.{name}.mcap"), "plant/truth", "p_dist_W", s.run.settle)
@@ -91,7 +95,7 @@ def test_iii_4_bounded_force_gives_proportional_ultimate_bound(
 
 def test_iii_5_hybrid_law_shrinks_the_error_at_the_elbow(out: Path, no_leftovers: None) -> None:
     s = scenario.load("III-5")
-    report = run_scenario(s, out, progress=False)
+    report = run_scenario(s, out, INPROC, progress=False)
     errs = []
     for name in s.variants:
         v = scenario.variant(s, name)

@@ -1,7 +1,9 @@
-"""Sections IV and V reproduced by the real processes (lockstep): rows IV-1 ... V-6.
+"""Sections IV and V reproduced (lockstep): rows IV-1 ... V-6.
 
-Each test runs the row through the rig (bisections included for V-2, V-3, V-6) and
-asserts its report's verdicts, plus one figure read straight from the raw log.
+Each test runs the row, every variant and its bisections (V-2, V-3, V-6), on the inproc
+transport -- the nodes' own code, stepped in one process -- and asserts its report's
+verdicts, plus one figure read straight from the raw log. That inproc records what the
+rig records, bit for bit, every row on the rig included, is ``tests/test_inproc.py``'s.
 """
 
 from __future__ import annotations
@@ -16,13 +18,15 @@ import pytest
 from forcerig.rig import scenario
 from forcerig.rig.experiments.bisect import probe_log
 from forcerig.rig.experiments.experiment import run_scenario
+from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import force_metrics, read_log
 
 pytestmark = pytest.mark.slow
+INPROC = Setup(transport="inproc")
 
 
 def run_row(row: str, out: Path):
-    report = run_scenario(scenario.load(row), out, progress=False)
+    report = run_scenario(scenario.load(row), out, INPROC, progress=False)
     assert all(r.ok for r in report.runs.values()), {n: r.failure for n, r in
                                                      report.runs.items()}
     return report
