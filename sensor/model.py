@@ -96,6 +96,9 @@ class SensorParams:
     """Counts per N m on the wire (default from the DBC, 1000)."""
     # Derived (6,) vectors, computed once: measure() runs at the sample rate.
     _vectors: tuple[np.ndarray, ...] = field(init=False, repr=False, compare=False, hash=False)
+    # The same as tuples of floats: measure()'s per-sample arithmetic, in plain floats
+    _floats: tuple[tuple[float, ...], ...] = field(init=False, repr=False, compare=False,
+                                                   hash=False)
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -119,6 +122,7 @@ class SensorParams:
         for v in vectors:
             v.setflags(write=False)
         put(self, "_vectors", vectors)
+        put(self, "_floats", tuple(tuple(v.tolist()) for v in vectors))
 
     @property
     def period_s(self) -> float:
@@ -215,28 +219,40 @@ def measure(
     z = np.zeros(6) if noise is None else np.asarray(noise, dtype=float)
     if z.shape != (6,):
         raise ConfigError(f"must have shape (6,), got {z.shape}", key="measure.noise")
-    if not (np.isfinite(true).all() and np.isfinite(z).all()):
+    tl, zl = true.tolist(), z.tolist()
+    if not (all(map(math.isfinite, tl)) and all(map(math.isfinite, zl))):
         status = STATUS_FAULT | (STATUS_TARED if state.tared else 0)
         return state, np.zeros(6, dtype=np.int64), status, np.zeros(6)
 
-    # whole 6-vectors, one numpy call per operation of the docstring's list, in the same
-    # order as the arithmetic always was (IEEE-identical results); no Python per element
-    bias, std, _cpu, scale, lo, hi = params._vectors
-    raw = true + bias
-    raw += std * z  # 1. (true + bias) + std * noise
-    sensed = np.minimum(np.maximum(raw, lo), hi)  # 2. range
-    saturated = bool((sensed != raw).any())
+    # the docstring's list per component, in plain floats: on 6-vectors numpy's call
+    # overhead was most of the cost (44 us a sample against ~12). The operations and their
+    # order are the vectorised code's, so every value is the same to the bit (IEEE: a
+    # float64 array's +, -, * are Python's float's; np.rint and round() both round half
+    # to even; tests/test_sensor_model.py holds the two against each other)
+    bias, std, cpu, scale, lo, hi = params._floats
+    sensed = []
+    saturated = False
+    for i in range(6):
+        r = (tl[i] + bias[i]) + std[i] * zl[i]  # 1. (true + bias) + std * noise
+        c = r if r >= lo[i] else lo[i]  # 2. range
+        c = c if c <= hi[i] else hi[i]
+        saturated = saturated or c != r
+        sensed.append(c)
     if state.filtered is None:  # 3. low-pass, starting settled
-        filtered = sensed
+        filt = sensed
     else:
-        filtered = state.filtered + params.filter_gain(step) * (sensed - state.filtered)
-    new = _state(filtered, state.tare_offset, state.tared)
+        g = params.filter_gain(step)
+        filt = [p + g * (x - p) for p, x in zip(state.filtered.tolist(), sensed, strict=True)]
+    new = _state(np.array(filt), state.tare_offset, state.tared)
     if state.tare_pending:
         new = tare(new)
-    q = np.rint((filtered - new.tare_offset) * _cpu)  # 4, 5 (ties to even, as round())
-    counts_f = np.minimum(np.maximum(q, INT16_MIN), INT16_MAX)
-    saturated = saturated or bool((counts_f != q).any())
-
+    counts = []
+    for f, off, k in zip(filt, new.tare_offset.tolist(), cpu, strict=True):
+        q = round((f - off) * k)  # 4, 5 (ties to even)
+        n = INT16_MIN if q < INT16_MIN else INT16_MAX if q > INT16_MAX else q
+        saturated = saturated or n != q
+        counts.append(n)
     status = (STATUS_SATURATED if saturated else 0) | (STATUS_TARED if new.tared else 0)
-    counts_i = counts_f.astype(np.int64)
-    return new, counts_i, status, counts_i * scale  # as the host decodes: counts times scale
+    # as the host decodes: counts times scale
+    return (new, np.array(counts, dtype=np.int64), status,
+            np.array([n * k for n, k in zip(counts, scale, strict=True)]))

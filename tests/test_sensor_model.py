@@ -169,3 +169,40 @@ def test_inputs_are_not_mutated_and_state_is_read_only():
     state, *_ = measure(SensorState(), w, z, p, None)
     np.testing.assert_array_equal(w, W0)
     assert not state.filtered.flags.writeable and not state.tare_offset.flags.writeable
+
+
+def _vectorised(state: SensorState, true: np.ndarray, z: np.ndarray, p: SensorParams):
+    """measure()'s arithmetic on whole 6-vectors, numpy call by call (the formula it
+    computes per component in plain floats)."""
+    bias, std, cpu, scale, lo, hi = p._vectors
+    raw = true + bias
+    raw += std * z
+    sensed = np.minimum(np.maximum(raw, lo), hi)
+    saturated = bool((sensed != raw).any())
+    filtered = sensed if state.filtered is None else \
+        state.filtered + p.filter_gain(p.period_s) * (sensed - state.filtered)
+    offset = filtered if state.tare_pending else state.tare_offset
+    q = np.rint((filtered - offset) * cpu)
+    counts = np.minimum(np.maximum(q, proto.INT16_MIN), proto.INT16_MAX)
+    saturated = saturated or bool((counts != q).any())
+    return filtered, counts.astype(np.int64), saturated, counts.astype(np.int64) * scale
+
+
+def test_measure_is_the_vectorised_formula_to_the_bit():
+    rng = np.random.default_rng(11)
+    for trial in range(200):
+        p = SensorParams(rate_hz=1000.0, noise_std_force=rng.uniform(0, 1),
+                         noise_std_torque=rng.uniform(0, 0.05), bias=tuple(rng.normal(0, 2, 6)),
+                         cutoff_hz=(None, 50.0, 300.0)[trial % 3])
+        st = tare(SensorState()) if trial % 4 == 0 else SensorState()
+        for k in range(15):
+            true = rng.normal(0, [1, 1, 1, 50, 50, 50]) * (300 if trial % 7 == 0 else 1)
+            z = rng.standard_normal(6)
+            filtered, counts, saturated, wrench = _vectorised(st, true, z, p)
+            st, got, status, w = measure(st, true, z, p)
+            assert st.filtered.tobytes() == filtered.tobytes()
+            assert got.dtype == np.int64 and got.tobytes() == counts.tobytes()
+            assert w.tobytes() == wrench.tobytes()
+            assert bool(status & proto.STATUS_SATURATED) == saturated
+            if k == 7 and trial % 5 == 0:
+                st = tare(st)
