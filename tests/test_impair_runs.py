@@ -154,3 +154,16 @@ def test_sweep_writes_a_map_and_a_csv_and_scores_the_theory(
     assert (out / "map.png").stat().st_size > 10_000
     again = _forcerig(["sweep", "--replot", str(out)], tmp_path)
     assert again.returncode == 0 and "right at 4 of 4" in again.stdout
+
+
+def test_inproc_points_go_in_chunks_a_child_and_the_rig_s_one_a_child() -> None:
+    from forcerig.rig.experiments.sweep import CHUNK_MAX, chunked
+
+    names = [f"p{i}" for i in range(48)]
+    chunks = chunked(names, 2, "inproc")
+    assert [n for c in chunks for n in c] == names  # every point once, in order
+    assert len(chunks) == 8 and all(len(c) == 6 for c in chunks)  # four a worker
+    assert max(len(c) for c in chunked([f"p{i}" for i in range(500)], 2, "inproc")) == CHUNK_MAX
+    assert chunked(names[:3], 2, "inproc") == [["p0"], ["p1"], ["p2"]]
+    assert chunked(names, 2, "zenoh") == [[n] for n in names]
+    assert chunked([], 2, "inproc") == []

@@ -205,16 +205,39 @@ def run_point(s: Scenario, out: Path, transport: str = "inproc") -> dict[str, An
 
 
 def _point_main(argv: list[str]) -> int:
-    """``python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap TRANSPORT``:
-    one point, JSON on stdout."""
-    cfg, out, transport = Path(argv[0]), Path(argv[1]), argv[2]
-    s = scen_mod.from_json(cfg.read_text())
-    try:
-        res = run_point(s, out, transport)
-    except RigError as e:
-        res = {"ok": False, "error": str(e), "log": str(out)}
-    print(json.dumps(res))
+    """``python -m forcerig.rig.experiments.sweep point TRANSPORT KEPT_DIR CONFIG.json
+    OUT.mcap [CONFIG.json OUT.mcap ...]``: one or more points, in order, each kept in
+    KEPT_DIR as soon as it is measured (a chunk cut short keeps what it finished); JSON on
+    stdout: ``{"ok": ..., "points": {name: result}}``, a point's name its config's stem."""
+    transport, kept_dir = argv[0], Path(argv[1])
+    results: dict[str, Any] = {}
+    for cfg, out in zip(argv[2::2], argv[3::2], strict=True):
+        s = scen_mod.from_json(Path(cfg).read_text())
+        try:
+            res = run_point(s, Path(out), transport)
+        except RigError as e:
+            res = {"ok": False, "error": str(e), "log": out}
+        _keep(kept_dir / f"{Path(cfg).stem}.json", digest(s), res)
+        results[Path(cfg).stem] = res
+    print(json.dumps({"ok": all(r.get("ok") for r in results.values()), "points": results}))
     return 0
+
+
+#: Points a child runs one after the other on the inproc transport, at most: each child
+#: pays ~1 s of interpreter and imports (dartpy, Pinocchio, Zenoh's module), a quarter of
+#: a 4 s point's run; a chunk shares it. The rig's points go one a child (its start-up is
+#: its processes', not the child's).
+CHUNK_MAX = 8
+
+
+def chunked(names: list[str], workers: int, transport: str) -> list[list[str]]:
+    """The points' names in the chunks a child each runs: one point a chunk on the rig;
+    inproc, about four chunks a worker (so that the workers finish together), at most
+    :data:`CHUNK_MAX` points each."""
+    if transport != "inproc" or not names:
+        return [[n] for n in names]
+    size = max(1, min(CHUNK_MAX, math.ceil(len(names) / (4 * max(1, workers)))))
+    return [names[i:i + size] for i in range(0, len(names), size)]
 
 
 # -- the grid ------------------------------------------------------------------------
@@ -332,6 +355,7 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
     kept_dir.mkdir(parents=True, exist_ok=True)
     sw = Sweep(base, axes)
     jobs: dict[str, list[str]] = {}
+    todo: list[str] = []
     digests: dict[str, str] = {}
     tmp = Path(tempfile.mkdtemp(prefix=".forcerig-sweep-" if cluster == "dask" else
                                 "forcerig-sweep-", dir=outdir if cluster == "dask" else None))
@@ -346,23 +370,35 @@ def run_sweep(base: Scenario, axes: list[Axis], outdir: Path, *, workers: int = 
         if kept:
             sw.resumed += 1
             continue
-        cfg = tmp / f"{name}.json"
-        cfg.write_text(s.to_json())
-        jobs[name] = [sys.executable, "-m", "forcerig.rig.experiments.sweep", "point", str(cfg),
-                      str(outdir / f"{base.run.id}.{name}.mcap"), transport]
+        (tmp / f"{name}.json").write_text(s.to_json())
+        todo.append(name)
+    members: dict[str, list[str]] = {}
+    for chunk in chunked(todo, workers, transport):
+        key = chunk[0] if len(chunk) == 1 else f"{chunk[0]}..{chunk[-1]}"
+        members[key] = chunk
+        jobs[key] = [sys.executable, "-m", "forcerig.rig.experiments.sweep", "point",
+                     transport, str(kept_dir),
+                     *(w for n in chunk for w in (str(tmp / f"{n}.json"),
+                                                  str(outdir / f"{base.run.id}.{n}.mcap")))]
     by_name = {p["name"]: p for p in sw.points}
     bar = tqdm(total=len(sw.points), initial=sw.resumed, unit="run",
                desc=f"sweep {base.run.id}", disable=not progress)
 
-    def done(name: str, res: dict[str, Any]) -> None:
-        res.pop("stderr", None)
-        by_name[name]["measured"] = res
-        _keep(kept_dir / f"{name}.json", digests[name], res)
-        p = by_name[name]
-        right = res.get("ok") and p["predicted"]["sampled"] == res["stable"]
-        bar.set_postfix_str(f"{res.get('label', 'FAILED')} ({'as' if right else 'NOT as'} "
-                            "predicted)")
-        bar.update(1)
+    def done(key: str, got: dict[str, Any]) -> None:
+        """A chunk's results, point by point: what its child measured, else what it kept
+        before it failed, else the chunk's failure."""
+        for name in members[key]:
+            res = (got.get("points") or {}).get(name) or _kept(
+                kept_dir / f"{name}.json", digests[name]) or {
+                "ok": False, "error": got.get("error") or f"no result (exit "
+                f"{got.get('returncode')})", "log": ""}
+            by_name[name]["measured"] = res
+            _keep(kept_dir / f"{name}.json", digests[name], res)
+            p = by_name[name]
+            right = res.get("ok") and p["predicted"]["sampled"] == res["stable"]
+            bar.set_postfix_str(f"{res.get('label', 'FAILED')} ({'as' if right else 'NOT as'} "
+                                "predicted)")
+            bar.update(1)
 
     t0 = time.monotonic()
     try:
@@ -596,11 +632,11 @@ def main(argv: list[str] | None = None) -> int:
     child)."""
     args = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C stops the point cleanly
-    if len(args) == 4 and args[0] == "point":
+    if len(args) >= 5 and args[0] == "point" and len(args) % 2 == 1:
         return _point_main(args[1:])
     argparse.ArgumentParser(prog="python -m forcerig.rig.experiments.sweep").error(
-        "usage: python -m forcerig.rig.experiments.sweep point CONFIG.json OUT.mcap "
-        "zenoh|inproc (use forcerig sweep)")
+        "usage: python -m forcerig.rig.experiments.sweep point zenoh|inproc KEPT_DIR "
+        "CONFIG.json OUT.mcap [CONFIG.json OUT.mcap ...] (use forcerig sweep)")
     return 2
 
 
