@@ -20,6 +20,18 @@ from forcerig.rig.judging.rows import paper_rows
 from forcerig.rig.launch.cluster import check_engine, run_jobs
 
 
+def simulated_s(path: Path) -> float:
+    """How much a row simulates, s: its duration times its runs (each variant, and each
+    bisection's probes): what its ``forcerig run`` costs, near enough to order rows by."""
+    from forcerig.rig import scenario as scen_mod
+
+    scen = scen_mod.load(str(path))
+    variants = max(1, len(scen.variants))
+    probes = 0 if not scen.bisect.key else scen.bisect.runs * (
+        1 if scen.bisect.variant or not scen.variants else variants)
+    return scen.run.duration * (variants + probes)
+
+
 def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
     """The check that states the row's claim: its own, else the first run's first."""
     row = res.get("row_checks") or []
@@ -43,9 +55,12 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
         outdir = outdir.absolute()  # a relative path means another folder on another host
     outdir.mkdir(parents=True, exist_ok=True)
     known = paper_rows()
+    # the longest rows first (their bisections), so that no worker is left with one at the
+    # end while the other idles: V-6 alone was a third of the command's time, last
+    order = sorted(rows, key=lambda r: -simulated_s(known[r].path))
     jobs = {r: [sys.executable, "-m", "forcerig.rig.cli", "run", str(known[r].path), "--json",
                 "--no-progress", "--out", str(outdir / f"{r}.mcap"),
-                *(("--transport", transport) if transport else ())] for r in rows}
+                *(("--transport", transport) if transport else ())] for r in order}
     bar = tqdm(total=len(rows), unit="row", disable=not progress, desc="paper")
 
     def done(row: str, res: dict[str, Any]) -> None:
