@@ -237,7 +237,8 @@ def transport_arg(sp: argparse.ArgumentParser, default: str, probes: bool = Fals
     sp.add_argument("--transport", choices=("zenoh", "inproc"), default=None,
                     help="zenoh: a process per node over Zenoh and CAN (the rig); inproc: a "
                     "lockstep run's nodes stepped in one process, the same code, the same "
-                    f"values bit for bit, several times faster (default {default}"
+                    "values bit for bit, without the processes' start-up and hops (default "
+                    f"{default}"
                     + ("; a bisection's probes inproc unless --transport zenoh is given"
                        if probes else "") + ")")
     sp.set_defaults(transport_default=default)
