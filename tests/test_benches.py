@@ -238,6 +238,14 @@ def test_realtime_lockstep_steps_per_second(no_leftovers: None) -> None:
             rf"^median of 1: rig / floor {NUM}x$")
 
 
+def test_inproc_against_the_nodes_own_work(no_leftovers: None) -> None:
+    said = bench("inproc.py", "--rounds", "1", "--steps", "300")
+    figures(said, rf"^round 1: inproc +\d+ steps/s \( *\d+ us a step\); the nodes' own work "
+            rf"+\d+ us a step \(\d+ steps/s\): {NUM}x$",
+            rf"^median of 1: inproc \d+ steps/s, the nodes' own work \d+ steps/s, ratio "
+            rf"{NUM}x")
+
+
 def test_run_memory_of_a_short_run(tmp_path: Path, no_leftovers: None) -> None:
     log = tmp_path / "rm.mcap"
     said = bench("run_memory.py", "III-1", "--minutes", "0.01", "--clock", "lockstep",
