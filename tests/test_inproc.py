@@ -207,3 +207,24 @@ def test_a_law_that_fails_stops_an_inproc_run_with_its_log_whole(
     assert len(log.get("plant/state")) >= 1  # what ran is in the log, and the log is whole
     assert log.scenario.run.id == "III-1"
     assert "a law's own bug" in (out.with_suffix(".logs") / "controller.log").read_text()
+
+
+def test_a_node_that_cannot_be_built_fails_the_run_naming_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from forcerig.sensor import node as sensor_node
+
+    def broken(self: Any, *args: Any, **kwargs: Any) -> None:
+        raise ValueError("no sensor today")
+
+    monkeypatch.setattr(sensor_node.SensorNode, "__init__", broken)
+    out = tmp_path / "nosensor.mcap"
+    res = InprocRun(scen_mod.load("III-1", {"run.clock": "lockstep", "run.duration": 0.1}),
+                    out, progress=False).run()
+    assert not res.ok
+    assert res.failure == "sensor reported error: ValueError: no sensor today"
+    log = read_log(out)  # finished, with the failure in it, and nothing stepped
+    assert log.metadata["failure"]["reason"] == res.failure
+    assert not log.get("plant/state")
+    said = {(e.node, e.kind) for e in res.events}
+    assert ("sensor", "error") in said and ("sensor", "done") not in said
+    assert ("controller", "done") not in said  # never built: it never ran

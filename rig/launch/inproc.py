@@ -31,6 +31,7 @@ import itertools
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
@@ -57,7 +58,7 @@ from forcerig.rig.launch.setup import NODES, Setup
 if TYPE_CHECKING:
     from forcerig.controller.node import ControllerNode
     from forcerig.plant.node import PlantNode
-    from forcerig.rig.recording.recorder import LiveSink
+    from forcerig.rig.recording.recorder import LiveSink, Recorder
     from forcerig.rig.scenario import Scenario
     from forcerig.sensor.node import SensorNode
 
@@ -159,28 +160,35 @@ class InprocRun:
         return ""
 
     def _run(self, rts: dict[str, InprocRuntime], spec: str, can_rec: CanRecording,
-             recorder: object) -> None:
+             recorder: Recorder) -> None:
         """Build the three nodes as their processes do, step them, end each as its
-        process ends (an exit code, a ``done`` event or the error that stopped it)."""
+        process ends (an exit code, a ``done`` event or the error that stopped it; a node
+        that could not be built has none: it never ran)."""
         from forcerig.controller.node import ControllerNode, law_failed
         from forcerig.plant.node import PlantNode
         from forcerig.sensor.node import SensorNode
 
         scen = self.scen
-        plant = PlantNode(rts["plant"], scen)
-        sensor = SensorNode(rts["sensor"], scen, spec)
-        controller = ControllerNode(rts["controller"], scen, spec)
         bar = tqdm(total=scen.n_steps, unit="step", disable=not self.progress, file=self.log,
                    desc=f"{scen.run.id} lockstep inproc", mininterval=0.5, dynamic_ncols=True)
         live = {"plant": True, "sensor": True, "controller": True}
+        ends: dict[str, Callable[[], int]] = {}
         k = 0
         t0 = time.perf_counter()
         try:
+            self.where = "plant"
+            plant = PlantNode(rts["plant"], scen)
+            ends["plant"] = lambda: plant.finish(k)
+            self.where = "sensor"
+            sensor = SensorNode(rts["sensor"], scen, spec)
+            ends["sensor"] = sensor.finish
+            self.where = "controller"
+            controller = ControllerNode(rts["controller"], scen, spec)
+            ends["controller"] = lambda: 0
             k = self._steps(plant, sensor, controller, can_rec, recorder, bar, live)
         except LawError as exc:
             self.codes["controller"] = law_failed(rts["controller"], exc)
-            live["controller"] = False
-        except (KeyboardInterrupt, TerminatedError):
+        except (KeyboardInterrupt, TerminatedError, RigError):
             raise
         except Exception as exc:  # a node's bug: said as its process would say it
             if self.where == "recorder":
@@ -191,19 +199,16 @@ class InprocRun:
             self.loop_s = time.perf_counter() - t0
             self.steps = k
             bar.close()
-        ends = {"plant": lambda: plant.finish(k), "sensor": sensor.finish,
-                "controller": lambda: 0}
-        for name in NODES:
+        for name, end in ends.items():
             if name not in self.codes:
-                self.codes[name] = body_ended(rts[name], ends[name]())
+                self.codes[name] = body_ended(rts[name], end())
 
     def _steps(self, plant: PlantNode, sensor: SensorNode, controller: ControllerNode,
-               can_rec: CanRecording, recorder: object, bar: tqdm,
+               can_rec: CanRecording, recorder: Recorder, bar: tqdm,
                live: dict[str, bool]) -> int:
         """The lockstep loop (the module's doc); the step the run ended at."""
         timeout = self.scen.plant.lockstep_timeout
         truths = sensor.truths
-        rec = recorder
         k = 0
         told = 0
         while True:
@@ -221,8 +226,8 @@ class InprocRun:
                 if held is not None and not controller.answer(held[0], held[1], k):
                     live["controller"] = False
             self.where = "recorder"
-            can_rec.take(rec)  # type: ignore[arg-type]
-            rec.tick()  # type: ignore[attr-defined]
+            can_rec.take(recorder)
+            recorder.tick()
             if not go:
                 return k
             self.where = "plant"
