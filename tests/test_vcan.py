@@ -371,10 +371,16 @@ def test_a_burst_of_lost_frames_is_seen_in_the_counter_and_the_data_is_stale(
     c = {m["node"]: m["counters"] for m in log.get("stats")}["controller"]
     assert c["can_lost"] == len(BURST)
     cmds = log.get("controller/command")
-    stale = {m["step"]: m["ft_stale"] for m in cmds}
-    inside = [v for s, v in stale.items() if BURST.start + 10 <= s < BURST.stop]
-    before = [v for s, v in stale.items() if 50 <= s < BURST.start]
-    assert inside and all(inside)  # more than stale_samples (5) old: flagged stale
+    assert not [m for m in cmds if m["ft_sample"] in BURST]  # no reading from the burst
+    # a state of the burst answered with the reading from before it: more than
+    # stale_samples (5) old, flagged stale. (One answered late, under the microVM's
+    # emulation, may have the first reading after the burst in hand: that one is fresh,
+    # and it says so; CI saw one in a run.)
+    inside = [m for m in cmds if BURST.start + 10 <= m["step"] < BURST.stop]
+    old = [m["ft_stale"] for m in inside if m["ft_sample"] < BURST.start]
+    assert len(old) >= len(inside) // 2 > 0 and all(old)
+    assert all(not m["ft_stale"] for m in inside if m["ft_sample"] >= BURST.stop)
+    before = [m["ft_stale"] for m in cmds if 50 <= m["step"] < BURST.start]
     assert before and sum(before) <= len(before) // 10
     assert any(e["kind"] == "can_bad_traffic" and "lost" in e["detail"]
                for e in log.get("event/controller"))
