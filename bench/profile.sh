@@ -59,9 +59,14 @@ PYEOF
     sleep 2
     pid=$run  # the orchestrator is our child; the bus process is its child
     if [ "$node" = bus ]; then
-        for c in $(cat /proc/"$run"/task/*/children); do
+        pid=""
+        for c in $(cat /proc/"$run"/task/*/children 2>/dev/null); do
             grep -q "bus.busproc" /proc/"$c"/cmdline 2>/dev/null && pid=$c
         done
+        # not there (the run is over already, on a slow machine): say so, never sample
+        # another process under the bus's name
+        [ -n "$pid" ] || { echo "no bus process under the run (pid $run): it ended before" \
+                             "the sample; give more SECONDS" >&2; tail "$tmp/run.out" >&2; exit 1; }
     fi
     # the bus process is idle but for the CAN hub's members' list (the rig's buses send
     # each other their frames): its idle stacks too, or a short sample may hold none

@@ -207,7 +207,9 @@ def test_profile_sh_profiles_a_node(node: str, tmp_path: Path, no_leftovers: Non
         pytest.skip("bench/profile.sh needs bash")
     if node == "bus" and (why := _py_spy_missing()):
         pytest.skip(f"bench/profile.sh bus samples with py-spy: {why}")
-    seconds = "2" if node == "plant" else "5"  # py-spy samples SECONDS - 4 s, at least 1
+    # py-spy samples SECONDS - 4 s from 2 s after the start: 8 leaves the run 2 s more
+    # than the sample (CI once sampled after a 5 s run had ended)
+    seconds = "2" if node == "plant" else "8"
     said = bench("profile.sh", node, seconds, env={"PROFILE_OUT": str(tmp_path)})
     if node == "plant":
         figures(said, rf"profile-plant\.prof: {NUM} s of the loop thread's CPU",
