@@ -54,14 +54,20 @@ class Hub:
         self.sink = sink
         self.prefix = prefix
         self.routes: dict[str, list[InprocInbox[Message]]] = {}
+        self._keys: dict[str, str | None] = {}  # topic -> its recorded key (None: not)
 
     def put(self, topic: str, payload: bytes, wire: bool) -> None:
         """One publication: to every inbox of ``topic`` (``wire``) and to the log."""
         if wire:
             for box in self.routes.get(topic, ()):
                 box.queue.append(payload)
-        if recorded(topic):
-            self.sink(schema.key(topic, self.prefix), payload)
+        try:
+            key = self._keys[topic]
+        except KeyError:  # once a topic: not a test and a key made per message
+            key = self._keys[topic] = schema.key(topic, self.prefix) if recorded(topic) \
+                else None
+        if key is not None:
+            self.sink(key, payload)
 
 
 class InprocInbox(Generic[M]):
@@ -88,12 +94,7 @@ class InprocInbox(Generic[M]):
     def wait(self, timeout: float | None = None) -> tuple[M, int] | None:
         """The next message; None at once if none is there (in one process nothing else
         could publish it while this waits)."""
-        queue = self.queue
-        while queue:
-            msg = decoded(self, queue.popleft())
-            if msg is not None:
-                return msg, time.monotonic_ns()
-        return None
+        return next(self.poll(), None)
 
     def wake(self) -> None:
         """Nothing to wake: a wait never blocks."""
