@@ -59,14 +59,32 @@ PYEOF
     sleep 2
     pid=$run  # the orchestrator is our child; the bus process is its child
     if [ "$node" = bus ]; then
+        # the orchestrator's children by their parent PID in /proc/*/stat (task/*/children
+        # is per thread and, as the kernel's docs say, not reliable: CI once found none),
+        # looked for up to 5 s while the run goes on
         pid=""
-        for c in $(cat /proc/"$run"/task/*/children 2>/dev/null); do
-            grep -q "bus.busproc" /proc/"$c"/cmdline 2>/dev/null && pid=$c
+        for _ in $(seq 1 50); do
+            for d in /proc/[0-9]*; do
+                read -r stat 2>/dev/null < "$d/stat" || continue
+                f=(${stat##*) })  # the fields after "(comm) ": state, ppid, ...
+                [ "${f[1]:-}" = "$run" ] && grep -q "bus.busproc" "$d/cmdline" 2>/dev/null \
+                    && pid=${d#/proc/}
+            done
+            [ -n "$pid" ] || ! kill -0 "$run" 2>/dev/null && break
+            sleep 0.1
         done
         # not there (the run is over already, on a slow machine): say so, never sample
         # another process under the bus's name
-        [ -n "$pid" ] || { echo "no bus process under the run (pid $run): it ended before" \
-                             "the sample; give more SECONDS" >&2; tail "$tmp/run.out" >&2; exit 1; }
+        if [ -z "$pid" ]; then
+            if kill -0 "$run" 2>/dev/null; then
+                echo "no bus process under the run (pid $run) after 5 s of looking" >&2
+            else
+                echo "no bus process: the run (pid $run) ended before the sample; give more" \
+                     "SECONDS" >&2
+            fi
+            tail "$tmp/run.out" >&2
+            exit 1
+        fi
     fi
     # the bus process is idle but for the CAN hub's members' list (the rig's buses send
     # each other their frames): its idle stacks too, or a short sample may hold none
