@@ -24,7 +24,7 @@ from forcerig.bus.config import (
 )
 from forcerig.robot import POINT_NAMES
 
-#: the paper's laws, by the names the law book gives them (controller.paper_laws); a
+#: the paper's laws, by the names the law book gives them (controller.lawbook.paper); a
 #: scenario may also name a law of its own package (controller.lawbook)
 PAPER_LAWS = ("joint_pd", "task_pd", "hybrid", "impedance", "compensated",
               "force_impedance", "force_direct", "force_integral")

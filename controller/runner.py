@@ -12,10 +12,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.controller import ftcomp, lawbook, lawfind
+from forcerig.controller import ftcomp, lawbook
 from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.lawbook import LawContext, LawInput, LawOutput
+from forcerig.controller.lawbook import find as lawfind
 from forcerig.robot import Tool
 
 Vec = NDArray[np.float64]

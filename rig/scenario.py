@@ -24,8 +24,9 @@ import msgspec
 
 from forcerig.bus.config import Config, LinkCfg, RunCfg, Vec3, Vec6, from_table
 from forcerig.bus.impair import LINKS
-from forcerig.controller import lawbook, lawfind
+from forcerig.controller import lawbook
 from forcerig.controller.config import ControllerCfg
+from forcerig.controller.lawbook import find as lawfind
 from forcerig.errors import ConfigError
 from forcerig.plant.config import DisturbanceCfg, EnvironmentCfg, PlantCfg
 from forcerig.sensor.config import SensorCfg

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section5 import theory as tf
 from forcerig.rig import scenario
 from forcerig.rig.judging.contact_theory import (
     _arm_step_matrix,
@@ -73,10 +73,10 @@ def test_contact_pd_steady_state_balances_5_5() -> None:
                                                ("V-2", None, "impedance_force")])
 def test_a_wrong_law_in_the_controller_leaves_both_theories_the_papers(
         row: str, variant: str | None, law: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    # the theories write the paper's laws themselves (theory_force.paper_force): a
+    # the theories write the paper's laws themselves (section5.theory.paper_force): a
     # controller's law that pushes twice as hard must not move the 1-D or the whole-arm
     # prediction with it (then its measurement disagrees), and the paper's own law does
-    from forcerig.controller import laws_force
+    from forcerig.controller.section5 import laws as laws5
 
     s = scenario.load(row)
     s = scenario.variant(s, variant) if variant else s
@@ -95,8 +95,8 @@ def test_a_wrong_law_in_the_controller_leaves_both_theories_the_papers(
 
     before = predicted()
     with monkeypatch.context() as m:
-        m.setattr(laws_force, law, doubling(getattr(laws_force, law)))
-        m.setattr(laws_force, "normal_force", doubling(laws_force.normal_force))
+        m.setattr(laws5, law, doubling(getattr(laws5, law)))
+        m.setattr(laws5, "normal_force", doubling(laws5.normal_force))
         unmoved = predicted()
     np.testing.assert_array_equal(unmoved[0], before[0])
     np.testing.assert_array_equal(unmoved[1], before[1])

@@ -190,7 +190,7 @@ def test_an_inproc_inbox_counts_and_drops_a_malformed_payload() -> None:
 
 def test_a_law_that_fails_stops_an_inproc_run_with_its_log_whole(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from forcerig.controller import laws
+    from forcerig.controller.section3 import laws
 
     def broken(*args: Any, **kwargs: Any) -> Any:
         raise ValueError("a law's own bug")

@@ -1,4 +1,4 @@
-"""The Section III control laws of ``controller.laws`` against hand-computed values.
+"""The Section III control laws of ``controller.section3.laws`` against hand-computed values.
 
 Each law is a pure function, so it is tested by fixing small hand-made inputs (diagonal
 gains, a made-up Jacobian) and checking the torque it returns against the paper's
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from forcerig.controller.laws import (
+from forcerig.controller.section3.laws import (
     Hybrid,
     JointPD,
     TaskPD,

@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from forcerig.controller import ftcomp, laws_force
-from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
+from forcerig.controller import ftcomp
+from forcerig.controller.section4 import laws as laws4
+from forcerig.controller.section4.laws import Impedance, ImpedanceState
+from forcerig.controller.section5 import laws as laws5
+from forcerig.controller.section5.laws import ForceGains, ForceState
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario
 from forcerig.rig.metrics.analysis import Log, force_metrics
@@ -26,7 +29,7 @@ def imp(m=0.0, d=0.0, k=0.0, f_des=Z6) -> Impedance:
 def test_spring_axis_is_algebraic_x_equals_minus_f_over_k() -> None:
     p = imp(k=500.0)
     f = np.array([0, 0, 0, 10.0, -5.0, 0])
-    st = laws_force.impedance_step(ImpedanceState(Z6, Z6), f, p, DT)
+    st = laws4.impedance_step(ImpedanceState(Z6, Z6), f, p, DT)
     assert np.allclose(st.x, -f / 500.0)  # (4.1): K x = -(f - f_des)
 
 
@@ -35,7 +38,7 @@ def test_damper_axis_integrates_the_force_over_d_des() -> None:
     st = ImpedanceState(Z6, Z6)
     f = np.array([0, 0, 0, -20.0, 0, 0])  # the arm is pushed: f = -F
     for _ in range(500):
-        st = laws_force.impedance_step(st, f, p, DT)
+        st = laws4.impedance_step(st, f, p, DT)
     assert st.x[3] == pytest.approx(20.0 * 0.5 / 200.0, rel=1e-9)  # impulse / D_des
     assert st.v[3] == pytest.approx(20.0 / 200.0, rel=1e-9)
 
@@ -45,13 +48,13 @@ def test_first_and_second_order_axes_settle_at_the_spring_value() -> None:
     for p in (imp(d=50.0, k=1000.0), imp(m=2.0, d=100.0, k=1000.0)):
         st = ImpedanceState(Z6, Z6)
         for _ in range(5000):
-            st = laws_force.impedance_step(st, f, p, DT)
+            st = laws4.impedance_step(st, f, p, DT)
         assert st.x[3] == pytest.approx(0.01, rel=1e-6)
 
 
 def test_f_des_shifts_the_equilibrium_and_empty_axes_are_refused() -> None:
     p = imp(k=100.0, f_des=np.array([0, 0, 0, 0, 0, 5.0]))
-    st = laws_force.impedance_step(ImpedanceState(Z6, Z6), Z6, p, DT)
+    st = laws4.impedance_step(ImpedanceState(Z6, Z6), Z6, p, DT)
     assert st.x[5] == pytest.approx(0.05)
     with pytest.raises(ConfigError, match="no impedance"):
         imp()
@@ -59,24 +62,24 @@ def test_f_des_shifts_the_equilibrium_and_empty_axes_are_refused() -> None:
 
 def test_wrench_at_moves_the_torque_to_b() -> None:
     f = np.array([0, 0, 0, 0, 10.0, 0])
-    w = laws_force.wrench_at(f, np.zeros(3), np.array([0, 0, 0.1]))
+    w = laws4.wrench_at(f, np.zeros(3), np.array([0, 0, 0.1]))
     # torque about b = (p_tip - p_b) x f = (0,0,-0.1) x (0,10,0) = (1, 0, 0)
     assert np.allclose(w, [1.0, 0, 0, 0, 10.0, 0])
 
 
 def test_select_replaces_the_component_along_n() -> None:
     n = np.array([0, 0, -1.0])
-    F = laws_force.select(np.array([1, 2, 3, 4, 5, 6.0]), n, 7.0)
+    F = laws5.select(np.array([1, 2, 3, 4, 5, 6.0]), n, 7.0)
     assert np.allclose(F, [1, 2, 3, 4, 5, -7.0])
 
 
 def test_force_laws_by_hand() -> None:
     g = ForceGains(f_des=10.0, d_des=100.0, kp=1000.0, kv=50.0, k_f=0.5)
-    assert laws_force.direct_force(14.0, g) == pytest.approx(0.5 * 4 + 10)  # (5.20)
-    st, F = laws_force.integral_force(ForceState(integral=1.0), 14.0, g, DT)  # (5.22)
+    assert laws5.direct_force(14.0, g) == pytest.approx(0.5 * 4 + 10)  # (5.20)
+    st, F = laws5.integral_force(ForceState(integral=1.0), 14.0, g, DT)  # (5.22)
     assert st.integral == pytest.approx(1.0 + DT * 4)
     assert F == pytest.approx(10 - 0.5 * (1.0 + DT * 4))
-    st, F = laws_force.impedance_force(ForceState(x_des=0.002), 14.0, 0.001, 0.1, g, DT)
+    st, F = laws5.impedance_force(ForceState(x_des=0.002), 14.0, 0.001, 0.1, g, DT)
     x_des = 0.002 - DT * 4 / 100.0  # (5.10) with M_des = 0
     assert st.x_des == pytest.approx(x_des)
     assert F == pytest.approx(-1000 * (0.001 - x_des) - 50 * 0.1)  # (5.13)
@@ -85,7 +88,7 @@ def test_force_laws_by_hand() -> None:
     with pytest.raises(ConfigError):
         ForceGains(f_des=1.0, k_f=math.nan)
     # a negative K_F is (5.20) still (the theory scans it; the scenario refuses it: config)
-    assert laws_force.direct_force(14.0, ForceGains(f_des=10.0, k_f=-0.5)) == pytest.approx(8.0)
+    assert laws5.direct_force(14.0, ForceGains(f_des=10.0, k_f=-0.5)) == pytest.approx(8.0)
 
 
 def test_ft_compensation_leaves_the_external_force() -> None:
@@ -127,7 +130,7 @@ def test_the_plain_float_forms_are_their_matrix_formulas_on_random_inputs() -> N
         n /= np.linalg.norm(n)
         F, F_E = rng.standard_normal(6) * 10, float(rng.standard_normal() * 10)
         E_Et = np.eye(3) - np.outer(n, n)  # (5.12): the complement of n
-        np.testing.assert_allclose(laws_force.select(F, n, F_E),
+        np.testing.assert_allclose(laws5.select(F, n, F_E),
                                    np.concatenate([F[:3], E_Et @ F[3:] + n * F_E]),
                                    rtol=0, atol=1e-12)
 

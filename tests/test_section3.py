@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forcerig.controller import theory
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section3 import theory
 from forcerig.rig import scenario
 from forcerig.rig.experiments.experiment import run_scenario
 from forcerig.rig.launch.setup import Setup

@@ -1,4 +1,4 @@
-"""The Section III predictions of ``controller.theory`` against independent values.
+"""The Section III predictions of ``controller.section3.theory`` against independent values.
 
 The steady states are checked by their defining equations ((3.5), (3.9b), the law's
 static balance) evaluated here with the model's own Jacobian and FK; the linearisation
@@ -15,9 +15,9 @@ import math
 import numpy as np
 import pytest
 
-from forcerig.controller import theory
-from forcerig.controller.paper_laws import build_law
+from forcerig.controller.lawbook.paper import build_law
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section3 import theory
 from forcerig.rig.scenario import from_dict
 
 Q_D = np.array([0.0, 0.6, 2.6, 0.0, 0.6, 0.0])

@@ -1,4 +1,4 @@
-"""``controller.theory_force`` against independent computations.
+"""``controller.section5.theory`` against independent computations.
 
 Routh-Hurwitz against ``numpy.roots``; the closed-form thresholds against the roots of
 the polynomial just above and below them; the sampled model against a time-domain
@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from forcerig.controller import theory_force as tf
+from forcerig.controller.section5 import theory as tf
 from forcerig.errors import ConfigError
 
 # the V-3 style numbers of the brief
@@ -378,22 +378,22 @@ def test_dataclasses_are_frozen():
 @pytest.mark.parametrize("law", ["force_impedance", "force_direct", "force_integral"])
 def test_the_controllers_force_law_is_the_papers_on_random_inputs(law: str) -> None:
     """The theories write (5.13), (5.20) and (5.22) themselves (``paper_force``); the
-    controller runs ``laws_force.normal_force``. Held against each other on random
+    controller runs ``section5.laws.normal_force``. Held against each other on random
     gains, set points, memories and measurements, a wrong law cannot move its own
     prediction along."""
-    from forcerig.controller import laws_force
+    from forcerig.controller.section5 import laws as laws5
 
     rng = np.random.default_rng(32)
     for _ in range(500):
-        g = laws_force.ForceGains(f_des=float(rng.uniform(-20, 20)),
+        g = laws5.ForceGains(f_des=float(rng.uniform(-20, 20)),
                                   d_des=float(rng.uniform(1, 5000)),
                                   kp=float(rng.uniform(0, 5000)), kv=float(rng.uniform(0, 200)),
                                   k_f=float(rng.uniform(0, 50)))
         memory = float(rng.normal(0, 0.01 if law == "force_impedance" else 1.0))
         f, x, v = (float(a) for a in rng.normal(0, [20, 0.01, 0.1]))
         dt = float(rng.choice([1e-4, 1e-3, 2e-3]))
-        st = laws_force.ForceState(x_des=memory, integral=memory)
-        st_law, F_law = laws_force.normal_force(law, st, f, x, v, g, dt)
+        st = laws5.ForceState(x_des=memory, integral=memory)
+        st_law, F_law = laws5.normal_force(law, st, f, x, v, g, dt)
         mem, F = tf.paper_force(law, memory, f, x, v, g, dt)
         assert F == pytest.approx(F_law, rel=1e-12, abs=1e-12)
         kept = {"force_impedance": st_law.x_des, "force_integral": st_law.integral}
@@ -401,10 +401,10 @@ def test_the_controllers_force_law_is_the_papers_on_random_inputs(law: str) -> N
 
 
 def test_the_papers_force_law_refuses_what_it_cannot_compute() -> None:
-    from forcerig.controller import laws_force
+    from forcerig.controller.section5 import laws as laws5
 
     with pytest.raises(ConfigError, match="D_des > 0"):  # (5.8) divides by D_des
         tf.paper_force("force_impedance", 0.0, 1.0, 0.0, 0.0,
-                       laws_force.ForceGains(f_des=10.0, d_des=0.0), 1e-3)
+                       laws5.ForceGains(f_des=10.0, d_des=0.0), 1e-3)
     with pytest.raises(ValueError, match="not one of the paper's force laws"):
-        tf.paper_force("force_pid", 0.0, 1.0, 0.0, 0.0, laws_force.ForceGains(f_des=10.0), 1e-3)
+        tf.paper_force("force_pid", 0.0, 1.0, 0.0, 0.0, laws5.ForceGains(f_des=10.0), 1e-3)

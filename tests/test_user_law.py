@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forcerig.controller import lawbook, lawfind
+from forcerig.controller import lawbook
 from forcerig.controller.config import PAPER_LAWS
 from forcerig.controller.lawbook import ControlLaw, LawInput, LawOutput
+from forcerig.controller.lawbook import find as lawfind
 from forcerig.errors import ConfigError, LawError
 from forcerig.rig import scenario
 

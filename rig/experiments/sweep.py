@@ -158,8 +158,8 @@ _PREDICTED_MAX = 100_000
 def predicted(s: Scenario) -> dict[str, Any]:
     """The paper's continuous verdict and the sampled-data one at a point (a user's law:
     its own theory's, as both, or None for neither when it gives none)."""
-    from forcerig.controller import theory_force as tf
     from forcerig.controller.config import PAPER_LAWS
+    from forcerig.controller.section5 import theory as tf
     from forcerig.rig.judging.claims import p_law_theory
     from forcerig.rig.judging.contact_theory import arm_radius, force_loop, gains
 

@@ -114,7 +114,7 @@ def p_compensation(scen: Scenario) -> dict[str, Any]:
 
 
 def p_force(scen: Scenario) -> dict[str, Any]:
-    """V rows: the force loop's stability, continuous and sampled (controller.theory_force)."""
+    """V rows: the force loop's stability, continuous and sampled (controller.section5.theory)."""
     from forcerig.rig.judging.contact_theory import force_prediction
 
     return force_prediction(scen)
@@ -349,7 +349,7 @@ SETTLED_TIP_SPREAD = 1e-3  # m: a free-space law has settled when its tip moves 
 def p_law_theory(scen: Scenario) -> dict[str, Any]:
     """What the law's own theory (``ControlLaw.theory``) predicts; without one, only what
     kind of law it is (the run is then judged by its measured behaviour alone)."""
-    from forcerig.controller import lawfind
+    from forcerig.controller.lawbook import find as lawfind
     from forcerig.errors import LawError
 
     c = scen.controller

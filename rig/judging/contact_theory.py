@@ -1,6 +1,6 @@
 """The Section V theory applied to a scenario: the 1-D force loop at its contact pose.
 
-Bridges a scenario to ``controller.theory_force``: the arm's effective mass along the
+Bridges a scenario to ``controller.section5.theory``: the arm's effective mass along the
 force direction n at the contact configuration, (n^T J M^-1 J^T n)^-1; the
 environment (a ``wall`` is rigid, K_E = inf); the law's gains; and the loop's delay in
 samples. The F/T sensor sits between the tool and the flange, so it feels the tool's
@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import root
 
-from forcerig.controller import laws_force
-from forcerig.controller import theory_force as tf
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section5 import laws as laws5
+from forcerig.controller.section5 import theory as tf
 from forcerig.errors import RigError
 from forcerig.plant.make_urdf import TIP_RADIUS
 from forcerig.rig.scenario import Scenario, loop_delay_steps
@@ -167,7 +167,7 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
     if rigid:  # the tip cannot move along n: project the motion onto Jn q = 0
         Minv_Jn = np.linalg.solve(M, Jn)
         Nproj = np.eye(6) - np.outer(Minv_Jn, Jn) / float(Jn @ Minv_Jn)
-    g_n = laws_force.ForceGains(0.0, d_des=gain, kp=c.kp_n, kv=c.kv_n, k_f=gain)
+    g_n = laws5.ForceGains(0.0, d_des=gain, kp=c.kp_n, kv=c.kv_n, k_f=gain)
     size = 6 + 6 + 1 + 1 + 6 * d
     A = np.zeros((size, size))
     for i in range(size):

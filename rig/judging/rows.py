@@ -119,8 +119,8 @@ def kinds(scen: Scenario) -> dict[str, Any]:
     its law's (and its law's predict, measure and plot where the table leaves them out).
     A law of the user's own is judged by its own kinds whatever the table says: the
     catalogue's are claims of the paper's laws."""
-    from forcerig.controller import lawfind
     from forcerig.controller.config import PAPER_LAWS
+    from forcerig.controller.lawbook import find as lawfind
 
     if scen.controller.law not in PAPER_LAWS:  # the catalogue's are claims of the paper's
         contact = lawfind.law_class(scen.controller.law).contact

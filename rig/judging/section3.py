@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.controller import theory
-from forcerig.controller.paper_laws import build_law
+from forcerig.controller.lawbook.paper import build_law
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section3 import theory
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.checks import check, steady_force, verdict
 from forcerig.rig.judging.results import Analysis, Check

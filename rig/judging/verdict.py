@@ -16,9 +16,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forcerig.controller import theory
-from forcerig.controller.paper_laws import build_law
+from forcerig.controller.lawbook.paper import build_law
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section3 import theory
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.claims import threshold_checks
 from forcerig.rig.judging.results import Analysis, Check, Comparison

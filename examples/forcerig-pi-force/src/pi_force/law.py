@@ -22,7 +22,8 @@ import msgspec
 import numpy as np
 
 from forcerig.controller.lawbook import ControlLaw, LawContext, LawInput, LawOutput
-from forcerig.controller.laws_force import select, task_wrench
+from forcerig.controller.section3.laws import task_wrench
+from forcerig.controller.section5.laws import select
 
 
 class PIForceParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.controller import laws_force
+from forcerig.controller.section5 import laws as laws5
 from forcerig.errors import ConfigError
 
 Vec = NDArray[np.float64]
@@ -321,7 +321,7 @@ def _has_memory(gains: Gains) -> bool:
 
 
 def paper_force(law: str, memory: float, f_E: float, x_E: float, v_E: float,
-                g: laws_force.ForceGains, dt: float) -> tuple[float, float]:
+                g: laws5.ForceGains, dt: float) -> tuple[float, float]:
     """The force commanded along n, as the paper writes each law, sampled every ``dt``:
     ``(memory after the sample, F_E)``; ``memory`` is x_E_des for (5.13), the integral
     for (5.22) and unused for (5.20).
@@ -349,17 +349,17 @@ def paper_force(law: str, memory: float, f_E: float, x_E: float, v_E: float,
         integral = memory + dt * (f_E - g.f_des)
         return integral, g.f_des - g.k_f * integral
     raise ValueError(f"{law!r} is not one of the paper's force laws "
-                     f"({', '.join(laws_force.NORMAL_FORCE_LAWS)})")
+                     f"({', '.join(laws5.NORMAL_FORCE_LAWS)})")
 
 
-def _as_law(gains: Gains) -> tuple[str, laws_force.ForceGains]:
+def _as_law(gains: Gains) -> tuple[str, laws5.ForceGains]:
     """The law's name and gains for a theory's gains object."""
     if isinstance(gains, ImpedanceGains):
         return ("force_impedance",
-                laws_force.ForceGains(0.0, d_des=gains.D_des, kp=gains.Kp, kv=gains.Kv))
+                laws5.ForceGains(0.0, d_des=gains.D_des, kp=gains.Kp, kv=gains.Kv))
     if isinstance(gains, IntegralGains):
-        return "force_integral", laws_force.ForceGains(0.0, k_f=gains.K_F)
-    return "force_direct", laws_force.ForceGains(0.0, k_f=gains.K_F)
+        return "force_integral", laws5.ForceGains(0.0, k_f=gains.K_F)
+    return "force_direct", laws5.ForceGains(0.0, k_f=gains.K_F)
 
 
 def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:

@@ -25,7 +25,7 @@ from forcerig.errors import RigError
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]
-# (q, dq) -> (tau, err), as built by controller.paper_laws.build_law
+# (q, dq) -> (tau, err), as built by controller.lawbook.paper.build_law
 Law = Callable[[Vec, Vec], tuple[Vec, Vec]]
 
 

@@ -2,7 +2,7 @@
 user's own package, or an installed package's entry point (group ``forcerig.laws``).
 
 Apart from the book (``controller.lawbook``), which defines what a law is, so that the
-paper's laws (``controller.paper_laws``) register in it without a cycle.
+paper's laws (``controller.lawbook.paper``) register in it without a cycle.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import importlib
 from importlib.metadata import entry_points
 from typing import Any
 
-import forcerig.controller.paper_laws  # noqa: F401  # registers the paper's laws
+import forcerig.controller.lawbook.paper  # noqa: F401  # registers the paper's laws
 from forcerig.controller.lawbook import (
     BOOK,
     ENTRY_POINT_GROUP,

@@ -1,18 +1,19 @@
-"""The book of control laws: what a law is, and how the rig finds one by its name.
+"""The book of control laws: what a law is (this module), the paper's laws entered in it
+(``paper``), and how the rig finds the one a scenario names (``find``).
 
 A law is one class (:class:`ControlLaw`): its ``name``, its ``Config`` (a msgspec Struct of
 its parameters, given in the scenario's ``[controller.params]`` table; unknown keys are
 refused), its :meth:`~ControlLaw.step` (the torque for one state) and, optionally, its
 :meth:`~ControlLaw.theory` (what a sampled-data model of the loop predicts, so the rig
 can hold the run against it). The paper's laws are registered here the same way
-(``controller.paper_laws``); a user's law comes from their own package, named in a
+(``controller.lawbook.paper``); a user's law comes from their own package, named in a
 scenario either as ``controller.law = "pkg.module:Class"`` or by the name an installed
 package gives it in the ``forcerig.laws`` entry-point group::
 
     [project.entry-points."forcerig.laws"]
     my_force = "mypkg.laws:MyForceLaw"
 
-``controller.lawfind`` finds a law by the name a scenario gives it.
+``controller.lawbook.find`` finds a law by the name a scenario gives it.
 
 A law is pure in the sense of the paper's: it gets the state, the measured force and the
 controller's model of the arm, and returns a torque. It does no I/O and reads no clock

@@ -29,6 +29,7 @@ def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 Vec = NDArray[np.float64]
+Mat = NDArray[np.float64]
 
 
 def _vec(name: str, v: object, n: int, *, nonneg: bool = False) -> Vec:
@@ -164,3 +165,11 @@ def hybrid(
     tau_j, err = joint_pd(q, dq, k, p.joint)
     dx1 = x1 - p.x1_d
     return tau_j - J1.T @ (p.kp1 * dx1 + p.kv1 * (J1 @ dq)), np.concatenate([err, dx1])
+
+
+# -- (3.3b)'s wrench, for the task-space laws of Sections IV and V -------------------
+def task_wrench(R: Mat, x: Vec, J: Mat, dq: Vec, R_d: Mat, x_d: Vec, kp: Vec, kv: Vec
+                ) -> tuple[Vec, Vec]:
+    """The Cartesian wrench of (3.3b): F = -K_p dx - K_v x' (tau = J^T F + k)."""
+    dx = np.concatenate([rotation_error(R, R_d), x - x_d])
+    return -kp * dx - kv * (J @ dq), dx

@@ -1,10 +1,10 @@
 """The paper's laws, registered in the law book (``controller.lawbook``) by their names.
 
 Each is a :class:`~forcerig.controller.lawbook.ControlLaw` over the pure functions of
-``controller.laws`` (Section III) and ``controller.laws_force`` (Sections IV and V); its
-gains are the keys of the scenario's ``[controller]`` section itself (``ControllerCfg``),
-so it takes no ``[controller.params]``. What the theory predicts of them is the rig's
-catalogue of the paper's claims (``rig/judging/rows.py``), which judges each row.
+``controller.section3.laws``, ``section4.laws`` and ``section5.laws``; its gains are the
+keys of the scenario's ``[controller]`` section itself (``ControllerCfg``), so it takes no
+``[controller.params]``. What the theory predicts of them is the rig's catalogue of the
+paper's claims (``rig/judging/rows.py``), which judges each row.
 """
 
 from __future__ import annotations
@@ -14,11 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.controller import laws, laws_force
 from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.lawbook import ControlLaw, LawContext, LawInput, LawOutput, register
-from forcerig.controller.laws_force import ForceGains, ForceState, Impedance, ImpedanceState
+from forcerig.controller.section3 import laws as laws3
+from forcerig.controller.section4 import laws as laws4
+from forcerig.controller.section4.laws import Impedance, ImpedanceState
+from forcerig.controller.section5 import laws as laws5
+from forcerig.controller.section5.laws import ForceGains, ForceState
 
 Vec = np.ndarray
 #: a Section III law as the theory linearises it: (q, dq) -> (tau, err)
@@ -27,25 +30,25 @@ StatelessLaw = Callable[[Vec, Vec], tuple[Vec, Vec]]
 
 def build_law(scen: ControllerSetup, model: ArmModel) -> StatelessLaw:
     """A Section III law as ``(q, dq) -> (tau, err)``, closing over the model terms (the
-    form the theory linearises: ``controller.theory.linearise``)."""
+    form the theory linearises: ``controller.section3.theory.linearise``)."""
     c = scen.controller
     s = c.kp_scale
     q_d = np.asarray(c.q_d, dtype=float)
     if c.law == "joint_pd":
-        p = laws.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv))
-        return lambda q, dq: laws.joint_pd(q, dq, model.gravity(q), p)
+        p = laws3.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv))
+        return lambda q, dq: laws3.joint_pd(q, dq, model.gravity(q), p)
     if c.law == "task_pd":
         R_d, x_d = model.tip_pose(q_d)
-        pt = laws.TaskPD(R_d, x_d, s * np.asarray(c.kp_task), np.asarray(c.kv_task))
+        pt = laws3.TaskPD(R_d, x_d, s * np.asarray(c.kp_task), np.asarray(c.kv_task))
 
         def task(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
             R, x = model.tip_pose(q)
-            return laws.task_pd(R, x, model.point_jacobian(q, "tip"), dq, model.gravity(q), pt)
+            return laws3.task_pd(R, x, model.point_jacobian(q, "tip"), dq, model.gravity(q), pt)
 
         return task
     if c.law == "hybrid":
-        ph = laws.Hybrid(
-            laws.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv)),
+        ph = laws3.Hybrid(
+            laws3.JointPD(q_d, s * np.asarray(c.kp), np.asarray(c.kv)),
             model.point_position(q_d, c.point),
             np.asarray(c.kp1),
             np.asarray(c.kv1),
@@ -53,7 +56,7 @@ def build_law(scen: ControllerSetup, model: ArmModel) -> StatelessLaw:
 
         def hyb(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
             J1 = model.point_jacobian(q, c.point)[3:, :]
-            return laws.hybrid(q, dq, model.gravity(q), model.point_position(q, c.point), J1, ph)
+            return laws3.hybrid(q, dq, model.gravity(q), model.point_position(q, c.point), J1, ph)
 
         return hyb
     raise ValueError(f"{c.law!r} is not a Section III law")
@@ -121,8 +124,8 @@ class _TaskSpace(ControlLaw):
             return np.zeros(6)
         f = np.concatenate([np.zeros(3), f_tip[3:]])
         if c.compensation == "exact":
-            return laws_force.force_compensation(f)
-        return laws_force.force_compensation(f, c.comp_scale, np.asarray(c.comp_bias))
+            return laws4.force_compensation(f)
+        return laws4.force_compensation(f, c.comp_scale, np.asarray(c.comp_bias))
 
 
 @register
@@ -143,10 +146,10 @@ class ImpedanceLaw(_TaskSpace):
     def step(self, x: LawInput) -> LawOutput:
         R, p_tip, J, k = self._terms(x)
         p_b = p_tip + R @ self.imp.r_tb
-        f_b = laws_force.wrench_at(x.f_tip, p_tip, p_b)
-        self.state = laws_force.impedance_step(self.state, f_b, self.imp, self.dt)
-        R_des, x_des = laws_force.desired_tip_pose(self.state, self.R_d, self.p_b_ref, self.imp)
-        F, dx = laws_force.task_wrench(R, p_tip, J, x.dq, R_des, x_des, self.kp_task,
+        f_b = laws4.wrench_at(x.f_tip, p_tip, p_b)
+        self.state = laws4.impedance_step(self.state, f_b, self.imp, self.dt)
+        R_des, x_des = laws4.desired_tip_pose(self.state, self.R_d, self.p_b_ref, self.imp)
+        F, dx = laws3.task_wrench(R, p_tip, J, x.dq, R_des, x_des, self.kp_task,
                                        self.kv_task)
         F = F + self._compensation(x.f_tip)
         return LawOutput(J.T @ F + k, np.concatenate([dx, self.state.x]))
@@ -161,7 +164,7 @@ class Compensated(_TaskSpace):
 
     def step(self, x: LawInput) -> LawOutput:
         R, p, J, k = self._terms(x)
-        F, dx = laws_force.task_wrench(R, p, J, x.dq, self.R_d, self.x_d, self.kp_task,
+        F, dx = laws3.task_wrench(R, p, J, x.dq, self.R_d, self.x_d, self.kp_task,
                                        self.kv_task)
         return LawOutput(J.T @ (F + self._compensation(x.f_tip)) + k, dx)
 
@@ -189,7 +192,7 @@ class _ForceAlongNormal(_TaskSpace):
         R, p, J, k = self._terms(x)
         dq = x.dq
         if not x.tared:  # hold still until the sensor is tared
-            F_pos, dx = laws_force.task_wrench(R, p, J, dq, self.R_d, self.x_d, self.kp_task,
+            F_pos, dx = laws3.task_wrench(R, p, J, dq, self.R_d, self.x_d, self.kp_task,
                                                self.kv_task)
             return LawOutput(J.T @ F_pos + k, np.concatenate([dx, [0.0, 0.0]]), "taring")
         f_E = float(self.n @ x.f_tip[3:])
@@ -198,17 +201,17 @@ class _ForceAlongNormal(_TaskSpace):
                 self.phase = "force"
             else:
                 self.approach += self.approach_speed * self.dt
-                F_app, dx = laws_force.task_wrench(R, p, J, dq, self.R_d,
+                F_app, dx = laws3.task_wrench(R, p, J, dq, self.R_d,
                                                    self.x_d + self.n * self.approach,
                                                    self.kp_task, self.kv_task)
                 return LawOutput(J.T @ F_app + k, np.concatenate([dx, [f_E, 0.0]]), "approach")
-        F_pos, dx = laws_force.task_wrench(R, p, J, dq, self.R_d, self.x_d, self.kp_task,
+        F_pos, dx = laws3.task_wrench(R, p, J, dq, self.R_d, self.x_d, self.kp_task,
                                            self.kv_task)
         x_E = float(self.n @ p) - self.x0_n
         v_E = float(self.n @ (J @ dq)[3:])
-        self.force_state, F_E = laws_force.normal_force(self.name, self.force_state, f_E, x_E,
+        self.force_state, F_E = laws5.normal_force(self.name, self.force_state, f_E, x_E,
                                                         v_E, self.gains, self.dt)
-        F = laws_force.select(F_pos, self.n, F_E)
+        F = laws5.select(F_pos, self.n, F_E)
         return LawOutput(J.T @ F + k, np.concatenate([dx, [f_E, F_E]]))
 
 
