@@ -35,6 +35,7 @@ nav:
   - Hosts and clusters: hosts.md
   - Realtime figures: realtime.md
   - Writing a law: writing-a-law.md
+  - Your own arm: your-own-arm.md
   - A node of your own: wire.md
   - Tests: tests.md
   - Scenario reference: scenario-reference.md

@@ -53,6 +53,10 @@ Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 Vec6 = Annotated[list[float], msgspec.Meta(min_length=6, max_length=6)]
 Gains3 = Annotated[list[Gain], msgspec.Meta(min_length=3, max_length=3)]  # three gains >= 0
 Gains6 = Annotated[list[Gain], msgspec.Meta(min_length=6, max_length=6)]  # six gains >= 0
+# one value per joint of the arm: its length is checked against the arm's n when the
+# scenario is composed (rig/scenario.py), which names the key, the arm and n
+VecN = Annotated[list[float], msgspec.Meta(min_length=1)]
+GainsN = Annotated[list[Gain], msgspec.Meta(min_length=1)]  # n gains >= 0
 
 C = TypeVar("C", bound=Config)
 

@@ -16,19 +16,19 @@ from forcerig.bus.config import (
     Config,
     Gains3,
     Gains6,
+    GainsN,
     NodeSetup,
     Vec3,
     Vec6,
+    VecN,
     vec,
     zeros,
 )
-from forcerig.robot import POINT_NAMES
 
 #: the paper's laws, by the names the law book gives them (controller.lawbook.paper); a
 #: scenario may also name a law of its own package (controller.lawbook)
 PAPER_LAWS = ("joint_pd", "task_pd", "hybrid", "impedance", "compensated",
               "force_impedance", "force_direct", "force_integral")
-Point = Literal[POINT_NAMES]  # type: ignore[valid-type]  # the arm's named points (robot.py)
 SampleWindow = Annotated[list[Annotated[int, NONNEGATIVE]],
                          msgspec.Meta(min_length=2, max_length=2)]
 
@@ -44,15 +44,16 @@ class ControllerCfg(Config, frozen=True):
     # the parameters of a law of your own (its Config); the paper's laws take none (their
     # gains are the keys of this section)
     params: dict[str, Any] = msgspec.field(default_factory=dict)
-    q_d: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # set point, rad: theta_d of (3.3a)
-    kp: Gains6 = vec(400.0, 400.0, 200.0, 20.0, 20.0, 10.0)  # N m/rad, K_p of (3.3a)
-    kv: Gains6 = vec(40.0, 40.0, 15.0, 0.6, 0.5, 0.15)  # N m s/rad, K_v of (3.3a)
+    # set point, rad, one per joint: theta_d of (3.3a)
+    q_d: VecN = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)
+    kp: GainsN = vec(400.0, 400.0, 200.0, 20.0, 20.0, 10.0)  # N m/rad, K_p of (3.3a), per joint
+    kv: GainsN = vec(40.0, 40.0, 15.0, 0.6, 0.5, 0.15)  # N m s/rad, K_v of (3.3a), per joint
     # task-space gains of (3.3b) [rotation x3; translation x3]: [N m/rad; N/m] and
     # [N m s/rad; N s/m]
     kp_task: Gains6 = vec(80.0, 80.0, 80.0, 3000.0, 3000.0, 3000.0)
     kv_task: Gains6 = vec(0.4, 0.4, 0.4, 200.0, 200.0, 200.0)
     kp_scale: Annotated[float, POSITIVE] = 1.0  # multiplies kp / kp_task (III-3 uses x1, x2, x4)
-    point: Point = "elbow"  # hybrid: the point of disturbance
+    point: str = "elbow"  # hybrid: the point of disturbance (a named point of the arm)
     kp1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid (3.10): N/m at the point
     kv1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid (3.10): N s/m at the point
     # F/T reading older than this many samples is stale
@@ -89,6 +90,14 @@ class _SensorRate(Protocol):
 
 class _ToolAndTimeout(Protocol):
     @property
+    def arm(self) -> str: ...
+    @property
+    def urdf(self) -> str: ...
+    @property
+    def base(self) -> str: ...
+    @property
+    def flange(self) -> str: ...
+    @property
     def tool_mass(self) -> float: ...
     @property
     def lockstep_timeout(self) -> float: ...
@@ -101,7 +110,8 @@ class _Surface(Protocol):
 
 class ControllerSetup(NodeSetup, Protocol):
     """What the controller reads of a scenario: its own section, and of the others only
-    what it is told as a model -- the sensor's rate, the tool's mass, the surface's normal
+    what it is told as a model -- the arm (its URDF), the sensor's rate, the tool's mass,
+    the surface's normal
     -- and the lockstep timeout (typed by shape here, so that it imports no other node)."""
 
     @property

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from forcerig.arm import arm_of
 from forcerig.controller import ftcomp, lawbook
 from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
@@ -25,7 +26,7 @@ Vec = NDArray[np.float64]
 def controller_model(scen: ControllerSetup) -> ArmModel:
     """The controller's model of the arm (Pinocchio, from the plant's URDF), with the tool
     it is told it carries; the theories use the same model."""
-    return ArmModel(tool=Tool(mass=scen.plant.tool_mass))
+    return ArmModel(tool=Tool(mass=scen.plant.tool_mass), spec=arm_of(scen.plant))
 
 
 def law_context(scen: ControllerSetup, model: ArmModel) -> LawContext:
@@ -59,7 +60,7 @@ class LawRunner:
 
     # -- F/T ----------------------------------------------------------------------
     def _sensor_pose(self, q: Vec) -> NDArray[np.float64]:
-        return self.model.link_rotation(q, 6)  # S is parallel to the flange
+        return self.model.flange_rotation(q)  # S is parallel to the flange
 
     @property
     def tared(self) -> bool:

@@ -44,6 +44,13 @@ class ModelError(RigError):
     """The robot model (URDF, parameter set) could not be loaded or is inconsistent."""
 
 
+class ArmError(ConfigError):
+    """The arm a scenario names cannot be run: its URDF is not a serial chain of revolute
+    joints from a fixed base to the flange, lacks a link named, has a joint without
+    limits or a link without inertia, or DART and Pinocchio read it differently. The
+    message names the file and the reason; the CLI exits 2 as for any bad scenario."""
+
+
 class RigTimeoutError(RigError, TimeoutError):
     """Something the rig waited for (readiness, a lockstep message) did not come."""
 

@@ -13,24 +13,30 @@ from forcerig.bus.config import (
     NONNEGATIVE,
     POSITIVE,
     Config,
-    Gains6,
+    GainsN,
     MayBeInfinite,
     NodeSetup,
     Vec3,
-    Vec6,
+    VecN,
     vec,
     zeros,
 )
-from forcerig.robot import POINT_NAMES
-
-Point = Literal[POINT_NAMES]  # type: ignore[valid-type]  # the arm's named points (robot.py)
 
 
 class PlantCfg(Config, frozen=True):
-    """The DART plant: initial state, actuator limits, watchdog."""
+    """The DART plant: the arm, its initial state, actuator limits, watchdog."""
 
-    q0: Vec6 = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # rad
-    dq0: Vec6 = zeros(6)  # rad/s
+    # the arm: puma560 (the paper's, 6 joints) | panda (Franka Emika Panda, 7 joints); the
+    # per-joint keys (plant.q0, plant.dq0, plant.hold_damping, controller.q_d, .kp, .kv)
+    # have one value per joint, and their defaults are the PUMA's
+    arm: str = "puma560"
+    # a URDF of your own instead (a path, relative to the scenario's folder, or
+    # package:resource): a serial chain of revolute joints (docs/your-own-arm.md)
+    urdf: str = ""
+    base: str = ""  # the chain's fixed base link ("": the arm's; for a urdf, its root link)
+    flange: str = ""  # the link the F/T sensor is mounted on ("": the arm's; needed with urdf)
+    q0: VecN = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # rad, one per joint
+    dq0: VecN = zeros(6)  # rad/s, one per joint
     tool_mass: Annotated[float, NONNEGATIVE] = 1.0  # kg, tool welded behind the F/T sensor
     # commands above this times the torque limit are refused
     absurd_factor: Annotated[float, POSITIVE] = 10.0
@@ -41,7 +47,7 @@ class PlantCfg(Config, frozen=True):
     # wall s a lockstep plant waits for a command
     lockstep_timeout: Annotated[float, POSITIVE] = 5.0
     # watchdog hold: joint damping added to gravity compensation, N m s/rad
-    hold_damping: Gains6 = vec(20.0, 20.0, 10.0, 0.5, 0.5, 0.2)
+    hold_damping: GainsN = vec(20.0, 20.0, 10.0, 0.5, 0.5, 0.2)
     # N: a contact force above this stops the run (unstable)
     force_limit: Annotated[float, POSITIVE] = 400.0
     # rad/s: a joint faster than this stops the run (unstable)
@@ -67,7 +73,8 @@ class DisturbanceCfg(Config, frozen=True):
 
     # none | constant | step | ramp | sinusoid | pulse
     kind: Literal["none", "constant", "step", "ramp", "sinusoid", "pulse"] = "none"
-    point: Point = "tip"  # named point: tip | elbow | wrist | flange
+    # a named point of the arm: tip | flange | a moving link's name | the PUMA's elbow, wrist
+    point: str = "tip"
     force: Vec3 = vec(0.0, 0.0, 0.0)  # N, world (sinusoid: amplitude)
     offset: Vec3 = vec(0.0, 0.0, 0.0)  # N, world, added (sinusoid mean)
     t_on: Annotated[float, NONNEGATIVE] = 0.0  # s: step/ramp/pulse start

@@ -27,6 +27,7 @@ import dartpy as dart
 import numpy as np
 from numpy.typing import NDArray
 
+from forcerig.arm import arm_of
 from forcerig.bus.clock import make_clock
 from forcerig.bus.linkrx import ReceivingEnd, receiving_end
 from forcerig.bus.mailbox import ByStep
@@ -76,7 +77,8 @@ class Plant:
         self.world = dart.simulation.World()
         self.world.setTimeStep(scen.run.dt)
         self.world.setGravity(np.array([0.0, 0.0, -9.81]))
-        self.arm: Arm = load_arm(self.world, Tool(mass=scen.plant.tool_mass))
+        self.arm: Arm = load_arm(self.world, Tool(mass=scen.plant.tool_mass), arm_of(scen.plant))
+        self.n = self.arm.spec.n
         self.skel = self.arm.skeleton
         self.skel.setPositions(np.asarray(scen.plant.q0, dtype=float))
         self.skel.setVelocities(np.asarray(scen.plant.dq0, dtype=float))
@@ -129,12 +131,12 @@ class Plant:
 
     def check_torque(self, tau: list[float]) -> tuple[Vec | None, str]:
         """Validate a commanded torque: (torque to apply or None if refused, status)."""
-        if len(tau) != 6:
-            return None, "refused: not 6 finite numbers"
+        if len(tau) != self.n:
+            return None, f"refused: not {self.n} finite numbers"
         t = np.asarray(tau, dtype=float)
         over = float((np.abs(t) * self._inv_limit).max())  # NaN if any is NaN (inf: inf)
         if not math.isfinite(over):
-            return None, "refused: not 6 finite numbers"
+            return None, f"refused: not {self.n} finite numbers"
         if over > self.scen.plant.absurd_factor:
             return None, f"refused: absurd torque (> {self.scen.plant.absurd_factor:g} x limit)"
         if over > 1.0:
@@ -185,7 +187,7 @@ class PlantNode:
         self.latest: tuple[Command, int] | None = None  # realtime: the newest fresh command
         self.gate: Gate[Command] = Gate(scen.run.dt, scen.plant.watchdog,
                                         scen.plant.stale_command)
-        self.tau_applied = np.zeros(6)
+        self.tau_applied = np.zeros(self.plant.n)
         self.cmd_info = (-1, -1, 0, 0)  # step, seq, arrived, first applied
         self.mode = "hold"
         self.held_for = HOLD_NONE  # why the arm was held at the previous step (plant.gate)

@@ -22,12 +22,13 @@ from typing import Annotated, Any
 
 import msgspec
 
+from forcerig.arm import ArmSpec, arm_of, is_resource, resolve_urdf
 from forcerig.bus.config import Config, LinkCfg, RunCfg, Vec3, Vec6, from_table
 from forcerig.bus.impair import LINKS
 from forcerig.controller import lawbook
 from forcerig.controller.config import ControllerCfg
 from forcerig.controller.lawbook import find as lawfind
-from forcerig.errors import ConfigError
+from forcerig.errors import ArmError, ConfigError
 from forcerig.plant.config import DisturbanceCfg, EnvironmentCfg, PlantCfg
 from forcerig.sensor.config import SensorCfg
 
@@ -170,9 +171,16 @@ def from_dict(data: dict[str, Any], file: str | None = None) -> Scenario:
         # validate each variant now, so a bad one fails before anything starts
         base = {k: v for k, v in data.items() if k != "variants"}
         from_dict(apply_overrides(base, table, file, f"variants.{vname}"), file)
+    plant = sections["plant"]
+    if plant.urdf:  # a path relative to the scenario's folder, absolute from here on
+        where = Path(file).resolve().parent if file else Path.cwd()
+        sections["plant"] = msgspec.structs.replace(
+            plant, urdf=plant.urdf if is_resource(plant.urdf)
+            else str(resolve_urdf(plant.urdf, where)))
     scen = Scenario(**sections, variants=variants, source=file or "")
     check_consistency(scen, file)
     return scen
+
 
 
 @functools.cache
@@ -199,8 +207,42 @@ def is_number_key(s: Scenario, key: str) -> bool:
     return key_type(s, key) in (float, int)
 
 
+#: the keys with one value per joint of the arm
+PER_JOINT = ("plant.q0", "plant.dq0", "plant.hold_damping", "controller.q_d", "controller.kp",
+             "controller.kv")
+
+
+def arm(s: Scenario) -> ArmSpec:
+    """The arm the scenario runs, read and checked from its URDF (ArmError if it cannot)."""
+    return arm_of(s.plant)
+
+
+def check_arm(s: Scenario, file: str | None) -> ArmSpec:
+    """The arm, and the keys that depend on it: one value per joint, points it has."""
+    try:
+        spec = arm(s)
+    except ArmError as exc:  # the scenario's file and key, then the URDF's and the reason
+        raise ArmError(f"{exc.file}: {exc.message}" if exc.file else exc.message, file=file,
+                       key=exc.key or ("plant.urdf" if s.plant.urdf else "plant.arm")) from None
+    for key in PER_JOINT:
+        sec, _, name = key.partition(".")
+        got = len(getattr(getattr(s, sec), name))
+        if got != spec.n:
+            raise ConfigError(f"got {got} values, but the arm {spec.name} has n = {spec.n} joints "
+                              f"({', '.join(spec.joints)}): give {spec.n}", file=file, key=key)
+    points = [("disturbance.point", s.disturbance.point)]
+    if s.controller.law == "hybrid":  # the only law that holds a point of its own
+        points.append(("controller.point", s.controller.point))
+    for key, point in points:
+        if point not in spec.points:
+            raise ConfigError(f"{point!r} is not a point of the arm {spec.name}; allowed: "
+                              f"{', '.join(spec.points)}", file=file, key=key)
+    return spec
+
+
 def check_consistency(s: Scenario, file: str | None) -> None:
     """Cross-field rules that single fields cannot express."""
+    check_arm(s, file)
     b = s.bisect
     if b.key and not is_number_key(s, b.key):
         raise ConfigError("must name a number of the scenario, e.g. controller.d_des_n, or "

@@ -9,13 +9,14 @@ M from the kinetic energy of finite-difference link velocities.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-import forcerig.plant.model as plant_model
+from forcerig.arm import load_arm_spec
 from forcerig.controller.arm_model import ArmModel
 from forcerig.errors import ModelError
 from forcerig.plant.make_urdf import URDF_PATH, build_urdf
@@ -308,12 +309,12 @@ def test_only_the_tool_tip_can_collide():
     assert colliding == [("tool", "SphereShape")]
 
 
-def test_unloadable_urdf_raises_model_error(tmp_path, monkeypatch):
+def test_unloadable_urdf_raises_model_error(tmp_path):
+    # the PUMA's file, damaged after the rig read it
     bad = tmp_path / "broken.urdf"
     bad.write_text("<robot name='x'><link name='a'>", encoding="utf-8")
-    monkeypatch.setattr(plant_model, "URDF_PATH", bad)
     with pytest.raises(ModelError, match=r"broken\.urdf"):
-        load_arm()
+        load_arm(spec=dataclasses.replace(load_arm_spec(), file=bad))
 
 
 @pytest.mark.parametrize(

@@ -16,10 +16,10 @@ import dartpy as dart
 import numpy as np
 import pytest
 
+from forcerig.arm import TIP_RADIUS
 from forcerig.controller.arm_model import ArmModel
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import build_environment
-from forcerig.plant.make_urdf import TIP_RADIUS
 from forcerig.plant.model import URDF_PATH
 from forcerig.plant.node import Plant
 from forcerig.rig.scenario import DisturbanceCfg, EnvironmentCfg, from_dict

@@ -132,10 +132,30 @@ BAD_CASES = {
         "disturbance.point",
         ["tip", "elbow", "wrist", "flange"],
     ),
-    "wrong_length_vec6": (
+    "wrong_length_per_joint": (  # one value per joint: the arm's n, named with the arm
         "[controller]\nkp = [1, 2, 3, 4, 5]\n",
         "controller.kp",
+        ["got 5 values", "the arm puma560 has n = 6 joints", "give 6"],
+    ),
+    "wrong_length_vec6": (
+        "[controller]\nkp_task = [1, 2, 3, 4, 5]\n",
+        "controller.kp_task",
         ["got 5 values", "allowed: 6 finite numbers, each >= 0"],
+    ),
+    "negative_per_joint_gain": (
+        "[controller]\nkv = [1, 2, 3, 4, 5, -6]\n",
+        "controller.kv[5]",
+        [">= 0"],
+    ),
+    "unknown_arm": (
+        "[plant]\narm = \"kuka\"\n",
+        "plant.arm",
+        ["unknown arm 'kuka'", "allowed: puma560, panda"],
+    ),
+    "point_not_of_the_arm": (
+        "[disturbance]\npoint = \"knee\"\n",
+        "disturbance.point",
+        ["'knee' is not a point of the arm puma560", "allowed: tip, flange, link1"],
     ),
     "wrong_length_vec3": (
         "[disturbance]\nforce = [1, 2, 3, 4]\n",

@@ -175,7 +175,8 @@ def law_params(cls: type[ControlLaw], table: dict[str, Any], spec: str,
 
 
 def checked(law: ControlLaw, spec: str, x: LawInput) -> LawOutput:
-    """``law.step(x)``, held to its contract: a LawOutput whose tau is 6 finite numbers."""
+    """``law.step(x)``, held to its contract: a LawOutput whose tau is n finite numbers,
+    one per joint of the arm (as many as q has)."""
     try:
         out = law.step(x)
     except Exception as exc:
@@ -184,8 +185,9 @@ def checked(law: ControlLaw, spec: str, x: LawInput) -> LawOutput:
     if not isinstance(out, LawOutput):
         raise LawError(f"step returned {type(out).__name__}, not a LawOutput", law=spec)
     tau = out.tau
-    if not isinstance(tau, np.ndarray) or tau.shape != (6,):
-        raise LawError(f"step's tau must be 6 joint torques, got {np.shape(tau)}", law=spec)
+    n = len(x.q)
+    if not isinstance(tau, np.ndarray) or tau.shape != (n,):
+        raise LawError(f"step's tau must be {n} joint torques, got {np.shape(tau)}", law=spec)
     if not math.isfinite(float(tau.sum())):  # NaN and inf propagate into the sum
         raise LawError(f"step gave a non-finite torque {tau.tolist()} at state {x.step} "
                        f"(t = {x.t:g} s)", law=spec)

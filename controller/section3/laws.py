@@ -52,9 +52,12 @@ class JointPD:
     kv: Vec  # N m s / rad, diagonal of K_v
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "q_d", _vec("controller.q_d", self.q_d, 6))
-        object.__setattr__(self, "kp", _vec("controller.kp", self.kp, 6, nonneg=True))
-        object.__setattr__(self, "kv", _vec("controller.kv", self.kv, 6, nonneg=True))
+        # the arm's joints: the length two of the three agree on (the odd one is named)
+        sizes = [np.size(self.q_d), np.size(self.kp), np.size(self.kv)]
+        n = max(sizes, key=sizes.count)
+        object.__setattr__(self, "q_d", _vec("controller.q_d", self.q_d, n))
+        object.__setattr__(self, "kp", _vec("controller.kp", self.kp, n, nonneg=True))
+        object.__setattr__(self, "kv", _vec("controller.kv", self.kv, n, nonneg=True))
         if np.any(self.kp <= 0):
             raise ConfigError("K_p must be positive definite (every kp > 0)", key="controller.kp")
 

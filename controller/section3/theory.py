@@ -66,7 +66,7 @@ def theta_ss_law(model: ArmModel, law: Law, q0: Vec, F: Vec, point: str) -> Vec:
     """
 
     def residual(q: Vec) -> Vec:
-        tau, _ = law(q, np.zeros(6))
+        tau, _ = law(q, np.zeros(len(q)))
         J = model.point_jacobian(q, point)[3:, :]
         return tau - model.gravity(q) + J.T @ F
 
@@ -82,14 +82,15 @@ def linearise(model: ArmModel, law: Law, q_eq: Vec, F: Vec, point: str,
     """
 
     def static(q: Vec) -> Vec:
-        tau, _ = law(q, np.zeros(6))
+        tau, _ = law(q, np.zeros(len(q)))
         J = model.point_jacobian(q, point)[3:, :]
         return tau - model.gravity(q) + J.T @ F
 
-    K = np.zeros((6, 6))
-    D = np.zeros((6, 6))
-    for i in range(6):
-        e = np.zeros(6)
+    n = len(q_eq)  # the arm's joints
+    K = np.zeros((n, n))
+    D = np.zeros((n, n))
+    for i in range(n):
+        e = np.zeros(n)
         e[i] = h
         K[:, i] = -(static(q_eq + e) - static(q_eq - e)) / (2 * h)
         D[:, i] = -(law(q_eq, e)[0] - law(q_eq, -e)[0]) / (2 * h)
@@ -113,7 +114,8 @@ def sinusoid_bound(model: ArmModel, law: Law, q_eq: Vec, F_mean: Vec, F_amp: Vec
 
 def closed_loop_poles(M: Mat, D: Mat, K: Mat) -> NDArray[np.complex128]:
     """Eigenvalues of the linearised continuous-time closed loop."""
-    A = np.block([[np.zeros((6, 6)), np.eye(6)],
+    n = len(M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)],
                   [-np.linalg.solve(M, K), -np.linalg.solve(M, D)]])
     return np.linalg.eigvals(A)
 
@@ -125,7 +127,7 @@ def sampled_poles(M: Mat, D: Mat, K: Mat, dt: float, delay: int) -> NDArray[np.c
     controller's torque -K q - D v computed at step k is applied at step k + delay.
     Stable iff every pole lies inside the unit circle.
     """
-    n = 6
+    n = len(M)  # the arm's joints
     Minv = np.linalg.inv(M)
     # state: [q, v, u_1 .. u_delay] where u_i is the torque computed i steps ago
     size = 2 * n + delay * n

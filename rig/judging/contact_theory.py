@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import root
 
+from forcerig.arm import TIP_RADIUS
 from forcerig.controller.runner import controller_model
 from forcerig.controller.section5 import laws as laws5
 from forcerig.controller.section5 import theory as tf
 from forcerig.errors import RigError
-from forcerig.plant.make_urdf import TIP_RADIUS
 from forcerig.rig.scenario import Scenario, loop_delay_steps
 
 
@@ -138,7 +138,7 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
 
     The 1-D loop of the paper (and of ``force_loop``) assumes the position-controlled
     directions do not touch the force direction; through (J M^-1 J^T)^-1 they do
-    (5.16). Here the six joints are kept: linearised about q_d, the task PD (3.3b) on the
+    (5.16). Here every joint of the arm is kept: linearised about q_d, the task PD (3.3b) on the
     complement of n, the force law along n, the surface rigidly coupled to the tip along
     n (mass M_E, explicit spring K_E and damper D_E), the F/T reading = the force on the
     surface plus the tool's inertia along n, DART's semi-implicit Euler, and the command
@@ -149,8 +149,9 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
     q = np.asarray(c.q_d, dtype=float)
     M = model.mass_matrix(q)
     J = model.point_jacobian(q, "tip")
+    nj = len(q)  # the arm's joints
     n = force_direction(scen)
-    Jn = n @ J[3:, :]  # 1x6
+    Jn = n @ J[3:, :]  # 1 x nj
     dt = scen.run.dt
     d = loop_delay_steps(scen)
     rigid = e.kind == "wall"
@@ -166,15 +167,15 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
     Mt = M + M_E * np.outer(Jn, Jn)
     if rigid:  # the tip cannot move along n: project the motion onto Jn q = 0
         Minv_Jn = np.linalg.solve(M, Jn)
-        Nproj = np.eye(6) - np.outer(Minv_Jn, Jn) / float(Jn @ Minv_Jn)
+        Nproj = np.eye(nj) - np.outer(Minv_Jn, Jn) / float(Jn @ Minv_Jn)
     g_n = laws5.ForceGains(0.0, d_des=gain, kp=c.kp_n, kv=c.kv_n, k_f=gain)
-    size = 6 + 6 + 1 + 1 + 6 * d
+    size = nj + nj + 1 + 1 + nj * d  # [dq, v, f, the law's memory, the torques in flight]
     A = np.zeros((size, size))
     for i in range(size):
         z = np.zeros(size)
         z[i] = 1.0
-        dq, v, f, cst = z[:6], z[6:12], z[12], z[13]
-        queue = [z[14 + 6 * j: 20 + 6 * j] for j in range(d)]
+        dq, v, f, cst = z[:nj], z[nj:2 * nj], z[2 * nj], z[2 * nj + 1]
+        queue = [z[2 * nj + 2 + nj * j: 2 * nj + 2 + nj * (j + 1)] for j in range(d)]
         x_n, v_n = float(Jn @ dq), float(Jn @ v)
         F_pos = -kp * (J @ dq) - kv * (J @ v)
         # the force law along n as the paper writes it (deviations: f_des = 0)

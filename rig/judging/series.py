@@ -84,7 +84,7 @@ def section_iii(log: Log, scen: Scenario, pred: dict[str, Any]) -> Series:
                       "disturbance")
     if law == "joint_pd":  # the states' own times: a log short of some truths still plots
         states = log.get(schema.STATE)
-        q = column(states, "q", float).reshape(-1, 6)
+        q = column(states, "q", float).reshape(-1, len(scen.controller.q_d))
         e = np.linalg.norm(q - np.asarray(scen.controller.q_d), axis=1)
         th = np.asarray(pred["theta_ss (3.5)"])
         return Series(column(states, "t", float), e, "|theta - theta_d| (rad)",

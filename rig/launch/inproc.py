@@ -43,6 +43,8 @@ from forcerig.bus.inproc import Hub, InprocRuntime
 from forcerig.bus.node import body_crashed, body_ended
 from forcerig.bus.schema import Event
 from forcerig.errors import ConfigError, LawError, RigError
+from forcerig.rig import scenario
+from forcerig.rig.launch.armcheck import check_arm_models
 from forcerig.rig.launch.orchestrator import (
     CanRecording,
     Orchestrator,
@@ -243,6 +245,10 @@ def launch(scen: Scenario, out: Path, setup: Setup | None = None, *, progress: b
     """One run of ``scen`` on the transport ``setup`` names: over Zenoh (the
     :class:`~rig.launch.orchestrator.Orchestrator`) or in this process (:class:`InprocRun`)."""
     setup = setup or Setup()
+    spec = scenario.arm(scen)
+    check_arm_models(spec)  # a user's arm: DART and Pinocchio must agree
+    if not spec.is_puma:  # the paper's arm goes without saying
+        print(f"[rig] {spec.describe()}", file=sys.stderr, flush=True)
     if setup.transport == "inproc":
         return InprocRun(scen, out, prefix=setup.prefix, progress=progress, live=live).run()
     return Orchestrator(scen, out, setup, progress=progress, live=live).run()

@@ -61,7 +61,7 @@ from forcerig.errors import (
     RigError,
     RigTimeoutError,
 )
-from forcerig.plant.make_urdf import URDF_PATH
+from forcerig.rig import scenario
 from forcerig.rig.launch import machine
 from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError
 from forcerig.rig.launch.machine import HostWindow
@@ -255,11 +255,13 @@ def new_recorder(scen: Scenario, out: Path, prefix: str, live: LiveSink | None
     to add to the finished log (realtime, not watched live: drawing the arm during the run
     would take CPU from the loops), else None."""
     run = scen.run
-    viz = Viz.for_scenario(scen, URDF_PATH, prefix, run.viz_rate) if run.viz_rate else None
+    arm = scenario.arm(scen)  # its URDF as the rig loads it: what the view draws
+    viz = Viz.for_scenario(scen, arm.urdf, f"{arm.file}", prefix, run.viz_rate) \
+        if run.viz_rate else None
     after = viz if run.clock == "realtime" and live is None else None
     rec = Recorder(out, prefix, clock=run.clock, dt=run.dt, viz=None if after else viz,
                    live=live)
-    rec.attach("puma560.urdf", "application/xml", URDF_PATH.read_bytes())
+    rec.attach(f"{arm.name}.urdf", "application/xml", arm.urdf.encode())
     rec.attach(DBC_RESOURCE, "text/x-dbc", DBC_PATH.read_bytes())
     return rec, after
 

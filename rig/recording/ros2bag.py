@@ -59,7 +59,7 @@ uint8[8] data
 """
 
 FT_FRAME = "ft_sensor"  # the wrenches' frame id
-URDF_ATTACHMENT = "puma560.urdf"
+URDF_ATTACHMENT = "puma560.urdf"  # the PUMA's; any arm's log attaches its NAME.urdf
 
 
 class Ros2Bag(msgspec.Struct, frozen=True):
@@ -93,7 +93,7 @@ def _scan(path: Path) -> tuple[dict[str, dict[str, str]], str, int]:
                 raise ValueError("no summary")
             meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             urdf = next((a.data.decode() for a in reader.iter_attachments()
-                         if a.name == URDF_ATTACHMENT), "")
+                         if a.name.endswith(".urdf")), "")
             total = summary.statistics.message_count if summary.statistics else 0
     except Exception as exc:  # an unfinished or damaged log: refused as a whole
         raise RigError(f"{path}: not a finished log ({type(exc).__name__}: {exc}); "

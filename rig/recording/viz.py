@@ -328,10 +328,11 @@ class Viz:
         }
 
     @classmethod
-    def for_scenario(cls, scen: Any, urdf: Path, prefix: str = schema.PREFIX,
-                     rate_hz: float = RATE_HZ) -> Viz:
-        """The view of a scenario's run: its dt, its surface (none when free), its f_des."""
-        joints, visuals = parse_urdf(urdf.read_text(), str(urdf))
+    def for_scenario(cls, scen: Any, urdf: str, source: str = "URDF",
+                     prefix: str = schema.PREFIX, rate_hz: float = RATE_HZ) -> Viz:
+        """The view of a scenario's run: its arm (``urdf``, the text of the URDF the rig
+        loads, read from ``source``), dt, surface (none when free), f_des."""
+        joints, visuals = parse_urdf(urdf, source)
         env = scen.environment
         force_law = str(scen.controller.law).startswith("force")
         return cls(joints, visuals, scen.run.dt, prefix, rate_hz,
@@ -515,7 +516,7 @@ def picture(log_path: Path, out: Path, at: float | None = None) -> tuple[Path, i
                      if a.name.endswith(".urdf")), None)
     if urdf is None:
         raise ModelError(f"{log_path}: no URDF attached (a log of an older rig?)")
-    joints, _ = parse_urdf(urdf, f"{log_path}: puma560.urdf")
+    joints, _ = parse_urdf(urdf, f"{log_path}: its URDF")
     log = read_log(log_path)
     states = {m["step"]: m for m in log.get(schema.STATE)}
     truths = {m["step"]: m for m in log.get(schema.TRUTH)}
