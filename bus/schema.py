@@ -157,9 +157,10 @@ class JointState(Message, frozen=True):
     t: Annotated[float, doc("simulation time k*dt, s")]
     seq: Annotated[int, doc("per-sender sequence number")]
     send_ns: Annotated[int, doc("sender monotonic time, ns")]
-    q: Annotated[list[float], doc("joint positions, rad (DH convention)")]
-    dq: Annotated[list[float], doc("joint velocities, rad/s")]
-    tau: Annotated[list[float], doc("torque applied during the step that led here, N m")]
+    q: Annotated[list[float], doc("joint positions, rad: n, the arm's joints in its URDF "
+                                   "chain's order (the PUMA's: its DH angles)")]
+    dq: Annotated[list[float], doc("joint velocities, rad/s, n (as q)")]
+    tau: Annotated[list[float], doc("torque applied during the step that led here, N m, n (as q)")]
     cmd_step: Annotated[int, doc(
         "step of the state the applied command answered; -1 = hold torque")]
     cmd_seq: Annotated[int, doc("seq of the applied command; -1 if none")]
@@ -199,7 +200,8 @@ class Command(Message, frozen=True):
     step: Annotated[int, doc("step of the JointState this command answers")]
     seq: Annotated[int, doc("per-sender sequence number")]
     send_ns: Annotated[int, doc("sender monotonic time, ns")]
-    tau: Annotated[list[float], doc("commanded joint torque, N m")]
+    tau: Annotated[list[float], doc("commanded joint torque, N m: n, one per joint "
+                                     "of the arm (as JointState.q)")]
     state_seq: Annotated[int, doc("seq of the JointState used")]
     state_recv_ns: Annotated[int, doc(
         "controller monotonic time that state arrived in its process (after the link's "

@@ -53,6 +53,10 @@ class ControllerCfg(Config, frozen=True):
     kp_task: Gains6 = vec(80.0, 80.0, 80.0, 3000.0, 3000.0, 3000.0)
     kv_task: Gains6 = vec(0.4, 0.4, 0.4, 200.0, 200.0, 200.0)
     kp_scale: Annotated[float, POSITIVE] = 1.0  # multiplies kp / kp_task (III-3 uses x1, x2, x4)
+    # N m s/rad: an arm of more than six joints damps its self-motion (the null space of
+    # the tip's Jacobian) under the task-space laws with this gain (not the paper's: its
+    # arm has six; no effect on one of six or fewer)
+    kv_null: Annotated[float, NONNEGATIVE] = 2.0
     point: str = "elbow"  # hybrid: the point of disturbance (a named point of the arm)
     kp1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid (3.10): N/m at the point
     kv1: Gains3 = vec(0.0, 0.0, 0.0)  # hybrid (3.10): N s/m at the point
@@ -99,6 +103,8 @@ class _ToolAndTimeout(Protocol):
     def flange(self) -> str: ...
     @property
     def tool_mass(self) -> float: ...
+    @property
+    def tool_length(self) -> float: ...
     @property
     def lockstep_timeout(self) -> float: ...
 

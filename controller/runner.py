@@ -18,7 +18,7 @@ from forcerig.controller.arm_model import ArmModel
 from forcerig.controller.config import ControllerSetup
 from forcerig.controller.lawbook import LawContext, LawInput, LawOutput
 from forcerig.controller.lawbook import find as lawfind
-from forcerig.robot import Tool
+from forcerig.robot import cylinder_tool
 
 Vec = NDArray[np.float64]
 
@@ -26,7 +26,8 @@ Vec = NDArray[np.float64]
 def controller_model(scen: ControllerSetup) -> ArmModel:
     """The controller's model of the arm (Pinocchio, from the plant's URDF), with the tool
     it is told it carries; the theories use the same model."""
-    return ArmModel(tool=Tool(mass=scen.plant.tool_mass), spec=arm_of(scen.plant))
+    return ArmModel(tool=cylinder_tool(scen.plant.tool_mass, scen.plant.tool_length),
+                    spec=arm_of(scen.plant))
 
 
 def law_context(scen: ControllerSetup, model: ArmModel) -> LawContext:

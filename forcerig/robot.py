@@ -84,6 +84,7 @@ __all__ = [
     "DHLink",
     "Tool",
     "cylinder_inertia",
+    "cylinder_tool",
 ]
 
 #: Standard gravity used throughout the rig [m/s^2].
@@ -309,6 +310,17 @@ class Tool(_ArrayValue):
 
 #: The tool the simulator's URDF is generated with (1 kg cylinder, tip 0.12 m out).
 DEFAULT_TOOL = Tool()
+
+
+def cylinder_tool(mass: float, length: float = TOOL_CYLINDER_LENGTH) -> Tool:
+    """The rig's tool as a scenario gives it (``plant.tool_mass``, ``plant.tool_length``):
+    a solid cylinder of radius 0.035 m along the flange's z axis, from the sensor to the
+    tip at its far end. The default length is :data:`DEFAULT_TOOL`'s, number for number."""
+    if length == TOOL_CYLINDER_LENGTH:
+        return Tool(mass=mass)
+    return Tool(mass=mass, com=np.array([0.0, 0.0, length / 2]),
+                inertia=cylinder_inertia(mass, TOOL_CYLINDER_RADIUS, length),
+                tip=np.array([0.0, 0.0, length]))
 
 #: Named points of the arm: name -> (link index 1..6, offset in that link's DH frame {j}).
 #:

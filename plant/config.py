@@ -38,6 +38,8 @@ class PlantCfg(Config, frozen=True):
     q0: VecN = vec(0.0, 0.6, 2.6, 0.0, 0.6, 0.0)  # rad, one per joint
     dq0: VecN = zeros(6)  # rad/s, one per joint
     tool_mass: Annotated[float, NONNEGATIVE] = 1.0  # kg, tool welded behind the F/T sensor
+    # m: the tool, a cylinder along the flange's z, from the sensor to its tip
+    tool_length: Annotated[float, POSITIVE] = 0.12
     # commands above this times the torque limit are refused
     absurd_factor: Annotated[float, POSITIVE] = 10.0
     # s without a fresh command (realtime) before the arm is held

@@ -1,4 +1,5 @@
-"""The plant process: the DART PUMA 560 in its environment, stepped by the rig's clock.
+"""The plant process: the DART arm (the PUMA 560 by default) in its environment, stepped
+by the rig's clock.
 
 Each step it publishes the joint state (to the controller) and the truth (true wrist
 wrench, contact, disturbance: to the sensor and the log), applies the latest torque
@@ -38,7 +39,7 @@ from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import Environment, build_environment
 from forcerig.plant.gate import HOLD_NONE, Gate
 from forcerig.plant.model import Arm, load_arm, true_wrench_at_sensor
-from forcerig.robot import Tool
+from forcerig.robot import cylinder_tool
 
 Vec = NDArray[np.float64]
 
@@ -77,7 +78,8 @@ class Plant:
         self.world = dart.simulation.World()
         self.world.setTimeStep(scen.run.dt)
         self.world.setGravity(np.array([0.0, 0.0, -9.81]))
-        self.arm: Arm = load_arm(self.world, Tool(mass=scen.plant.tool_mass), arm_of(scen.plant))
+        tool = cylinder_tool(scen.plant.tool_mass, scen.plant.tool_length)
+        self.arm: Arm = load_arm(self.world, tool, arm_of(scen.plant))
         self.n = self.arm.spec.n
         self.skel = self.arm.skeleton
         self.skel.setPositions(np.asarray(scen.plant.q0, dtype=float))

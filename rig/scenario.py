@@ -293,6 +293,12 @@ def tracker_delay_steps(s: Scenario) -> int:
     return s.link.command_delay + st["command"] + st["state"]
 
 
+def arm_scenarios(arm: str) -> Path:
+    """The folder of an arm's scenarios: the PUMA's (the paper's) are ``scenarios/``,
+    another built-in arm's ``scenarios/ARM/`` (``panda/demo``, ``panda/III-1``)."""
+    return SCENARIO_DIR if arm == "puma560" else SCENARIO_DIR / arm
+
+
 def resolve_path(name: str) -> Path:
     """A scenario file: a path, or a name (``III-1``) in the scenarios folder."""
     p = Path(name)

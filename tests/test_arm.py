@@ -222,3 +222,81 @@ def test_the_pumas_points_keep_their_names_and_every_moving_link_is_one():
     assert {"tip", "flange", "elbow", "wrist"} <= set(spec.points)
     assert {f"link{j}" for j in range(1, 7)} <= set(spec.points)
     assert json.dumps(spec.points["elbow"]) == json.dumps(["link2", [0.4318, 0.0, 0.0]])
+
+
+# ---- the Panda's scenarios: its demo and its rows of the paper ---------------------------
+
+
+def _cli(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "forcerig.rig.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_forcerig_paper_arm_panda_lists_and_reproduces_its_rows(tmp_path):
+    listed = _cli("paper", "--arm", "panda", "--list", cwd=tmp_path)
+    assert listed.returncode == 0, listed.stderr
+    rows = [line.split()[0] for line in listed.stdout.splitlines()[1:5]]
+    assert rows == ["III-1", "III-2", "III-3", "V-5"], listed.stdout
+    p = _cli("paper", "--arm", "panda", "--transport", "inproc", "--no-progress", "--out",
+             str(tmp_path / "paper"), cwd=tmp_path)
+    assert p.returncode == 0, p.stdout + p.stderr[-3000:]
+    assert "4 of 4 rows agree" in p.stdout, p.stdout
+    assert (tmp_path / "paper" / "report.md").is_file()
+
+
+def test_forcerig_demo_arm_panda_in_lockstep_gives_the_papers_verdicts(tmp_path):
+    # the realtime demo's three runs with a one-sample delay injected, deterministic
+    p = _cli("demo", "--arm", "panda", "--clock", "lockstep", "--transport", "inproc",
+             "--link", "command.delay=1ms", "--no-progress", "--out", str(tmp_path / "d"),
+             cwd=tmp_path)
+    said = p.stdout + p.stderr
+    assert p.returncode == 0, said[-4000:]
+    assert "arm panda (panda.urdf): 7 joints" in said
+    assert said.count("[rig] arm panda") == 1  # said once, not once a run
+    assert "verdict: the paper's claims REPRODUCED" in p.stdout, p.stdout
+    assert (tmp_path / "d" / "demo-force.png").is_file()
+
+
+def test_demo_arm_refuses_a_file_of_ones_own(tmp_path):
+    p = _cli("demo", str(ROOT / "scenarios" / "demo.toml"), "--arm", "panda", cwd=tmp_path)
+    assert p.returncode == 2 and "--arm panda runs that arm's scenarios by name" in p.stderr
+
+
+# ---- the PUMA: what it recorded before any arm came from a URDF, bit for bit ------------
+
+
+def test_the_puma_records_bit_for_bit_what_it_did_before_arms_came_from_urdfs(tmp_path):
+    # tests/data/puma-lockstep.json: the fingerprints of these runs on the rig of the
+    # commit before (a4e75b7), made with the same command; one row of every paper law
+    want = json.loads((ROOT / "tests" / "data" / "puma-lockstep.json").read_text())["runs"]
+    rows = sorted({name.split(".")[0] for name in want})
+    out = tmp_path / "now.json"
+    p = subprocess.run([sys.executable, str(ROOT / "bench" / "lockstep_hash.py"),
+                        "--transport", "inproc", "--set", "run.duration=0.8",
+                        "--out", str(out), *rows], cwd=ROOT, capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0, p.stdout + p.stderr
+    got = {k: v["topics"] for k, v in json.loads(out.read_text()).items()}
+    assert sorted(got) == sorted(want)
+    differ = {run: [t for t in want[run] if got[run].get(t) != want[run][t]] for run in want}
+    assert not any(differ.values()), differ
+
+
+def test_plant_tool_length_moves_the_tip_in_the_plant_and_the_controllers_model():
+    from forcerig.robot import DEFAULT_TOOL, cylinder_tool
+
+    assert cylinder_tool(1.0) == DEFAULT_TOOL  # the default is the URDF's tool, exactly
+    spec = load_arm_spec("panda")
+    tool = cylinder_tool(1.5, 0.2)
+    arm = load_arm(dart.simulation.World(), tool, spec)
+    model = ArmModel(tool=tool, spec=spec)
+    q = np.array([0.1, -0.5, 0.2, -2.0, 0.1, 1.6, 0.3])
+    arm.skeleton.setPositions(q)
+    body, off = arm.point("tip")
+    R, tip = model.tip_pose(q)
+    np.testing.assert_allclose(tip, body.getWorldTransform().multiply(off), atol=1e-12)
+    np.testing.assert_allclose(tip, model.point_position(q, "flange") + 0.2 * R[:, 2],
+                               atol=1e-12)
+    np.testing.assert_allclose(model.mass_matrix(q), arm.skeleton.getMassMatrix(), atol=1e-9)
+    with pytest.raises(ConfigError, match="tool_length"):
+        scenario.load("III-1", {"plant.tool_length": 0.0})

@@ -304,3 +304,20 @@ def test_valid_params_are_stored_as_float_arrays():
     p = JointPD([0, 0, 0, 0, 0, 0], [1, 2, 3, 4, 5, 6], [0, 0, 0, 0, 0, 0])
     assert p.kp.dtype == np.float64 and p.kp.shape == (6,)
     np.testing.assert_array_equal(p.kp, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+
+
+def test_null_space_damping_damps_the_self_motion_and_gives_the_task_no_force():
+    from forcerig.controller.section3.laws import null_space_damping
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(6, 7))  # a redundant arm's Jacobian, full rank
+    z = np.linalg.svd(J)[2][-1]  # its null space: J z = 0
+    assert np.allclose(J @ z, 0, atol=1e-12)
+    # a pure self-motion is damped as a whole; a task-space motion is not touched
+    np.testing.assert_allclose(null_space_damping(J, 0.3 * z, 2.0), -0.6 * z, atol=1e-9)
+    dq = rng.normal(size=7)
+    tau = null_space_damping(J, dq, 2.0)
+    # the torque is in the null space: J^+T tau, the task force it makes, is zero
+    np.testing.assert_allclose(np.linalg.pinv(J).T @ tau, 0, atol=1e-9)
+    np.testing.assert_allclose(null_space_damping(J, J.T @ rng.normal(size=6), 2.0), 0,
+                               atol=1e-9)

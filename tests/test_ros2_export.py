@@ -161,3 +161,24 @@ def test_bad_input_exits_2_and_writes_nothing(
         cli.main(["export", "ros1", str(run_log)])
     assert "invalid choice: 'ros1'" in capsys.readouterr().err
     assert np.isfinite(run_log.stat().st_size)
+
+
+def test_a_panda_log_carries_its_urdf_and_exports_its_joint_names(tmp_path: Path) -> None:
+    # any arm: the log attaches the URDF the rig ran, the view and the bag draw that one
+    from forcerig.rig.launch.inproc import InprocRun
+
+    out = tmp_path / "panda.mcap"
+    res = InprocRun(scenario.load("panda/III-1", {"run.duration": 0.2}), out,
+                    progress=False).run()
+    assert res.ok, res.failure
+    with out.open("rb") as f:
+        attached = {a.name: a.data.decode() for a in make_reader(f).iter_attachments()}
+    assert "panda.urdf" in attached and "puma560.urdf" not in attached
+    joints, visuals = parse_urdf(attached["panda.urdf"])
+    assert [j.name for j in joints if j.revolute] == [f"panda_joint{i}" for i in range(1, 8)]
+    assert visuals  # the sticks of its links, and the tool
+    bag = tmp_path / "bag"
+    assert cli.main(["export", "ros2", str(out), "--out", str(bag)]) == 0
+    states = _bag(bag)["/joint_states"]
+    assert states and states[0][1].name == [f"panda_joint{i}" for i in range(1, 8)]
+    assert len(states[0][1].position) == 7

@@ -60,9 +60,12 @@ def test_the_wheel_is_one_package_with_its_data(wheel_env: tuple[Path, Path]) ->
     tops = {n.split("/", 1)[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"forcerig"}
     for data in ("forcerig/scenarios/III-1.toml", "forcerig/scenarios/demo.toml",
-                 "forcerig/plant/puma560.urdf", "forcerig/sensor/ft_sensor.dbc"):
+                 "forcerig/scenarios/panda/demo.toml", "forcerig/scenarios/panda/III-1.toml",
+                 "forcerig/plant/puma560.urdf", "forcerig/plant/panda.urdf",
+                 "forcerig/sensor/ft_sensor.dbc"):
         assert data in names
-    for pkg in ("bus", "plant", "sensor", "controller", "rig"):
+    for pkg in ("bus", "plant", "sensor", "controller", "rig", "controller/section3",
+                "controller/lawbook"):
         assert f"forcerig/{pkg}/__init__.py" in names
 
 

@@ -43,7 +43,11 @@ def build_law(scen: ControllerSetup, model: ArmModel) -> StatelessLaw:
 
         def task(q: Vec, dq: Vec) -> tuple[Vec, Vec]:
             R, x = model.tip_pose(q)
-            return laws3.task_pd(R, x, model.point_jacobian(q, "tip"), dq, model.gravity(q), pt)
+            J = model.point_jacobian(q, "tip")
+            tau, err = laws3.task_pd(R, x, J, dq, model.gravity(q), pt)
+            if model.n > 6:  # a redundant arm: its self-motion damped
+                tau = tau + laws3.null_space_damping(J, dq, c.kv_null)
+            return tau, err
 
         return task
     if c.law == "hybrid":
@@ -110,10 +114,16 @@ class _TaskSpace(ControlLaw):
         self.kv_task = np.asarray(c.kv_task)
 
     def _terms(self, x: LawInput) -> tuple[Vec, Vec, Vec, Vec]:
+        """(R, p, J, k) at the state; on an arm of more than six joints k carries the
+        damping of its self-motion (``controller.kv_null``), which every torque
+        J^T F + k of these laws then has."""
         m = self.ctx.model
         m.update(x.q)  # one forward pass: pose, Jacobian and gravity below are its terms
         R, p = m.tip_pose(x.q)
-        return R, p, m.point_jacobian(x.q, "tip"), m.gravity(x.q)
+        J, k = m.point_jacobian(x.q, "tip"), m.gravity(x.q)
+        if m.n > 6:
+            k = k + laws3.null_space_damping(J, x.dq, self.ctx.scen.controller.kv_null)
+        return R, p, J, k
 
     def _compensation(self, f_tip: Vec) -> Vec:
         """(4.2) with the measured force at the tip. Its torque part is left out: on this
@@ -150,7 +160,7 @@ class ImpedanceLaw(_TaskSpace):
         self.state = laws4.impedance_step(self.state, f_b, self.imp, self.dt)
         R_des, x_des = laws4.desired_tip_pose(self.state, self.R_d, self.p_b_ref, self.imp)
         F, dx = laws3.task_wrench(R, p_tip, J, x.dq, R_des, x_des, self.kp_task,
-                                       self.kv_task)
+                                  self.kv_task)
         F = F + self._compensation(x.f_tip)
         return LawOutput(J.T @ F + k, np.concatenate([dx, self.state.x]))
 
@@ -165,7 +175,7 @@ class Compensated(_TaskSpace):
     def step(self, x: LawInput) -> LawOutput:
         R, p, J, k = self._terms(x)
         F, dx = laws3.task_wrench(R, p, J, x.dq, self.R_d, self.x_d, self.kp_task,
-                                       self.kv_task)
+                                  self.kv_task)
         return LawOutput(J.T @ (F + self._compensation(x.f_tip)) + k, dx)
 
 
@@ -193,7 +203,7 @@ class _ForceAlongNormal(_TaskSpace):
         dq = x.dq
         if not x.tared:  # hold still until the sensor is tared
             F_pos, dx = laws3.task_wrench(R, p, J, dq, self.R_d, self.x_d, self.kp_task,
-                                               self.kv_task)
+                                          self.kv_task)
             return LawOutput(J.T @ F_pos + k, np.concatenate([dx, [0.0, 0.0]]), "taring")
         f_E = float(self.n @ x.f_tip[3:])
         if self.phase == "approach":
@@ -202,15 +212,15 @@ class _ForceAlongNormal(_TaskSpace):
             else:
                 self.approach += self.approach_speed * self.dt
                 F_app, dx = laws3.task_wrench(R, p, J, dq, self.R_d,
-                                                   self.x_d + self.n * self.approach,
-                                                   self.kp_task, self.kv_task)
+                                              self.x_d + self.n * self.approach,
+                                              self.kp_task, self.kv_task)
                 return LawOutput(J.T @ F_app + k, np.concatenate([dx, [f_E, 0.0]]), "approach")
         F_pos, dx = laws3.task_wrench(R, p, J, dq, self.R_d, self.x_d, self.kp_task,
-                                           self.kv_task)
+                                      self.kv_task)
         x_E = float(self.n @ p) - self.x0_n
         v_E = float(self.n @ (J @ dq)[3:])
         self.force_state, F_E = laws5.normal_force(self.name, self.force_state, f_E, x_E,
-                                                        v_E, self.gains, self.dt)
+                                                   v_E, self.gains, self.dt)
         F = laws5.select(F_pos, self.n, F_E)
         return LawOutput(J.T @ F + k, np.concatenate([dx, [f_E, F_E]]))
 

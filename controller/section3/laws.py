@@ -176,3 +176,18 @@ def task_wrench(R: Mat, x: Vec, J: Mat, dq: Vec, R_d: Mat, x_d: Vec, kp: Vec, kv
     """The Cartesian wrench of (3.3b): F = -K_p dx - K_v x' (tau = J^T F + k)."""
     dx = np.concatenate([rotation_error(R, R_d), x - x_d])
     return -kp * dx - kv * (J @ dq), dx
+
+
+# -- a redundant arm's self-motion, under the task-space laws ---------------------------
+def null_space_damping(J: Mat, dq: Vec, kv_null: float, damping: float = 1e-6) -> Vec:
+    """Not the paper's (its arm has six joints, so J is square): on an arm with n > 6
+    joints, a task-space law tau = J^T F + k leaves the self-motion -- q' in the null space
+    of J, n - 6 dimensions -- without any damping, and it drifts. This torque damps it,
+    tau_N = -K_N (I - J^+ J) q', with J^+ = J^T (J J^T + damping^2 I)^-1 (damped least
+    squares, for a J near a singularity) and K_N = ``kv_null`` (N m s/rad). It acts in the
+    null space of J only (to first order it adds no task-space force), so the paper's
+    analysis of the task along J is untouched.
+    """
+    JJt = J @ J.T
+    Jp = J.T @ np.linalg.inv(JJt + damping * damping * np.eye(len(JJt)))
+    return -kv_null * (dq - Jp @ (J @ dq))

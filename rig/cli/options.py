@@ -231,6 +231,15 @@ def cluster_options(sp: argparse.ArgumentParser, what: str) -> None:
                     help="allow a --scheduler that is not on loopback")
 
 
+def arm_arg(sp: argparse.ArgumentParser, what: str) -> None:
+    """``--arm``: which arm's scenarios the command runs (``rig.scenario.arm_scenarios``)."""
+    from forcerig.arm import ARMS
+
+    sp.add_argument("--arm", choices=tuple(ARMS), default="puma560",
+                    help=f"the arm whose {what} to run: puma560 (the paper's, scenarios/) or "
+                    "panda (the 7-DoF Franka Emika Panda, scenarios/panda/); default puma560")
+
+
 def transport_arg(sp: argparse.ArgumentParser, default: str, probes: bool = False) -> None:
     """``--transport``: what carries the nodes' messages (``rig.launch.setup.Setup``);
     ``probes``: the command's bisections take it too, and by default inproc."""

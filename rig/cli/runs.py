@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from forcerig.errors import RigError
+from forcerig.errors import ConfigError, RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.cli import options as opt
 
@@ -61,7 +61,10 @@ def add_demo(sub: Any) -> None:
                         "outcome side by side, and writes a plot of force against time. "
                         "Non-zero exit if a run disagrees with the paper.")
     opt.scenario_args(dm, default="demo")
-    dm.add_argument("--out", default="runs/demo", help="folder for the logs and the plot")
+    opt.arm_arg(dm, "demo")
+    dm.add_argument("--out", default=None,
+                    help="folder for the logs and the plot (default runs/demo, and "
+                    "runs/demo-ARM for another arm)")
     opt.zenoh_args(dm)
     opt.transport_arg(dm, "zenoh")
     dm.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -73,6 +76,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from forcerig.rig.experiments.demo import run_demo, table
     from forcerig.rig.experiments.experiment import timing_causes
 
+    if args.arm != "puma560":  # that arm's demo (scenarios/ARM/demo.toml), or its NAME
+        if args.scenario.endswith(".toml"):
+            raise ConfigError(f"--arm {args.arm} runs that arm's scenarios by name; give a "
+                              "name (demo) or leave --arm out for a file of your own",
+                              file=args.scenario)
+        args.scenario = f"{args.arm}/{args.scenario}"
+    args.out = args.out or ("runs/demo" if args.arm == "puma560" else f"runs/demo-{args.arm}")
     scen = opt.load(args)
     t0 = time.monotonic()
     setup = opt.run_setup(args)

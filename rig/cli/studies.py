@@ -137,7 +137,9 @@ def add_paper(sub: Any) -> None:
     pp.add_argument("--list", action="store_true",
                     help="list the rows, the kinds that judge each, and every kind there is")
     pp.add_argument("--only", action="append", metavar="ROW", help="run this row (repeatable)")
-    pp.add_argument("--out", default="runs/paper", help="folder for logs, plots and report.md")
+    pp.add_argument("--out", default=None, help="folder for logs, plots and report.md "
+                    "(default runs/paper, and runs/paper-ARM for another arm)")
+    opt.arm_arg(pp, "rows (every row of the paper its scenarios have)")
     pp.add_argument("--workers", type=int, default=2, help="rows run at the same time")
     pp.add_argument("--no-progress", action="store_true", help="no progress bar")
     opt.transport_arg(pp, "zenoh", probes=True)
@@ -150,23 +152,28 @@ def cmd_paper(args: argparse.Namespace) -> int:
     from forcerig.rig.experiments.paper import listing, markdown, run_paper, table
     from forcerig.rig.judging.rows import paper_rows
 
-    known = list(paper_rows())
+    folder = scen_mod.arm_scenarios(args.arm)
+    known = list(paper_rows(folder))
     if args.list:
-        print(listing())
+        print(listing(folder))
         return 0
     rows = args.only or known
     unknown = [r for r in rows if r not in known]
     if unknown:
         raise RigError(f"--only {unknown[0]!r}: not a row; rows: {', '.join(known)}")
     scheduler = opt.cluster_args(args)
-    outdir = Path(args.out)
+    outdir = Path(args.out or ("runs/paper" if args.arm == "puma560"
+                               else f"runs/paper-{args.arm}"))
     t0 = time.monotonic()
+    if args.arm != "puma560":
+        print(f"{args.arm}: the rows its scenarios have ({folder}): {', '.join(known)}")
     results = run_paper(rows, outdir, workers=args.workers, progress=not args.no_progress,
                         cluster=args.cluster, scheduler=scheduler,
-                        allow_remote=args.allow_remote_scheduler, transport=args.transport)
-    print(table(results))
+                        allow_remote=args.allow_remote_scheduler, transport=args.transport,
+                        folder=folder)
+    print(table(results, folder))
     report = outdir / "report.md"
-    report.write_text(markdown(results, outdir))
+    report.write_text(markdown(results, outdir, folder))
     bad = [r["id"] for r in results if not r.get("ok")]
     print(f"{len(results) - len(bad)} of {len(results)} rows agree "
           f"({time.monotonic() - t0:.0f} s); report: {report}")

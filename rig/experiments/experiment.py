@@ -129,6 +129,8 @@ def lockstep_command(scen: Scenario, delay_steps: int, command: str = "run") -> 
     """The command that runs the same experiment deterministically, with the loop delay a
     realtime run measured injected (``link.command_delay``, whole steps)."""
     what = "" if command == "demo" and scen.run.id == "demo" else f" {scen.source or scen.run.id}"
+    if what == "" and scen.plant.arm != "puma560" and not scen.plant.urdf:
+        what = f" --arm {scen.plant.arm}"  # that arm's own demo
     return (f"forcerig {command}{what} --clock lockstep "
             f"--set link.command_delay={max(delay_steps, 1)}")
 

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from forcerig.rig.judging.rows import paper_rows
 from forcerig.rig.launch.cluster import check_engine, run_jobs
+from forcerig.rig.scenario import SCENARIO_DIR
 
 
 def simulated_s(path: Path) -> float:
@@ -41,7 +42,8 @@ def _key_check(res: dict[str, Any]) -> dict[str, Any] | None:
 
 def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = True,
               cluster: str = "local", scheduler: str = "", allow_remote: bool = False,
-              transport: str | None = None) -> list[dict[str, Any]]:
+              transport: str | None = None, folder: Path = SCENARIO_DIR
+              ) -> list[dict[str, Any]]:
     """Run the rows (``workers`` at a time); always stops every child on the way out.
 
     ``transport``: what carries every run of a row, its bisections' probes included
@@ -54,7 +56,7 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
     if scheduler:
         outdir = outdir.absolute()  # a relative path means another folder on another host
     outdir.mkdir(parents=True, exist_ok=True)
-    known = paper_rows()
+    known = paper_rows(folder)  # an arm's rows: its folder of scenarios
     # the longest rows first (their bisections), so that no worker is left with one at the
     # end while the other idles: V-6 alone was a third of the command's time, last
     order = sorted(rows, key=lambda r: -simulated_s(known[r].path))
@@ -76,19 +78,19 @@ def run_paper(rows: list[str], outdir: Path, workers: int = 2, progress: bool = 
     return [results[r] for r in rows if r in results]
 
 
-def _claim(row: str) -> str:
-    known = paper_rows()
+def _claim(row: str, folder: Path = SCENARIO_DIR) -> str:
+    known = paper_rows(folder)
     return known[row].claim if row in known else ""
 
 
-def listing() -> str:
+def listing(folder: Path = SCENARIO_DIR) -> str:
     """The rows and the kinds that judge each (``forcerig paper --list``), then the
     catalogue of kinds a ``[row]`` table may name."""
     from forcerig.rig.judging import rows as reg
 
     lines = [f"{'row':6s} {'scenario':18s} {'predict':13s} {'measure':28s} {'across':14s} "
              f"{'bisection':19s} plot"]
-    for r in paper_rows().values():
+    for r in paper_rows(folder).values():
         k = r.kinds
         lines.append(f"{r.id:6s} {r.path.name:18s} {k['predict']:13s} "
                      f"{','.join(k['measure']):28s} {','.join(k['across']) or '-':14s} "
@@ -102,7 +104,7 @@ def listing() -> str:
     return "\n".join(lines)
 
 
-def table(results: list[dict[str, Any]]) -> str:
+def table(results: list[dict[str, Any]], folder: Path = SCENARIO_DIR) -> str:
     """The terminal table."""
     lines = [f"{'row':6s} | {'claim':48s} | {'predicted':26s} | {'measured':26s} | verdict"]
     lines.append("-" * len(lines[0]))
@@ -111,7 +113,7 @@ def table(results: list[dict[str, Any]]) -> str:
         pred = "" if c is None else str(c["predicted"])
         meas = r.get("error", "") if c is None else str(c["measured"])
         verdict = _verdict(r)
-        lines.append(f"{r['id']:6s} | {_claim(r['id'])[:48]:48s} | {pred[:26]:26s} | "
+        lines.append(f"{r['id']:6s} | {_claim(r['id'], folder)[:48]:48s} | {pred[:26]:26s} | "
                      f"{meas[:26]:26s} | {verdict}")
     return "\n".join(lines)
 
@@ -133,15 +135,15 @@ def _verdict_md(r: dict[str, Any]) -> str:
     return word if word == "agrees" else f"**{word}**"
 
 
-def markdown(results: list[dict[str, Any]], outdir: Path) -> str:
+def markdown(results: list[dict[str, Any]], outdir: Path, folder: Path = SCENARIO_DIR) -> str:
     """The report: a section per row with every check and the row's plot."""
     n_ok = sum(1 for r in results if r.get("ok"))
     md = ["# forcerig: Wen & Murphy (1991), row by row", "",
           f"{n_ok} of {len(results)} rows agree with the paper (lockstep runs of the rig).", "",
           "| row | claim | verdict |", "|---|---|---|"]
-    md += [f"| {r['id']} | {_claim(r['id'])} | {_verdict_md(r)} |" for r in results]
+    md += [f"| {r['id']} | {_claim(r['id'], folder)} | {_verdict_md(r)} |" for r in results]
     for r in results:
-        md += ["", f"## {r['id']}: {_claim(r['id'])}", ""]
+        md += ["", f"## {r['id']}: {_claim(r['id'], folder)}", ""]
         if r.get("error"):
             md.append(f"Run failed: `{r['error']}`")
         md += ["| check | predicted | measured | error | tol | verdict |",

@@ -20,6 +20,7 @@ from scipy.optimize import root
 
 from forcerig.arm import TIP_RADIUS
 from forcerig.controller.runner import controller_model
+from forcerig.controller.section3 import laws as laws3
 from forcerig.controller.section5 import laws as laws5
 from forcerig.controller.section5 import theory as tf
 from forcerig.errors import RigError
@@ -183,6 +184,8 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
         F = F_pos.copy()
         F[3:] = P @ F_pos[3:] + n * F_E
         tau = J.T @ F
+        if nj > 6:  # a redundant arm's self-motion, damped as the controller does
+            tau = tau + laws3.null_space_damping(J, v, c.kv_null)
         applied = queue[-1] if d else tau
         queue = [tau, *queue[:-1]] if d else []
         if rigid:

@@ -39,7 +39,9 @@ def tracker_radius(scen: Scenario) -> tuple[float, int, str]:
 
     The tracker is the scenario's Section III law, or the task PD (3.3b) that the
     Section IV and V laws ride on; linearised at q_d and sampled with the position
-    loop's delay (command delay plus the state and command links' mean delays).
+    loop's delay (command delay plus the state and command links' mean delays). On an arm
+    of more than six joints the task PD leaves the self-motion's position free: those
+    poles, at 1, are not counted.
     """
     tracker = scen
     if scen.controller.law not in ("joint_pd", "task_pd", "hybrid"):
@@ -50,7 +52,14 @@ def tracker_radius(scen: Scenario) -> tuple[float, int, str]:
     q_d = np.asarray(tracker.controller.q_d, dtype=float)
     M, D, K = theory.linearise(model, law, q_d, np.zeros(3), "tip")
     delay = scen_mod.tracker_delay_steps(scen)
-    radius = float(np.max(np.abs(theory.sampled_poles(M, D, K, scen.run.dt, delay))))
+    poles = theory.sampled_poles(M, D, K, scen.run.dt, delay)
+    if tracker.controller.law == "task_pd" and model.n > 6:
+        # a redundant arm's self-motion is neutral under the task PD: the tip is held, not
+        # where in the null space of J the joints rest, so its n - 6 poles at z = 1 are not
+        # counted (its velocity is damped by controller.kv_null)
+        near = np.argsort(np.abs(poles - 1.0))[:model.n - 6]
+        poles = np.delete(poles, [i for i in near if abs(poles[i] - 1.0) < 1e-4])
+    radius = float(np.max(np.abs(poles)))
     return radius, delay, tracker.controller.law
 
 

@@ -240,6 +240,9 @@ class InprocRun:
                 told = k
 
 
+_SAID: set[str] = set()  # the arms whose description this process has printed
+
+
 def launch(scen: Scenario, out: Path, setup: Setup | None = None, *, progress: bool = True,
            live: LiveSink | None = None) -> RunResult:
     """One run of ``scen`` on the transport ``setup`` names: over Zenoh (the
@@ -247,8 +250,9 @@ def launch(scen: Scenario, out: Path, setup: Setup | None = None, *, progress: b
     setup = setup or Setup()
     spec = scenario.arm(scen)
     check_arm_models(spec)  # a user's arm: DART and Pinocchio must agree
-    if not spec.is_puma:  # the paper's arm goes without saying
+    if not spec.is_puma and spec.digest not in _SAID:  # the paper's arm goes without saying
         print(f"[rig] {spec.describe()}", file=sys.stderr, flush=True)
+        _SAID.add(spec.digest)  # once a process: a row's variants run the same arm
     if setup.transport == "inproc":
         return InprocRun(scen, out, prefix=setup.prefix, progress=progress, live=live).run()
     return Orchestrator(scen, out, setup, progress=progress, live=live).run()
