@@ -300,3 +300,20 @@ def test_plant_tool_length_moves_the_tip_in_the_plant_and_the_controllers_model(
     np.testing.assert_allclose(model.mass_matrix(q), arm.skeleton.getMassMatrix(), atol=1e-9)
     with pytest.raises(ConfigError, match="tool_length"):
         scenario.load("III-1", {"plant.tool_length": 0.0})
+
+
+def test_meshes_behind_package_uris_need_not_be_found(tmp_path):
+    # as example-robot-data's panda.urdf has them: the rig draws and simulates no link
+    # geometry, so a mesh no one can resolve is left out, not an error
+    mesh = ('<visual><geometry><mesh filename="package://nowhere/meshes/l2.dae"/></geometry>'
+            '</visual><collision><geometry><mesh filename="package://nowhere/meshes/l2.stl"/>'
+            '</geometry></collision>')
+    text = three_link_urdf().replace('<link name="l2">', f'<link name="l2">{mesh}')
+    assert "package://nowhere" in text
+    spec = load_arm_spec(urdf=str(_write(tmp_path, text)), flange="flange")
+    assert "package://" not in spec.urdf and "<mesh" not in spec.urdf
+    check_arm_models(spec)  # DART and Pinocchio load it, and read it alike
+    arm = load_arm(dart.simulation.World(), spec=spec)
+    colliding = [b.getName() for b in arm.skeleton.getBodyNodes()
+                 for sn in b.getShapeNodes() if sn.hasCollisionAspect()]
+    assert colliding == ["tool"]
