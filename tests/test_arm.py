@@ -235,10 +235,14 @@ def _cli(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedPro
 def test_forcerig_paper_arm_panda_lists_and_reproduces_its_rows(tmp_path):
     listed = _cli("paper", "--arm", "panda", "--list", cwd=tmp_path)
     assert listed.returncode == 0, listed.stderr
-    rows = [line.split()[0] for line in listed.stdout.splitlines()[1:5]]
-    assert rows == ["III-1", "III-2", "III-3", "V-5"], listed.stdout
+    rows = [line.split()[0] for line in listed.stdout.split("\n\n")[0].splitlines()[1:]]
+    puma = _cli("paper", "--list", cwd=tmp_path).stdout.split("\n\n")[0].splitlines()[1:]
+    assert rows == [line.split()[0] for line in puma], listed.stdout  # every row applies
+    # four of them, a law of each kind: joint PD, hybrid at the Panda's elbow, joint PD
+    # against a spring surface, direct force feedback (the whole paper: the note's figures)
+    only = [w for r in ("III-1", "III-5", "V-1", "V-5") for w in ("--only", r)]
     p = _cli("paper", "--arm", "panda", "--transport", "inproc", "--no-progress", "--out",
-             str(tmp_path / "paper"), cwd=tmp_path)
+             str(tmp_path / "paper"), *only, cwd=tmp_path)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     assert "4 of 4 rows agree" in p.stdout, p.stdout
     assert (tmp_path / "paper" / "report.md").is_file()

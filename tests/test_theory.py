@@ -294,3 +294,12 @@ def test_sinusoid_bound_high_frequency_is_mass_limited(joint_case):
     w = 2 * math.pi * f
     inertial = np.linalg.norm(J @ np.linalg.solve(model.mass_matrix(Q_D), J.T @ F_amp)) / w**2
     assert bound == pytest.approx(inertial, rel=0.01)
+
+
+def test_a_redundant_arms_neutral_self_motion_is_not_counted_and_nothing_else_is_dropped():
+    poles = np.array([0.5, 1.0 + 1e-9, 0.9 + 0.3j, 1.0000001])
+    assert theory.without_self_motion(poles, 0) is poles  # six joints or fewer: all of them
+    np.testing.assert_array_equal(theory.without_self_motion(poles, 1),
+                                  [0.5, 0.9 + 0.3j, 1.0000001])
+    unstable = np.array([0.5, 1.2])  # not a neutral pole: it stays, and says unstable
+    np.testing.assert_array_equal(theory.without_self_motion(unstable, 1), unstable)

@@ -120,6 +120,20 @@ def closed_loop_poles(M: Mat, D: Mat, K: Mat) -> NDArray[np.complex128]:
     return np.linalg.eigvals(A)
 
 
+def without_self_motion(poles: NDArray[np.complex128], n_free: int, tol: float = 1e-4
+                        ) -> NDArray[np.complex128]:
+    """A sampled loop's poles without the ``n_free`` neutral ones of a redundant arm's
+    self-motion. Under a task-space law an arm of n > 6 joints holds its tip, not where
+    along the null space of J its joints rest: that position has no restoring force, so
+    n - 6 poles sit at z = 1 (its velocity is damped: ``controller.kv_null``). They say
+    nothing of the loop's stability and are not counted; only poles within ``tol`` of 1
+    are taken for them."""
+    if n_free <= 0:
+        return poles
+    near = np.argsort(np.abs(poles - 1.0))[:n_free]
+    return np.delete(poles, [i for i in near if abs(poles[i] - 1.0) < tol])
+
+
 def sampled_poles(M: Mat, D: Mat, K: Mat, dt: float, delay: int) -> NDArray[np.complex128]:
     """Poles of the loop sampled at dt with the torque applied ``delay`` samples late.
 

@@ -21,6 +21,7 @@ from scipy.optimize import root
 from forcerig.arm import TIP_RADIUS
 from forcerig.controller.runner import controller_model
 from forcerig.controller.section3 import laws as laws3
+from forcerig.controller.section3 import theory as s3theory
 from forcerig.controller.section5 import laws as laws5
 from forcerig.controller.section5 import theory as tf
 from forcerig.errors import RigError
@@ -204,8 +205,11 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
 
 
 def arm_radius(scen: Scenario, value: float | None = None) -> float:
-    """Spectral radius of the whole-arm sampled loop (< 1: stable)."""
-    return float(np.max(np.abs(np.linalg.eigvals(_arm_step_matrix(scen, value)))))
+    """Spectral radius of the whole-arm sampled loop (< 1: stable); a redundant arm's
+    neutral self-motion is not counted (``section3.theory.without_self_motion``)."""
+    poles = np.linalg.eigvals(_arm_step_matrix(scen, value))
+    poles = s3theory.without_self_motion(poles, len(scen.controller.q_d) - 6)
+    return float(np.max(np.abs(poles)))
 
 
 def arm_threshold(scen: Scenario, lo: float, hi: float, stable_above: bool) -> float:

@@ -53,12 +53,8 @@ def tracker_radius(scen: Scenario) -> tuple[float, int, str]:
     M, D, K = theory.linearise(model, law, q_d, np.zeros(3), "tip")
     delay = scen_mod.tracker_delay_steps(scen)
     poles = theory.sampled_poles(M, D, K, scen.run.dt, delay)
-    if tracker.controller.law == "task_pd" and model.n > 6:
-        # a redundant arm's self-motion is neutral under the task PD: the tip is held, not
-        # where in the null space of J the joints rest, so its n - 6 poles at z = 1 are not
-        # counted (its velocity is damped by controller.kv_null)
-        near = np.argsort(np.abs(poles - 1.0))[:model.n - 6]
-        poles = np.delete(poles, [i for i in near if abs(poles[i] - 1.0) < 1e-4])
+    if tracker.controller.law == "task_pd":  # a redundant arm's self-motion is neutral
+        poles = theory.without_self_motion(poles, model.n - 6)
     radius = float(np.max(np.abs(poles)))
     return radius, delay, tracker.controller.law
 
