@@ -137,7 +137,8 @@ class ArmSpec:
         base, flange: the chain's first and last links.
         joints: the revolute joints from the base to the flange, in order (q's order).
         links: the links those joints move (the child link of each), in order.
-        lower, upper, effort, velocity: the joints' limits (rad, N m, rad/s).
+        lower, upper: the joints' position limits, rad (their effort and speed limits are
+            checked here and read by the plant from DART).
         locked: the movable joints beyond the flange, locked at their zero.
         points: named points, ``name -> (link, offset (3,) in that link's frame)``; the
             tip is on the tool link, at the tool's tip.
@@ -157,8 +158,6 @@ class ArmSpec:
     links: tuple[str, ...]
     lower: tuple[float, ...]
     upper: tuple[float, ...]
-    effort: tuple[float, ...]
-    velocity: tuple[float, ...]
     locked: tuple[str, ...]
     points: dict[str, tuple[str, tuple[float, float, float]]]
     urdf: str
@@ -169,10 +168,6 @@ class ArmSpec:
     def n(self) -> int:
         """The number of joints q has."""
         return len(self.joints)
-
-    @property
-    def point_names(self) -> tuple[str, ...]:
-        return tuple(self.points)
 
     @property
     def is_puma(self) -> bool:
@@ -271,7 +266,8 @@ def load_arm_spec(arm: str = "puma560", urdf: str = "", base: str = "", flange: 
     if not file.is_file():
         raise ArmError("no such URDF file", file=str(file))
     try:
-        root = ET.fromstring(file.read_text(encoding="utf-8"))
+        text = file.read_text(encoding="utf-8")
+        root = ET.fromstring(text)
     except (ET.ParseError, UnicodeDecodeError) as exc:
         raise ArmError(f"not a URDF (XML): {exc}", file=str(file)) from exc
     if root.tag != "robot":
@@ -279,8 +275,8 @@ def load_arm_spec(arm: str = "puma560", urdf: str = "", base: str = "", flange: 
                        file=str(file))
     base = base or (builtin.base if builtin else "")
     flange = flange or (builtin.flange if builtin else "")
-    return _read(root, file, arm if builtin else root.get("name", file.stem), base, flange,
-                 builtin)
+    return _read(root, text, file, arm if builtin else root.get("name", file.stem), base,
+                 flange, builtin)
 
 
 def _rot_y(angle: float) -> np.ndarray:
@@ -288,7 +284,7 @@ def _rot_y(angle: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def _read(root: ET.Element, file: Path, name: str, base: str, flange: str,
+def _read(root: ET.Element, text: str, file: Path, name: str, base: str, flange: str,
           builtin: BuiltinArm | None) -> ArmSpec:
     where = str(file)
     links = {el.get("name", ""): el for el in root.findall("link")}
@@ -332,7 +328,7 @@ def _read(root: ET.Element, file: Path, name: str, base: str, flange: str,
         link = j.find("parent").get("link", "")  # type: ignore[union-attr]
     on_chain = {j.get("name") for j in chain}
     beyond = _below(flange, joints)
-    movable, lower, upper, effort, velocity, moved = [], [], [], [], [], []
+    movable, lower, upper, moved = [], [], [], []
     for j in chain:
         kind, jn = j.get("type"), j.get("name", "")
         if kind == "fixed":
@@ -360,8 +356,8 @@ def _read(root: ET.Element, file: Path, name: str, base: str, flange: str,
         _inertial_of(links[child], child, jn, file)
         movable.append(jn)
         moved.append(child)
-        for acc, v in zip((lower, upper, effort, velocity), vals, strict=True):
-            acc.append(v)
+        lower.append(vals[0])
+        upper.append(vals[1])
     if not movable:
         raise ArmError(f"no revolute joint from {base!r} to {flange!r}", file=where)
     locked = []
@@ -386,8 +382,7 @@ def _read(root: ET.Element, file: Path, name: str, base: str, flange: str,
             points.setdefault(ln, (ln, (0.0, 0.0, 0.0)))
     for alias, ln, off in (builtin.aliases if builtin else ()):
         points[alias] = (ln, off)
-    text = file.read_text(encoding="utf-8") if in_rig_form else \
-        _rig_urdf(root, flange, set(locked), beyond)
+    urdf = text if in_rig_form else _rig_urdf(root, flange, set(locked), beyond)
     # the flange frame in the frame of the last moving link (fixed joints in between)
     F = np.eye(4)
     for j in reversed(chain):
@@ -395,7 +390,7 @@ def _read(root: ET.Element, file: Path, name: str, base: str, flange: str,
             break
         F = _origin(j.find("origin"), f"joint {j.get('name')!r}", file) @ F
     return ArmSpec(name, file, base, flange, tuple(movable), tuple(moved), tuple(lower),
-                   tuple(upper), tuple(effort), tuple(velocity), tuple(locked), points, text,
+                   tuple(upper), tuple(locked), points, urdf,
                    tuple(tuple(float(v) for v in row) for row in F), builtin is not None)
 
 

@@ -188,6 +188,6 @@ def null_space_damping(J: Mat, dq: Vec, kv_null: float, damping: float = 1e-6) -
     null space of J only (to first order it adds no task-space force), so the paper's
     analysis of the task along J is untouched.
     """
-    JJt = J @ J.T
-    Jp = J.T @ np.linalg.inv(JJt + damping * damping * np.eye(len(JJt)))
-    return -kv_null * (dq - Jp @ (J @ dq))
+    JJt = J @ J.T  # J^+ J q' = J^T (J J^T + damping^2 I)^-1 (J q'): one 6x6 solve
+    task = J.T @ np.linalg.solve(JJt + damping * damping * np.eye(len(JJt)), J @ dq)
+    return -kv_null * (dq - task)
