@@ -210,7 +210,12 @@ def test_profile_sh_profiles_a_node(node: str, tmp_path: Path, no_leftovers: Non
     # py-spy samples SECONDS - 4 s from 2 s after the start: 8 leaves the run 2 s more
     # than the sample (CI once sampled after a 5 s run had ended)
     seconds = "2" if node == "plant" else "8"
-    said = bench("profile.sh", node, seconds, env={"PROFILE_OUT": str(tmp_path)})
+    # the bus is sampled mid-run: a run that cannot stop early (the demo's tracker, in free
+    # space; CI once starved the demo's force loop into its limits at 2.2 s of 8)
+    steady = [] if node == "plant" else ["scenarios/demo.toml", "--set",
+                                         "controller.law=task_pd", "--set",
+                                         "environment.kind=free"]
+    said = bench("profile.sh", node, seconds, *steady, env={"PROFILE_OUT": str(tmp_path)})
     if node == "plant":
         figures(said, rf"profile-plant\.prof: {NUM} s of the loop thread's CPU",
                 r"\d+ function calls .*in [\d.]+ seconds", r"plant/node\.py:\d+\(step\)")
