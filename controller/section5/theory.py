@@ -36,6 +36,7 @@ API (all pure; every quantity in SI units)::
     max_stable_kf_integral(m_eff, M_E, D_E, K_E) -> float             # 1/s, may be inf
     sampled_matrix(loop, gains, dt, delay=1) -> A
     sampled_poles(loop, gains, dt, delay=1) / sampled_radius(loop, gains, dt, delay=1)
+    plant_step(loop, dt, x, v, u) -> (x, v, f)                        # one step along n
     growth_per_sample_direct(K_F, delay=1) -> float
     rigid_integral_max_kf(dt, delay=1) -> float                       # 1/s
     sampled_min_d_des(loop, Kp, Kv, dt, delay=1) -> float             # N s/m, may be inf
@@ -386,16 +387,24 @@ def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:
     c, F = paper_force(law, c, f, x, v, g, dt)
     queue.append(F)
     u = queue.pop(0)  # applied over step k -> k+1 (zero-order hold)
-    # the plant: DART's semi-implicit Euler, spring and damper from the step's start
-    if loop.rigid:
-        f_next = u
-    else:
-        a = (u - loop.D_E * v - loop.K_E * x) / (loop.m_eff + loop.M_E)
-        v = v + dt * a
-        x = x + dt * v
-        f_next = u - loop.m_eff * a
+    x, v, f_next = plant_step(loop, dt, x, v, u)
     out = ([] if loop.rigid else [x, v]) + [f_next] + ([c] if _has_memory(gains) else [])
     return np.array(out + queue, dtype=float)
+
+
+def plant_step(loop: ForceLoop, dt: float, x: float, v: float, u: float
+               ) -> tuple[float, float, float]:
+    """One plant step along n under the commanded force ``u``: (x, v, f) after it.
+
+    DART's semi-implicit Euler, spring and damper from the step's start; f is the force
+    the arm exerts on the surface during the step (the F/T reading of the next state).
+    A rigid surface does not move: f = u.
+    """
+    if loop.rigid:
+        return x, v, u
+    a = (u - loop.D_E * v - loop.K_E * x) / (loop.m_eff + loop.M_E)
+    v = v + dt * a
+    return x + dt * v, v, u - loop.m_eff * a
 
 
 def sampled_matrix(loop: ForceLoop, gains: Gains, dt: float, delay: int = 1) -> Mat:

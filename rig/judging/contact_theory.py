@@ -105,6 +105,16 @@ def force_prediction(scen: Scenario) -> dict[str, Any]:
     return out
 
 
+def sampled_force_radius(scen: Scenario) -> float:
+    """The sampled-data verdict's spectral radius alone (< 1: stable), as
+    :func:`force_prediction` judges: the 1-D loop on a rigid surface, the whole arm on a
+    spring one."""
+    loop = force_loop(scen)
+    if loop.rigid:
+        return tf.sampled_radius(loop, gains(scen), scen.run.dt, loop_delay_steps(scen))
+    return arm_radius(scen)
+
+
 def contact_pd_steady_state(scen: Scenario) -> dict[str, Any]:
     """(5.4)-(5.5): joint PD pressing a spring surface: K_p (theta - theta_d) = J^T k_c.
 
@@ -135,42 +145,89 @@ def contact_pd_steady_state(scen: Scenario) -> dict[str, Any]:
 
 
 # -- the whole arm, linearised and sampled: the coupling the 1-D model leaves out ----
-def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
-    """The closed loop z_{k+1} = A z_k of the whole arm in contact, as the rig runs it.
+class ArmContact:
+    """The whole arm in contact, linearised about q_d, split at its two links.
 
     The 1-D loop of the paper (and of ``force_loop``) assumes the position-controlled
     directions do not touch the force direction; through (J M^-1 J^T)^-1 they do
-    (5.16). Here every joint of the arm is kept: linearised about q_d, the task PD (3.3b) on the
-    complement of n, the force law along n, the surface rigidly coupled to the tip along
-    n (mass M_E, explicit spring K_E and damper D_E), the F/T reading = the force on the
-    surface plus the tool's inertia along n, DART's semi-implicit Euler, and the command
-    applied ``delay`` samples late. ``value`` overrides the law's gain (K_F or D_des).
+    (5.16). Here every joint of the arm is kept: the task PD (3.3b) on the complement of
+    n, the force law along n, the surface rigidly coupled to the tip along n (mass M_E,
+    explicit spring K_E and damper D_E), the F/T reading = the force on the surface plus
+    the tool's inertia along n, DART's semi-implicit Euler. :meth:`control` is the
+    controller's answer to one state and one F/T reading, :meth:`plant` one step of the
+    arm under the torque applied: the fixed-delay loop (:func:`_arm_step_matrix`) and a
+    run's own timing (``rig.judging.timing``) are both made of these two. ``value``
+    overrides the law's gain (K_F or D_des). Deviations from the equilibrium: f_des = 0.
     """
-    model = controller_model(scen)
-    c, e = scen.controller, scen.environment
-    q = np.asarray(c.q_d, dtype=float)
-    M = model.mass_matrix(q)
-    J = model.point_jacobian(q, "tip")
-    nj = len(q)  # the arm's joints
-    n = force_direction(scen)
-    Jn = n @ J[3:, :]  # 1 x nj
-    dt = scen.run.dt
+
+    def __init__(self, scen: Scenario, value: float | None = None) -> None:
+        model = controller_model(scen)
+        c, e = scen.controller, scen.environment
+        q = np.asarray(c.q_d, dtype=float)
+        self.M = M = model.mass_matrix(q)
+        self.J = J = model.point_jacobian(q, "tip")
+        self.nj = nj = len(q)  # the arm's joints
+        self.n = n = force_direction(scen)
+        self.Jn = Jn = n @ J[3:, :]  # 1 x nj
+        self.dt = scen.run.dt
+        self.rigid = rigid = e.kind == "wall"
+        self.K_E = 0.0 if rigid else e.k_e
+        self.D_E = 0.0 if rigid else e.d_e
+        self.M_E = M_E = 0.0 if rigid else e.m_e
+        self.kp = c.kp_scale * np.asarray(c.kp_task)
+        self.kv = np.asarray(c.kv_task)
+        self.kv_null = c.kv_null
+        self.P = np.eye(3) - np.outer(n, n)
+        self.law = c.law
+        gain = value if value is not None else (c.d_des_n if c.law == "force_impedance"
+                                                else c.k_f)
+        self.m_tool = scen.plant.tool_mass
+        self.Mt = M + M_E * np.outer(Jn, Jn)
+        if rigid:  # the tip cannot move along n: project the motion onto Jn q = 0
+            Minv_Jn = np.linalg.solve(M, Jn)
+            self.Nproj = np.eye(nj) - np.outer(Minv_Jn, Jn) / float(Jn @ Minv_Jn)
+            self.Jn_Minv_Jn = float(Jn @ Minv_Jn)
+        self.g_n = laws5.ForceGains(0.0, d_des=gain, kp=c.kp_n, kv=c.kv_n, k_f=gain)
+
+    def control(self, dq: np.ndarray, v: np.ndarray, f: float, memory: float
+                ) -> tuple[float, np.ndarray]:
+        """(the law's memory after, tau): the controller at a state (dq, v) and reading f."""
+        J, n = self.J, self.n
+        x_n, v_n = float(self.Jn @ dq), float(self.Jn @ v)
+        F_pos = -self.kp * (J @ dq) - self.kv * (J @ v)
+        # the force law along n as the paper writes it (deviations: f_des = 0)
+        memory, F_E = tf.paper_force(self.law, memory, f, x_n, v_n, self.g_n, self.dt)
+        F = F_pos.copy()
+        F[3:] = self.P @ F_pos[3:] + n * F_E
+        tau = J.T @ F
+        if self.nj > 6:  # a redundant arm's self-motion, damped as the controller does
+            tau = tau + laws3.null_space_damping(J, v, self.kv_null)
+        return memory, tau
+
+    def plant(self, dq: np.ndarray, v: np.ndarray, applied: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, float]:
+        """(dq, v, f) after one step under the torque ``applied``."""
+        Jn, dt = self.Jn, self.dt
+        if self.rigid:
+            # the contact supplies whatever keeps Jn a = 0; f is that force
+            a_free = np.linalg.solve(self.M, applied)
+            a = self.Nproj @ a_free
+            f_new = float(Jn @ a_free) / self.Jn_Minv_Jn
+        else:
+            x_n, v_n = float(Jn @ dq), float(Jn @ v)
+            a = np.linalg.solve(self.Mt, applied - Jn * (self.K_E * x_n + self.D_E * v_n))
+            a_n = float(Jn @ a)
+            f_new = (self.M_E * a_n + self.D_E * v_n + self.K_E * x_n + self.m_tool * a_n)
+        v_new = v + dt * a
+        return dq + dt * v_new, v_new, f_new
+
+
+def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
+    """The closed loop z_{k+1} = A z_k of the whole arm in contact (:class:`ArmContact`),
+    the command applied ``loop_delay_steps`` samples late, as the rig runs it."""
+    arm = ArmContact(scen, value)
+    nj = arm.nj
     d = loop_delay_steps(scen)
-    rigid = e.kind == "wall"
-    K_E = 0.0 if rigid else e.k_e
-    D_E = 0.0 if rigid else e.d_e
-    M_E = 0.0 if rigid else e.m_e
-    kp = c.kp_scale * np.asarray(c.kp_task)
-    kv = np.asarray(c.kv_task)
-    P = np.eye(3) - np.outer(n, n)
-    law = c.law
-    gain = value if value is not None else (c.d_des_n if law == "force_impedance" else c.k_f)
-    m_tool = scen.plant.tool_mass
-    Mt = M + M_E * np.outer(Jn, Jn)
-    if rigid:  # the tip cannot move along n: project the motion onto Jn q = 0
-        Minv_Jn = np.linalg.solve(M, Jn)
-        Nproj = np.eye(nj) - np.outer(Minv_Jn, Jn) / float(Jn @ Minv_Jn)
-    g_n = laws5.ForceGains(0.0, d_des=gain, kp=c.kp_n, kv=c.kv_n, k_f=gain)
     size = nj + nj + 1 + 1 + nj * d  # [dq, v, f, the law's memory, the torques in flight]
     A = np.zeros((size, size))
     for i in range(size):
@@ -178,28 +235,10 @@ def _arm_step_matrix(scen: Scenario, value: float | None = None) -> np.ndarray:
         z[i] = 1.0
         dq, v, f, cst = z[:nj], z[nj:2 * nj], z[2 * nj], z[2 * nj + 1]
         queue = [z[2 * nj + 2 + nj * j: 2 * nj + 2 + nj * (j + 1)] for j in range(d)]
-        x_n, v_n = float(Jn @ dq), float(Jn @ v)
-        F_pos = -kp * (J @ dq) - kv * (J @ v)
-        # the force law along n as the paper writes it (deviations: f_des = 0)
-        cst_new, F_E = tf.paper_force(law, cst, f, x_n, v_n, g_n, dt)
-        F = F_pos.copy()
-        F[3:] = P @ F_pos[3:] + n * F_E
-        tau = J.T @ F
-        if nj > 6:  # a redundant arm's self-motion, damped as the controller does
-            tau = tau + laws3.null_space_damping(J, v, c.kv_null)
+        cst_new, tau = arm.control(dq, v, f, cst)
         applied = queue[-1] if d else tau
         queue = [tau, *queue[:-1]] if d else []
-        if rigid:
-            # the contact supplies whatever keeps Jn a = 0; f is that force
-            a_free = np.linalg.solve(M, applied)
-            a = Nproj @ a_free
-            f_new = float(Jn @ a_free) / float(Jn @ np.linalg.solve(M, Jn))
-        else:
-            a = np.linalg.solve(Mt, applied - Jn * (K_E * x_n + D_E * v_n))
-            a_n = float(Jn @ a)
-            f_new = M_E * a_n + D_E * v_n + K_E * x_n + m_tool * a_n
-        v_new = v + dt * a
-        dq_new = dq + dt * v_new
+        dq_new, v_new, f_new = arm.plant(dq, v, applied)
         A[:, i] = np.concatenate([dq_new, v_new, [f_new, cst_new], *queue])
     return A
 
