@@ -115,8 +115,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         ok = rows and all(r.ok for r in rows) and not failed and not late
         if late:
             print("verdict: TIMING NOT MET in " + ", ".join(r.variant for r in late)
-                  + ": those runs measured this machine's timing, not the law (see above); "
-                  "the claims were neither reproduced nor refuted")
+                  + ": the theory replayed at those runs' own timing cannot stand for them "
+                  "(see above); the claims were neither reproduced nor refuted")
         else:
             print("verdict: the paper's claims " + ("REPRODUCED" if ok else "NOT REPRODUCED"))
         if not ok and not late:

@@ -1,7 +1,9 @@
 """Measure a stability threshold by bisection over real runs (V-2, V-3, V-6).
 
-Each probe is a full lockstep run of the rig with one scalar set; its log is
-classified by ``rig.analysis.force_metrics``: stable if it converged, or if it still
+Each probe is a full run of the rig with one scalar set (lockstep by default; a realtime
+probe is judged at its own timing by ``rig.judging.timing``, and one the replay cannot stand
+for stops the bisection as TIMING NOT MET); its log is classified by
+``rig.analysis.force_metrics``: stable if it converged, or if it still
 oscillates but its envelope decays (near the boundary the decay is slow). The bracket shrinks
 geometrically (the thresholds span decades), and the measured threshold is the
 geometric middle of the last bracket, with the bracket itself as its uncertainty.
@@ -53,6 +55,7 @@ class Bisection:
     lo: float = math.nan  # bracket: (stable side, unstable side) sorted
     hi: float = math.nan
     failure: str = ""
+    timing: str = ""  # a realtime probe the replay at its own timing cannot stand for, and why
 
     @property
     def threshold(self) -> float:
@@ -62,7 +65,8 @@ class Bisection:
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""
         return {"key": self.key, "variant": self.variant, "threshold": self.threshold,
-                "bracket": [self.lo, self.hi], "probes": self.probes, "failure": self.failure}
+                "bracket": [self.lo, self.hi], "probes": self.probes, "failure": self.failure,
+                "timing": self.timing}
 
 
 def probe_log(out: Path, variant: str, index: int) -> Path:
@@ -77,6 +81,8 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
     """Bisect ``scen.bisect.key`` between ``lo`` and ``hi`` with real runs (each set up
     by ``setup``'s probes: by default inproc, ``rig.launch.setup.probe_setup``; their
     records also to ``live``)."""
+    from forcerig.rig.judging.timing import judge as judge_timing
+    from forcerig.rig.judging.timing import summary as timing_summary
     from forcerig.rig.launch.inproc import launch
     from forcerig.rig.launch.setup import probe_setup
     from forcerig.rig.metrics.analysis import ANALYSED, force_metrics, read_log
@@ -94,7 +100,16 @@ def bisect(scen: Scenario, out: Path, variant: str = "", setup: Setup | None = N
         if not r.ok:
             res.failure = r.failure
             return None
-        stable, label = stability(force_metrics(read_log(path, ANALYSED), s))
+        log = read_log(path, ANALYSED)
+        stable, label = stability(force_metrics(log, s))
+        if s.run.clock == "realtime":  # judged at its own timing, as every realtime run
+            t = judge_timing(log, s)
+            label += f"; {timing_summary(t)}"
+            if t.not_met:
+                res.probes.append((value, label))
+                res.timing = f"{b.key} = {value:.4g}: {t.not_met}"
+                res.failure = f"timing not met at {res.timing}"
+                return None
         res.probes.append((value, label))
         if progress:
             progress(f"{b.key} = {value:.4g}: {label}")

@@ -5,15 +5,17 @@ and K_F > 1, and integral force feedback (5.22) -- pressing the tool on a rigid 
 by default in realtime, where the only delay in the force loop is what Zenoh and CAN
 really take. Each run is judged twice: against the paper's claim (direct: K_F < 1
 converges, K_F > 1 diverges with any delay; integral: holds f_des) and against the
-sampled-data theory evaluated at the loop delay the run measured. Both verdicts are
+sampled-data theory at the timing the run had. Both verdicts are
 printed side by side with the measured delay, and one figure shows force against time
 for the three runs (plus the loop delay each saw).
 
-A realtime run is a measurement of the law only if its timing stayed in the envelope its
-prediction was made for (:func:`timing_envelope`): the plant kept its period, no
-watchdog held the arm, and the sampled-data verdict is the same at the run's p99 loop
-delay as at its median. Otherwise the row says "timing not met" and why -- never a
-plain "DISAGREES" -- and the demo exits non-zero.
+Each run is judged at its own timing: the sampled-data theory is replayed with the delays
+the run had, step by step (``rig.judging.timing``), and a run agrees when its measured class
+is the replay's and the replay's is the paper's. The run's overruns, clock slips and
+delays are its timing quality, shown beside it; the row says "timing not met" -- never a
+plain "DISAGREES" -- only where the replay cannot stand for the run: its class is not the
+paper's claim (the machine's timing changed what the theory predicts), the plant was not
+running in realtime, or the watchdog held the arm. The demo then exits non-zero.
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ from forcerig.rig.metrics.analysis import (
     loop_delays,
     merge_solver_gaps,
     read_log,
-    realtime_timing,
 )
 from forcerig.rig.metrics.logtable import column
 from forcerig.rig.scenario import Scenario
@@ -59,15 +60,20 @@ class DemoRow:
     measured: str  # force class: converged / oscillating / bouncing / diverging
     mean_force: float | None
     paper: str  # what the paper's claim says: converged / unstable
-    sampled: str  # what the sampled-data theory at the measured delay says
-    radius: float  # its spectral radius
-    ok: bool  # measured agrees with the paper's claim
+    sampled: str  # what the sampled-data theory at this run's timing says (its replay)
+    radius: float  # the replay's growth per sample
+    ok: bool  # measured agrees with the replay, and the replay with the paper's claim
     log: Path = field(default_factory=Path)
-    timing: str = ""  # why the run's timing left its prediction's envelope; "" = it did not
+    timing: str = ""  # why the replay cannot stand for the run ((a), (b), (c)); "" = it does
+    quality: str = ""  # the run's timing in a few words: overruns, slips, F/T age
+    fixed_radius: float = math.nan  # the fixed-delay theory at the median delay
+    overruns: int = 0
+    clock_slips: int = 0
+    ft_age: dict[str, int] = field(default_factory=dict)  # samples: steps
 
     @property
     def timing_ok(self) -> bool:
-        """The run's timing stayed in the envelope: its verdict is a measurement."""
+        """The replay stands for the run: its verdict is a measurement of the law."""
         return not self.timing
 
     def to_dict(self) -> dict[str, Any]:
@@ -84,73 +90,55 @@ def paper_claim(law: str, k_f: float) -> str:
     return "converged"  # (5.22) on a rigid surface: robust to delay for a small gain
 
 
-def timing_envelope(v: Scenario, plant: dict[str, int], steps: int, delays: np.ndarray,
-                    verdict_at: Any) -> str:
-    """Why a realtime run's timing left the envelope of its prediction, or "" if it did not.
-
-    ``plant`` are the plant's counters, ``delays`` the loop delay of every applied command
-    (samples), ``verdict_at(d)`` the sampled-data verdict at a delay of ``d`` samples.
-    """
-    if v.run.clock != "realtime":
-        return ""
-    why = realtime_timing(v.run.clock, plant, steps)  # the envelope every realtime run has
-    if delays.size:
-        p50 = max(1, round(float(np.median(delays))))
-        p99 = max(1, math.ceil(float(np.percentile(delays, 99))))
-        if p99 != p50 and verdict_at(p99) != verdict_at(p50):
-            why.append(f"loop delay p99 {p99} samples, where the theory says "
-                       f"{verdict_at(p99)} (at the median {p50}: {verdict_at(p50)})")
-    else:
-        why.append("no command was applied")
-    return "; ".join(why)
-
-
 def judge(v: Scenario, path: Path) -> DemoRow:
-    """Measure one run's log and hold it against the paper and the sampled-data theory."""
-    from forcerig.rig.judging.contact_theory import force_prediction
+    """Measure one run's log and hold it against the paper and the sampled-data theory
+    at the run's own timing (``rig.judging.timing``: its replay)."""
+    from forcerig.rig.judging.timing import judge as judge_timing
     from forcerig.rig.metrics.analysis import latency
 
     log = read_log(path)
     fm = force_metrics(log, v)
     d = loop_delays(log)[1]
-    p50 = float(np.median(d)) if d.size else math.nan
     lat = latency(log).get("end to end (state sent -> its command at the plant)")
-
-    def at_delay(samples: int) -> Scenario:
-        # the theory at a delay the run measured, in whole samples; the network's own
-        # delays are already in that figure
-        return scen_mod.with_overrides(v, {"link.command_delay": samples, "link.ft_delay": 0,
-                                           **{f"link.{name}": {} for name in
-                                              ("state", "truth", "can", "command")}}, "demo")
-
-    def verdict_at(samples: int) -> str:
-        stable = force_prediction(at_delay(samples))["stable (sampled-data)"]
-        return "converged" if stable else "unstable"
-
-    at = v
-    if v.run.clock == "realtime" and math.isfinite(p50):
-        at = at_delay(max(1, round(p50)))
-    pred = force_prediction(at)
-    plant = log.stats().get("plant")
-    steps = len(log.get(schema.STATE))
+    t = judge_timing(log, v)
+    r = t.replay
+    replayed = r.cls if r is not None and r.cls else "no replay"
     measured = fm.cls
     paper = paper_claim(v.controller.law, v.controller.k_f)
+    ft = {int(k.rstrip("+")): n for k, n in t.ft_age.items()}
+    ft_p50 = _p50(ft)
+    quality = (f"{t.overruns} late, {t.clock_slips} slips" if v.run.clock == "realtime"
+               else "lockstep") + (f"; F/T p50 {ft_p50}" if ft_p50 is not None else "")
     return DemoRow(
-        variant="", law=v.controller.law, k_f=v.controller.k_f, delay_p50=p50,
+        variant="", law=v.controller.law, k_f=v.controller.k_f,
+        delay_p50=float(np.median(d)) if d.size else math.nan,
         delay_p99=float(np.percentile(d, 99)) if d.size else math.nan,
         delay_max=int(d.max()) if d.size else -1,
         rtt_p50_us=math.nan if lat is None or lat.p50_us is None else lat.p50_us,
         measured=measured, mean_force=fm.mean_force_window, paper=paper,
-        sampled="converged" if pred["stable (sampled-data)"] else "unstable",
-        radius=float(pred["spectral radius (sampled)"]),
-        ok=class_agrees(paper, measured), log=path,
-        timing=timing_envelope(v, plant.counters if plant else {}, steps, d, verdict_at))
+        sampled=replayed, radius=r.radius if r is not None else math.nan,
+        ok=class_agrees(replayed, measured) and replayed == paper, log=path,
+        timing=t.not_met, quality=quality,
+        fixed_radius=t.fixed_radius if t.fixed_radius is not None else math.nan,
+        overruns=t.overruns, clock_slips=t.clock_slips, ft_age=t.ft_age)
+
+
+def _p50(hist: dict[int, int]) -> int | None:
+    """The median of a histogram {value: count}."""
+    total = sum(hist.values())
+    run = 0
+    for k in sorted(hist):
+        run += hist[k]
+        if 2 * run >= total:
+            return k
+    return None
 
 
 def table(rows: list[DemoRow]) -> str:
     """The side-by-side verdicts."""
     head = (f"{'law':16s} {'K_F':>5s}  {'loop delay, samples':22s} {'RTT p50':>8s}  "
-            f"{'paper says':11s} {'sampled-data theory':24s} {'measured':24s} verdict")
+            f"{'timing':22s} {'paper says':11s} {'theory at its timing':22s} "
+            f"{'measured':20s} verdict")
     lines = [head, "-" * len(head)]
     for r in rows:
         delay = f"p50 {r.delay_p50:.3g}, p99 {r.delay_p99:.3g}, max {r.delay_max}"
@@ -158,8 +146,8 @@ def table(rows: list[DemoRow]) -> str:
             "converged" else ""
         lines.append(
             f"{LAW_NAMES.get(r.law, r.law):16s} {r.k_f:5g}  {delay:22s} "
-            f"{r.rtt_p50_us:6.0f}us  {r.paper:11s} "
-            f"{r.sampled + f' (|z| {r.radius:.3f})':24s} {r.measured + f:24s} "
+            f"{r.rtt_p50_us:6.0f}us  {r.quality:22s} {r.paper:11s} "
+            f"{r.sampled + f' (|z| {r.radius:.3f})':22s} {r.measured + f:20s} "
             f"{'TIMING NOT MET' if not r.timing_ok else 'agrees' if r.ok else 'DISAGREES'}")
     for r in rows:
         if not r.timing_ok:

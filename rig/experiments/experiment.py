@@ -19,6 +19,7 @@ from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.results import Analysis, Check, to_builtins
 from forcerig.rig.judging.rows import row_of
+from forcerig.rig.judging.timing import summary as timing_summary
 from forcerig.rig.judging.verdict import bisection_checks, predict, row_checks, tracker_check
 from forcerig.rig.scenario import Scenario
 
@@ -53,8 +54,11 @@ class Report:
 
     @property
     def timing(self) -> dict[str, str]:
-        """The realtime runs whose timing was not met, and why (``rig.analysis``)."""
-        return {n: a.timing for n, a in self.analyses.items() if a.timing}
+        """The realtime runs the theory replayed at their own timing cannot stand for, and
+        why (``rig.judging.timing``): its variants' runs and its bisections' probes."""
+        out = {n: a.timing for n, a in self.analyses.items() if a.timing}
+        out |= {f"bisection {n}": b.timing for n, b in self.bisections.items() if b.timing}
+        return out
 
     @property
     def judged(self) -> bool:
@@ -92,6 +96,8 @@ class Report:
                 lines.append(f"   loop round trip p50 {lat.p50_us:.0f} us, p99 "
                              f"{lat.p99_us:.0f} us; loop delay (steps: count) "
                              f"{a.loop_delay.histogram if a.loop_delay.n else None}")
+            if a.run_timing is not None and a.clock == "realtime":
+                lines.append(f"   timing: {timing_summary(a.run_timing)}")
             for c in a.theory.checks:
                 lines.append(_fmtcheck(c))
         if self.row:
@@ -101,15 +107,19 @@ class Report:
             lines.append(f"plot: {self.plot}")
         failed = [n for n, r in self.runs.items() if not r.ok]
         for name, why in self.timing.items():
+            if name not in self.runs:  # a bisection's probe
+                lines.append(f"-- {name}: timing not met: {why}")
+                continue
             lines.append(f"-- {name}: timing not met: {why}{host_figures(self.runs[name])}")
             v = s if name == "base" else scen_mod.variant(s, name)
             cmd = lockstep_command(v, typical_delay(self.analyses.get(name)))
             lines.append(causes_text(self.runs[name], cmd))
         lines.append("verdict: " + ("REPRODUCED" if self.ok else
                                     f"NOT JUDGED (run {failed[0]} failed)" if failed else
-                                    f"TIMING NOT MET in {', '.join(self.timing)}: those runs "
-                                    "measured this machine's timing, not the law; the claim "
-                                    "was neither reproduced nor refuted" if self.timing else
+                                    f"TIMING NOT MET in {', '.join(self.timing)}: the theory "
+                                    "replayed at those runs' own timing cannot stand for "
+                                    "them; the claim was neither reproduced nor refuted"
+                                    if self.timing else
                                     NO_CHECK if not self.judged else "NOT REPRODUCED"))
         return "\n".join(lines)
 

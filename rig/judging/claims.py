@@ -212,9 +212,15 @@ def m_contact_pd(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                   pred["contact force (5.4), N"], TOL_REL, "relative")]
 
 
+#: The prediction's key for the class of the theory replayed at a realtime run's own timing.
+AT_RUN_TIMING = "class at the run's timing (replayed)"
+
+
 def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
                  log: Any) -> list[Check]:
-    """V-2 ... V-6: the force loop converges to f_des where the sampled-data theory says.
+    """V-2 ... V-6: the force loop converges to f_des where the sampled-data theory says:
+    at the scenario's delay, or for a realtime run at the timing it had (its replay,
+    ``AT_RUN_TIMING`` in the prediction, ``rig.judging.verdict.compare``).
 
     What it measured goes into the prediction under ``measured``: the row's checks
     across variants (:func:`force_laws_across`, :func:`bouncing_across`) read it.
@@ -222,10 +228,12 @@ def m_force_loop(scen: Scenario, pred: dict[str, Any], ss: SteadyState,
     from forcerig.rig.metrics.analysis import force_metrics
 
     fm = force_metrics(log, scen)
-    expect = "converged" if pred.get("stable (sampled-data)") else "unstable"
+    expect = pred.get(AT_RUN_TIMING) or (
+        "converged" if pred.get("stable (sampled-data)") else "unstable")
     got = fm.cls
     ok = class_agrees(expect, got)
-    checks = [verdict(f"force loop (sampled-data theory: {expect})", expect,
+    theory = "at the run's timing" if AT_RUN_TIMING in pred else "sampled-data theory"
+    checks = [verdict(f"force loop ({theory}: {expect})", expect,
                       f"{got} (f {fm.mean_force_window:.3g} N, swing "
                       f"{fm.swing_window:.3g} N, {fm.contact_losses} contact "
                       "losses)", ok)]

@@ -345,7 +345,8 @@ def fixed_radius(scen: Scenario, delay: int) -> float:
 def measured_states(scen: Scenario, log: Log, loop: SplitLoop, n: int) -> np.ndarray:
     """The run's own states as the model's deviations, ``n + 1`` of them (state 0 .. n):
     the force error along n (f - f_des, DART's one-step gaps merged), and for the arm and
-    the tracker the joints' deviations from q_d and their velocities."""
+    the tracker the joints' deviations from q_d and their velocities. Needs the fields
+    ``rig.metrics.analysis.ANALYSED`` keeps."""
     from forcerig.rig.metrics.analysis import merge_solver_gaps
 
     P = np.zeros((n + 1, loop.size))
@@ -361,10 +362,12 @@ def measured_states(scen: Scenario, log: Log, loop: SplitLoop, n: int) -> np.nda
     if states:
         k = column(states, "step", np.int64)
         ok = k <= n
-        q = column(states, "q", float)[ok] - np.asarray(scen.controller.q_d, dtype=float)
+        q = column(states, "q", float)[ok]
         nj = q.shape[1]
-        P[k[ok], :nj] = q
-        P[k[ok], nj:2 * nj] = column(states, "dq", float)[ok]
+        P[k[ok], :nj] = q - np.asarray(scen.controller.q_d, dtype=float)
+        # DART's semi-implicit Euler: q_k = q_(k-1) + dt v_k, so the velocities are the
+        # positions' differences (a log read for its analysis keeps no dq)
+        P[k[ok][1:], nj:2 * nj] = np.diff(q, axis=0) / scen.run.dt
     return P
 
 
@@ -526,7 +529,7 @@ def judge(log: Log, scen: Scenario | None = None) -> RunTiming:
     if steps > 1:  # how far the last state was sent behind its schedule from the first
         send = column(states, "send_ns", np.int64)
         k = column(states, "step", np.int64)
-        lag_ms = float((send[-1] - send[0]) / 1e6 - (k[-1] - k[0]) * scen.run.dt * 1e3)
+        lag_ms = max(0.0, float((send[-1] - send[0]) / 1e6 - (k[-1] - k[0]) * scen.run.dt * 1e3))
     loop = loop_of(scen)
     out = RunTiming(
         clock=scen.run.clock, steps=steps, overruns=int(counters.get("overruns", 0)),
@@ -593,3 +596,14 @@ def summary(t: RunTiming) -> str:
     elif r is not None:
         parts.append(f"no replay: {r.note}")
     return "; ".join(parts)
+
+
+def verdict_line(t: RunTiming) -> str:
+    """What a realtime run's timing means for its verdict, in one line."""
+    if t.not_met:
+        return f"TIMING NOT MET: {t.not_met}"
+    r = t.replay
+    if r is not None and r.cls:
+        return (f"the theory at this run's timing ({r.model}) says {r.cls}, |z| "
+                f"{r.radius:.3f}: the run is judged against it")
+    return "no theory to replay (a law of the user's own): judged by its own checks"

@@ -16,12 +16,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forcerig.controller.lawbook.paper import build_law
-from forcerig.controller.runner import controller_model
 from forcerig.controller.section3 import theory
 from forcerig.rig import scenario as scen_mod
-from forcerig.rig.judging.claims import threshold_checks
-from forcerig.rig.judging.results import Analysis, Check, Comparison
+from forcerig.rig.judging import timing
+from forcerig.rig.judging.claims import AT_RUN_TIMING, threshold_checks
+from forcerig.rig.judging.results import Analysis, Check, Comparison, RunTiming
 from forcerig.rig.judging.rows import row_of
 from forcerig.rig.metrics.figures import SteadyState
 from forcerig.rig.scenario import Scenario
@@ -43,20 +42,13 @@ def tracker_radius(scen: Scenario) -> tuple[float, int, str]:
     of more than six joints the task PD leaves the self-motion's position free: those
     poles, at 1, are not counted.
     """
-    tracker = scen
-    if scen.controller.law not in ("joint_pd", "task_pd", "hybrid"):
-        tracker = scen_mod.with_overrides(
-            scen, {"controller.law": "task_pd", "disturbance.kind": "none"}, "tracker")
-    model = controller_model(tracker)
-    law = build_law(tracker, model)
-    q_d = np.asarray(tracker.controller.q_d, dtype=float)
-    M, D, K = theory.linearise(model, law, q_d, np.zeros(3), "tip")
+    M, D, K, law = timing.tracker_linearised(scen)
     delay = scen_mod.tracker_delay_steps(scen)
     poles = theory.sampled_poles(M, D, K, scen.run.dt, delay)
-    if tracker.controller.law == "task_pd":  # a redundant arm's self-motion is neutral
-        poles = theory.without_self_motion(poles, model.n - 6)
+    if law == "task_pd":  # a redundant arm's self-motion is neutral
+        poles = theory.without_self_motion(poles, len(M) - 6)
     radius = float(np.max(np.abs(poles)))
-    return radius, delay, tracker.controller.law
+    return radius, delay, law
 
 
 def tracker_check(scen: Scenario) -> None:
@@ -80,11 +72,21 @@ def tracker_check(scen: Scenario) -> None:
             file=scen.source, key="controller")
 
 
-def compare(scen: Scenario, ss: SteadyState | None, log: Any) -> Comparison:
-    """One run's steady state held against the theory's prediction, by its row's checks."""
+def compare(scen: Scenario, ss: SteadyState | None, log: Any,
+            run_timing: RunTiming | None = None) -> Comparison:
+    """One run's steady state held against the theory's prediction, by its row's checks.
+
+    A realtime run's force loop is held against the theory at its own timing (its
+    replay, ``rig.judging.timing``): ``AT_RUN_TIMING`` in the prediction says its class.
+    """
     if ss is None:
         return Comparison(note="too short a log for a steady state")
     pred = predict(scen)
+    r = run_timing.replay if run_timing is not None and run_timing.clock == "realtime" \
+        else None
+    if r is not None and r.cls:
+        pred[AT_RUN_TIMING] = r.cls
+        pred["spectral radius at the run's timing"] = r.radius
     checks = [c for measure in row_of(scen).measure for c in measure(scen, pred, ss, log)]
     return Comparison(prediction=pred, checks=checks)
 
@@ -117,7 +119,6 @@ def analyse_log(log: Log) -> Analysis:
         latency,
         links,
         log_losses,
-        log_timing,
         loop_delay,
         steady_state,
         waiting,
@@ -127,6 +128,7 @@ def analyse_log(log: Log) -> Analysis:
     nominal = (scen_mod.tracker_delay_steps(scen) if scen.run.clock == "lockstep"
                else scen.link.command_delay)
     ss = steady_state(log, scen.run.settle)
+    run_timing = timing.judge(log, scen)
     return Analysis(
         file=str(log.path), scenario=scen.run.id, clock=scen.run.clock, seed=scen.run.seed,
         prefix=log.prefix, can=log.metadata.get("forcerig", {}).get("can", "?"),
@@ -136,11 +138,12 @@ def analyse_log(log: Log) -> Analysis:
         lost=log_losses(log), latency=latency(log), waiting=waiting(log),
         loop_delay=loop_delay(log, nominal),
         links=links(log), can_check=can_check(log), steady_state=ss, stats=log.stats(),
-        timing=log_timing(log),  # "" = met (or lockstep): the run measured the law
+        timing=run_timing.not_met,  # "" = the replay stands for the run (or lockstep)
+        run_timing=run_timing,
         warnings=[f"{e.node}@{e.step}: {e.kind}: {e.detail}" for e in log.events()
                   if e.severity != "info"][:50],
         force=force_metrics(log, scen) if scen.environment.kind != "free" else None,
-        theory=compare(scen, ss, log))
+        theory=compare(scen, ss, log, run_timing))
 
 
 def _fmt(v: Any) -> str:
@@ -181,10 +184,10 @@ def format_analysis(res: Analysis) -> str:
             if w is not None and w.n:
                 lines.append(f"    {'  waiting for the loop':55s} {w.p50_us:8.0f} "
                              f"{w.p99_us:8.0f} {w.max_us:8.0f}   (n={w.n})")
-    if res.clock == "realtime":
-        lines.append("  timing: " + (f"NOT MET ({res.timing}): the run measured this "
-                                     "machine's timing, not the law" if res.timing
-                                     else "met (overruns and watchdog within the envelope)"))
+    if res.run_timing is not None:
+        lines.append("  timing: " + timing.summary(res.run_timing))
+        if res.clock == "realtime":
+            lines.append("  " + timing.verdict_line(res.run_timing))
     ld = res.loop_delay
     if ld.n:
         lines.append(f"  loop delay (steps: count): {ld.histogram}; late (> {ld.nominal}): "

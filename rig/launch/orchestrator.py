@@ -860,13 +860,34 @@ class Orchestrator:
             recorder.metadata("failure", {"reason": self.failure})
         self._write_host(recorder)
         recorder.close()
-        if self._view_after is not None and recorder.finished:
+        if not recorder.finished:
+            return
+        extra = {}
+        if self.scen.run.clock == "realtime" and not self.failure:
             try:
-                n = add_view(self.out, self._view_after)
-                self.say(f"Foxglove's view added to the log ({n} records)")
+                extra["timing"] = self._timing_record()
             except Exception as exc:  # the log is whole without it: say, do not fail
-                self.say(f"Foxglove's view could not be added ({type(exc).__name__}: "
-                         f"{exc}); the log is as recorded")
+                self.say(f"the run's timing could not be judged ({type(exc).__name__}: "
+                         f"{exc}); the log has no timing record")
+        if self._view_after is not None or extra:
+            try:
+                n = add_view(self.out, self._view_after, extra)
+                if self._view_after is not None:
+                    self.say(f"Foxglove's view added to the log ({n} records)")
+            except Exception as exc:  # the log is whole without it: say, do not fail
+                self.say(f"Foxglove's view and the timing record could not be added "
+                         f"({type(exc).__name__}: {exc}); the log is as recorded")
+
+    def _timing_record(self) -> dict[str, str]:
+        """The finished log's ``timing`` record: its timing quality and the theory at it
+        (``rig.judging.timing``), each field as JSON; the header line says it in short."""
+        from forcerig.rig.judging.results import to_builtins
+        from forcerig.rig.judging.timing import judge, summary
+        from forcerig.rig.metrics.analysis import ANALYSED, read_log
+
+        t = judge(read_log(self.out, ANALYSED), self.scen)
+        self.say(f"timing: {summary(t)}")
+        return {k: json.dumps(v) for k, v in to_builtins(t).items()}
 
     def _write_metadata(self, recorder: Recorder, spec: str, endpoint: str) -> None:
         """The run's records (:func:`write_metadata`), with its router and its hosts."""

@@ -260,8 +260,8 @@ ANALYSED: dict[str, frozenset[str]] = {
                              "cmd_recv_ns", "cmd_used_ns", "mode"}),
     schema.TRUTH: frozenset({"step", "t", "seq", "send_ns", "tip_W", "f_contact_W",
                              "p_dist_W", "in_contact"}),
-    schema.COMMAND: frozenset({"seq", "send_ns", "state_seq", "state_recv_ns", "ft_sample",
-                               "ft_recv_ns", "state_used_ns"}),
+    schema.COMMAND: frozenset({"step", "seq", "send_ns", "state_seq", "state_recv_ns",
+                               "ft_sample", "ft_recv_ns", "state_used_ns", "status"}),
     schema.SAMPLE: frozenset({"step", "seq", "send_ns", "sample", "truth_seq",
                               "truth_recv_ns", "truth_used_ns"}),
     "can": frozenset(),
@@ -755,48 +755,6 @@ def steady_state(log: Log, settle: float) -> SteadyState | None:
 def _spread(x: np.ndarray) -> float:
     """The largest distance of a point of ``x`` (one a row) from their mean."""
     return float(np.max(np.linalg.norm(x - x.mean(axis=0), axis=1)))
-
-
-#: Overruns (plant wake-ups more than a period late) a realtime run may have, per step.
-MAX_OVERRUN_FRACTION = 0.001
-
-
-def realtime_timing(clock: str, plant: dict[str, int], steps: int) -> list[str]:
-    """Why a run's timing was not met, by the plant's counters: one reason a line, none
-    when it was (always none under lockstep, which has no wall clock to keep).
-
-    A realtime run measures the law only if the plant kept its period: at most
-    MAX_OVERRUN_FRACTION of its steps woke more than a period late (a slip of the clock
-    is one of them), and the watchdog never held the arm (a silent controller or stale
-    commands). A run outside that measured the machine's timing, not the law: every
-    command that judges a realtime run (run, paper, analyse, demo) says so instead of
-    a verdict.
-    """
-    if clock != "realtime":
-        return []
-    why = []
-    over = int(plant.get("overruns", 0))
-    if steps and over > MAX_OVERRUN_FRACTION * steps:
-        slips = int(plant.get("clock_slips", 0))
-        why.append(f"{over} overruns in {steps} steps (> {MAX_OVERRUN_FRACTION:.1%})"
-                   + (f", {slips} of them clock slips" if slips else ""))
-    # the plant counts a spell of holding in watchdog_trips when it starts or its reason
-    # changes (plant.gate), and every step on a stale command in commands_stale: the spells
-    # are the times the arm was held, the steps how long
-    spells = int(plant.get("watchdog_trips", 0))
-    stale = int(plant.get("commands_stale", 0))
-    if spells or stale:
-        why.append(f"the watchdog held the arm {max(spells, 1)} time(s)"
-                   + (f", {stale} step(s) of them on stale commands" if stale else ""))
-    return why
-
-
-def log_timing(log: Log) -> str:
-    """:func:`realtime_timing` of a log, joined ("" = met, or lockstep)."""
-    plant = log.stats().get("plant")
-    steps = len(log.get(schema.STATE))
-    return "; ".join(realtime_timing(log.scenario.run.clock, plant.counters if plant else {},
-                                     steps))
 
 
 def _envelope_rate(err: np.ndarray, dt: float, window_s: float = 0.1,

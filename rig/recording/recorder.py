@@ -36,7 +36,7 @@ import contextlib
 import json
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Final, Literal
 
@@ -366,13 +366,16 @@ class Recorder:
             self.finished = True
 
 
-def add_view(path: Path, viz: Viz) -> int:
+def add_view(path: Path, viz: Viz | None,
+             metadata: Mapping[str, Mapping[str, str]] | None = None) -> int:
     """Write Foxglove's view (``rig.viz``) into a finished log, after its run: every record
     copied as it is, in file order, with the view's records beside them, as the recorder
-    writes them during a run. A realtime run without a live viewer is recorded without the
-    view and gets it here, so that drawing the arm costs its loops nothing (on a saturated
-    machine ~0.07 core of the recorder, taken from the nodes). The copy replaces the file
-    only once it is whole; returns the records added.
+    writes them during a run, and ``metadata``'s records after the log's own (a realtime
+    run's ``timing``, judged once it is whole); ``viz`` None: only those. A realtime run
+    without a live viewer is recorded without the view and gets it here, so that drawing
+    the arm costs its loops nothing (on a saturated machine ~0.07 core of the recorder,
+    taken from the nodes). The copy replaces the file only once it is whole; returns the
+    records added.
 
     Not ``analysis.recover`` with a hook: that one rebuilds a damaged file from what can be
     read of it; a finished log is copied here as it is, streamed front to back a chunk at a
@@ -386,7 +389,7 @@ def add_view(path: Path, viz: Viz) -> int:
 
     tmp = path.with_name(path.name + ".view-tmp")
     added = 0
-    head = viz.prefix + "/"
+    head = viz.prefix + "/" if viz is not None else ""
     try:
         with tmp.open("wb") as f_out:
             records = Records(path)
@@ -424,7 +427,8 @@ def add_view(path: Path, viz: Viz) -> int:
                 cid = channel(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
                               sc.data if sc else b"", ch.message_encoding)
                 w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
-                if not ch.topic.startswith(head) or ch.message_encoding != "json":
+                if viz is None or not ch.topic.startswith(head) or \
+                        ch.message_encoding != "json":
                     continue
                 for vc, data, t in viz.feed(ch.topic[len(head):], m.data, m.log_time):
                     vid = channel(vc.topic, vc.schema_name, vc.schema_encoding,
@@ -441,6 +445,8 @@ def add_view(path: Path, viz: Viz) -> int:
                                      rec.data)
                 else:
                     w.add_metadata(rec.name, dict(rec.metadata))
+            for name, data in (metadata or {}).items():
+                w.add_metadata(name, dict(data))
             w.finish()
         tmp.replace(path)
     finally:
