@@ -1,6 +1,7 @@
-"""Every realtime run is judged by the same timing envelope, not only the demo's: a run
-whose plant did not keep its period says TIMING NOT MET instead of a verdict, in
-``forcerig run`` (its report), ``paper`` (its table) and ``analyse`` (its text)."""
+"""Every realtime run is judged by the same module (``rig.judging.timing``), not only the
+demo's: a run the replay at its own timing cannot stand for says TIMING NOT MET instead of
+a verdict, in ``forcerig run`` (its report), ``paper`` (its table) and ``analyse`` (its
+text); ``tests/test_run_timing.py`` holds the replay and its reasons."""
 
 from __future__ import annotations
 
@@ -11,26 +12,10 @@ from types import SimpleNamespace
 from forcerig.rig import scenario
 from forcerig.rig.experiments import paper
 from forcerig.rig.experiments.experiment import Report
-from forcerig.rig.metrics.analysis import MAX_OVERRUN_FRACTION, realtime_timing
+from forcerig.rig.judging.results import RunTiming
+from forcerig.rig.judging.timing import not_met
 
 RT = scenario.load("III-1", {"run.clock": "realtime"})
-
-
-def test_lockstep_has_no_timing_to_meet() -> None:
-    assert realtime_timing("lockstep", {"overruns": 500, "watchdog_trips": 3}, 1000) == []
-
-
-def test_a_realtime_run_within_the_envelope_meets_its_timing() -> None:
-    steps = 3000
-    assert realtime_timing("realtime", {"overruns": int(MAX_OVERRUN_FRACTION * steps)},
-                           steps) == []
-
-
-def test_overruns_slips_and_holds_are_each_named() -> None:
-    why = realtime_timing("realtime", {"overruns": 12, "clock_slips": 4, "watchdog_trips": 1,
-                                       "commands_stale": 1}, 3000)
-    assert why == ["12 overruns in 3000 steps (> 0.1%), 4 of them clock slips",
-                   "the watchdog held the arm 1 time(s), 1 step(s) of them on stale commands"]
 
 
 def test_the_arm_held_is_counted_in_spells_not_in_steps() -> None:
@@ -53,8 +38,11 @@ def test_the_arm_held_is_counted_in_spells_not_in_steps() -> None:
     for k in range(100, 200):  # then nothing arrives after 99 ms: the watchdog holds
         _, held, _ = gate.admit(k, k * ms, Cmd(k - 1), 99 * ms, held, counters)
     assert counters["commands_stale"] == 40
-    why = realtime_timing("realtime", dict(counters), 200)
-    assert why == ["the watchdog held the arm 2 time(s), 40 step(s) of them on stale commands"]
+    t = RunTiming(clock="realtime", steps=200, applied=160,
+                  watchdog_spells=counters["watchdog_trips"],
+                  stale_steps=counters["commands_stale"])
+    assert not_met(t, 0.2) == [
+        "(c) the watchdog held the arm 2 time(s), 40 step(s) of them on stale commands"]
 
 
 def _report(timing: str) -> Report:
@@ -88,14 +76,14 @@ def test_a_report_whose_run_did_not_keep_time_is_not_a_verdict(monkeypatch) -> N
     import forcerig.rig.launch.orchestrator as orch
 
     monkeypatch.setattr(orch, "result_summary", lambda r: "ok")
-    rep = _report("40 overruns in 3000 steps (> 0.1%)")
+    rep = _report("(c) the watchdog held the arm 1 time(s)")
     assert not rep.ok  # not REPRODUCED, though its check agrees
     text = rep.text()
-    assert "-- base: timing not met: 40 overruns in 3000 steps" in text
+    assert "-- base: timing not met: (c) the watchdog held the arm 1 time(s)" in text
     assert text.splitlines()[-1].startswith("verdict: TIMING NOT MET in base: ")
     assert "REPRODUCED" not in text.splitlines()[-1]
     d = rep.to_dict()
-    assert d["timing"] == {"base": "40 overruns in 3000 steps (> 0.1%)"} and not d["ok"]
+    assert d["timing"] == {"base": "(c) the watchdog held the arm 1 time(s)"} and not d["ok"]
 
 
 def test_the_paper_table_says_timing_not_met_rather_than_disagrees() -> None:
