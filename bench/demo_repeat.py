@@ -3,7 +3,9 @@
 The headline of the rig is a realtime demo on whatever machine a user has; one good run
 proves little. This runs it N times in a row and counts the runs that reproduced all
 three verdicts, the runs whose timing was not met (``forcerig demo`` says which run and
-why; those verdicts measure the machine, not the law), and the runs that disagreed.
+why, by reason: (a) the theory at the run's timing is not the claim, (b) not a realtime
+run, (c) the watchdog), and the runs that disagreed -- a wrong verdict. Each run's late
+steps and the theory replayed at its timing are printed, and the host's steal over all.
 ``--load`` keeps one core busy with ``stress-ng --cpu 1`` meanwhile; ``--no-fifo`` (or
 ``--as-user``) runs each demo with exactly a plain user's scheduling privileges (no
 CAP_SYS_NICE, RLIMIT_RTPRIO 0: ``realtime.as_plain_user``), so the rig asks for SCHED_FIFO
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -30,6 +33,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from realtime import ROOT, as_plain_user, busy_core
+
+from forcerig.rig.launch.machine import CpuTimes, HostWindow, read_stat
 
 
 def one(i: int, out: Path, no_fifo: bool, hosts: bool = False,
@@ -51,14 +56,23 @@ def one(i: int, out: Path, no_fifo: bool, hosts: bool = False,
     rows = res["rows"]
     if res["failed"] or len(rows) != 3:
         return "failed", "; ".join(res["failed"]) or f"{len(rows)} runs judged"
-    notes = "; ".join(f"{r['variant']}: {r['measured']}, RTT p50 {r['rtt_p50_us']:.0f} us, "
-                      f"loop delay p50 {r['delay_p50']:g} "
-                      f"p99 {r['delay_p99']:g} max {r['delay_max']}"
+    notes = "; ".join(f"{r['variant']}: {r['measured']} (replayed {r['sampled']} |z| "
+                      f"{r['radius']:.3f}), {r['overruns']} late, {r['clock_slips']} slips, "
+                      f"loop delay p50 {r['delay_p50']:g} p99 {r['delay_p99']:g} "
+                      f"max {r['delay_max']}"
                       + (f" [timing not met: {r['timing']}]" if r["timing"] else "")
                       for r in rows)
     if any(r["timing"] for r in rows):
-        return "timing", notes
+        why = sorted({part[:3] for r in rows for part in r["timing"].split("; ")})
+        return "timing " + "".join(why), notes
     return ("reproduced" if all(r["ok"] for r in rows) else "disagrees"), notes
+
+
+def overruns(notes: str) -> list[int]:
+    """The late steps each run of a demo had (its notes)."""
+    import re
+
+    return [int(n) for n in re.findall(r"(\d+) late, ", notes)]
 
 
 def main() -> int:
@@ -81,21 +95,33 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     kinds = ("loopback", "hosts") if args.hosts else ("loopback",)
     tally: dict[str, Counter[str]] = {k: Counter() for k in kinds}
+    late: list[int] = []
     t0 = time.monotonic()
+    cpu0 = CpuTimes.parse(read_stat())
     with busy_core(args.load):
         for i in range(args.n):
             for kind in kinds:
                 outcome, notes = one(i if kind == "loopback" else 1000 + i, out,
                                      args.no_fifo, kind == "hosts", tuple(args.sets))
-                tally[kind][outcome] += 1
+                tally[kind][outcome.split()[0]] += 1
+                tally[kind][outcome] += outcome.startswith("timing ")
+                late += overruns(notes)
                 print(f"[{i + 1}/{args.n} {kind}] {outcome:10s} {notes}", flush=True)
+    host = HostWindow.between(cpu0, CpuTimes.parse(read_stat()), time.monotonic() - t0,
+                              os.cpu_count() or 1)
     cond = ", ".join(w for w, on in (("one core busy", args.load),
                                      ("a plain user's privileges", args.no_fifo))
                      if on) or "idle machine"
     for kind, t in tally.items():
+        reasons = ", ".join(f"{k.split()[1]} {v}" for k, v in sorted(t.items())
+                            if k.startswith("timing ")) or "none"
         print(f"\n{kind}: {t['reproduced']} of {args.n} demos gave the three verdicts ({cond}; "
-              f"{time.monotonic() - t0:.0f} s in all); timing not met {t['timing']}, "
-              f"disagreed {t['disagrees']}, failed {t['failed']}")
+              f"{time.monotonic() - t0:.0f} s in all); timing not met {t['timing']} (by reason: "
+              f"{reasons}), disagreed {t['disagrees']}, failed {t['failed']}")
+    if late:
+        print(f"late steps a run: median {sorted(late)[len(late) // 2]}, max {max(late)} "
+              f"(the old envelope allowed 3 in 3001); host steal {host.steal_share:.2%} of "
+              f"CPU time over the demos")
     return 0 if all(t["reproduced"] == args.n for t in tally.values()) else 1
 
 

@@ -96,9 +96,11 @@ def test_demo_repeat_tallies_one_short_demo(tmp_path: Path, no_leftovers: None) 
     # this machine's figure, not the bench's failure; its tally is what is held here
     said = bench("demo_repeat.py", "1", "--out", str(tmp_path), "--set", "run.duration=1",
                  ok=(0, 1))
-    figures(said, r"^\[1/1 loopback\] (reproduced|timing|disagrees)\s",
+    figures(said, r"^\[1/1 loopback\] (reproduced|timing \(\w\)+|disagrees)\s",
             r"^loopback: [01] of 1 demos gave the three verdicts \(idle machine; \d+ s in "
-            r"all\); timing not met [01], disagreed [01], failed 0$")
+            r"all\); timing not met [01] \(by reason: [^)]+\), disagreed [01], failed 0$",
+            rf"^late steps a run: median \d+, max \d+ \(the old envelope allowed 3 in 3001\); "
+            rf"host steal {NUM}% of CPU time over the demos$")
 
 
 def test_encoding_prices_each_way_to_say_the_encoding(no_leftovers: None) -> None:
