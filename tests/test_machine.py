@@ -439,3 +439,52 @@ def test_dev_realtime_setup_not_as_root_names_the_command(tmp_path: Path) -> Non
     assert p.returncode == 1, p.stdout + p.stderr
     assert "run it as root: sudo ./dev realtime-setup alice" in p.stderr
     assert p.stdout == ""
+
+
+# -- the kernel, as a 1 kHz loop sees it -----------------------------------------------------
+def _kernel_files(tmp_path: Path, cmdline: str = "", debugfs: str | None = None,
+                  idle: str = "haltpoll", poll: str = "0") -> tuple[Path, Path]:
+    proc, sysfs = tmp_path / "proc", tmp_path / "sys"
+    proc.mkdir(parents=True)
+    (proc / "cmdline").write_text(cmdline)
+    (proc / "stat").write_text("cpu  100 0 50 800 0 0 0 50 0 0\n")
+    (sysfs / "devices/system/cpu/cpuidle").mkdir(parents=True)
+    (sysfs / "devices/system/cpu/cpuidle/current_driver").write_text(idle + "\n")
+    (sysfs / "module/haltpoll/parameters").mkdir(parents=True)
+    (sysfs / "module/haltpoll/parameters/guest_halt_poll_ns").write_text(poll + "\n")
+    if debugfs is not None:
+        (sysfs / "kernel/debug/sched").mkdir(parents=True)
+        (sysfs / "kernel/debug/sched/preempt").write_text(debugfs)
+    return proc, sysfs
+
+
+def test_the_preemption_model_is_read_from_debugfs_then_the_cmdline_then_the_build(
+        tmp_path: Path) -> None:
+    from forcerig.rig.launch.machine import kernel_timing
+
+    proc, sysfs = _kernel_files(tmp_path / "a", "quiet preempt=none nomodule",
+                                "none voluntary (full) lazy\n")
+    k = kernel_timing(proc, sysfs, "#1 SMP PREEMPT_DYNAMIC")
+    assert (k.preempt, k.preempt_from) == ("full", "/sys/kernel/debug/sched/preempt")
+    proc, sysfs = _kernel_files(tmp_path / "b", "quiet preempt=none nomodule")
+    k = kernel_timing(proc, sysfs, "#1 SMP PREEMPT_DYNAMIC")
+    assert (k.preempt, k.preempt_from) == ("none", "preempt= on /proc/cmdline")
+    assert k.lines()[0] == ("preempt=none (preempt= on /proc/cmdline): a realtime wake-up "
+                            "waits for the running task to reach a scheduling point, so some "
+                            "steps will be late")
+    proc, sysfs = _kernel_files(tmp_path / "c")
+    assert kernel_timing(proc, sysfs, "#1 SMP PREEMPT_RT").preempt == "rt"
+    assert kernel_timing(proc, sysfs, "#1 SMP PREEMPT_DYNAMIC").preempt == "dynamic"
+
+
+def test_the_idle_driver_and_the_steal_are_said_with_what_they_mean(tmp_path: Path) -> None:
+    from forcerig.rig.launch.machine import kernel_timing
+
+    proc, sysfs = _kernel_files(tmp_path, "preempt=full")
+    k = kernel_timing(proc, sysfs)
+    assert (k.cpuidle, k.halt_poll_ns) == ("haltpoll", 0)
+    assert k.steal_share == pytest.approx(50 / 1000)
+    preempt, idle, steal = k.lines()
+    assert "preempts the running task at once" in preempt
+    assert idle.startswith("cpuidle haltpoll: an idle vCPU halts at once")
+    assert steal.startswith("host steal 5.00% of CPU time since boot") and "over the 1%" in steal

@@ -166,6 +166,97 @@ def read_stat(proc: Path = PROC) -> str:
     return (proc / "stat").read_text()
 
 
+#: What each preemption model means for a 1 kHz loop (the kernel's own names).
+PREEMPT_MEANING: Final = {
+    "none": "a realtime wake-up waits for the running task to reach a scheduling point, so "
+            "some steps will be late",
+    "voluntary": "a realtime wake-up waits for the running task's next voluntary scheduling "
+                 "point: a few steps may be late",
+    "full": "a realtime wake-up preempts the running task at once, outside a few short "
+            "kernel sections: what a 1 kHz loop needs",
+    "lazy": "a realtime wake-up preempts the running task at once (fair tasks at the next "
+            "tick): what a 1 kHz loop needs",
+    "rt": "PREEMPT_RT: almost every kernel section preempts at once: the best a 1 kHz loop "
+          "can have",
+}
+
+
+@dataclass(frozen=True)
+class KernelTiming:
+    """What the kernel does to a 1 kHz loop's wake-ups: its preemption model (and where
+    it was read), the cpuidle driver, and the host's steal since boot."""
+
+    preempt: str  # none | voluntary | full | lazy | rt | dynamic | "" (not known)
+    preempt_from: str  # where it was read
+    cpuidle: str  # the driver ("none": no cpuidle)
+    halt_poll_ns: int | None  # haltpoll's guest_halt_poll_ns, where that driver is on
+    steal_share: float | None  # of all CPU time since boot
+
+    def lines(self) -> list[str]:
+        """What each means, one line each."""
+        p = self.preempt or "unknown"
+        why = PREEMPT_MEANING.get(self.preempt, "the model in force could not be read: "
+                                  "mount debugfs for /sys/kernel/debug/sched/preempt")
+        out = [f"preempt={p} ({self.preempt_from}): {why}"]
+        if self.cpuidle == "haltpoll":
+            poll = ("halts at once" if self.halt_poll_ns == 0 else
+                    f"polls {self.halt_poll_ns} ns first" if self.halt_poll_ns else "polls first")
+            out.append(f"cpuidle haltpoll: an idle vCPU {poll}; waking one from a halt costs "
+                       "the hypervisor's exit and entry (tens of us), on each period")
+        elif self.cpuidle in ("none", ""):
+            out.append("cpuidle none: an idle CPU waits in the kernel's default idle loop")
+        else:
+            out.append(f"cpuidle {self.cpuidle}: deep idle states add their exit latency "
+                       "(up to ~100 us) to a wake-up from idle")
+        if self.steal_share is not None:
+            out.append(f"host steal {self.steal_share:.2%} of CPU time since boot: each slice "
+                       "the hypervisor takes is a period or more this loop does not run"
+                       + (" (over the 1% at which steal alone can fail a run)"
+                          if self.steal_share > STEAL_SHARE else ""))
+        return out
+
+
+def kernel_timing(proc: Path = PROC, sys_root: Path = Path("/sys"),
+                  uname_v: str | None = None) -> KernelTiming:
+    """Read the preemption model (``sys/kernel/debug/sched/preempt`` where debugfs is
+    mounted, else ``preempt=`` on ``proc/cmdline``, else the build, ``uname -v``), the
+    cpuidle driver and the steal since boot."""
+    preempt, where = "", ""
+    text = _read(sys_root / "kernel/debug/sched/preempt")
+    if text:  # "none voluntary (full) lazy": the one in force in parentheses
+        for word in text.split():
+            if word.startswith("(") and word.endswith(")"):
+                preempt, where = word.strip("()"), "/sys/kernel/debug/sched/preempt"
+    if not preempt:
+        for word in _read(proc / "cmdline").split():
+            if word.startswith("preempt="):
+                preempt, where = word.split("=", 1)[1], "preempt= on /proc/cmdline"
+    if not preempt:
+        build = platform.version() if uname_v is None else uname_v
+        where = "as built (uname -v)"
+        preempt = ("rt" if "PREEMPT_RT" in build else "dynamic" if "PREEMPT_DYNAMIC" in build
+                   else "full" if "PREEMPT " in f"{build} " else "voluntary")
+    driver = _read(sys_root / "devices/system/cpu/cpuidle/current_driver").strip() or "none"
+    poll = None
+    if driver == "haltpoll":
+        got = _read(sys_root / "module/haltpoll/parameters/guest_halt_poll_ns").strip()
+        poll = int(got) if got.isdigit() else None
+    steal = None
+    stat = _read(proc / "stat")
+    if stat:
+        t = CpuTimes.parse(stat)
+        steal = t.steal / t.total if t.total else None
+    return KernelTiming(preempt, where, driver, poll, steal)
+
+
+def _read(path: Path) -> str:
+    """A file's text, "" where it cannot be read."""
+    try:
+        return path.read_text()
+    except OSError:
+        return ""
+
+
 @dataclass(frozen=True)
 class HostWindow:
     """The whole machine between two looks at /proc/stat.
@@ -517,11 +608,14 @@ class Report:
     window: HostWindow | None
     causes: list[Cause]
     verdict: str
+    kernel_timing: KernelTiming | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """As JSON takes it (``forcerig doctor --json``)."""
         return {
             "kernel": self.kernel, "cores": self.cores,
+            "kernel_timing": None if self.kernel_timing is None else {
+                **asdict(self.kernel_timing), "meaning": self.kernel_timing.lines()},
             "user": {"name": self.account.name, "uid": self.account.uid,
                      "in_realtime_group": self.account.in_group,
                      "session_has_realtime_group": self.account.session_has_group},
@@ -571,7 +665,7 @@ def doctor_report(base_priority: int = DEFAULT_RT_PRIORITY,
         group_exists=group_exists(), limits_file=(root / LIMITS_FILE).is_file(),
         base_priority=base_priority, slice_us=slice_us, asks=rig_asks(base_priority, slice_us),
         scheduling=scheduling, window=window, causes=found,
-        verdict=verdict(scheduling, found))
+        verdict=verdict(scheduling, found), kernel_timing=kernel_timing(proc))
 
 
 def _group_line(r: Report) -> str:
@@ -601,6 +695,9 @@ def format_report(r: Report) -> str:
         f"  kernel          Linux {r.kernel}; custom slices (EEVDF, Linux >= 6.12): "
         + ("yes" if r.custom_slices else "no"),
         f"  cores           {r.cores}",
+        *(f"  {head:15s} {line}" for head, line in zip(
+            ("preemption", "idle", "steal"), r.kernel_timing.lines() if r.kernel_timing
+            else [], strict=False)),
         f"  user            {a.name} (uid {a.uid})",
         f"  RLIMIT_RTPRIO   {a.rtprio}" + (" (no SCHED_FIFO without CAP_SYS_NICE)"
                                            if a.rtprio == 0 else ""),

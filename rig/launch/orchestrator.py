@@ -72,6 +72,9 @@ from forcerig.rig.recording.watch import LIVE_DIR, LiveFile, write_live
 from forcerig.rig.scenario import Scenario
 from forcerig.sensor.protocol import DBC_PATH, DBC_RESOURCE
 
+#: The kernels a run of this process has described in its header (once is enough).
+_KERNEL_SAID: set[tuple[str, str]] = set()
+
 T = TypeVar("T")
 #: s: importing dartpy under the vcan tier's emulation is slow, and slower on a busy host
 #: (CI saw 120 s run out); a node that dies before it is ready is said at once
@@ -910,6 +913,13 @@ class Orchestrator:
             order.index(n) if n in order else len(order), n))}
         self.say("scheduling: " + "; ".join(f"{n}: {t}" for n, t in got.items()))
         recorder.metadata("scheduling", got)
+        kernel = machine.kernel_timing()  # what the kernel does to the loop's wake-ups
+        if (kernel.preempt, kernel.cpuidle) not in _KERNEL_SAID:  # once: one kernel a command
+            _KERNEL_SAID.add((kernel.preempt, kernel.cpuidle))
+            for line in kernel.lines():
+                self.say(f"kernel: {line}")
+        recorder.metadata("kernel", {k: json.dumps(v) for k, v in
+                                     dataclasses.asdict(kernel).items()})
 
     def _say_external(self, endpoint: str, spec: str) -> None:
         """How to start the nodes the run waits for (on another host: through the address
