@@ -74,6 +74,10 @@ class WallClock:
         """Fix the time origin: step k is due at t0 + k*dt."""
         self._t0_ns = self.now_ns()
 
+    def until_next_ns(self) -> int:
+        """ns from now to the next step's deadline (0 if it has passed)."""
+        return max(0, self._t0_ns + round((self.step + 1) * self.dt * 1e9) - self.now_ns())
+
     def wait_step(self) -> int:
         """Sleep until the next step's deadline; returns how late we woke, ns.
 

@@ -126,9 +126,11 @@ class InprocRuntime(Runtime):
         else:
             print(text, file=self.out, flush=True)
 
-    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> None:
-        """Encode ``msg`` (its JSON, as on the wire) and hand it over."""
-        self.hub.put(str(topic), msg.to_json(), wire)
+    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> bytes:
+        """Encode ``msg`` (its JSON, as on the wire) and hand it over; its encoding."""
+        payload = msg.to_json()
+        self.hub.put(str(topic), payload, wire)
+        return payload
 
     def inbox(self, topic: schema.Topic[M], stamped: bool = False) -> InprocInbox[M]:
         """An input on ``topic`` (``stamped`` means nothing here: a message is taken the

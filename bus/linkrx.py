@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
 from forcerig.bus.impair import Impairer, LinkImpairment
+from forcerig.bus.linktx import EGRESS_LINKS
 
 T = TypeVar("T")
 
@@ -299,5 +300,18 @@ def receiving_end(link: str, imp: LinkImpairment, seed: int, dt: float, lockstep
     """
     impairer = make_impairer(imp, seed, link)
     fresh = Freshness(link, counters)
-    wall = None if lockstep else WallInput(inbox, fresh, link, impairer, counters, stop)
+    wall = None if lockstep else WallInput(inbox, fresh, link, wall_impairer(link, impairer),
+                                           counters, stop)
     return ReceivingEnd(fresh, StepLink(link, impairer, dt, counters), wall, counters, reused)
+
+
+def wall_impairer(link: str, impairer: Impairer | None) -> Impairer | None:
+    """The impairment a realtime receiving end applies: none on the links impaired at
+    their sender (``bus.linktx.EGRESS_LINKS``: the plant's), the link's own on the rest."""
+    return None if link in EGRESS_LINKS else impairer
+
+
+def stamps_arrivals(link: str, imp: LinkImpairment, lockstep: bool) -> bool:
+    """Whether a realtime receiver must stamp each arrival of ``link``: its impairment makes
+    a copy due at its arrival plus its delay."""
+    return not lockstep and not imp.is_identity and link not in EGRESS_LINKS

@@ -253,8 +253,13 @@ class Runtime:
         self._seq[topic] = s + 1
         return s
 
-    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> None:
-        """Send ``msg`` on ``topic`` (``wire=False``: to the log only)."""
+    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> bytes:
+        """Send ``msg`` on ``topic`` (``wire=False``: to the log only); its encoding."""
+        raise NotImplementedError
+
+    def put_wire(self, topic: str, payload: bytes) -> None:
+        """Send an encoded message on the wire alone (what an impaired link held at its
+        sender sends when it is due: ``bus.linktx``; the log has it from its send)."""
         raise NotImplementedError
 
     def event(self, kind: str, detail: str = "", severity: str = "info") -> None:
@@ -405,8 +410,8 @@ class NodeRuntime(Runtime):
             self._pubs[topic] = pub
         return pub
 
-    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> None:
-        """Publish a message on ``<prefix>/<topic>`` (express, reliable).
+    def publish(self, topic: schema.Topic[M], msg: M, *, wire: bool = True) -> bytes:
+        """Publish a message on ``<prefix>/<topic>`` (express, reliable); its encoding.
 
         The per-step topics (``schema.LOGGED``) also go into this node's log batch, which
         reaches the recorder every LOG_FLUSH s; ``wire=False`` sends a message to the log
@@ -420,6 +425,11 @@ class NodeRuntime(Runtime):
             now = time.monotonic()
             if now - self._log_at >= LOG_FLUSH:
                 self.flush_log(now)
+        return payload
+
+    def put_wire(self, topic: str, payload: bytes) -> None:
+        """The encoded message on the wire alone (see :meth:`Runtime.put_wire`)."""
+        self._publisher(topic).put(payload)
 
     def flush_log(self, now: float | None = None) -> None:
         """Send the log batch now (also at close: what a node sent is in the log)."""

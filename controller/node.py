@@ -31,6 +31,7 @@ from forcerig.bus.linkrx import (
     StepLink,
     make_impairer,
     receiving_end,
+    stamps_arrivals,
 )
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, Runtime, loop_scheduling, run_node
@@ -81,8 +82,9 @@ class ControllerNode:
         imps = scen.link.impairments
         can_imp = make_impairer(imps["can"], scen.run.seed, "can")
         self.ft_fresh = Freshness("ft", rt.counters)
-        # an impaired realtime link's copies are due at their arrival: stamp it
-        self.state_in = rt.inbox(STATE, stamped=not lockstep and not imps["state"].is_identity)
+        # the state link is impaired at the plant's egress in realtime: no stamp needed here
+        self.state_in = rt.inbox(STATE, stamped=stamps_arrivals("state", imps["state"],
+                                                                 lockstep))
         self.states: ByStep[JointState] = ByStep()  # lockstep: every state, as it came
         self.state_end: ReceivingEnd[JointState] = receiving_end(
             "state", imps["state"], scen.run.seed, dt, lockstep, self.state_in, rt.counters,

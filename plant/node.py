@@ -30,10 +30,21 @@ from numpy.typing import NDArray
 
 from forcerig.arm import arm_of
 from forcerig.bus.clock import make_clock
-from forcerig.bus.linkrx import ReceivingEnd, receiving_end
+from forcerig.bus.linkrx import ReceivingEnd, make_impairer, receiving_end
+from forcerig.bus.linktx import SPIN_NS, Egress
 from forcerig.bus.mailbox import ByStep
 from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
-from forcerig.bus.schema import COMMAND, PREFIX, STATE, TRUTH, Command, JointState, PlantTruth
+from forcerig.bus.schema import (
+    COMMAND,
+    PREFIX,
+    STATE,
+    TRUTH,
+    Command,
+    JointState,
+    M,
+    PlantTruth,
+    Topic,
+)
 from forcerig.plant.config import PlantSetup
 from forcerig.plant.disturbance import disturbance_force
 from forcerig.plant.environment import Environment, build_environment
@@ -196,6 +207,27 @@ class PlantNode:
         self.delays: list[int] = []
         self.n = scen.n_steps
         self.diverged = False
+        # realtime: the plant's own links (state, truth) impaired at its egress, each copy
+        # sent when due by this loop (bus.linktx); lockstep: at their receivers, by steps
+        self.egress: Egress[bytes] | None = None
+        if not self.lockstep:
+            for link, topic in (("state", str(STATE)), ("truth", str(TRUTH))):
+                imp = make_impairer(scen.link.impairments[link], scen.run.seed, link)
+                if imp is None:
+                    continue
+                if self.egress is None:
+                    self.egress = Egress(rt.counters)
+                    rt.on_close(self.egress.close)
+                self.egress.add(link, imp, lambda p, t=topic: rt.put_wire(t, p))
+
+    def _send(self, link: str, topic: Topic[M], msg: M, seq: int, now: int) -> None:
+        """Publish ``msg`` now, or, on a link impaired at this egress, log it now and hold
+        it until it is due."""
+        eg = self.egress
+        if eg is not None and link in eg:
+            eg.offer(link, seq, self.rt.publish(topic, msg, wire=False), now)
+        else:
+            self.rt.publish(topic, msg)
 
     def _fetch_until(self, deadline: float) -> bool:
         got = self.cmds.wait(deadline - time.monotonic())
@@ -222,19 +254,23 @@ class PlantNode:
             self.diverged = True
             return False
         limit = plant.limit_hit(dq)
+        if self.egress is not None:  # what falls due now, held at this egress, goes first
+            self.egress.sleep_releasing(time.monotonic_ns() + SPIN_NS)
         now = time.monotonic_ns()
         cmd_info = self.cmd_info
-        rt.publish(STATE, JointState(
-            step=k, t=t, seq=rt.next_seq(STATE), send_ns=now, q=q,
+        seq = rt.next_seq(STATE)
+        self._send("state", STATE, JointState(
+            step=k, t=t, seq=seq, send_ns=now, q=q,
             dq=dq, tau=self.tau_applied.tolist(), cmd_step=cmd_info[0], cmd_seq=cmd_info[1],
-            cmd_recv_ns=cmd_info[2], mode=self.mode, cmd_used_ns=cmd_info[3]))
+            cmd_recv_ns=cmd_info[2], mode=self.mode, cmd_used_ns=cmd_info[3]), seq, now)
         last = plant.last
-        rt.publish(TRUTH, PlantTruth(
-            step=k, t=t, seq=rt.next_seq(TRUTH), send_ns=now,
+        seq = rt.next_seq(TRUTH)
+        self._send("truth", TRUTH, PlantTruth(
+            step=k, t=t, seq=seq, send_ns=now,
             wrench_S=last.wrench_S.tolist(), tip_W=last.tip_W.tolist(),
             f_contact_W=last.f_contact_W.tolist(), f_dist_W=last.f_dist_W.tolist(),
             p_dist_W=last.p_dist_W.tolist(),
-            in_contact=bool(last.in_contact), env_x=plant.env.displacement()))
+            in_contact=bool(last.in_contact), env_x=plant.env.displacement()), seq, now)
         if limit:
             # an unstable run ends here, with its log, before anything goes non-finite
             rt.counters["limit_stops"] += 1
@@ -335,6 +371,10 @@ class PlantNode:
         while self.step(k):
             if clock.realtime:
                 slips = clock.slips
+                if self.egress is not None:  # the copies due before the next step (and
+                    # just after its deadline: a delay of whole steps), each on time
+                    self.egress.sleep_releasing(time.monotonic_ns() + clock.until_next_ns()
+                                                + SPIN_NS)
                 late = clock.wait_step()
                 # a slip is said at once, then at most once per SLIP_EVENT_STEPS (with the
                 # count since): a stalling host slips the clock hundreds of times a run, and
@@ -376,6 +416,8 @@ class PlantNode:
             rt.counters["overruns"] = clock.overruns
             rt.counters["clock_slips"] = clock.slips
             rt.values["clock_slipped_s"] = clock.slipped_ns / 1e9
+        if self.egress is not None:
+            rt.values.update(self.egress.figures())
 
 
 def main(scen: PlantSetup, connect: str, prefix: str = PREFIX) -> int:

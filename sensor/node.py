@@ -21,7 +21,7 @@ import numpy as np
 
 from forcerig.bus.canbus import CanInput, open_can
 from forcerig.bus.clock import steps_per
-from forcerig.bus.linkrx import ReceivingEnd, receiving_end
+from forcerig.bus.linkrx import ReceivingEnd, receiving_end, stamps_arrivals
 from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
 from forcerig.bus.schema import PREFIX, SAMPLE, TRUTH, PlantTruth, SensorSample
 from forcerig.sensor import protocol
@@ -54,9 +54,9 @@ class SensorNode:
         self.decim = steps_per(scen.sensor.rate_hz, scen.run.dt)
         self.rng = np.random.default_rng([scen.run.seed, SEED_STREAM])
         self.lockstep = scen.run.clock == "lockstep"
-        # an impaired realtime link's copies are due at their arrival: stamp it
-        self.truths = rt.inbox(TRUTH, stamped=not self.lockstep
-                               and not scen.link.impairments["truth"].is_identity)
+        # the truth link is impaired at the plant's egress in realtime: no stamp needed here
+        self.truths = rt.inbox(TRUTH, stamped=stamps_arrivals(
+            "truth", scen.link.impairments["truth"], self.lockstep))
         self.end: ReceivingEnd[PlantTruth] = receiving_end(  # an older truth is never measured
             "truth", scen.link.impairments["truth"], scen.run.seed, scen.run.dt,
             self.lockstep, self.truths, rt.counters, rt.stop, reused="truth_reused")

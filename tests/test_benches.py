@@ -311,3 +311,20 @@ def test_schedtrace_says_who_had_the_cpus_while_the_plant_waited(
         if (d / "tracing_on").exists():
             assert (d / "tracing_on").read_text().strip() == "0"
             assert (d / "events/sched/sched_switch/enable").read_text().strip() == "0"
+
+
+def test_replay_prices_each_model(no_leftovers: None) -> None:
+    said = bench("replay.py", "--steps", "300", "--repeat", "1")
+    for name in ("1-D force loop", "whole arm in contact", "position tracker"):
+        figures(said, rf"^{name} .*replay median {NUM} ms, max {NUM} ms over 300 steps "
+                      rf"\(1 replays; model built in \d+ ms\); \|z\| {NUM} (converged|unstable)$")
+
+
+def test_egress_prices_a_held_state_link(no_leftovers: None) -> None:
+    said = bench("egress.py", "--pairs", "1", "--seconds", "0.6")
+    figures(said, rf"^pair 1: loop delay without \{{.*\}}, with 2ms \{{.*\}}; {NUM}% of "
+                  rf"commands 2 samples later; held states sent late by p50 {NUM} / p99 "
+                  rf"{NUM} / max {NUM} us",
+            rf"^median over 1 pairs: {NUM}% of commands 2ms = 2 samples later \(target "
+            rf">= 99%\); held states sent late by p99 {NUM} us \(target <= 50\); rig "
+            rf"{NUM} -> {NUM} cores$")

@@ -112,6 +112,28 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
     assert a.waiting["controller->plant (command)"].n > 100
 
 
+def test_a_realtime_state_delay_is_held_at_the_plants_egress(
+        tmp_path: Path, no_leftovers: None) -> None:
+    """The state link is impaired where it is sent: a state reaches the controller no
+    sooner than 3 ms after the plant sent it, the plant says how late it sent the held
+    copies, and the controller (which no longer delays it) stamps no arrival of its own.
+    How late is this machine's figure (bench/egress.py), not asserted here."""
+    s = scenario.load("sweep-direct", {"run.duration": 1.0, "run.clock": "realtime",
+                                       "link.state.delay": 3e-3})
+    assert Orchestrator(s, tmp_path / "rt.mcap", progress=False).run().ok
+    log = read_log(tmp_path / "rt.mcap")
+    cmds = log.get("controller/command")
+    sent_at = {m["seq"]: m["send_ns"] for m in log.get("plant/state")}
+    answered = [m for m in cmds if m["state_seq"] in sent_at and m["state_recv_ns"]]
+    assert len(answered) > 100
+    assert min(m["state_recv_ns"] - sent_at[m["state_seq"]] for m in answered) >= 3_000_000
+    plant = next(m for m in log.get("stats") if m["node"] == "plant")
+    assert {"state_release_late_p50_us", "state_release_late_p99_us"} <= set(plant["values"])
+    assert plant["values"]["state_release_late_p50_us"] >= 0
+    applied = [m for m in log.get("plant/state") if m["cmd_step"] >= 0]
+    assert np.median([m["step"] - 1 - m["cmd_step"] for m in applied]) >= 4
+
+
 def _forcerig(args: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "forcerig.rig.cli", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout)
