@@ -34,6 +34,7 @@ API (all pure; every quantity in SI units)::
     continuous_stable(loop, gains) -> bool
     min_stable_d_des(m_eff, M_E, D_E, K_E, Kp, Kv) -> float          # N s/m
     max_stable_kf_integral(m_eff, M_E, D_E, K_E) -> float             # 1/s, may be inf
+    as_law(gains) -> (law name, laws5.ForceGains)                      # the paper's law of gains
     sampled_matrix(loop, gains, dt, delay=1) -> A
     sampled_poles(loop, gains, dt, delay=1) / sampled_radius(loop, gains, dt, delay=1)
     plant_step(loop, dt, x, v, u) -> (x, v, f)                        # one step along n
@@ -353,7 +354,7 @@ def paper_force(law: str, memory: float, f_E: float, x_E: float, v_E: float,
                      f"({', '.join(laws5.NORMAL_FORCE_LAWS)})")
 
 
-def _as_law(gains: Gains) -> tuple[str, laws5.ForceGains]:
+def as_law(gains: Gains) -> tuple[str, laws5.ForceGains]:
     """The law's name and gains for a theory's gains object."""
     if isinstance(gains, ImpedanceGains):
         return ("force_impedance",
@@ -383,7 +384,7 @@ def _step(loop: ForceLoop, gains: Gains, dt: float, delay: int, z: Vec) -> Vec:
     queue = list(z[i:i + delay])
     # the controller at state k, on f_k, x_k, v_k: the paper's law (deviations from the
     # equilibrium, so f_des = 0; every law is affine, so this is exact)
-    law, g = _as_law(gains)
+    law, g = as_law(gains)
     c, F = paper_force(law, c, f, x, v, g, dt)
     queue.append(F)
     u = queue.pop(0)  # applied over step k -> k+1 (zero-order hold)

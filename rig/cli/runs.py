@@ -57,9 +57,12 @@ def add_demo(sub: Any) -> None:
                         description="Press the tool on a rigid table three times, in "
                         "realtime: direct force feedback (5.20) with K_F = 0.5 and 1.5 and "
                         "integral force feedback (5.22). Prints the measured loop delay, the "
-                        "paper's and the sampled-data theory's verdicts and the measured "
-                        "outcome side by side, and writes a plot of force against time. "
-                        "Non-zero exit if a run disagrees with the paper.")
+                        "run's timing (late steps, clock slips, the F/T sample's age), the "
+                        "paper's verdict, the sampled-data theory's at the run's own timing "
+                        "(its delays replayed) and the measured outcome side by side, and "
+                        "writes a plot of force against time. Non-zero exit if a run "
+                        "disagrees, or if the theory at its timing cannot stand for it "
+                        "(TIMING NOT MET, with (a), (b) or (c)).")
     opt.scenario_args(dm, default="demo")
     opt.arm_arg(dm, "demo")
     dm.add_argument("--out", default=None,

@@ -210,7 +210,7 @@ def _force_1d(scen: Scenario) -> SplitLoop:
     """The 1-D force loop of Section V (``controller.section5.theory``): p = [x, v, f], or
     p = [f] on a rigid surface (it does not move)."""
     loop, dt = force_loop(scen), scen.run.dt
-    law, g = tf._as_law(gains(scen))
+    law, g = tf.as_law(gains(scen))
     m = 1 if loop.rigid else 3
 
     def xv(p: np.ndarray) -> tuple[float, float]:
