@@ -307,3 +307,26 @@ def test_a_delay_that_changes_the_theory_says_a(tmp_path: Path) -> None:
     last = text.strip().splitlines()[-1]
     assert last.startswith("verdict: TIMING NOT MET") and "REPRODUCED" not in last
     assert "DISAGREES" not in text
+
+
+@pytest.mark.slow
+def test_a_busy_core_never_gives_a_wrong_verdict(tmp_path: Path) -> None:
+    """A realtime demo with one core kept busy (a spinner of normal priority, this test's
+    own child, stopped by PID): each run agrees, or says TIMING NOT MET with its reason
+    (a), (b) or (c); none DISAGREES."""
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "demo", "--json",
+                            "--no-progress", "--out", str(tmp_path), "--set",
+                            "run.duration=2"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=300)
+    finally:
+        spinner.kill()
+        spinner.wait()
+    res = json.loads(p.stdout)
+    assert not res["failed"] and len(res["rows"]) == 3, res
+    for r in res["rows"]:
+        if r["timing"]:
+            assert all(why[:3] in ("(a)", "(b)", "(c)") for why in r["timing"].split("; "))
+        else:
+            assert r["ok"], r  # judged, and right

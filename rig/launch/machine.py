@@ -60,8 +60,9 @@ CLK_TCK: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 #: Above this share of all CPU time stolen by the hypervisor, steal alone can fail a run.
 #: 1% is 10 ms a second with the vCPU not running, and a hypervisor takes a vCPU away for
 #: a host slice at a time (the stalls measured here were 1.5-2.5 ms, docs/realtime.md):
-#: that is several lost periods a second, against a run's allowance of one late step in a
-#: thousand (``rig/metrics/analysis.py`` MAX_OVERRUN_FRACTION: one a second at 1 kHz).
+#: that is several lost periods a second: late steps the theory replayed at the run's
+#: timing reads, and, once they are many, a plant too far behind the wall clock to be a
+#: realtime run (``rig/judging/timing.py`` MAX_LAG_SHARE, MAX_LATE_SHARE).
 #: Below it the figure is the sample's grain: over 1 s on 2 cores at USER_HZ 100 one jiffy
 #: is 0.5%, and this host idles at ~0.6%.
 STEAL_SHARE: Final = 0.01
