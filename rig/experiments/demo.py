@@ -137,7 +137,7 @@ def _p50(hist: dict[int, int]) -> int | None:
 def table(rows: list[DemoRow]) -> str:
     """The side-by-side verdicts."""
     head = (f"{'law':16s} {'K_F':>5s}  {'loop delay, samples':22s} {'RTT p50':>8s}  "
-            f"{'timing':22s} {'paper says':11s} {'theory at its timing':22s} "
+            f"{'timing':27s} {'paper says':11s} {'theory at its timing':22s} "
             f"{'measured':20s} verdict")
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -146,7 +146,7 @@ def table(rows: list[DemoRow]) -> str:
             "converged" else ""
         lines.append(
             f"{LAW_NAMES.get(r.law, r.law):16s} {r.k_f:5g}  {delay:22s} "
-            f"{r.rtt_p50_us:6.0f}us  {r.quality:22s} {r.paper:11s} "
+            f"{r.rtt_p50_us:6.0f}us  {r.quality:27s} {r.paper:11s} "
             f"{r.sampled + f' (|z| {r.radius:.3f})':22s} {r.measured + f:20s} "
             f"{'TIMING NOT MET' if not r.timing_ok else 'agrees' if r.ok else 'DISAGREES'}")
     for r in rows:
