@@ -49,8 +49,7 @@ def main() -> int:
         loop = timing.loop_of(scenario.load(row, over))
         build_ms = 1e3 * (time.perf_counter() - t0)
         assert loop is not None
-        P = np.zeros((args.steps + 1, loop.size))
-        P[:3] = 1.0
+        P = np.ones((args.steps + 1, loop.size))  # an error in every state before it begins
         costs = [timing.replay(loop, seq, P, 0).cost_ms for _ in range(args.repeat)]
         r = timing.replay(loop, seq, P, 0)
         print(f"{name:32s} replay median {statistics.median(costs):.1f} ms, max "

@@ -203,9 +203,10 @@ def test_the_replay_of_a_log_says_its_model_and_growth(tmp_path: Path) -> None:
 
 # -- realtime: stalls planted in contact, and a delay that changes the theory --------------
 #: (who, s) SIGSTOPs in contact: the plant's several ms (each an overrun and a clock slip),
-#: the controller's tens of ms, under the 50 ms watchdog by 20 ms and more
-STALLS = (("plant", 0.005), ("controller", 0.020), ("plant", 0.008), ("plant", 0.006),
-          ("controller", 0.030), ("plant", 0.007), ("plant", 0.005), ("controller", 0.025),
+#: the controller's tens of ms, under the 50 ms watchdog by 25 ms and more (a loaded
+#: machine's own hiccups on top stay inside it)
+STALLS = (("plant", 0.005), ("controller", 0.015), ("plant", 0.008), ("plant", 0.006),
+          ("controller", 0.025), ("plant", 0.007), ("plant", 0.005), ("controller", 0.020),
           ("plant", 0.008))
 
 
@@ -226,7 +227,7 @@ def _role(cmdline: str) -> str | None:
 def test_realtime_demo_with_stalls_in_contact_is_judged_at_its_timing(tmp_path: Path,
                                                                        family) -> None:
     """All three laws of the demo, realtime, the plant SIGSTOPped for 5-8 ms six times and
-    the controller for 20-30 ms three times while the tool presses on the table: twice the
+    the controller for 15-25 ms three times while the tool presses on the table: twice the
     old envelope's overruns (0.1% of the steps) and more, the replay at the run's timing
     predicts each measured class, and the verdict agrees."""
     cmd = [sys.executable, "-m", "forcerig.rig.cli", "demo", "--json", "--no-progress",

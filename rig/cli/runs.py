@@ -78,6 +78,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """forcerig demo: direct vs integral force feedback with real transport latency."""
     from forcerig.rig.experiments.demo import run_demo, table
     from forcerig.rig.experiments.experiment import timing_causes
+    from forcerig.rig.judging.timing import not_met_verdict
 
     if args.arm != "puma560":  # that arm's demo (scenarios/ARM/demo.toml), or its NAME
         if args.scenario.endswith(".toml"):
@@ -117,9 +118,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         late = [r for r in rows if not r.timing_ok]
         ok = rows and all(r.ok for r in rows) and not failed and not late
         if late:
-            print("verdict: TIMING NOT MET in " + ", ".join(r.variant for r in late)
-                  + ": the theory replayed at those runs' own timing cannot stand for them "
-                  "(see above); the claims were neither reproduced nor refuted")
+            print("verdict: " + not_met_verdict([r.variant for r in late],
+                                                "the claims were"))
         else:
             print("verdict: the paper's claims " + ("REPRODUCED" if ok else "NOT REPRODUCED"))
         if not ok and not late:

@@ -30,6 +30,7 @@ import numpy as np
 from forcerig.bus import schema
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.claims import class_agrees
+from forcerig.rig.judging.timing import NOT_MET
 from forcerig.rig.metrics.analysis import (
     force_metrics,
     loop_delays,
@@ -148,7 +149,7 @@ def table(rows: list[DemoRow]) -> str:
             f"{LAW_NAMES.get(r.law, r.law):16s} {r.k_f:5g}  {delay:22s} "
             f"{r.rtt_p50_us:6.0f}us  {r.quality:27s} {r.paper:11s} "
             f"{r.sampled + f' (|z| {r.radius:.3f})':22s} {r.measured + f:20s} "
-            f"{'TIMING NOT MET' if not r.timing_ok else 'agrees' if r.ok else 'DISAGREES'}")
+            f"{NOT_MET if not r.timing_ok else 'agrees' if r.ok else 'DISAGREES'}")
     for r in rows:
         if not r.timing_ok:
             lines.append(f"  timing not met in {r.variant or r.law} (K_F {r.k_f:g}), so its "

@@ -19,6 +19,7 @@ from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.results import Analysis, Check, to_builtins
 from forcerig.rig.judging.rows import row_of
+from forcerig.rig.judging.timing import not_met_verdict
 from forcerig.rig.judging.timing import summary as timing_summary
 from forcerig.rig.judging.verdict import bisection_checks, predict, row_checks, tracker_check
 from forcerig.rig.scenario import Scenario
@@ -116,10 +117,7 @@ class Report:
             lines.append(causes_text(self.runs[name], cmd))
         lines.append("verdict: " + ("REPRODUCED" if self.ok else
                                     f"NOT JUDGED (run {failed[0]} failed)" if failed else
-                                    f"TIMING NOT MET in {', '.join(self.timing)}: the theory "
-                                    "replayed at those runs' own timing cannot stand for "
-                                    "them; the claim was neither reproduced nor refuted"
-                                    if self.timing else
+                                    not_met_verdict(list(self.timing)) if self.timing else
                                     NO_CHECK if not self.judged else "NOT REPRODUCED"))
         return "\n".join(lines)
 

@@ -17,6 +17,7 @@ from typing import Any
 from tqdm import tqdm
 
 from forcerig.rig.judging.rows import paper_rows
+from forcerig.rig.judging.timing import NOT_MET
 from forcerig.rig.launch.cluster import check_engine, run_jobs
 from forcerig.rig.scenario import SCENARIO_DIR
 
@@ -122,7 +123,7 @@ def _verdict(r: dict[str, Any]) -> str:
     """A row's word in the table: a row whose runs yielded no check is not judged, and
     fails (``judged`` is absent from the results of an older rig: then by its checks)."""
     if r.get("timing"):
-        return "TIMING NOT MET"
+        return NOT_MET
     if not r.get("judged", bool(r.get("checks"))) and not r.get("error"):
         return "NOT JUDGED"
     return "agrees" if r.get("ok") else "DISAGREES"
@@ -130,7 +131,7 @@ def _verdict(r: dict[str, Any]) -> str:
 
 def _verdict_md(r: dict[str, Any]) -> str:
     if r.get("timing"):
-        return "**TIMING NOT MET** (" + "; ".join(f"{k}: {v}" for k, v in r["timing"].items()) + ")"
+        return f"**{NOT_MET}** (" + "; ".join(f"{k}: {v}" for k, v in r["timing"].items()) + ")"
     word = _verdict(r)
     return word if word == "agrees" else f"**{word}**"
 

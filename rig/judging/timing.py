@@ -69,6 +69,8 @@ MAX_LATE_SHARE = 0.10
 SKIP_SAMPLES = 30
 
 CONVERGED, UNSTABLE = "converged", "unstable"
+#: The word every command gives a run the replay cannot stand for, instead of a verdict.
+NOT_MET = "TIMING NOT MET"
 
 
 # -- the loop's timing, from a log ---------------------------------------------------
@@ -601,9 +603,16 @@ def summary(t: RunTiming) -> str:
 def verdict_line(t: RunTiming) -> str:
     """What a realtime run's timing means for its verdict, in one line."""
     if t.not_met:
-        return f"TIMING NOT MET: {t.not_met}"
+        return f"{NOT_MET}: {t.not_met}"
     r = t.replay
     if r is not None and r.cls:
         return (f"the theory at this run's timing ({r.model}) says {r.cls}, |z| "
                 f"{r.radius:.3f}: the run is judged against it")
     return "no theory to replay (a law of the user's own): judged by its own checks"
+
+
+def not_met_verdict(names: list[str], what: str = "the claim was") -> str:
+    """The closing verdict of a command some of whose runs (``names``) the replay cannot
+    stand for: run, demo and paper say it in these words."""
+    return (f"{NOT_MET} in {', '.join(names)}: the theory replayed at those runs' own "
+            f"timing cannot stand for them; {what} neither reproduced nor refuted")
