@@ -50,7 +50,11 @@ def main() -> int:
         build_ms = 1e3 * (time.perf_counter() - t0)
         assert loop is not None
         P = np.ones((args.steps + 1, loop.size))  # an error in every state before it begins
-        costs = [timing.replay(loop, seq, P, 0).cost_ms for _ in range(args.repeat)]
+        costs = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            timing.replay(loop, seq, P, 0)
+            costs.append(1e3 * (time.perf_counter() - t0))
         r = timing.replay(loop, seq, P, 0)
         print(f"{name:32s} replay median {statistics.median(costs):.1f} ms, max "
               f"{max(costs):.1f} ms over {args.steps} steps ({args.repeat} replays; model "

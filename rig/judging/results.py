@@ -78,7 +78,6 @@ class Replayed(msgspec.Struct, kw_only=True):
     cls: str = ""  # converged | unstable ("" = no replay: see note)
     error_start: float = 0.0  # the error it began from (N; rad)
     log_error_end: float = math.nan  # ln of the error it ended at
-    cost_ms: float = 0.0  # what the replay took
     note: str = ""  # why there is no replay
 
 

@@ -29,7 +29,6 @@ the injected delays, jitter included) is the replay's own test oracle.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -388,7 +387,6 @@ def replay(loop: SplitLoop, seq: Sequence, P: np.ndarray, start: int,
     its growth rate per sample, from the peaks of its log over windows, is the radius.
     ``trace``, if given, gets ln |error| of every state replayed (NaN before it began).
     """
-    t0 = time.perf_counter()
     n = seq.steps
     first = np.flatnonzero(seq.cmd_law & (seq.cmd_state >= start))
     if not first.size or n < 2:
@@ -480,7 +478,7 @@ def replay(loop: SplitLoop, seq: Sequence, P: np.ndarray, start: int,
         model=loop.name, start_step=began, steps=n - began,
         radius=radius, cls=(UNSTABLE if radius >= 1.0 else CONVERGED)
         if not math.isnan(radius) else "", error_start=float(math.exp(logerr[began + 1])),
-        log_error_end=float(logerr[n]), cost_ms=1e3 * (time.perf_counter() - t0),
+        log_error_end=float(logerr[n]),
         note="" if not math.isnan(radius) else "too short a replay for a growth rate")
 
 
