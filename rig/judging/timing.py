@@ -130,7 +130,7 @@ def sequence(log: Log) -> Sequence:
     seq = seq[order]
     cmd_state = column(cmds, "step", i64)[order]
     ft = column(cmds, "ft_sample", i64)[order]
-    law = np.asarray([cmds[i]["status"] == "ok" for i in order], bool)
+    law = np.asarray(column(cmds, "status", object)[order] == "ok", bool)
     cmd_sample = np.full(len(seq), -1, i64)
     if samples:
         found, at = Index(column(samples, "sample", i64)).find(ft)
@@ -139,7 +139,7 @@ def sequence(log: Log) -> Sequence:
     later = st_step >= 1
     k = st_step[later] - 1
     cseq = column(states, "cmd_seq", i64)[later]
-    held[k] = np.asarray([m != "run" for m in column(states, "mode", object)[later]], bool)
+    held[k] = np.asarray(column(states, "mode", object)[later] != "run", bool)
     found, at = Index(seq).find(cseq)
     use = found & (cseq >= 0) & ~held[k]
     applied[k[use]] = at[use]
