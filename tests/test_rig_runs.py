@@ -400,7 +400,7 @@ def test_watchdog_holds_the_arm_when_commands_stop(out: Path, no_leftovers: None
     # a realtime run the watchdog held is no measurement of a law: analyse says so
     a = analyse(out)
     assert "the watchdog held the arm" in a.timing
-    assert "timing: NOT MET (" in format_analysis(a)
+    assert "TIMING NOT MET: (c) the watchdog held the arm" in format_analysis(a)
 
 
 def test_plant_does_not_apply_commands_computed_from_old_states(
