@@ -372,8 +372,7 @@ def measured_states(scen: Scenario, log: Log, loop: SplitLoop, n: int) -> np.nda
     return P
 
 
-def replay(loop: SplitLoop, seq: Sequence, P: np.ndarray, start: int,
-           trace: list[np.ndarray] | None = None) -> Replayed:
+def replay(loop: SplitLoop, seq: Sequence, P: np.ndarray, start: int) -> Replayed:
     """Step ``loop`` with the run's own timing ``seq`` from its own states ``P``.
 
     The controller answers, in its order, the commands from the first of the law's own
@@ -385,7 +384,6 @@ def replay(loop: SplitLoop, seq: Sequence, P: np.ndarray, start: int,
     on a command that is not the law's (a safe command), applies no deviation. The error
     ``loop.E p`` is renormalised as it grows or dies out (a homogeneous linear loop), and
     its growth rate per sample, from the peaks of its log over windows, is the radius.
-    ``trace``, if given, gets ln |error| of every state replayed (NaN before it began).
     """
     n = seq.steps
     first = np.flatnonzero(seq.cmd_law & (seq.cmd_state >= start))
@@ -470,8 +468,6 @@ def replay(loop: SplitLoop, seq: Sequence, P: np.ndarray, start: int,
     with np.errstate(divide="ignore"):
         logerr = np.log(np.max(np.abs(P @ loop.E.T), axis=1)) + scale
     logerr[:began + 1] = np.nan
-    if trace is not None:
-        trace.append(logerr)
     rate = _growth(logerr[began + 1:], max(int(np.max(seq.ages()[0], initial=1)), 1))
     radius = math.exp(rate) if not math.isnan(rate) else math.nan
     return Replayed(
