@@ -77,6 +77,7 @@ def _corpus(tmp: Path) -> dict[str, tuple[list[str], list[str]]]:
     }
 
 
+@pytest.mark.slow  # a process of the command line per bad input
 def test_every_bad_input_exits_2_naming_what_is_wrong(tmp_path: Path, no_leftovers: None
                                                       ) -> None:
     bad = []

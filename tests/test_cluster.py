@@ -19,6 +19,8 @@ import pytest
 from forcerig.errors import ConfigError
 from forcerig.rig.launch import cluster
 
+pytestmark = pytest.mark.slow  # a Dask scheduler and its workers: processes of their own
+
 # the tiny grid: 3 lockstep points, short runs, one axis (a map of two draws the theories'
 # boundaries from ~3400 predictions, which takes longer than the runs here)
 GRID = ["sweep", "sweep-direct", "--vary", "controller.k_f=0.5,0.9,1.5", "--link",

@@ -21,7 +21,7 @@ from forcerig.rig.experiments.experiment import run_scenario
 from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import read_log
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.inproc]
 INPROC = Setup(transport="inproc")
 
 

@@ -21,7 +21,7 @@ from forcerig.rig.experiments.experiment import run_scenario
 from forcerig.rig.launch.setup import Setup
 from forcerig.rig.metrics.analysis import force_metrics, read_log
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.inproc]
 INPROC = Setup(transport="inproc")
 
 
@@ -150,6 +150,7 @@ def test_v_6_integral_force_feedback(out: Path, no_leftovers: None) -> None:
     assert report.ok, report.text()
 
 
+@pytest.mark.rig  # forcerig paper on the rig (its probes inproc)
 def test_forcerig_paper_quick_subset(tmp_path: Path, no_leftovers: None) -> None:
     p = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", "paper", "--only", "III-1",
                         "--only", "V-5", "--out", str(tmp_path), "--no-progress"],

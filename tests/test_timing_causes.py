@@ -80,6 +80,8 @@ os.execv(sys.executable, [sys.executable, "-m", "forcerig.rig.cli", *sys.argv[1:
 """
 
 
+@pytest.mark.slow
+@pytest.mark.rig
 def test_a_demo_without_realtime_priority_says_what_it_got_and_why_it_missed(
         tmp_path: Path, no_leftovers: None) -> None:
     """Whether this machine keeps the timing or not: the header says what each process
