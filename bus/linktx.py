@@ -52,8 +52,7 @@ class Egress(Generic[T]):
         self._heap: list[tuple[int, int, str, T]] = []
         self._order = itertools.count()
         self.lateness_ns: dict[str, list[int]] = {}  # per link: release - due, each copy
-        self._overslept: list[int] = []  # what the recent sleeps for a due time overslept by
-        self.overslept_ns: list[int] = []  # every such sleep's
+        self.overslept_ns: list[int] = []  # what each sleep for a due time overslept by
         self.lead_ns = LEAD_NS
 
     def add(self, link: str, impairer: Impairer, send: Callable[[T], None]) -> None:
@@ -108,18 +107,14 @@ class Egress(Generic[T]):
             self.release(now)
 
     def _learn(self, overslept_ns: int) -> None:
-        """The lead: the 95th percentile of the last 64 sleeps' oversleep (a stall now and
-        then does not move it), capped at SPIN_NS. On a kernel without preemption a
-        wake-up waits for the running task to reach a scheduling point: the tail, not the
-        median, is what a sleep must end early by, and the spin that follows costs the
-        difference."""
+        """The lead: the 99th percentile of the last 64 sleeps' oversleep, plus 10 us,
+        capped at SPIN_NS. On a kernel without preemption a wake-up waits for the running
+        task to reach a scheduling point: the tail, not the median, is what a sleep must
+        end early by, and the spin that follows costs the difference."""
         self.overslept_ns.append(max(0, overslept_ns))
-        o = self._overslept
-        o.append(max(0, overslept_ns))
-        if len(o) > 64:
-            del o[:-64]
-        if len(o) >= 8:
-            self.lead_ns = min(sorted(o)[int(0.99 * len(o))] + 10_000, SPIN_NS)
+        recent = self.overslept_ns[-64:]
+        if len(recent) >= 8:
+            self.lead_ns = min(_pick(sorted(recent), 0.99) + 10_000, SPIN_NS)
 
     def close(self) -> None:
         """What is still held is dropped, as a network that goes down loses it."""
@@ -133,12 +128,16 @@ class Egress(Generic[T]):
         for link, late in self.lateness_ns.items():
             if late:
                 s = sorted(late)
-                for name, q in (("p50", 0.5), ("p99", 0.99)):
-                    out[f"{link}_release_late_{name}_us"] = s[min(len(s) - 1,
-                                                                  int(q * len(s)))] / 1e3
+                out[f"{link}_release_late_p50_us"] = _pick(s, 0.5) / 1e3
+                out[f"{link}_release_late_p99_us"] = _pick(s, 0.99) / 1e3
                 out[f"{link}_release_late_max_us"] = s[-1] / 1e3
         if self.overslept_ns:
             s = sorted(self.overslept_ns)
-            out["egress_overslept_p50_us"] = s[len(s) // 2] / 1e3
-            out["egress_overslept_p99_us"] = s[min(len(s) - 1, int(0.99 * len(s)))] / 1e3
+            out["egress_overslept_p50_us"] = _pick(s, 0.5) / 1e3
+            out["egress_overslept_p99_us"] = _pick(s, 0.99) / 1e3
         return out
+
+
+def _pick(ordered: list[int], q: float) -> int:
+    """The ``q`` quantile of a sorted list (the element at that share of it)."""
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]

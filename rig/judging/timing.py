@@ -335,11 +335,17 @@ def fixed_radius(scen: Scenario, delay: int) -> float:
     s = unimpaired(scen, delay)
     if is_force_run(s):
         return sampled_force_radius(s)
-    M, D, K, law = tracker_linearised(s)
-    poles = s3theory.sampled_poles(M, D, K, s.run.dt, delay)
+    return tracker_radius_at(s, delay)[0]
+
+
+def tracker_radius_at(scen: Scenario, delay: int) -> tuple[float, str]:
+    """(|pole| max, law) of the tracker's sampled loop at q_d, ``delay`` samples late; a
+    redundant arm's self-motion, neutral under the task PD, is not counted."""
+    M, D, K, law = tracker_linearised(scen)
+    poles = s3theory.sampled_poles(M, D, K, scen.run.dt, delay)
     if law == "task_pd":
         poles = s3theory.without_self_motion(poles, len(M) - 6)
-    return float(np.max(np.abs(poles)))
+    return float(np.max(np.abs(poles))), law
 
 
 # -- the replay ------------------------------------------------------------------------

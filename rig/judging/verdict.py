@@ -14,9 +14,6 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from forcerig.controller.section3 import theory
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging import timing
 from forcerig.rig.judging.claims import AT_RUN_TIMING, threshold_checks
@@ -42,12 +39,8 @@ def tracker_radius(scen: Scenario) -> tuple[float, int, str]:
     of more than six joints the task PD leaves the self-motion's position free: those
     poles, at 1, are not counted.
     """
-    M, D, K, law = timing.tracker_linearised(scen)
     delay = scen_mod.tracker_delay_steps(scen)
-    poles = theory.sampled_poles(M, D, K, scen.run.dt, delay)
-    if law == "task_pd":  # a redundant arm's self-motion is neutral
-        poles = theory.without_self_motion(poles, len(M) - 6)
-    radius = float(np.max(np.abs(poles)))
+    radius, law = timing.tracker_radius_at(scen, delay)
     return radius, delay, law
 
 
