@@ -91,6 +91,7 @@ def test_cluster_prices_the_dask_engine(no_leftovers: None) -> None:
             rf"2 no-op jobs: local pool {NUM} s, embedded dask {NUM} s")
 
 
+@pytest.mark.quiet
 def test_demo_repeat_tallies_one_short_demo(tmp_path: Path, no_leftovers: None) -> None:
     # exit 1 when the demo did not give the three verdicts with its timing met: that is
     # this machine's figure, not the bench's failure; its tally is what is held here
@@ -121,6 +122,7 @@ def _paced(said: str, name: str) -> None:
             rf"^{name}\s+loop delay \{{.*\}}.*at one {NUM} %\s+p99 \d+\s+max \d+")
 
 
+@pytest.mark.quiet
 def test_floor_measures_the_transport_alone(no_leftovers: None) -> None:
     said = bench("floor.py", "--seconds", "1", "--warmup", "0.3", "--lockstep-steps", "200",
                  "--pings", "100")
@@ -134,6 +136,7 @@ def test_floor_measures_the_transport_alone(no_leftovers: None) -> None:
     assert {"realtime", "loop", "lockstep", "pingpong"} <= set(out) and "work" not in out
 
 
+@pytest.mark.quiet
 def test_floor_with_the_rigs_work(no_leftovers: None) -> None:
     said = bench("floor.py", "--only", "realtime", "--seconds", "1", "--warmup", "0.3",
                  "--work")
@@ -226,6 +229,7 @@ def test_profile_sh_profiles_a_node(node: str, tmp_path: Path, no_leftovers: Non
         assert "busproc" in (tmp_path / "profile-bus.txt").read_text()
 
 
+@pytest.mark.quiet
 def test_realtime_holds_the_rig_against_its_floor(tmp_path: Path, no_leftovers: None) -> None:
     js = tmp_path / "rt.json"
     said = bench("realtime.py", "--runs", "1", "--seconds", "1", "--warmup", "0.5", "--json",
@@ -289,6 +293,7 @@ def test_steps_times_each_node_alone(no_leftovers: None) -> None:
             rf"^all\s+{NUM}\s+{NUM}$")
 
 
+@pytest.mark.quiet
 def test_schedtrace_says_who_had_the_cpus_while_the_plant_waited(
         tmp_path: Path, no_leftovers: None) -> None:
     """As root it traces a short realtime run and reports the plant's waits; tracefs is
@@ -320,6 +325,7 @@ def test_replay_prices_each_model(no_leftovers: None) -> None:
                       rf"\(1 replays; model built in \d+ ms\); \|z\| {NUM} (converged|unstable)$")
 
 
+@pytest.mark.quiet
 def test_egress_prices_a_held_state_link(no_leftovers: None) -> None:
     said = bench("egress.py", "--pairs", "1", "--seconds", "0.6")
     figures(said, rf"^pair 1: loop delay without \{{.*\}}, with 2ms \{{.*\}}; {NUM}% of "
@@ -328,3 +334,24 @@ def test_egress_prices_a_held_state_link(no_leftovers: None) -> None:
             rf"^median over 1 pairs: {NUM}% of commands 2ms = 2 samples later \(target "
             rf">= 99%\); held states sent late by p99 {NUM} us \(target <= 50\); rig "
             rf"{NUM} -> {NUM} cores$")
+
+
+def test_suite_time_groups_a_durations_section_by_file_and_kind(tmp_path: Path) -> None:
+    # a made-up durations section: two tests of a unit file, a quiet one (its phases added)
+    log = tmp_path / "durations.txt"
+    log.write_text("============ slowest durations ============\n"
+                   "3.00s call     tests/test_run_timing.py::test_a_busy_core_never_gives_a_"
+                   "wrong_verdict\n"
+                   "1.00s setup    tests/test_run_timing.py::test_a_busy_core_never_gives_a_"
+                   "wrong_verdict\n"
+                   "0.50s call     tests/test_clock.py::test_x\n"
+                   "0.50s call     tests/test_clock.py::test_y\n")
+    said = bench("suite_time.py", str(log), "--top", "2")
+    figures(said, r"^Total 0:05\.0 over 3 tests \(serial seconds\)\.$",
+            r"^\| quiet \| 1 \| 0:04\.0 \| 80% \|$", r"^\| unit \| 2 \| 0:01\.0 \| 20% \|$",
+            r"^\| tests/test_run_timing\.py \| 4 s \|", r"^\| `tests/test_run_timing\.py::"
+            r"test_a_busy_core_never_gives_a_wrong_verdict` \| quiet \| 4\.0 \|$")
+    empty = tmp_path / "none.txt"
+    empty.write_text("no durations here\n")
+    said = bench("suite_time.py", str(empty), ok=(2,))
+    assert "none.txt: no durations section (run pytest with --durations=0)" in said

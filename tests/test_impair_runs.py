@@ -80,6 +80,7 @@ def test_an_injected_command_delay_adds_whole_steps_to_the_loop(
     assert ld.max == 4
 
 
+@pytest.mark.quiet
 def test_realtime_impairment_acts_on_top_of_the_transport(
         tmp_path: Path, no_leftovers: None) -> None:
     s = scenario.load("sweep-direct", {"run.duration": 1.0, "run.clock": "realtime",
@@ -112,6 +113,7 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
     assert a.waiting["controller->plant (command)"].n > 100
 
 
+@pytest.mark.quiet
 def test_a_realtime_state_delay_is_held_at_the_plants_egress(
         tmp_path: Path, no_leftovers: None) -> None:
     """The state link is impaired where it is sent: a state reaches the controller no

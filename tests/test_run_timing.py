@@ -223,6 +223,7 @@ def _role(cmdline: str) -> str | None:
     return None
 
 
+@pytest.mark.quiet
 @pytest.mark.slow
 def test_realtime_demo_with_stalls_in_contact_is_judged_at_its_timing(tmp_path: Path,
                                                                        family) -> None:
@@ -283,6 +284,7 @@ def test_realtime_demo_with_stalls_in_contact_is_judged_at_its_timing(tmp_path: 
     assert p.returncode == 0
 
 
+@pytest.mark.quiet
 @pytest.mark.slow
 def test_a_delay_that_changes_the_theory_says_a(tmp_path: Path) -> None:
     """Integral feedback (5.22) with K_F = 400 /s holds f_des at one sample of delay and not
@@ -310,6 +312,7 @@ def test_a_delay_that_changes_the_theory_says_a(tmp_path: Path) -> None:
     assert "DISAGREES" not in text
 
 
+@pytest.mark.quiet
 @pytest.mark.slow
 def test_a_busy_core_never_gives_a_wrong_verdict(tmp_path: Path) -> None:
     """A realtime demo with one core kept busy (a spinner of normal priority, this test's

@@ -80,6 +80,7 @@ os.execv(sys.executable, [sys.executable, "-m", "forcerig.rig.cli", *sys.argv[1:
 """
 
 
+@pytest.mark.quiet
 @pytest.mark.slow
 @pytest.mark.rig
 def test_a_demo_without_realtime_priority_says_what_it_got_and_why_it_missed(
