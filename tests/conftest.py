@@ -84,13 +84,21 @@ def descendants(root: int | None = None) -> dict[int, str]:
 @pytest.fixture
 def no_leftovers():
     """Fail the test if a process it started outlives it (and kill those, by PID)."""
+    from forcerig.rig.launch import forks
+
     before = set(descendants())
     yield
     deadline = time.monotonic() + 5
-    left = {p: c for p, c in descendants().items() if p not in before}
+
+    def new() -> dict[int, str]:
+        # this process's fork servers outlive a run by design (rig.launch.forks)
+        keep = before | set(forks.server_pids())
+        return {p: c for p, c in descendants().items() if p not in keep}
+
+    left = new()
     while left and time.monotonic() < deadline:
         time.sleep(0.1)
-        left = {p: c for p, c in descendants().items() if p not in before}
+        left = new()
     for pid in left:
         try:
             os.kill(pid, signal.SIGKILL)

@@ -355,3 +355,12 @@ def test_suite_time_groups_a_durations_section_by_file_and_kind(tmp_path: Path) 
     empty.write_text("no durations here\n")
     said = bench("suite_time.py", str(empty), ok=(2,))
     assert "none.txt: no durations section (run pytest with --durations=0)" in said
+
+
+def test_node_start_prices_the_fork_server(no_leftovers: None) -> None:
+    said = bench("node_start.py", "--repeat", "1", "--", "run", "III-1", "--set",
+                 "run.duration=0.1", "--no-progress")
+    figures(said, rf"^fork server: wall {NUM} s, CPU {NUM} s, first nodes ready {NUM} s$",
+            rf"^fresh interpreters: wall {NUM} s, CPU {NUM} s, first nodes ready {NUM} s$",
+            rf"^fork server / fresh: wall {NUM}, CPU {NUM}, first ready {NUM}; saved {NUM} s "
+            rf"wall and {NUM} s CPU a command$")

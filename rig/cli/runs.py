@@ -159,7 +159,11 @@ def cmd_node(args: argparse.Namespace) -> int:
 
     check_endpoint(args.connect, allow_remote=args.allow_remote)
     if args.config_json:
-        scen = scen_mod.from_json(Path(args.config_json).read_text())
+        try:
+            text = Path(args.config_json).read_text()
+        except OSError as exc:
+            raise ConfigError(f"--config-json {args.config_json}: {exc.strerror}") from exc
+        scen = scen_mod.from_json(text)
     elif args.scenario:
         scen = scen_mod.load(args.scenario, opt.overrides(args.set))
     else:

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import math
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -62,7 +63,7 @@ from forcerig.errors import (
     RigTimeoutError,
 )
 from forcerig.rig import scenario
-from forcerig.rig.launch import machine
+from forcerig.rig.launch import forks, machine
 from forcerig.rig.launch.hosts import NODE_HOST, Hosts, HostsError
 from forcerig.rig.launch.machine import HostWindow
 from forcerig.rig.launch.setup import NODES, Setup
@@ -321,7 +322,7 @@ class Orchestrator:
         self.progress = progress
         self.log = log
         self.logdir = out.with_suffix(".logs")
-        self.children: dict[str, subprocess.Popen[bytes]] = {}
+        self.children: dict[str, subprocess.Popen[bytes] | forks.ForkedNode] = {}
         self.alive: set[str] = set()
         self.gone: set[str] = set()
         self.gone_at: dict[str, float] = {}  # when each token went (monotonic s)
@@ -380,8 +381,7 @@ class Orchestrator:
             cmd.append("--allow-remote")  # --router elsewhere, allowed by the user
         self.logdir.mkdir(parents=True, exist_ok=True)
         out = (self.logdir / f"{name}.log").open("wb")
-        # the node dies with this process, however it dies (bus.node.die_with_parent)
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
+        env = self._node_env()
         if self.net is not None:
             cmd = self.net.command(NODE_HOST[name], cmd)  # nsenter: it runs on its host
         # a process group of its own (the terminal's Ctrl-C is not its: the orchestrator
@@ -390,11 +390,24 @@ class Orchestrator:
         # against each other as their priorities say (a node's slice, the recorder's
         # SCHED_IDLE). In sessions of their own, each was a group as heavy as any other,
         # and what is off the loop took the plant's CPU for ms at a time (bus.sched).
+        if self.net is None and forks.enabled():
+            # forked from the warmed server: the same process as the Popen below, without
+            # its interpreter's start and imports (rig.launch.forks)
+            out.close()
+            self.children[name] = forks.server(env, os.getcwd()).spawn(
+                cmd[3:], env, os.getcwd(), self.logdir / f"{name}.log", shlex.join(cmd))
+            return
         self.children[name] = subprocess.Popen(
             cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             process_group=0, env=env,
         )
         out.close()
+
+    @staticmethod
+    def _node_env() -> dict[str, str]:
+        """A node's environment: this process's, unbuffered, and this process's PID, with
+        which the node dies with this process, however it dies (bus.node.die_with_parent)."""
+        return dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
 
     def _dead_bus(self, grace: float) -> str | None:
         """The bus process (or the CAN hub's) that ended, waiting up to ``grace`` s each."""
@@ -729,6 +742,8 @@ class Orchestrator:
         else:
             hub = spec == "loopback" or (spec == "auto" and not vcan_available())
         self.can_hub = hub
+        if self.net is None and set(self.setup.external) != set(NODES):
+            forks.warm_up(self._node_env())  # the nodes' server imports while the bus starts
         stack.callback(self._stop_hub)  # what of the bus process started, if it fails
         endpoint, hub_address = self._start_bus(hub)
         self.endpoint = endpoint
