@@ -8,7 +8,7 @@ taken: the encoding passed to every ``put``, and a schema name added to the enco
 (``application/json;forcerig.JointState``), which travels with every sample.
 
 The publisher is this process, with the rig's publisher settings (express, reliable,
-BLOCK) and session settings (``bus.session``: peer, scouting off, shared memory off); a
+BLOCK) and session settings (``bus.wire.session``: peer, scouting off, shared memory off); a
 subscriber in a child process takes every sample into a ``RingChannel(1)`` in Zenoh's own
 threads (no Python per sample), so the sender pays the real send path to a real
 receiver; a router in a second child is the rendezvous, as in the rig. The payload is a
@@ -32,7 +32,7 @@ import time
 
 import zenoh
 
-from forcerig.bus.session import free_port, open_session, wait_peers
+from forcerig.bus.wire.session import free_port, open_session, wait_peers
 
 KEY = "bench_encoding/plant/state"
 PAYLOAD = json.dumps({"step": 123456, "t": 123.456, "seq": 123456, "send_ns": 10**18,
@@ -51,7 +51,7 @@ MODES: dict[str, tuple[zenoh.Encoding | None, zenoh.Encoding | None]] = {
 
 SUBSCRIBER = """
 import sys, time, zenoh
-from forcerig.bus.session import open_session
+from forcerig.bus.wire.session import open_session
 s = open_session(sys.argv[1])
 sub = s.declare_subscriber(sys.argv[2], zenoh.handlers.RingChannel(1))
 print("ready", flush=True)

@@ -3,7 +3,7 @@
 The rig (plant paced at 1 kHz, sensor, controller, recorder) spends CPU and loop time
 both on its own work and in Zenoh. To tell the two apart, this benchmark runs the *same*
 message pattern -- keys, payload sizes, SCHED_FIFO priorities, pacing, session set-up
-(``bus.session``) and router process (``bus.busproc``) -- in processes that do nothing
+(``bus.wire.session``) and router process (``bus.busproc``) -- in processes that do nothing
 else. Measured in the same benchmark run as the rig, its figures are the floor that the
 rig's CPU and loop timing are reported against, as ratios.
 
@@ -34,7 +34,7 @@ within 1.25x of it. Per step, on top of the messages:
 - the sensor: noise on the truth's six numbers (a numpy Generator), quantised, and the
   ``struct.pack`` of its two 8-byte CAN payloads (FT_DATA_A, FT_DATA_B), one in each frame;
 - every node sends a log batch every 10 ms on ``<prefix>/log/<role>``: the bytes it sent
-  since the last batch, concatenated (the rig's batches, ``bus.schema.pack_log``, add a
+  since the last batch, concatenated (the rig's batches, ``bus.wire.schema.pack_log``, add a
   small header a record); the recorder subscribes only to ``<prefix>/log/*`` and
   ``<prefix>/can/*`` (and the one ``quit``), as the rig's recorder takes log batches and
   CAN frames rather than every key, and drains them every 4 ms at normal priority, as
@@ -65,7 +65,7 @@ from typing import Any
 
 import zenoh
 
-from forcerig.bus.session import PEER_LISTEN, open_session, wait_peers
+from forcerig.bus.wire.session import PEER_LISTEN, open_session, wait_peers
 
 ROOT = Path(__file__).resolve().parents[1]
 HDR = struct.Struct("<q")  # step index at the start of every payload; shorter = quit
@@ -75,7 +75,7 @@ TAIL = {k: bytes(n - HDR.size) for k, n in SIZE.items()}
 STATE_W = struct.Struct("<q12d")  # step, q, dq
 SIX_W = struct.Struct("<q6d")  # step, six numbers: the truth's (gravity load), the command's tau
 CAN_A, CAN_B = struct.Struct("<4h"), struct.Struct("<2hBB")  # Fx Tx Fy Ty | Fz Tz status n
-LOG_FLUSH = 0.01  # s between a node's log batches (bus.node.LOG_FLUSH)
+LOG_FLUSH = 0.01  # s between a node's log batches (bus.runtime.node.LOG_FLUSH)
 DRAIN_PERIOD = 0.004  # s between the recorder's drains (rig.launch.orchestrator.DRAIN_PERIOD)
 COUNTS = 100.0  # counts per N (and per N m) of the sensor's quantisation
 NOISE = 0.05  # the sensor's noise, std, N (N m)

@@ -1,7 +1,7 @@
-"""The kernel's netem against the rig's impairment model (``bus.impair``), without the rig.
+"""The kernel's netem against the rig's impairment model (``bus.links.impair``), without the rig.
 
 A bare Zenoh ping-pong -- two processes with the rig's session settings
-(``bus.session.zenoh_config``: peer mode, explicit endpoints, no multicast scouting), no
+(``bus.wire.session.zenoh_config``: peer mode, explicit endpoints, no multicast scouting), no
 DART -- across two network namespaces (the ``plant`` and ``controller`` hosts of
 ``--hosts netns``, ``rig.launch.hosts.Hosts``), at a rate software emulation holds. The
 controller's host pings, the plant's echoes. It runs under four kinds of link:
@@ -10,7 +10,7 @@ controller's host pings, the plant's echoes. It runs under four kinds of link:
 - **netem**: the kernel's netem on the plant's link, both ways, as ``--netem plant.FIELD``
   puts it (``Hosts.netem``);
 - **model**: a clean link, and the rig's own model on both ends, as ``--link`` applies it
-  to a received message (``bus.linkrx.DueLine``: an ``Impairer``, each copy due at its
+  to a received message (``bus.links.linkrx.DueLine``: an ``Impairer``, each copy due at its
   arrival plus its delay and taken on the receiver's own thread when due), with the same
   parameters: the ping link impaired at the echo, the pong link at the pinger.
 
@@ -63,7 +63,7 @@ DRAIN_S = 3.0  # after the last ping: a retransmitted segment's timeout is >= 20
 
 def _impairer(spec: str, seed: int, link: str) -> Any:
     """The rig's model of one link from ``--impair`` (JSON of LinkImpairment's fields)."""
-    from forcerig.bus.impair import Impairer, LinkImpairment
+    from forcerig.bus.links.impair import Impairer, LinkImpairment
 
     return Impairer(LinkImpairment(**json.loads(spec)), seed, link) if spec else None
 
@@ -83,8 +83,8 @@ class _Receiver:
     once due, sleeping until the next is due or a sample arrives."""
 
     def __init__(self, link: str, impairer: Any, counters: Counter[str]) -> None:
-        from forcerig.bus.linkrx import DueLine
-        from forcerig.bus.sched import set_timer_slack
+        from forcerig.bus.links.linkrx import DueLine
+        from forcerig.bus.timing.sched import set_timer_slack
 
         set_timer_slack()  # as the rig's nodes: a sleep to a due time ends at it
         self.queue: list[tuple[bytes, int]] = []
@@ -127,7 +127,7 @@ def echo(listen: str, impair: str, seed: int) -> int:
     """The plant's end: every ping back as a pong, after the model's ping link if any."""
     import zenoh
 
-    from forcerig.bus.session import zenoh_config
+    from forcerig.bus.wire.session import zenoh_config
 
     stop = _stop_event()
     counters: Counter[str] = Counter()
@@ -144,7 +144,7 @@ def ping(connect: str, impair: str, seed: int, count: int, rate: float, out: Pat
     """The controller's end: ``count`` pings at ``rate`` Hz, each one's round trip."""
     import zenoh
 
-    from forcerig.bus.session import zenoh_config
+    from forcerig.bus.wire.session import zenoh_config
 
     stop = _stop_event()
     counters: Counter[str] = Counter()
@@ -368,13 +368,13 @@ def check_possible() -> str:
 
 
 def duration(text: str) -> float:
-    from forcerig.bus.impair import parse_field
+    from forcerig.bus.links.impair import parse_field
 
     return float(parse_field("delay", text, "option")["delay"])  # type: ignore[arg-type]
 
 
 def probability(text: str) -> float:
-    from forcerig.bus.impair import parse_field
+    from forcerig.bus.links.impair import parse_field
 
     return float(parse_field("loss", text, "option")["loss"])  # type: ignore[arg-type]
 

@@ -57,7 +57,7 @@ class FakeInbox:
 
 
 class FakeRuntime:
-    """What a node's loop uses of bus.node.NodeRuntime, without Zenoh: ``publish``
+    """What a node's loop uses of bus.runtime.node.NodeRuntime, without Zenoh: ``publish``
     encodes and logs as the real one does and hands the payload to the subscribers."""
 
     def __init__(self, name: str, routes: dict[str, list[FakeInbox]]) -> None:
@@ -83,13 +83,13 @@ class FakeRuntime:
                 box.queue.append(payload)
         self._log.append((topic, payload))
         if len(self._log) > 30:
-            from forcerig.bus.schema import pack_log
+            from forcerig.bus.wire.schema import pack_log
 
             pack_log(self._log)
             self._log = []
 
     def inbox(self, topic: Any, stamped: bool = False) -> FakeInbox:
-        """An input on ``topic`` (a ``bus.schema.Topic``: its name and its messages' type)."""
+        """An input on ``topic`` (a ``bus.wire.schema.Topic``: its name and its messages' type)."""
         box = FakeInbox(topic.type)
         self._routes.setdefault(str(topic), []).append(box)
         return box

@@ -6,7 +6,7 @@ CAN hub's relay waited for the GIL (up to 5 ms a frame) and the router's threads
 at normal priority behind the SCHED_FIFO nodes. ``python -m forcerig.bus.busproc`` starts
 them, prints ``ZENOH tcp/127.0.0.1:PORT`` and (with ``--can-hub``) ``CANHUB
 127.0.0.1:PORT`` on stdout, then ``CLIENTS n`` whenever the number of CAN clients
-changes (and ``SCHED`` with the scheduling it was granted, ``bus.sched``), and runs
+changes (and ``SCHED`` with the scheduling it was granted, ``bus.timing.sched``), and runs
 until SIGINT/SIGTERM or until its stdin closes (its parent died).
 The router listens on loopback only (or, with ``--host``, on the one address of its
 host given: ``--hosts netns``), and on more endpoints only when given them on
@@ -22,10 +22,10 @@ import signal
 import sys
 import threading
 
-from forcerig.bus import sched
-from forcerig.bus.canloop import CanHub
-from forcerig.bus.node import ORPHAN_EXIT, end_within, exit_code
-from forcerig.bus.session import start_router
+from forcerig.bus.can.canloop import CanHub
+from forcerig.bus.runtime.node import ORPHAN_EXIT, end_within, exit_code
+from forcerig.bus.timing import sched
+from forcerig.bus.wire.session import start_router
 from forcerig.errors import BusError
 
 
@@ -53,13 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = none)")
     p.add_argument("--nice", type=int, default=0,
                    help="without SCHED_FIFO: off the loop, it gives way (this nice value, "
-                   "then SCHED_IDLE: bus.sched.give_way); 0: it does not")
+                   "then SCHED_IDLE: bus.timing.sched.give_way); 0: it does not")
     args = p.parse_args(argv)
     # before the router: its threads inherit it (no custom slice: it is off the loop's
     # critical path but for the CAN hub's relay; without SCHED_FIFO it gives way)
     granted = sched.best(args.priority, 0, args.nice) if args.priority or args.nice else None
     stop = threading.Event()
-    signalled = [0]  # a signal's stop is reported in the exit code (bus.node.exit_code)
+    signalled = [0]  # a signal's stop is reported in the exit code (bus.runtime.node.exit_code)
 
     def on_signal(signum: int, _frame: object) -> None:
         # only a flag: setting the Event here could re-enter its lock and deadlock

@@ -22,7 +22,7 @@ from typing import Annotated, Any, Literal, Protocol, TypeVar
 
 import msgspec
 
-from forcerig.bus.impair import LINKS, LinkImpairment, impairments_from_table
+from forcerig.bus.links.impair import LINKS, LinkImpairment, impairments_from_table
 from forcerig.errors import ConfigError
 
 # -- every section of a scenario is a typed msgspec Struct with its constraints on its fields
@@ -218,8 +218,8 @@ class LinkCfg(Config, frozen=True, dict=True):
     """The links between processes: the lockstep structure, the CAN bus, the impairments.
 
     ``state``, ``truth``, ``can`` and ``command`` are the network impairments of the four
-    links (:mod:`bus.impair`): tables such as ``[link.command] delay = "2ms"``, validated
-    by :func:`bus.impair.impairments_from_table`; empty = a perfect link.
+    links (:mod:`bus.links.impair`): tables such as ``[link.command] delay = "2ms"``, validated
+    by :func:`bus.links.impair.impairments_from_table`; empty = a perfect link.
     """
 
     # The tables stay in the scenario's words (a scenario is written, overridden and logged
@@ -240,12 +240,12 @@ class LinkCfg(Config, frozen=True, dict=True):
     command: dict[str, Any] = msgspec.field(default_factory=dict)  # controller -> plant torque
 
     def check(self) -> None:
-        """Each link's impairment, field by field, with its units (:mod:`bus.impair`)."""
+        """Each link's impairment, field by field, with its units (:mod:`bus.links.impair`)."""
         self.impairments  # noqa: B018 -- parsed (once) here, so a bad table is refused here
 
     @functools.cached_property
     def impairments(self) -> Mapping[str, LinkImpairment]:
-        """The typed impairment of every link, by name (:data:`bus.impair.LINKS`), parsed
+        """The typed impairment of every link, by name (:data:`bus.links.impair.LINKS`), parsed
         from the tables on first use and kept (the struct is frozen: they cannot change)."""
         return MappingProxyType(
             impairments_from_table({n: getattr(self, n) for n in LINKS}))

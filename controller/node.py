@@ -22,9 +22,8 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from forcerig.bus.canbus import CanInput, Frame, deepen_receive_buffer, open_can
-from forcerig.bus.clock import steps_per
-from forcerig.bus.linkrx import (
+from forcerig.bus.can.canbus import CanInput, Frame, deepen_receive_buffer, open_can
+from forcerig.bus.links.linkrx import (
     DueLine,
     Freshness,
     ReceivingEnd,
@@ -33,9 +32,10 @@ from forcerig.bus.linkrx import (
     receiving_end,
     stamps_arrivals,
 )
-from forcerig.bus.mailbox import ByStep
-from forcerig.bus.node import NodeRuntime, Runtime, loop_scheduling, run_node
-from forcerig.bus.schema import COMMAND, PREFIX, STATE, Command, JointState
+from forcerig.bus.runtime.mailbox import ByStep
+from forcerig.bus.runtime.node import NodeRuntime, Runtime, loop_scheduling, run_node
+from forcerig.bus.timing.clock import steps_per
+from forcerig.bus.wire.schema import COMMAND, PREFIX, STATE, Command, JointState
 from forcerig.controller.config import PAPER_LAWS, ControllerSetup
 from forcerig.controller.runner import LawRunner
 from forcerig.errors import LAW_EXIT, LawError

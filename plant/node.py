@@ -29,12 +29,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forcerig.arm import arm_of
-from forcerig.bus.clock import make_clock
-from forcerig.bus.linkrx import ReceivingEnd, make_impairer, receiving_end
-from forcerig.bus.linktx import SPIN_NS, Egress
-from forcerig.bus.mailbox import ByStep
-from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
-from forcerig.bus.schema import (
+from forcerig.bus.links.linkrx import ReceivingEnd, make_impairer, receiving_end
+from forcerig.bus.links.linktx import SPIN_NS, Egress
+from forcerig.bus.runtime.mailbox import ByStep
+from forcerig.bus.runtime.node import NodeRuntime, loop_scheduling, run_node
+from forcerig.bus.timing.clock import make_clock
+from forcerig.bus.wire.schema import (
     COMMAND,
     PREFIX,
     STATE,
@@ -208,7 +208,7 @@ class PlantNode:
         self.n = scen.n_steps
         self.diverged = False
         # realtime: the plant's own links (state, truth) impaired at its egress, each copy
-        # sent when due by this loop (bus.linktx); lockstep: at their receivers, by steps
+        # sent when due by this loop (bus.links.linktx); lockstep: at their receivers, by steps
         self.egress: Egress[bytes] | None = None
         if not self.lockstep:
             for link, topic in (("state", str(STATE)), ("truth", str(TRUTH))):
@@ -349,7 +349,7 @@ class PlantNode:
         1 woke a period late (an overrun) in about one variant in ten. What the spare warms
         is the process's, not the plant's: a second world's first step costs what a warm
         one does. The run's plant is not touched. (The messages' encoder is warmed with the
-        rest of the schema at ready: ``bus.schema.warm``.)
+        rest of the schema at ready: ``bus.wire.schema.warm``.)
         """
         spare = Plant(self.scen)
         for k in range(WARM_STEPS):

@@ -4,7 +4,7 @@ Everything a program in any language needs to take a node's place in a run -- th
 who publishes and who reads each one, the JSON Schema of every message, the Zenoh
 settings, the log batches' packing, the CAN sensor's DBC and the loopback CAN hub's
 records, and the life of a node from its token to its Stats -- is gathered here from the
-modules that define it (``bus.schema``, ``bus.session``, ``bus.canloop``,
+modules that define it (``bus.wire.schema``, ``bus.wire.session``, ``bus.can.canloop``,
 ``sensor/ft_sensor.dbc``), so the export cannot drift from what the rig does.
 ``tests/external_controller.py`` is a controller written from this export alone.
 """
@@ -17,8 +17,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from forcerig.bus import canloop, schema
-from forcerig.bus.session import PEER_LISTEN, zenoh_settings
+from forcerig.bus.can import canloop
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.session import PEER_LISTEN, zenoh_settings
 from forcerig.sensor import protocol
 
 #: Where the export says the rig's router is when none is named (``forcerig run`` prints
@@ -37,7 +38,7 @@ class Key:
     when: str
 
 
-#: Every key a run uses. ``tests/test_contract.py`` holds it against bus.schema.TOPICS.
+#: Every key a run uses. ``tests/test_contract.py`` holds it against bus.wire.schema.TOPICS.
 KEYS: tuple[Key, ...] = (
     Key(schema.STATE.name, schema.STATE.type.TYPE, "plant", "controller",
         "every plant step k (k = 0, 1, ... n_steps), after the step; in lockstep the plant "
@@ -69,7 +70,7 @@ KEYS: tuple[Key, ...] = (
         "[nodes whose Stats are recorded]}; a node closes once it holds what it sent"),
 )
 
-#: What a node does, in order (the same life ``bus.node.NodeRuntime`` gives the rig's own).
+#: What a node does, in order (the same life ``bus.runtime.node.NodeRuntime`` gives the rig's own).
 LIFECYCLE: tuple[str, ...] = (
     "Open a Zenoh session with the settings under 'zenoh' (peer mode, multicast scouting "
     "off), connecting to the endpoint the run prints (forcerig run --external NODE says "
@@ -93,7 +94,7 @@ LIFECYCLE: tuple[str, ...] = (
 
 
 def log_batch_format() -> dict[str, Any]:
-    """The packing of a log batch (``bus.schema.pack_log``)."""
+    """The packing of a log batch (``bus.wire.schema.pack_log``)."""
     return {"records": "one after the other, each: uint16 len(topic) | uint32 len(payload) | "
                        "topic (UTF-8, e.g. controller/command) | payload (the JSON sent)",
             "struct_header": "<HI", "byte_order": "little endian",
@@ -101,7 +102,7 @@ def log_batch_format() -> dict[str, Any]:
 
 
 def can_format() -> dict[str, Any]:
-    """The CAN buses a run may use, and the loopback hub's records (``bus.canloop``)."""
+    """The CAN buses a run may use, and the loopback hub's records (``bus.can.canloop``)."""
     return {
         "dbc": protocol.DBC_RESOURCE,
         "ids": {"FT_CMD": protocol.FT_CMD_ID, "FT_DATA_A": protocol.FT_DATA_A_ID,

@@ -5,7 +5,7 @@ carry their type, default and constraints, and a comment in their module (above 
 field, or after it). This writes them out as one Markdown page -- key, type, default,
 what is allowed (``bus.config.describe``, the words a refused value's error uses), the
 comment, and the paper's equations the comment names -- plus the fields of a link's
-impairment (``bus.impair.LinkImpairment``, with their docstrings). The page is
+impairment (``bus.links.impair.LinkImpairment``, with their docstrings). The page is
 ``docs/scenario-reference.md``; a test holds it against this output, so it cannot go
 stale:
 
@@ -28,7 +28,7 @@ from typing import Any
 import msgspec
 
 from forcerig.bus.config import MayBeInfinite, describe
-from forcerig.bus.impair import LINKS, LinkImpairment
+from forcerig.bus.links.impair import LINKS, LinkImpairment
 from forcerig.rig.scenario import SECTIONS
 
 #: an equation number of the paper as the comments write it: (3.3a), (5.20), (5.9)-(5.10)

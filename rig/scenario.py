@@ -24,7 +24,7 @@ import msgspec
 
 from forcerig.arm import ArmSpec, arm_of, is_resource, resolve_urdf
 from forcerig.bus.config import Config, LinkCfg, RunCfg, Vec3, Vec6, from_table
-from forcerig.bus.impair import LINKS
+from forcerig.bus.links.impair import LINKS
 from forcerig.controller import lawbook
 from forcerig.controller.config import ControllerCfg
 from forcerig.controller.lawbook import find as lawfind

@@ -19,11 +19,11 @@ import time
 import can
 import numpy as np
 
-from forcerig.bus.canbus import CanInput, open_can
-from forcerig.bus.clock import steps_per
-from forcerig.bus.linkrx import ReceivingEnd, receiving_end, stamps_arrivals
-from forcerig.bus.node import NodeRuntime, loop_scheduling, run_node
-from forcerig.bus.schema import PREFIX, SAMPLE, TRUTH, PlantTruth, SensorSample
+from forcerig.bus.can.canbus import CanInput, open_can
+from forcerig.bus.links.linkrx import ReceivingEnd, receiving_end, stamps_arrivals
+from forcerig.bus.runtime.node import NodeRuntime, loop_scheduling, run_node
+from forcerig.bus.timing.clock import steps_per
+from forcerig.bus.wire.schema import PREFIX, SAMPLE, TRUTH, PlantTruth, SensorSample
 from forcerig.sensor import protocol
 from forcerig.sensor.config import SensorSetup
 from forcerig.sensor.model import SensorParams, SensorState, clear_tare, measure, tare

@@ -15,7 +15,7 @@ The protocol (ATI Net F/T CAN style, base id 0x1B0, 11-bit ids):
 - ``FT_DATA_B`` (base+6): Fz, Tz, status byte, sample counter (mod 256).
 
 A sample is always sent as A then B. Wrench vectors in this package are ordered
-[Tx, Ty, Tz, Fx, Fy, Fz] ([torque N m; force N], sensor frame S) as in bus.schema.
+[Tx, Ty, Tz, Fx, Fy, Fz] ([torque N m; force N], sensor frame S) as in bus.wire.schema.
 
 Speed: the data frames are packed and unpacked on the hot path with ``struct`` layouts
 *derived from the DBC at import* (byte position, width and signedness of each signal),

@@ -72,7 +72,7 @@ def test_imports_keep_to_the_layers_of_pyproject(layout: Path) -> None:
     r = _in(layout, str(Path(sys.executable).parent / "lint-imports"), "--config",
             str(ROOT / "pyproject.toml"), "--no-cache")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "9 kept, 0 broken" in r.stdout
+    assert "15 kept, 0 broken" in r.stdout
 
 
 def test_no_import_cycles_between_files(layout: Path) -> None:

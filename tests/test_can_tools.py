@@ -21,7 +21,7 @@ import can
 import numpy as np
 import pytest
 
-from forcerig.bus.canloop import CanHub, LoopbackBus
+from forcerig.bus.can.canloop import CanHub, LoopbackBus
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.metrics.analysis import Log, bus_load, can_check
 from forcerig.sensor import protocol

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.metrics import canfold
 from forcerig.rig.metrics.analysis import Log, can_check_whole

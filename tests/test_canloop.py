@@ -12,9 +12,9 @@ import can
 import numpy as np
 import pytest
 
-import forcerig.bus.canbus as canbus
-from forcerig.bus.canbus import open_can, resolve_can_spec, vcan_available
-from forcerig.bus.canloop import (
+import forcerig.bus.can.canbus as canbus
+from forcerig.bus.can.canbus import open_can, resolve_can_spec, vcan_available
+from forcerig.bus.can.canloop import (
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_FD,

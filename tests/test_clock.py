@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from forcerig.bus.clock import WallClock
+from forcerig.bus.timing.clock import WallClock
 
 MS = 1_000_000
 

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from forcerig.bus import schema
-from forcerig.bus.session import zenoh_config, zenoh_settings
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.session import zenoh_config, zenoh_settings
 from forcerig.rig import contract
 from forcerig.rig.cli import main as cli
 from forcerig.rig.metrics.analysis import read_log

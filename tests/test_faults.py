@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from forcerig.bus.node import ORPHANED, end_within, exit_code
+from forcerig.bus.runtime.node import ORPHANED, end_within, exit_code
 from forcerig.rig.launch.orchestrator import exit_cause
 
 
@@ -27,10 +27,10 @@ def test_a_signal_or_a_lost_orchestrator_is_never_a_clean_exit() -> None:
 
 
 def test_end_within_ends_a_process_whose_threads_are_all_stuck() -> None:
-    """The orphan's bound (``bus.node.end_within``) is the kernel's: a process whose
+    """The orphan's bound (``bus.runtime.node.end_within``) is the kernel's: a process whose
     threads wait on each other forever ends by SIGALRM."""
     stuck = ("import threading, signal\n"
-             "from forcerig.bus.node import end_within\n"
+             "from forcerig.bus.runtime.node import end_within\n"
              "lock = threading.Lock(); lock.acquire()\n"
              "end_within(1)\n"
              "threading.Thread(target=lock.acquire).start()\n"

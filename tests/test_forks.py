@@ -41,6 +41,8 @@ def test_a_forked_node_is_what_popen_starts(tmp_path: Path, no_leftovers: None) 
     ppid, pgid = _ppid_pgid(node.pid)
     assert (ppid, pgid) == (os.getpid(), node.pid)
     assert open(f"/proc/{node.pid}/cmdline").read().replace("\0", " ").strip() == title
+    # and the interpreter's name, which its threads inherit (the benches look for it)
+    assert open(f"/proc/{node.pid}/comm").read().strip() == Path(sys.executable).name[:15]
     code = node.wait(60)
     fresh = subprocess.run([sys.executable, "-m", "forcerig.rig.cli", *BAD], cwd=cwd,
                            capture_output=True, text=True, timeout=60)

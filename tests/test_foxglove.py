@@ -30,8 +30,8 @@ import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
-from forcerig.bus import schema
-from forcerig.bus.schema import JointState, pack_log
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import JointState, pack_log
 from forcerig.controller.arm_model import ArmModel
 from forcerig.errors import ConfigError, RigError
 from forcerig.plant.make_urdf import URDF_PATH

@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from forcerig.bus.node import ORPHAN_EXIT, SIGNAL_POLL
+from forcerig.bus.runtime.node import ORPHAN_EXIT, SIGNAL_POLL
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario
 from forcerig.rig.launch.hosts import Hosts, Netem, check_possible, parse_netem_arg

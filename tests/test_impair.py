@@ -3,7 +3,7 @@
 Statistics run over 100k-200k messages with fixed seeds, so they are deterministic;
 each tolerance is still set from the estimator's standard error (about 5 SE) so that a
 change of seed would not break them. Where a delayed copy is released on the wall clock
-is ``bus.linkrx.DueLine``'s (tests/test_linkrx.py).
+is ``bus.links.linkrx.DueLine``'s (tests/test_linkrx.py).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from forcerig.bus.impair import (
+from forcerig.bus.links.impair import (
     JITTER_DISTS,
     LINKS,
     Impairer,

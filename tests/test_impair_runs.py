@@ -97,7 +97,7 @@ def test_realtime_impairment_acts_on_top_of_the_transport(
     assert min(m["cmd_recv_ns"] - sent_at[m["cmd_step"]] for m in applied) >= 4_000_000
     # in steps: 4 ms + 1 sample for most commands. A tick that runs late may find a command
     # that came after its deadline; and a stall of over 2 periods slips the plant's clock
-    # (bus.clock) rather than catch up, so fewer steps than milliseconds pass for the
+    # (bus.timing.clock) rather than catch up, so fewer steps than milliseconds pass for the
     # commands in flight then. Without a slip, 95% of commands are the full 5 steps old
     d = np.asarray([m["step"] - 1 - m["cmd_step"] for m in applied])
     assert np.median(d) >= 5

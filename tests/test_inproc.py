@@ -17,9 +17,9 @@ from typing import Any
 import can
 import pytest
 
-from forcerig.bus import schema
-from forcerig.bus.canbus import open_can, resolve_can_spec
-from forcerig.bus.inproc import Hub, InprocCanBus, InprocRuntime
+from forcerig.bus.can.canbus import open_can, resolve_can_spec
+from forcerig.bus.runtime.inproc import Hub, InprocCanBus, InprocRuntime
+from forcerig.bus.wire import schema
 from forcerig.errors import ConfigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.launch.inproc import InprocRun

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from forcerig.bus.impair import Impairer, LinkImpairment
-from forcerig.bus.linkrx import DueLine, Freshness, StepLink, WallInput, make_impairer
+from forcerig.bus.links.impair import Impairer, LinkImpairment
+from forcerig.bus.links.linkrx import DueLine, Freshness, StepLink, WallInput, make_impairer
 
 DT = 1e-3
 
@@ -126,7 +126,8 @@ def test_due_line_loss_and_duplicates_are_the_impairers() -> None:
 
 
 class _Box:
-    """A fake inbox: what arrived (message, arrival ns), handed out as bus.node.Inbox does."""
+    """A fake inbox: what arrived (message, arrival ns), handed out as
+    bus.runtime.node.Inbox does."""
 
     def __init__(self) -> None:
         self.queue: list[tuple[Any, int]] = []

@@ -1,4 +1,4 @@
-"""The sending end of an impaired realtime link (``bus/linktx.py``), on an injected clock:
+"""The sending end of an impaired realtime link (``bus/links/linktx.py``), on an injected clock:
 each copy is sent at its due time, in due order, lost ones counted, and a sleep for a due
 time ends early by what the sleeps overslept by, then spins to it."""
 
@@ -8,9 +8,9 @@ from collections import Counter
 
 import pytest
 
-from forcerig.bus.impair import Impairer, LinkImpairment
-from forcerig.bus.linkrx import stamps_arrivals, wall_impairer
-from forcerig.bus.linktx import Egress
+from forcerig.bus.links.impair import Impairer, LinkImpairment
+from forcerig.bus.links.linkrx import stamps_arrivals, wall_impairer
+from forcerig.bus.links.linktx import Egress
 
 MS = 1_000_000
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from forcerig.bus.session import free_port
+from forcerig.bus.wire.session import free_port
 from forcerig.rig.judging.verdict import analyse_log
 from forcerig.rig.metrics.analysis import read_log
 from forcerig.rig.recording import watch

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from forcerig.bus.schema import CanFrame, JointState
+from forcerig.bus.wire.schema import CanFrame, JointState
 from forcerig.rig.metrics import logtable
 from forcerig.rig.metrics.logtable import Index, Table, TableBuilder
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from forcerig.bus.sched import LOOP_SLICE_US, Scheduling
+from forcerig.bus.timing.sched import LOOP_SLICE_US, Scheduling
 from forcerig.rig.launch import machine
 from forcerig.rig.launch.machine import (
     BUSY_MACHINE,

@@ -92,7 +92,7 @@ def test_a_ping_pong_across_two_hosts_with_the_model_on_the_link(
 
 def _echo_lost(seed: int, count: int) -> int:
     """The pings the model drops on the way out (the echo's link), by its fate."""
-    from forcerig.bus.impair import Impairer, LinkImpairment
+    from forcerig.bus.links.impair import Impairer, LinkImpairment
 
     imp = Impairer(LinkImpairment(delay=0.02, loss=0.05), seed, "command")
     return sum(1 for i in range(count) if not imp.fate(i))

@@ -9,8 +9,8 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from forcerig.bus import schema
-from forcerig.bus.impair import impairments_from_table
+from forcerig.bus.links.impair import impairments_from_table
+from forcerig.bus.wire import schema
 from forcerig.errors import ConfigError, ProtocolError, RigError
 from forcerig.rig import scenario as sm
 from forcerig.sensor import protocol

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import can
 
-from forcerig.bus import schema
-from forcerig.bus.schema import JointState, pack_log
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import JointState, pack_log
 from forcerig.rig.metrics.analysis import read_log
 from forcerig.rig.recording.recorder import Recorder
 

@@ -16,8 +16,8 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from forcerig.bus.schema import Command, JointState
-from forcerig.bus.session import free_port, open_session
+from forcerig.bus.wire.schema import Command, JointState
+from forcerig.bus.wire.session import free_port, open_session
 from forcerig.errors import RigError
 from forcerig.rig import scenario
 from forcerig.rig.judging.verdict import analyse, analyse_log, format_analysis

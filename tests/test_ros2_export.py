@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig import cli, scenario
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.metrics.analysis import read_log

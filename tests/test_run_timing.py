@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forcerig.bus.linkrx import make_impairer
+from forcerig.bus.links.linkrx import make_impairer
 from forcerig.rig import scenario
 from forcerig.rig.judging import timing
 from forcerig.rig.judging.results import Replayed, RunTiming
@@ -134,7 +134,7 @@ def test_a_burst_of_late_commands_leaves_direct_feedback_below_one_converged() -
 def _oracle_sequence(log_seq: timing.Sequence, scen: scenario.Scenario) -> np.ndarray:
     """What the plant applied, by the command link's own draws: command i (state i) can be
     used from step i + command_delay + its delay in whole steps, and each step applies the
-    newest one that can (``bus.linkrx``'s lockstep end)."""
+    newest one that can (``bus.links.linkrx``'s lockstep end)."""
     imp = make_impairer(scen.link.impairments["command"], scen.run.seed, "command")
     n = log_seq.steps
     usable = np.array([i + scen.link.command_delay

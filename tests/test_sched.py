@@ -1,4 +1,4 @@
-"""bus.sched: each process takes the best scheduling it may have, and says what it got."""
+"""bus.timing.sched: each process takes the best scheduling it may have, and says what it got."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from forcerig.bus import sched
-from forcerig.bus.sched import Scheduling
+from forcerig.bus.timing import sched
+from forcerig.bus.timing.sched import Scheduling
 
 # a child without CAP_SYS_NICE (dropped from its bounding set before exec: root's children
 # then lack it too) and with RLIMIT_RTPRIO 0: exactly a plain user's scheduling privileges
@@ -24,7 +24,7 @@ os.execv(sys.executable, [sys.executable, "-c", sys.argv[1]])
 """
 BEST = """
 import json
-from forcerig.bus import sched
+from forcerig.bus.timing import sched
 g = sched.best(50, 100)
 print(json.dumps([g.policy, g.priority, g.slice_us, g.why, g.text(), sched.set_slice(100)]))
 """

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from forcerig.bus import schema
-from forcerig.bus.schema import Command, JointState, pack_log, send_ns_of, unpack_log
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import Command, JointState, pack_log, send_ns_of, unpack_log
 from forcerig.errors import ProtocolError
 
 STATE = JointState(step=3, t=0.003, seq=3, send_ns=123456789, q=[0.1] * 6, dq=[0.0] * 6,

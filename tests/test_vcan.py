@@ -31,11 +31,11 @@ import can
 import numpy as np
 import pytest
 
-from forcerig.bus import schema
-from forcerig.bus.canbus import vcan_available
-from forcerig.bus.schema import Event, JointState, PlantTruth, RunControl
-from forcerig.bus.session import free_port, open_session, wait_peers
-from forcerig.bus.vcan import HOW_TO, kernel_can, up
+from forcerig.bus.can.canbus import vcan_available
+from forcerig.bus.can.vcan import HOW_TO, kernel_can, up
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import Event, JointState, PlantTruth, RunControl
+from forcerig.bus.wire.session import free_port, open_session, wait_peers
 from forcerig.rig import scenario
 from forcerig.rig.launch.orchestrator import Orchestrator
 from forcerig.rig.launch.setup import Setup

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from forcerig.bus import vcan
+from forcerig.bus.can import vcan
 from forcerig.errors import BusError, ConfigError
 
 

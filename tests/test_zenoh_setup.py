@@ -1,7 +1,7 @@
 """The rig's Zenoh set-up without its processes: prefixes, endpoints, encodings, the state
 files of running rigs, and what ``forcerig echo`` prints of a fake rig's traffic.
 
-The Zenoh tests run a router and the rig's own node runtime (``bus.node.NodeRuntime``) in
+The Zenoh tests run a router and the rig's own node runtime (``bus.runtime.node.NodeRuntime``) in
 this process, on loopback with scouting off; nothing here starts a process but one that
 exits at once (a PID known to be dead).
 """
@@ -21,10 +21,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from forcerig.bus import schema
-from forcerig.bus.node import NodeRuntime
-from forcerig.bus.schema import JointState, PlantTruth, SensorSample, check_prefix
-from forcerig.bus.session import (
+from forcerig.bus.runtime.node import NodeRuntime
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import JointState, PlantTruth, SensorSample, check_prefix
+from forcerig.bus.wire.session import (
     JSON,
     LOG_BATCH,
     check_endpoint,

@@ -1,5 +1,5 @@
 """A receiver stalled for 3 s still gets every message, once and in order, with the rig's
-Zenoh settings (``tests/zenoh_stall.py``; shared memory off, ``forcerig.bus.session``).
+Zenoh settings (``tests/zenoh_stall.py``; shared memory off, ``forcerig.bus.wire.session``).
 
 With Zenoh's shared memory on, the same stall made the receiver read later messages in
 place of a run of earlier ones -- the realtime rig's log lost whole batches that way.

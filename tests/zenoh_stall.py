@@ -1,6 +1,6 @@
 """A stalled Zenoh receiver: does every message still arrive, once, in order?
 
-Two peer sessions opened as the rig opens them (``bus.session``) meet at a router: one
+Two peer sessions opened as the rig opens them (``bus.wire.session``) meet at a router: one
 publishes numbered payloads of SIZE bytes at RATE Hz (reliable, BLOCK, express -- the
 settings of a node's log batches), the other is SIGSTOPped for STALL s mid-way, as a
 recorder stalls when its process is stopped or throttled. Both run at SCHED_FIFO where
@@ -9,7 +9,7 @@ what arrived, and which payloads came twice or not at all.
 
 ``--shm`` turns Zenoh's shared memory back on, which the rig turns off: on this machine
 it put later messages in place of earlier ones in 4 runs of 5 (the module doc
-of ``forcerig.bus.session`` says why). ``tests/test_zenoh_stall.py`` runs it without.
+of ``forcerig.bus.wire.session`` says why). ``tests/test_zenoh_stall.py`` runs it without.
 
     python tests/zenoh_stall.py [--shm] [--size 20000] [--rate 300] [--seconds 6]
 """
@@ -28,8 +28,8 @@ from collections import Counter
 
 import zenoh
 
-from forcerig.bus.sched import best
-from forcerig.bus.session import PEER_LISTEN, free_port, zenoh_config
+from forcerig.bus.timing.sched import best
+from forcerig.bus.wire.session import PEER_LISTEN, free_port, zenoh_config
 
 KEY = "forcerig-test/stall"
 SEQ = struct.Struct("<Q")

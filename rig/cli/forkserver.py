@@ -13,7 +13,7 @@ For each it forks twice: the first child forks the node and exits at once, so th
 node is handed to the nearest subreaper up the tree -- the orchestrator's process,
 which ``rig.launch.forks`` made one. The node is then the orchestrator's child, as a
 ``subprocess.Popen`` node is: the orchestrator waits for it, signals it and reads its exit
-code as before, and its parent-death signal (``bus.node.die_with_parent``) is set once the
+code as before, and its parent-death signal (``bus.runtime.node.die_with_parent``) is set once the
 orchestrator is its parent. Before it answers ``{"pid": N}`` on stdout the node has
 its own process group, as ``Popen(process_group=0)`` gives, and its command line reads as the
 spawned command's would (setproctitle), so that ps, top and the benches see ``node
@@ -86,9 +86,12 @@ def _node(req: dict[str, Any], told: int, middle: int) -> None:
             time.sleep(0.0002)  # the middle child exits at once
         import setproctitle
 
+        with open("/proc/self/comm", "rb") as f:
+            comm = f.read().strip()  # the interpreter's, as a node exec'd fresh has it
         setproctitle.setproctitle(req["title"])
-        name = f"forcerig-{req['argv'][1]}"[:15].encode()
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+        # setproctitle renames the thread too; the benches find a node's threads by the
+        # interpreter's name (``python``), which each thread it starts inherits
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_NAME, ctypes.c_char_p(comm), 0, 0, 0)
         os.write(told, f"{os.getpid()}\n".encode())
         os.close(told)
         devnull = os.open(os.devnull, os.O_RDONLY)

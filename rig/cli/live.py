@@ -17,7 +17,7 @@ def add_topics(sub: Any) -> None:
     tp = sub.add_parser("topics", help="list a running rig's keys: rate, type, encoding",
                         description="Listen to a running rig for a second (--seconds) and "
                         "list every key seen under its prefix with its rate, its message type "
-                        "(bus/schema.py) and its Zenoh encoding, and the nodes that are up "
+                        "(bus/wire/schema.py) and its Zenoh encoding, and the nodes that are up "
                         "(their liveliness tokens). The messages that travel only inside the "
                         "log batches (sensor/sample) are counted from the batches. The rig is "
                         "found by its state file in runs/.live, or by --port / --connect.")

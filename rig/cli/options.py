@@ -57,7 +57,7 @@ def overrides(pairs: list[str] | None) -> dict[str, Any]:
 
 def link_overrides(items: list[str] | None) -> dict[str, Any]:
     """``--link command.delay=2ms`` as scenario overrides ``link.command.delay = 0.002``."""
-    from forcerig.bus.impair import parse_link_arg
+    from forcerig.bus.links.impair import parse_link_arg
 
     out: dict[str, Any] = {}
     for item in items or []:
@@ -89,7 +89,7 @@ def port(text: str) -> int:
 
 def can_spec(text: str) -> str:
     """``--can``: a CAN bus spec of a known form (whether it exists is checked at start)."""
-    from forcerig.bus.canbus import resolve_can_spec
+    from forcerig.bus.can.canbus import resolve_can_spec
 
     if text in ("auto", "loopback"):
         return text
@@ -112,8 +112,8 @@ def log_file(text: str) -> str:
 
 
 def prefix(text: str) -> str:
-    """``--prefix``: one Zenoh key chunk (bus.schema.check_prefix)."""
-    from forcerig.bus.schema import check_prefix
+    """``--prefix``: one Zenoh key chunk (bus.wire.schema.check_prefix)."""
+    from forcerig.bus.wire.schema import check_prefix
 
     try:
         return check_prefix(text)
@@ -123,7 +123,7 @@ def prefix(text: str) -> str:
 
 def listen(text: str) -> str:
     """``--listen``: ``tcp/HOST:PORT`` with a port of its own (the rig must know where)."""
-    from forcerig.bus.session import endpoint_host_port
+    from forcerig.bus.wire.session import endpoint_host_port
 
     try:
         _, port = endpoint_host_port(text, "--listen")
@@ -139,7 +139,7 @@ def run_setup(args: argparse.Namespace) -> Setup:
     """The set-up of ``run`` and ``demo`` (``rig.launch.setup.Setup``): ``--router``
     (loopback unless ``--allow-remote``), ``--listen``, ``--prefix``, ``--port``, ``--can``,
     ``--external``, ``--hosts`` and what goes with it."""
-    from forcerig.bus.session import check_endpoint
+    from forcerig.bus.wire.session import check_endpoint
     from forcerig.rig.launch.setup import Setup
 
     router = ""

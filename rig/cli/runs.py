@@ -155,7 +155,7 @@ def add_node(sub: Any) -> None:
 
 def cmd_node(args: argparse.Namespace) -> int:
     """forcerig node: one process of the rig (the orchestrator spawns these)."""
-    from forcerig.bus.session import check_endpoint
+    from forcerig.bus.wire.session import check_endpoint
 
     check_endpoint(args.connect, allow_remote=args.allow_remote)
     if args.config_json:

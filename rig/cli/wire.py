@@ -64,7 +64,7 @@ def add_vcan(sub: Any) -> None:
 
 def cmd_vcan(args: argparse.Namespace) -> int:
     """forcerig vcan up|down|status: virtual SocketCAN interfaces."""
-    from forcerig.bus import vcan
+    from forcerig.bus.can import vcan
 
     names = vcan.interface_names(args.name, args.count)
     if args.action == "status":

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.claims import class_agrees
 from forcerig.rig.judging.timing import NOT_MET

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from forcerig.bus.schema import TRUTH
+from forcerig.bus.wire.schema import TRUTH
 from forcerig.errors import LawError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.judging.results import Analysis, Check, to_builtins
@@ -162,7 +162,7 @@ def host_figures(res: Any) -> str:
 def timing_causes(res: Any, lockstep_cmd: str) -> list[Any]:
     """The measured causes of a realtime run's missed timing, with their remedies
     (``rig.launch.machine.causes`` of what the run's ``RunResult`` holds)."""
-    from forcerig.bus.sched import Scheduling
+    from forcerig.bus.timing.sched import Scheduling
     from forcerig.rig.launch import machine
 
     got = {}

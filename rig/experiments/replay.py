@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.errors import RigError
 from forcerig.rig.metrics.analysis import Log, read_log
 

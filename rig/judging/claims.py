@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig.judging.checks import check, verdict
 from forcerig.rig.judging.results import Analysis, Check
 from forcerig.rig.metrics.figures import SteadyState

@@ -16,7 +16,7 @@ matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig.judging.rows import row_of
 from forcerig.rig.metrics.analysis import Log
 from forcerig.rig.metrics.logtable import column

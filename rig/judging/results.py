@@ -14,7 +14,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig.metrics.figures import (
     CanCheck,
     ForceMetrics,

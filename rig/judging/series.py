@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.rig.metrics.logtable import column
 from forcerig.rig.scenario import Scenario
 

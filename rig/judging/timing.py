@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.controller.runner import controller_model
 from forcerig.controller.section3 import theory as s3theory
 from forcerig.controller.section5 import theory as tf

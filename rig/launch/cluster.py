@@ -71,7 +71,7 @@ def check_scheduler(address: str, *, allow_remote: bool = False, flag: str = "op
                     ) -> str:
     """Validate a Dask scheduler address ``tcp://HOST:PORT``; remote hosts need ``allow_remote``.
 
-    As for the rig's Zenoh endpoints (:func:`bus.session.check_endpoint`), the traffic
+    As for the rig's Zenoh endpoints (:func:`bus.wire.session.check_endpoint`), the traffic
     stays on this machine unless someone asks otherwise on purpose: a scheduler on another
     host is refused without ``--allow-remote-scheduler``; the refusal names the option
     (``flag``), the value and the form allowed.
@@ -80,7 +80,7 @@ def check_scheduler(address: str, *, allow_remote: bool = False, flag: str = "op
     if not m or not 0 < int(m[2]) <= 65535:
         raise ConfigError(f"{flag} {address!r}: not a Dask scheduler address; allowed: "
                           f"tcp://HOST:PORT, e.g. tcp://127.0.0.1:{DEFAULT_SCHEDULER_PORT}")
-    from forcerig.bus.session import is_loopback  # here: a worker needs no Zenoh
+    from forcerig.bus.wire.session import is_loopback  # here: a worker needs no Zenoh
 
     host = m[1].strip("[]")
     if not allow_remote and not is_loopback(host):

@@ -22,7 +22,7 @@ Nothing outlives the run, however it ends. The namespaces have no name in
 removes a namespace, with every interface in it and the far ends of its veth links, once
 its last process is gone. The keepers' stdin is a pipe from the orchestrator, so a
 killed orchestrator closes it and they go; its nodes die with it
-(``bus.node.die_with_parent``). ``down`` waits until the links are gone from this host.
+(``bus.runtime.node.die_with_parent``). ``down`` waits until the links are gone from this host.
 
 Needs root (``CAP_NET_ADMIN``), ``ip`` (iproute2), ``unshare`` and ``nsenter``
 (util-linux), and a kernel with veth and bridge; ``check_possible`` says what is missing.
@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from forcerig.bus.impair import parse_field
+from forcerig.bus.links.impair import parse_field
 from forcerig.errors import ConfigError, RigError
 
 CLONE_NEWNET = 0x40000000  # setns(2)

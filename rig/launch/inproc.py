@@ -15,9 +15,9 @@ them -- are stepped in the lockstep order on one thread:
 4. the plant's second half (``PlantNode.advance``): the command of tick k - d through the
    command link's receiving end, the gate, the world's step.
 
-What carries the messages is ``bus.inproc``: each message is encoded to its JSON as on
+What carries the messages is ``bus.runtime.inproc``: each message is encoded to its JSON as on
 the wire, and decoded by the receiver's inbox; the CAN bus is one in this process
-(``bus.inproc.InprocCanBus``), the frames byte for byte the sensor's. Every message and
+(``bus.runtime.inproc.InprocCanBus``), the frames byte for byte the sensor's. Every message and
 frame goes to the same recorder as a run over Zenoh, in the same MCAP layout, so
 ``analyse``, ``export ros2`` and Foxglove read the log unchanged; its ``forcerig``
 metadata says ``transport: inproc``. No Zenoh session, no router, no CAN hub, no child process.
@@ -37,11 +37,11 @@ from typing import TYPE_CHECKING, TextIO
 
 from tqdm import tqdm
 
-from forcerig.bus import schema
-from forcerig.bus.canbus import open_can
-from forcerig.bus.inproc import Hub, InprocRuntime
-from forcerig.bus.node import body_crashed, body_ended
-from forcerig.bus.schema import Event
+from forcerig.bus.can.canbus import open_can
+from forcerig.bus.runtime.inproc import Hub, InprocRuntime
+from forcerig.bus.runtime.node import body_crashed, body_ended
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import Event
 from forcerig.errors import ConfigError, LawError, RigError
 from forcerig.rig import scenario
 from forcerig.rig.launch.armcheck import check_arm_models

@@ -3,7 +3,7 @@
 A realtime run keeps its 1 kHz only if its loop nodes wake on time; three things measured
 here explain most runs that did not (``docs/realtime.md``):
 
-- **no realtime priority**: a loop node ran without SCHED_FIFO (``bus/sched.py``), so any
+- **no realtime priority**: a loop node ran without SCHED_FIFO (``bus/timing/sched.py``), so any
   other runnable task could delay its wake-up by a slice;
 - **host steal**: the hypervisor ran other guests on this VM's CPUs (``/proc/stat``'s
   steal), stalls no priority inside the guest can prevent;
@@ -23,7 +23,7 @@ that tests feed it fake contents):
 - :func:`realtime_setup`: ``./dev realtime-setup USER``, which lets USER's processes take
   SCHED_FIFO (a group ``realtime`` with an rtprio limit), editing ``ROOT/etc`` itself.
 
-This module imports only the standard library (``bus/sched.py``, stdlib too, is loaded
+This module imports only the standard library (``bus/timing/sched.py``, stdlib too, is loaded
 lazily, from beside this file when the package is not installed), so that root can run
 ``./dev realtime-setup`` for another account with the system's python3 and no venv:
 ``python3 -I rig/launch/machine.py realtime-setup USER`` (:func:`main`, which also offers
@@ -51,7 +51,7 @@ from types import ModuleType
 from typing import TYPE_CHECKING, Any, Final
 
 if TYPE_CHECKING:
-    from forcerig.bus.sched import Scheduling
+    from forcerig.bus.timing.sched import Scheduling
 
 PROC: Final = Path("/proc")
 #: The unit of /proc/stat's and /proc/PID/stat's CPU times: USER_HZ jiffies a second.
@@ -99,14 +99,14 @@ LOCKSTEP_CMD: Final = "forcerig demo --clock lockstep --link command.delay=1ms"
 
 
 def _sched() -> ModuleType:
-    """``forcerig.bus.sched``; run as a file by a python3 without the package (./dev
+    """``forcerig.bus.timing.sched``; run as a file by a python3 without the package (./dev
     realtime-setup, a user without the venv), the same file loaded from this repository."""
     try:
-        from forcerig.bus import sched
+        from forcerig.bus.timing import sched
     except ImportError:
         name = "_forcerig_bus_sched"
         if name not in sys.modules:
-            path = Path(__file__).resolve().parents[2] / "bus" / "sched.py"
+            path = Path(__file__).resolve().parents[2] / "bus" / "timing" / "sched.py"
             spec = importlib.util.spec_from_file_location(name, path)
             if spec is None or spec.loader is None:
                 raise
@@ -447,7 +447,7 @@ class RigProcess:
 #: The rig's processes as they ask (plant/node.py, sensor/node.py, controller/node.py:
 #: ``loop_scheduling(scen.run, BELOW[, paced=True])``; rig/launch/orchestrator.py: the
 #: bus process at base - 2 and the recorder at base - RECORDER_BELOW, no slice; without
-#: SCHED_FIFO both give way: ``bus.sched.give_way``).
+#: SCHED_FIFO both give way: ``bus.timing.sched.give_way``).
 #: tests/test_machine.py holds this table to those sources.
 RIG_PROCESSES: Final = (RigProcess("plant", 0, True, True), RigProcess("sensor", 5, True),
                         RigProcess("controller", 5, True), RigProcess("bus", 2, False),
@@ -464,7 +464,7 @@ DEFAULT_SLICE_US: Final = 100
 def rig_asks(base: int = DEFAULT_RT_PRIORITY,
              slice_us: int = DEFAULT_SLICE_US) -> dict[str, tuple[int, int]]:
     """What each process of a realtime run asks for: (SCHED_FIFO priority, slice in us),
-    as ``bus.node.node_priority`` gives it (never under 1; 0 when the base is 0)."""
+    as ``bus.runtime.node.node_priority`` gives it (never under 1; 0 when the base is 0)."""
     return {p.name: (max(base - p.below, 1) if base > 0 else 0, slice_us if p.paced else 0)
             for p in RIG_PROCESSES}
 
@@ -472,7 +472,7 @@ def rig_asks(base: int = DEFAULT_RT_PRIORITY,
 def predict_rig(base: int = DEFAULT_RT_PRIORITY,
                 slice_us: int = DEFAULT_SLICE_US) -> dict[str, Scheduling]:
     """What each process of a realtime run would get here, as this user
-    (``bus.sched.predict``: asked in a thread thrown away)."""
+    (``bus.timing.sched.predict``: asked in a thread thrown away)."""
     sched = _sched()
     off_loop = {p.name for p in RIG_PROCESSES if not p.loop}  # they give way without FIFO
     return {name: sched.predict(prio, sl, sched.OFF_LOOP_NICE if name in off_loop else 0)

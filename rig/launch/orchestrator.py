@@ -41,12 +41,13 @@ import can
 import zenoh
 from tqdm import tqdm
 
-from forcerig.bus import sched, schema
-from forcerig.bus.canbus import CanInput, open_can, resolve_can_spec, vcan_available
-from forcerig.bus.canloop import FLAG_EXTENDED
-from forcerig.bus.node import ORCHESTRATOR, PARENT_ENV, node_priority
-from forcerig.bus.schema import Event, RunControl
-from forcerig.bus.session import (
+from forcerig.bus.can.canbus import CanInput, open_can, resolve_can_spec, vcan_available
+from forcerig.bus.can.canloop import FLAG_EXTENDED
+from forcerig.bus.runtime.node import ORCHESTRATOR, PARENT_ENV, node_priority
+from forcerig.bus.timing import sched
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import Event, RunControl
+from forcerig.bus.wire.session import (
     JSON,
     endpoint_host_port,
     is_loopback,
@@ -118,7 +119,7 @@ class RunResult:
     events: list[Event] = field(default_factory=list)
     missing: dict[str, int] = field(default_factory=dict)  # never reached the recorder
     law_error: str = ""  # the controller's law failed (a LawError): what is wrong
-    # realtime: what each process was granted (bus.sched's words), the machine over the
+    # realtime: what each process was granted (bus.timing.sched's words), the machine over the
     # run's steady part and the cores the rig's own processes used in it (the causes of
     # a missed timing are judged from these: rig.launch.machine.causes)
     scheduling: dict[str, str] = field(default_factory=dict)
@@ -341,7 +342,7 @@ class Orchestrator:
         self._threads: list[threading.Thread] = []
         self._can_recording: CanRecording | None = None  # the recorder's CAN bus
         self._rt = False  # this thread holds the recorder's SCHED_FIFO priority
-        # what each process of the run was granted (bus.sched), as it says: the recorder's
+        # what each process of the run was granted (bus.timing.sched), as it says: the recorder's
         # here, the bus process's on its stdout, the nodes' in their scheduling events
         self.scheduling: dict[str, str] = {}
         self._tids: set[str] = set()  # this process's threads before the recorder's window
@@ -389,7 +390,7 @@ class Orchestrator:
         # processes into one scheduling group, so the rig's processes and threads weigh
         # against each other as their priorities say (a node's slice, the recorder's
         # SCHED_IDLE). In sessions of their own, each was a group as heavy as any other,
-        # and what is off the loop took the plant's CPU for ms at a time (bus.sched).
+        # and what is off the loop took the plant's CPU for ms at a time (bus.timing.sched).
         if self.net is None and forks.enabled():
             # forked from the warmed server: the same process as the Popen below, without
             # its interpreter's start and imports (rig.launch.forks)
@@ -406,7 +407,8 @@ class Orchestrator:
     @staticmethod
     def _node_env() -> dict[str, str]:
         """A node's environment: this process's, unbuffered, and this process's PID, with
-        which the node dies with this process, however it dies (bus.node.die_with_parent)."""
+        which the node dies with this process, however it dies
+        (bus.runtime.node.die_with_parent)."""
         return dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
 
     def _dead_bus(self, grace: float) -> str | None:
@@ -425,7 +427,7 @@ class Orchestrator:
         """The first child that ended badly (or lost its token) while it should run.
 
         A node exits 0 only when it has done its run (its last step, or the orchestrator's
-        ``stop``); a signal gives ``128 + signal`` (``bus.node.exit_code``), so a SIGTERM
+        ``stop``); a signal gives ``128 + signal`` (``bus.runtime.node.exit_code``), so a SIGTERM
         is a failure like any other. The bus process ending at any time is one too.
         """
         if (bus := self._dead_bus(0.0)) is not None:
@@ -782,7 +784,7 @@ class Orchestrator:
         # and ask for their own; what the recorder's threads hold is said with theirs
         stack.callback(session.declare_subscriber(f"{prefix}/event/*",
                                                   self._on_event).undeclare)
-        # a closing node asks what is recorded of it, and waits for it (bus.node)
+        # a closing node asks what is recorded of it, and waits for it (bus.runtime.node)
         stack.callback(session.declare_queryable(
             schema.key(schema.RECORDER_SEEN, prefix),
             lambda q: q.reply(q.key_expr, json.dumps(recorder.seen()),

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.errors import ConfigError
 from forcerig.rig.launch.hosts import Netem, check_router_host
 

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 import msgspec
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.errors import RigError
 from forcerig.rig import scenario as scen_mod
 from forcerig.rig.metrics import canfold

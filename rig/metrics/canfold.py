@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from forcerig.bus import schema
-from forcerig.bus.canbus import Frame
+from forcerig.bus.can.canbus import Frame
+from forcerig.bus.wire import schema
 from forcerig.rig.metrics.figures import BusLoad, CanCheck
 from forcerig.rig.metrics.logtable import Table
 from forcerig.sensor import protocol
@@ -173,7 +173,7 @@ def decode(asm: FrameAssembler, cols: Mapping[str, Any], n: int
     feed = asm.feed
     samples, wrenches = array("q"), array("d")  # 8 bytes a number, not an object
     for i in range(n):
-        # a Frame reads as the can.Message it duck-types (bus.canbus), at a fraction of
+        # a Frame reads as the can.Message it duck-types (bus.can.canbus), at a fraction of
         # its cost
         r = feed(Frame(ids_[i], bool(ext[i]), False, False, dlc[i], next(data)), recv[i])  # type: ignore[arg-type]
         if r is not None:

@@ -16,7 +16,7 @@ from typing import Final
 
 import foxglove
 
-from forcerig.bus.session import is_loopback
+from forcerig.bus.wire.session import is_loopback
 from forcerig.errors import ConfigError, RigError
 from forcerig.rig.recording.viz import Channel
 

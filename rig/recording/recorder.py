@@ -1,6 +1,6 @@
 """Records every Zenoh message and every CAN frame of a run into one MCAP file.
 
-Zenoh payloads are already JSON with a JSON Schema (``bus.schema``), so they are
+Zenoh payloads are already JSON with a JSON Schema (``bus.wire.schema``), so they are
 stored verbatim, never decoded and encoded again. Each record's ``log_time`` is when it
 happened, so Foxglove's time axis is the run's: in realtime the sender's clock (its
 ``send_ns``, read with its ``seq`` and ``step`` in one partial decode), in lockstep the
@@ -44,8 +44,8 @@ import can
 import msgspec
 from mcap.writer import CompressionType
 
-from forcerig.bus import schema
-from forcerig.bus.schema import CanFrame, stamp_of
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import CanFrame, stamp_of
 from forcerig.errors import RigError
 from forcerig.rig.recording.fastmcap import FastWriter
 from forcerig.rig.recording.viz import Channel as VizChannel

@@ -44,7 +44,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.errors import RigError
 
 #: ros2_socketcan's can_msgs/msg/Frame

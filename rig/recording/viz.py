@@ -38,8 +38,8 @@ import foxglove.messages as fm
 import msgspec
 import numpy as np
 
-from forcerig.bus import schema
-from forcerig.bus.clock import steps_per
+from forcerig.bus.timing.clock import steps_per
+from forcerig.bus.wire import schema
 from forcerig.errors import ModelError
 from forcerig.robot import GRAVITY
 

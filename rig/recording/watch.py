@@ -15,7 +15,7 @@ samples on its own side instead of filling its link, which would block the rig's
 publishers (reliable, BLOCK). What they do cost the rig is one more copy of each sample
 asked for, sent by the node to the router.
 
-Log batches (``<prefix>/log/<node>``, ``bus.schema.pack_log``) are decoded into the
+Log batches (``<prefix>/log/<node>``, ``bus.wire.schema.pack_log``) are decoded into the
 messages they carry: ``topics`` counts those messages under their own keys, and
 ``echo`` prints each logged message once -- from the wire where it also travels on its
 own (``plant/state``...), from the batches where it travels only there
@@ -38,8 +38,8 @@ from typing import Any, TextIO
 import msgspec
 import zenoh
 
-from forcerig.bus import schema
-from forcerig.bus.session import check_endpoint, open_session
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.session import check_endpoint, open_session
 from forcerig.errors import BusError, ConfigError, ProtocolError, RigError
 
 LIVE_DIR = Path("runs") / ".live"  # relative to where the rig was started
@@ -188,7 +188,7 @@ class Seen:
     via: str = ""  # the log keys it arrived in (a message logged only in batches)
 
     def type_name(self, prefix: str) -> str:
-        """The schema type of the key (bus.schema), ``forcerig.LogBatch``, or ``?``."""
+        """The schema type of the key (bus.wire.schema), ``forcerig.LogBatch``, or ``?``."""
         if self.key.startswith(f"{prefix}/{schema.LOG}/"):
             return "forcerig.LogBatch"
         try:

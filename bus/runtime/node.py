@@ -41,9 +41,10 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import zenoh
 
-from forcerig.bus import sched, schema
-from forcerig.bus.schema import Event, Message, Stats
-from forcerig.bus.session import encoding_for, open_session, wait_peers
+from forcerig.bus.timing import sched
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import Event, Message, Stats
+from forcerig.bus.wire.session import encoding_for, open_session, wait_peers
 from forcerig.errors import ProtocolError
 
 if TYPE_CHECKING:
@@ -64,7 +65,7 @@ SIGNAL_POLL = 0.2  # s: how often the main thread turns a signal into a stop (a 
 # of its own: under the microVM's emulation 50/s per node cost the vcan tier its margins)
 RECORD_WAIT = 10.0  # s a closing node waits for the recorder to confirm its log
 ORPHAN_EXIT = 5  # s an orphaned node (its orchestrator gone) has left to live, at most
-LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.schema.pack_log)
+LOG_FLUSH = 0.01  # s between a node's log batches to the recorder (bus.wire.schema.pack_log)
 
 
 def decoded(box: Any, payload: bytes) -> M | None:
@@ -229,7 +230,7 @@ class Runtime:
 
     The counters, the sequence numbers, the events, the clean-ups and the final Stats are
     the same for a node in a process of its own (:class:`NodeRuntime`, over Zenoh) and for
-    one stepped in the orchestrator's process (``bus.inproc.InprocRuntime``): a subclass
+    one stepped in the orchestrator's process (``bus.runtime.inproc.InprocRuntime``): a subclass
     supplies :meth:`publish` and :meth:`inbox`.
     """
 
@@ -259,7 +260,7 @@ class Runtime:
 
     def put_wire(self, topic: str, payload: bytes) -> None:
         """Send an encoded message on the wire alone (what an impaired link held at its
-        sender sends when it is due: ``bus.linktx``; the log has it from its send)."""
+        sender sends when it is due: ``bus.links.linktx``; the log has it from its send)."""
         raise NotImplementedError
 
     def event(self, kind: str, detail: str = "", severity: str = "info") -> None:
@@ -679,7 +680,7 @@ def run_node(
 
     ``scheduling`` (from :func:`loop_scheduling`): the SCHED_FIFO priority, else the custom
     slice, asked for before the session opens, so that Zenoh's own threads share what was
-    granted (``bus.sched.best``); the node says what it got on its stdout and in a
+    granted (``bus.timing.sched.best``); the node says what it got on its stdout and in a
     ``scheduling`` event, which the run's header and its log carry. ``prefix`` heads
     every key of the rig the node belongs to (``--prefix``: rigs that share a router);
     ``stamp_arrivals``: its session stamps what arrives unstamped (:class:`Inbox`).

@@ -82,7 +82,7 @@ class WallClock:
         """Sleep until the next step's deadline; returns how late we woke, ns.
 
         Sleeps to the absolute deadline (no spinning: on a 2-core machine a spin steals
-        the peers' CPU); with a 1 us timer slack (``bus.sched.best``) the wake-up comes
+        the peers' CPU); with a 1 us timer slack (``bus.timing.sched.best``) the wake-up comes
         ~50-100 us after the deadline. A step overruns when it wakes more than dt late;
         one more than ``slip_after`` late slips the clock: the next step is due dt after
         this one (counted in ``slips``, the time given up in ``slipped_ns``).

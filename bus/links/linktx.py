@@ -11,7 +11,7 @@ and reordering), and the loop that sends sends it when it is due (:meth:`Egress.
 or :meth:`Egress.sleep_releasing` to wake for it between steps), no thread of its own and
 no arrival stamp. What a copy is late by at its release is kept (``lateness_ns``).
 
-(The command link stays impaired at the plant's receiving end, ``bus.linkrx``: its
+(The command link stays impaired at the plant's receiving end, ``bus.links.linkrx``: its
 arrivals are stamped by the plant's session itself, and the plant takes commands at its
 step. The CAN link stays at the controller's, which takes the frames due when it answers.)
 """
@@ -25,7 +25,7 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
-from forcerig.bus.impair import Impairer
+from forcerig.bus.links.impair import Impairer
 
 T = TypeVar("T")
 

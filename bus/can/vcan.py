@@ -17,7 +17,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from forcerig.bus.canbus import vcan_available
+from forcerig.bus.can.canbus import vcan_available
 from forcerig.errors import BusError, ConfigError
 
 _NAME_RE = re.compile(r"^([A-Za-z_.-]*[A-Za-z_.-])(\d+)$")

@@ -17,7 +17,7 @@ that its sleeps end at their deadlines. The scheduling is per thread and inherit
 threads a thread creates afterwards: a node asks before it opens its Zenoh session, so that
 Zenoh's threads share it.
 
-Which processes get a slice is measured, not guessed (``bus.node.loop_scheduling`` says
+Which processes get a slice is measured, not guessed (``bus.runtime.node.loop_scheduling`` says
 how): the plant, which the wall clock paces, does; the sensor and the controller, which it
 wakes every step, do not (with theirs they preempted it right after it published), and
 neither does the recorder (with it on every process the loop got worse, not better).

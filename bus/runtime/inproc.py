@@ -5,16 +5,16 @@ what the links have delivered by that step, not on when. Stepped in one process,
 lockstep order, the plant, the sensor and the controller compute what they compute over
 Zenoh, without three process hops per step (``rig.launch.inproc`` drives them).
 
-:class:`InprocRuntime` is what a node's loop uses of its runtime (``bus.node.Runtime``):
+:class:`InprocRuntime` is what a node's loop uses of its runtime (``bus.runtime.node.Runtime``):
 :meth:`~InprocRuntime.publish` encodes the message to its JSON as the Zenoh runtime does,
 hands the payload to the inboxes of the topic (:class:`Hub`) and to the run's log; an
-:class:`InprocInbox` decodes it as ``bus.node.Inbox`` decodes a sample (a malformed
+:class:`InprocInbox` decodes it as ``bus.runtime.node.Inbox`` decodes a sample (a malformed
 payload counted and dropped). Nothing waits: an inbox holds what was published before
 the loop asks, and ``wait`` on an empty one returns None at once (nothing else in the
 process could fill it meanwhile).
 
 The CAN bus of such a run is :class:`InprocCanBus` (spec ``inproc:NAME``, opened by
-``bus.canbus.open_can`` as any bus): python-can's in-process ``VirtualBus`` does the same
+``bus.can.canbus.open_can`` as any bus): python-can's in-process ``VirtualBus`` does the same
 job, but copies each frame for each reader (``copy.deepcopy``: 4 copies a sample, 23% of
 an inproc run's time in a profile), where nothing here writes to a frame once sent.
 """
@@ -28,9 +28,9 @@ from typing import Any, ClassVar, Generic, TextIO, TypeVar
 
 import can
 
-from forcerig.bus import schema
-from forcerig.bus.node import Runtime, decoded
-from forcerig.bus.schema import Message
+from forcerig.bus.runtime.node import Runtime, decoded
+from forcerig.bus.wire import schema
+from forcerig.bus.wire.schema import Message
 
 M = TypeVar("M", bound=Message)
 

@@ -3,7 +3,7 @@
 A CAN spec is ``KIND:CHANNEL``:
 
 - ``socketcan:IFACE`` — Linux SocketCAN (vcan0 in the emulated-VM test tier),
-- ``loopback:127.0.0.1:PORT`` — the rig's TCP CanHub (bus.canloop), for kernels
+- ``loopback:127.0.0.1:PORT`` — the rig's TCP CanHub (bus.can.canloop), for kernels
   without SocketCAN, such as this machine's,
 - ``virtual:NAME`` — python-can's in-process virtual bus (unit tests).
 
@@ -36,10 +36,10 @@ __all__ = [
 #: Spec kind -> (module, class) of the python-can bus, imported lazily by open_can.
 BACKENDS: Final[dict[str, tuple[str, str]]] = {
     "socketcan": ("can.interfaces.socketcan", "SocketcanBus"),
-    "loopback": ("forcerig.bus.canloop", "LoopbackBus"),
+    "loopback": ("forcerig.bus.can.canloop", "LoopbackBus"),
     "virtual": ("can.interfaces.virtual", "VirtualBus"),
-    # the inproc transport's own bus (bus.inproc): not a user's choice (resolve_can_spec)
-    "inproc": ("forcerig.bus.inproc", "InprocCanBus"),
+    # the inproc transport's own bus (bus.runtime.inproc): not a user's choice (resolve_can_spec)
+    "inproc": ("forcerig.bus.runtime.inproc", "InprocCanBus"),
 }
 
 ALLOWED_FORMS: Final = "'auto', 'socketcan:IFACE', 'loopback:127.0.0.1:PORT', 'virtual:NAME'"
@@ -74,7 +74,7 @@ def _bad(spec: str, why: str) -> ConfigError:
 
 
 def _check_loopback(spec: str, address: str) -> str:
-    from forcerig.bus.canloop import parse_loopback_address  # lazy, like the backends
+    from forcerig.bus.can.canloop import parse_loopback_address  # lazy, like the backends
 
     try:
         host, port = parse_loopback_address(address)
@@ -125,7 +125,7 @@ def open_can(spec: str, **kwargs: Any) -> can.BusABC:
 
     ``kwargs`` go to the backend, python-can's options as for any bus (e.g.
     ``receive_own_messages``, ``fd=True`` for CAN FD on socketcan and loopback,
-    ``can_filters``). A loopback bus opens in direct mode (``bus.canloop``: no relay
+    ``can_filters``). A loopback bus opens in direct mode (``bus.can.canloop``: no relay
     wakes per frame) unless ``direct=False`` is given.
     """
     kind, sep, channel = str(spec).partition(":")
@@ -271,7 +271,7 @@ class CanInput:
         return out
 
 
-# the loopback hub's record flags (bus.canloop's FLAG_*), read by drain_frames
+# the loopback hub's record flags (bus.can.canloop's FLAG_*), read by drain_frames
 _F_EXT, _F_RTR, _F_ERR, _F_FD = 0x01, 0x02, 0x04, 0x08
 
 

@@ -40,7 +40,7 @@ from typing import Any
 
 import zenoh
 
-from forcerig.bus import schema
+from forcerig.bus.wire import schema
 from forcerig.errors import BusError, ConfigError
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]", "::1")
@@ -163,7 +163,7 @@ def open_session(connect: str, *, mode: str = "peer", listen: str = "",
     ``mode="client"`` sends everything through the router. ``stamp_arrivals``: Zenoh's
     timestamping on, so that a sample that comes without a timestamp (the rig's other
     sessions send none) is stamped by this session's clock as it arrives, in Zenoh's own
-    thread (``bus.node.Inbox(stamped=True)`` reads it); this session's own puts are then
+    thread (``bus.runtime.node.Inbox(stamped=True)`` reads it); this session's own puts are then
     stamped too, which its receivers ignore.
     """
     if mode == "peer" and not listen:
@@ -238,9 +238,9 @@ def wait_router(session: zenoh.Session, timeout: float) -> bool:
     return True
 
 
-#: The Zenoh encoding of every message of ``bus.schema`` (compact UTF-8 JSON).
+#: The Zenoh encoding of every message of ``bus.wire.schema`` (compact UTF-8 JSON).
 JSON = zenoh.Encoding.APPLICATION_JSON
-#: The encoding of a log batch (``bus.schema.pack_log``): binary, with the packing named.
+#: The encoding of a log batch (``bus.wire.schema.pack_log``): binary, with the packing named.
 LOG_BATCH = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("forcerig.LogBatch")
 
 

@@ -1,6 +1,6 @@
 """The receiving end of an impaired link: when each message becomes usable, and whether.
 
-:mod:`bus.impair` says what the network does to message ``i`` of a link; this module
+:mod:`bus.links.impair` says what the network does to message ``i`` of a link; this module
 applies it where the message is received, so that the figures the receiver logs (its
 arrival stamps) include the impairment:
 
@@ -34,8 +34,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
-from forcerig.bus.impair import Impairer, LinkImpairment
-from forcerig.bus.linktx import EGRESS_LINKS
+from forcerig.bus.links.impair import Impairer, LinkImpairment
+from forcerig.bus.links.linktx import EGRESS_LINKS
 
 T = TypeVar("T")
 
@@ -48,7 +48,7 @@ class _Sequenced(Protocol):
 M = TypeVar("M", bound=_Sequenced)
 
 
-class _Inbox(Protocol[M]):  # bus.node.Inbox
+class _Inbox(Protocol[M]):  # bus.runtime.node.Inbox
     def poll(self) -> Iterable[tuple[M, int]]: ...
     def wait(self, timeout: float | None = None) -> tuple[M, int] | None: ...
 
@@ -307,7 +307,7 @@ def receiving_end(link: str, imp: LinkImpairment, seed: int, dt: float, lockstep
 
 def wall_impairer(link: str, impairer: Impairer | None) -> Impairer | None:
     """The impairment a realtime receiving end applies: none on the links impaired at
-    their sender (``bus.linktx.EGRESS_LINKS``: the plant's), the link's own on the rest."""
+    their sender (``bus.links.linktx.EGRESS_LINKS``: the plant's), the link's own on the rest."""
     return None if link in EGRESS_LINKS else impairer
 
 

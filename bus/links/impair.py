@@ -5,7 +5,7 @@ What Linux ``tc netem`` does to an interface, done to one of the rig's four link
 The model is pure logic: :class:`Impairer` says what happens to message number ``i``
 (lost, delivered once after some delay, or delivered twice), and the transport applies
 it, either in plant steps under the lockstep clock (:meth:`Impairer.fate_steps`) or in
-seconds on the wall clock (``bus.linkrx.DueLine``).
+seconds on the wall clock (``bus.links.linkrx.DueLine``).
 
 Reproducible by construction: apart from the Gilbert–Elliott chain (which has memory),
 the fate of message ``i`` is a function of ``(seed, link, i)`` alone, whatever the

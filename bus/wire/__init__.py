@@ -1,0 +1,2 @@
+"""The wire: the Zenoh session set-up (``session``) and every message of the rig, defined
+once (``schema``)."""
