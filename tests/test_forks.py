@@ -86,7 +86,7 @@ def test_the_server_goes_with_the_process_that_started_it(tmp_path: Path) -> Non
                          text=True)
     assert p.stdout is not None
     pid = int(p.stdout.readline())
-    p.kill()  # SIGKILL: no atexit; the server's parent-death signal ends it
+    p.kill()  # SIGKILL: no atexit; the kernel closes its end of the server's stdin
     p.wait()
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:

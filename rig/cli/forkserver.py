@@ -23,7 +23,10 @@ The node then runs ``forcerig node ...`` (``rig.cli.main``) as the spawned proce
 stdin /dev/null, stdout and stderr into its log, the environment it was given, its exit
 code, or the signal that ended it, as the interpreter's own exit would give them.
 
-The server ends at EOF on its stdin, or with its parent (``PR_SET_PDEATHSIG``).
+The server ends at EOF on its stdin: when the process that started it closes it, or ends,
+however it ends (the kernel closes its end of the pipe). No parent-death signal: that
+follows the thread that started the server, and an orchestrator may run in a thread that
+ends before the process does (the vcan tier's runs do).
 """
 
 from __future__ import annotations
@@ -37,7 +40,6 @@ import threading
 import traceback
 from typing import Any
 
-PR_SET_PDEATHSIG = 1
 PR_SET_NAME = 15
 #: How long a node waits to be handed to the orchestrator after the middle child exits, s.
 REPARENT_WAIT = 5.0
@@ -145,7 +147,6 @@ def _fork_node(req: dict[str, Any]) -> dict[str, Any]:
 
 def main() -> int:
     """Serve requests until EOF on stdin."""
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     warm()
     out = sys.stdout
     print("READY", file=out, flush=True)

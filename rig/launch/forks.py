@@ -40,7 +40,9 @@ PR_SET_CHILD_SUBREAPER = 36
 #: Environment variables read when an interpreter starts or a native library loads.
 START_PREFIXES = ("PYTHON", "LD_", "OPENBLAS", "OMP_", "MKL_", "MALLOC_", "GLIBC_", "RUST_",
                   "ZENOH_", "VIRTUAL_ENV")
-START_TIMEOUT = 120.0  # s for the server to import (minutes under emulation: the vcan tier)
+#: s for the server to import: minutes under the vcan tier's emulation beside the main suite
+#: (more than 120 s once there); a server that dies is seen at once
+START_TIMEOUT = 600.0
 SERVER = (sys.executable, "-m", "forcerig.rig.cli.forkserver")
 
 
@@ -122,11 +124,18 @@ class ForkServer:
         t = threading.Thread(target=lambda: box.append(self.proc.stdout.readline()),  # type: ignore[union-attr]
                              daemon=True)
         t.start()
-        t.join(START_TIMEOUT)
-        if not box or box[0].strip() != "READY":
+        deadline = time.monotonic() + START_TIMEOUT
+        while t.is_alive() and self.proc.poll() is None and time.monotonic() < deadline:
+            t.join(0.5)
+        t.join(0.5)  # what it said before it ended, if it ended
+        said = box[0].strip() if box else None
+        if said != "READY":
+            why = (f"ended with exit code {self.proc.returncode}" if self.proc.poll() is not None
+                   else f"said {said!r}" if said is not None
+                   else f"not ready in {START_TIMEOUT:.0f} s")
             self.close()
-            raise ChildFailedError(f"the fork server did not start (said {box[:1]!r}; "
-                                   f"{ENV}=0 starts each node as its own interpreter)")
+            raise ChildFailedError(f"the fork server did not start ({why}; {ENV}=0 starts "
+                                   "each node as its own interpreter)")
         self._ready = True
 
     def spawn(self, argv: list[str], env: dict[str, str], cwd: str, log: Path,
