@@ -197,7 +197,24 @@ def test_the_impacts_peak_is_not_a_growth() -> None:
     assert m.cls == "diverging"
 
 
+def test_contact_broken_for_good_is_contact_lost_not_converged() -> None:
+    """Contact made, the force growing, then the tool thrown off the surface and never back
+    (a direct K_F = 1.5 demo run did it with a busy core): 0 N over the settle window is
+    no convergence to f_des; it is evidence of the unstable loop that threw it off."""
+    n = 2000
+    t = np.arange(n) * DT
+    force = [float(10 + 2 * np.exp(k * DT / 0.1) * np.sin(60 * k * DT)) if k < 600 else 0.0
+             for k in range(n)]
+    contact = [k >= 50 and k < 600 for k in range(n)]
+    force = [f if c else 0.0 for f, c in zip(force, contact, strict=True)]
+    m = force_metrics(_log(force, contact), SCEN)
+    assert m.contact_losses == 1 and m.mean_force_window == 0.0
+    assert m.cls == "contact lost"
+    assert t[-1] > 1.5  # the window is well after the loss
+
+
 @pytest.mark.parametrize("got, unstable", [("diverging", True), ("bouncing", True),
+                                           ("contact lost", True),
                                            ("oscillating", False), ("held", False),
                                            ("no data", False), ("converged", False)])
 def test_only_a_growth_or_persistent_bouncing_bears_out_an_unstable_claim(got: str,

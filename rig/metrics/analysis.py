@@ -796,8 +796,9 @@ def merge_solver_gaps(f: np.ndarray, contact: np.ndarray) -> tuple[np.ndarray, n
 HELD_MAX = 0.05  # share of the settle window the arm may be held and a run still be judged
 #: After the first contact, how long the impact's transient is left out of the growth test.
 CONTACT_TRANSIENT_S = 0.3
-#: The force classes that show an unstable loop: a growth, or contact that keeps breaking.
-UNSTABLE_CLASSES = frozenset({"diverging", "bouncing"})
+#: The force classes that show an unstable loop: a growth, contact that keeps breaking, or
+#: contact made, then broken for good (the loop threw the tool off the surface).
+UNSTABLE_CLASSES = frozenset({"diverging", "bouncing", "contact lost"})
 
 
 def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
@@ -812,10 +813,12 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
     than :data:`HELD_MAX` of the settle window the plant held the arm instead of applying
     a command: refused, stale or missing commands), ``bouncing`` (contact broke and was
     made again at least three times after the first contact, and still breaks in the
-    settle window: persistently, not only at the impact), ``oscillating`` (the force
+    settle window: persistently, not only at the impact), ``contact lost`` (contact was made,
+    then broken, and never made again over the settle window: the force is 0 there, which is
+    no convergence to f_des), ``oscillating`` (the force
     still swings by more than 10% of f_des over the settle window, 5-95 percentile
-    range), else ``converged``. Only ``diverging`` and ``bouncing`` are evidence of an
-    unstable loop (:data:`UNSTABLE_CLASSES`); ``converged`` of a stable one.
+    range), else ``converged``. Only ``diverging``, ``bouncing`` and ``contact lost`` are
+    evidence of an unstable loop (:data:`UNSTABLE_CLASSES`); ``converged`` of a stable one.
     """
     truths = log.get(schema.TRUTH)
     if not truths:
@@ -865,6 +868,8 @@ def force_metrics(log: Log, scen: scen_mod.Scenario, f_des: float | None = None
         cls = "held"
     elif losses >= 3 and losses_window:
         cls = "bouncing"
+    elif losses and contact[n0:].size and not contact[n0:].any():
+        cls = "contact lost"
     elif swing > 0.1 * max(abs(target), 1.0):
         cls = "oscillating"
     else:
