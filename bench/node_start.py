@@ -36,10 +36,10 @@ def once(args: list[str], server: bool, out: Path) -> tuple[float, float, float]
     p = subprocess.Popen([sys.executable, "-m", "forcerig.rig.cli", *args, "--out", str(out)],
                          cwd=out.parent, env=env, stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, text=True)
-    ready = float("nan")
+    ready: float | None = None
     assert p.stderr is not None
     for line in p.stderr:
-        if READY in line and ready != ready:
+        if READY in line and ready is None:
             ready = time.monotonic() - t0
     code = p.wait()
     wall = time.monotonic() - t0
@@ -47,7 +47,7 @@ def once(args: list[str], server: bool, out: Path) -> tuple[float, float, float]
     if code not in (0, 1):  # 1: a verdict not reproduced is the machine's, not a failure
         raise SystemExit(f"node_start: forcerig {' '.join(args)} exited {code}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu, ready
+    return wall, cpu, float("nan") if ready is None else ready
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -52,15 +52,14 @@ sys.exit(pytest.main(["--collect-only", "-q", "-p", "no:cacheprovider", *sys.arg
 """
 
 
+#: The marker that makes each kind, in :data:`KINDS`' order.
+MARKER = {"vcan": "vcan", "quiet": "quiet", "inproc": "inproc", "processes": "slow"}
+
+
 def kind_of_marks(marks: set[str]) -> str:
-    """A test's kind from its markers' names (:data:`KINDS`, in order)."""
-    if "vcan" in marks:
-        return "vcan"
-    if "quiet" in marks:
-        return "quiet"
-    if "inproc" in marks:
-        return "inproc"
-    return "processes" if "slow" in marks else UNIT
+    """A test's kind from its markers' names: the first of :data:`KINDS` whose marker it
+    has, else a unit test."""
+    return next((k for k in KINDS if MARKER[k] in marks), UNIT)
 
 
 def kinds(root: Path, files: list[str]) -> dict[str, str]:

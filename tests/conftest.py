@@ -14,16 +14,14 @@ from pathlib import Path
 
 import pytest
 
-PR_SET_CHILD_SUBREAPER = 36
-
 
 def _become_subreaper() -> None:
     """Orphans of the rigs this session starts come back to it, not to init, so that
     ``no_leftovers`` finds them among its own descendants."""
-    try:
-        import ctypes
+    from forcerig.rig.launch.forks import become_subreaper
 
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+    try:
+        become_subreaper()
     except (OSError, AttributeError):
         pass
 

@@ -109,7 +109,7 @@ class ForkServer:
     """One server process, for nodes of one :func:`start_key`."""
 
     def __init__(self, env: dict[str, str], cwd: str) -> None:
-        _become_subreaper()
+        become_subreaper()
         self.proc = subprocess.Popen(
             SERVER, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None, cwd=cwd,
             env={**env, "PYTHONUNBUFFERED": "1"}, process_group=0, text=True)
@@ -215,6 +215,7 @@ def shutdown() -> None:
         _servers.clear()
 
 
-def _become_subreaper() -> None:
-    """Orphans below this process come to it: the server's nodes, handed over."""
+def become_subreaper() -> None:
+    """Orphans below this process come to it, not to init: the server's nodes, handed
+    over (and, for the test session, what its rigs leave behind)."""
     ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
